@@ -1,0 +1,233 @@
+"""The walking reference: one pseudo-passive, mirror-symmetric step; paper §4, SPEC §3.
+
+Pseudo-passive means w = α τ2 + β ≡ 0, i.e. τ2 = −β/α: ξ4 is constant, ξ3 linear in t (constant
+horizontal speed of the centre of mass), ξ2 quadratic, and ξ1 follows dξ1 = ξ2/d11. The step of
+half inter-leg angle a and duration T starts at q(0) = (−a, π + 2a) and ends at the mirror
+configuration q(T) = (a, π − 2a), with ξ4 = −2 ξ3(0)/T so that ξ3(T) = −ξ3(0). The remaining
+unknown σ(0) is found by Newton shooting through the differentiable rollout so that
+p(q(T)) = p(a, π − 2a).
+
+The step is integrated on the *full* Acrobot model (fixed-step RK4), so that the constancy of ξ4
+along it is a check of α and β, not an assumption. It is stored on a dense grid with the vector
+field at every node and evaluated anywhere by cubic Hermite interpolation (error O(h⁴)), so a
+rollout can evaluate the reference consistently at every integrator stage time.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import coords, errordyn
+from .model import DEFAULT_PARAMS, Params, dynamics
+
+__all__ = [
+    "DEFAULT_A",
+    "DEFAULT_T",
+    "Reference",
+    "ReferenceError",
+    "pseudo_passive_torque",
+    "pseudo_passive_step",
+    "reference_state",
+    "reference_xi",
+    "reference_torque",
+    "mu_samples",
+]
+
+DEFAULT_A = 0.546787  # half inter-leg angle [rad], SPEC §10
+DEFAULT_T = 0.313679  # step duration [s], SPEC §10
+
+
+class ReferenceError(ValueError):
+    """The requested step cannot be built (bad a or T, singular start, shooting failed)."""
+
+
+class Reference(NamedTuple):
+    """A reference step sampled on a uniform grid of n+1 nodes over [0, T] (a pytree).
+
+    Fields:
+      params: the model it was computed for.
+      a, T: half inter-leg angle [rad] and duration [s].
+      sigma0: σ(0), the shooting unknown.
+      t: node times, shape (n+1,).
+      x: states, shape (n+1, 4); dx: dx/dt at the nodes, shape (n+1, 4).
+      xi: ξ = T(x), shape (n+1, 4); dxi: dξ/dt = (ξ2/d11, ξ3, ξ4, 0), shape (n+1, 4).
+      tau: pseudo-passive torque τ2 = −β/α at the nodes, shape (n+1,).
+    """
+
+    params: Params
+    a: float
+    T: float
+    sigma0: float
+    t: jax.Array
+    x: jax.Array
+    dx: jax.Array
+    xi: jax.Array
+    dxi: jax.Array
+    tau: jax.Array
+
+
+def pseudo_passive_torque(p: Params, x):
+    """τ2 = −β(x)/α(x): the torque that keeps w = dξ4/dt = 0."""
+    a_, b_ = coords.alpha_beta(p, x)
+    return -b_ / a_
+
+
+def _closed_loop(p: Params, x):
+    return dynamics(p, x, pseudo_passive_torque(p, x))
+
+
+def _rk4_path(p: Params, x0, T, n: int):
+    """States at n+1 uniform nodes of fixed-step RK4 for the pseudo-passive loop."""
+    h = T / n
+
+    def step(x, _):
+        k1 = _closed_loop(p, x)
+        k2 = _closed_loop(p, x + 0.5 * h * k1)
+        k3 = _closed_loop(p, x + 0.5 * h * k2)
+        k4 = _closed_loop(p, x + h * k3)
+        x_next = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x_next, x_next
+
+    _, xs = jax.lax.scan(step, x0, None, length=n)
+    return jnp.concatenate([x0[None], xs])
+
+
+def _initial_state(p: Params, a, T, sigma0):
+    q0 = jnp.stack([-a, jnp.pi + 2 * a])
+    xi3_0 = coords.to_xi(p, jnp.concatenate([q0, jnp.zeros(2)]))[2]
+    xi4 = -2 * xi3_0 / T
+    m = coords.phi2(p, q0)
+    dq0 = jnp.linalg.solve(m, jnp.stack([sigma0, xi4]))
+    return jnp.concatenate([q0, dq0])
+
+
+def _validate_step(p: Params, a: float, T: float, n_steps: int) -> None:
+    if not (np.isfinite(a) and 0 < a < np.pi / 4):
+        raise ReferenceError(f"half inter-leg angle a must lie in (0, π/4), got {a}")
+    if not (np.isfinite(T) and T > 0):
+        raise ReferenceError(f"step duration T must be positive, got {T}")
+    if n_steps < 16:
+        raise ReferenceError(f"n_steps must be at least 16, got {n_steps}")
+    for q in ((-a, np.pi + 2 * a), (a, np.pi - 2 * a)):
+        q = jnp.asarray(q)
+        if not bool(coords.in_lemma_region(q)):
+            raise ReferenceError(f"step configuration q = {tuple(map(float, q))} lies outside "
+                                 "the Lemma 2.1 region")
+        if abs(float(coords.singularity(p, q))) < 1e-6:
+            raise ReferenceError(f"step configuration q = {tuple(map(float, q))} is singular "
+                                 "(s(q) = 0)")
+
+
+def pseudo_passive_step(
+    params: Params = DEFAULT_PARAMS,
+    a: float = DEFAULT_A,
+    T: float = DEFAULT_T,
+    n_steps: int = 4096,
+    tol: float = 1e-13,
+    max_iter: int = 30,
+) -> Reference:
+    """Computes the mirror-symmetric pseudo-passive step of SPEC §3 by Newton shooting on σ(0).
+
+    Args:
+      params: model parameters.
+      a: half inter-leg angle [rad]: q(0) = (−a, π + 2a), q(T) = (a, π − 2a).
+      T: step duration [s].
+      n_steps: RK4 steps (the grid has n_steps + 1 nodes).
+      tol: tolerance on the shooting residual p(q(T)) − p(a, π − 2a).
+      max_iter: Newton iterations before giving up.
+    Returns:
+      The sampled ``Reference``.
+    Raises:
+      ReferenceError: bad a or T, a singular or out-of-region configuration, or no convergence.
+    """
+    a, T = float(a), float(T)
+    _validate_step(params, a, T, n_steps)
+    p = params
+    p_target = float(coords.p_of_q(p, jnp.array([a, np.pi - 2 * a])))
+
+    @jax.jit
+    def residual(sigma0):
+        x0 = _initial_state(p, a, T, sigma0)
+        xs = _rk4_path(p, x0, T, n_steps)
+        return coords.p_of_q(p, xs[-1, :2]) - p_target
+
+    res_and_slope = jax.jit(lambda s: jax.jvp(residual, (s,), (jnp.ones_like(s),)))
+
+    # Initial guess: ξ1(T) − ξ1(0) ≈ ∫ ξ2 dt / d11(π) with ξ2 quadratic in t.
+    q0 = jnp.array([-a, np.pi + 2 * a])
+    xi3_0 = float(coords.to_xi(p, jnp.concatenate([q0, jnp.zeros(2)]))[2])
+    xi4 = -2 * xi3_0 / T
+    dp = p_target - float(coords.p_of_q(p, q0))
+    sigma0 = dp * float(coords.d11(p, np.pi)) / T - xi3_0 * T / 2 - xi4 * T**2 / 6
+    for _ in range(max_iter):
+        r, slope = res_and_slope(jnp.asarray(sigma0))
+        r, slope = float(r), float(slope)
+        if not (np.isfinite(r) and np.isfinite(slope)) or slope == 0:
+            raise ReferenceError(f"shooting for σ(0) broke down (a = {a}, T = {T})")
+        sigma0 -= r / slope
+        if abs(r) < tol:
+            break
+    else:
+        raise ReferenceError(f"shooting for σ(0) did not converge (a = {a}, T = {T}, "
+                             f"residual {r:.3g})")
+    sigma0 = float(sigma0)
+    x0 = _initial_state(p, a, T, sigma0)
+    xs = _rk4_path(p, x0, T, n_steps)
+    if not bool(jnp.all(jnp.isfinite(xs))):
+        raise ReferenceError(f"the reference step left the regular region (a = {a}, T = {T})")
+    taus = jax.vmap(lambda x: pseudo_passive_torque(p, x))(xs)
+    dxs = jax.vmap(lambda x, u: dynamics(p, x, u))(xs, taus)
+    xis = jax.vmap(lambda x: coords.to_xi(p, x))(xs)
+    dxis = jnp.stack(
+        [xis[:, 1] / coords.d11(p, xs[:, 1]), xis[:, 2], xis[:, 3], jnp.zeros(n_steps + 1)], axis=1
+    )
+    return Reference(
+        params=p, a=a, T=T, sigma0=sigma0, t=jnp.linspace(0.0, T, n_steps + 1),
+        x=xs, dx=dxs, xi=xis, dxi=dxis, tau=taus,
+    )
+
+
+def _hermite(ref: Reference, t, y, dy):
+    """Cubic Hermite interpolation of nodes y with slopes dy at time t (scalar), clipped to [0, T]."""
+    n = ref.t.shape[0] - 1
+    h = ref.T / n
+    t = jnp.clip(t, 0.0, ref.T)
+    i = jnp.clip(jnp.floor(t / h).astype(jnp.int32), 0, n - 1)
+    s = t / h - i
+    s2, s3 = s * s, s * s * s
+    h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
+    h01, h11 = -2 * s3 + 3 * s2, s3 - s2
+    return h00 * y[i] + h10 * h * dy[i] + h01 * y[i + 1] + h11 * h * dy[i + 1]
+
+
+def reference_state(ref: Reference, t):
+    """x_ref(t), shape (4,), for scalar t in [0, T] (cubic Hermite between nodes)."""
+    return _hermite(ref, t, ref.x, ref.dx)
+
+
+def reference_xi(ref: Reference, t):
+    """ξ_ref(t), shape (4,), for scalar t in [0, T] (cubic Hermite between nodes)."""
+    return _hermite(ref, t, ref.xi, ref.dxi)
+
+
+def reference_torque(ref: Reference, t):
+    """τ_ref(t) = −β/α at x_ref(t)."""
+    return pseudo_passive_torque(ref.params, reference_state(ref, t))
+
+
+def mu_samples(ref: Reference, n: int = 279):
+    """μ(t) at n equidistant times over [0, T] (both ends included).
+
+    Returns:
+      (t, mu): numpy arrays of shape (n,) and (n, 3).
+    """
+    if n < 2:
+        raise ValueError(f"need at least 2 samples of μ(t), got {n}")
+    ts = jnp.linspace(0.0, ref.T, n)
+    xs = jax.vmap(lambda t: reference_state(ref, t))(ts)
+    mus = jax.vmap(lambda x: errordyn.mu(ref.params, x))(xs)
+    return np.asarray(ts), np.asarray(mus)
