@@ -115,11 +115,13 @@ def _validate_step(p: Params, a: float, T: float, n_steps: int) -> None:
     for q in ((-a, np.pi + 2 * a), (a, np.pi - 2 * a)):
         q = jnp.asarray(q)
         if not bool(coords.in_lemma_region(q)):
-            raise ReferenceError(f"step configuration q = {tuple(map(float, q))} lies outside "
-                                 "the Lemma 2.1 region")
+            raise ReferenceError(
+                f"step configuration q = {tuple(map(float, q))} lies outside the Lemma 2.1 region"
+            )
         if abs(float(coords.singularity(p, q))) < 1e-6:
-            raise ReferenceError(f"step configuration q = {tuple(map(float, q))} is singular "
-                                 "(s(q) = 0)")
+            raise ReferenceError(
+                f"step configuration q = {tuple(map(float, q))} is singular (s(q) = 0)"
+            )
 
 
 def pseudo_passive_step(
@@ -172,8 +174,9 @@ def pseudo_passive_step(
         if abs(r) < tol:
             break
     else:
-        raise ReferenceError(f"shooting for σ(0) did not converge (a = {a}, T = {T}, "
-                             f"residual {r:.3g})")
+        raise ReferenceError(
+            f"shooting for σ(0) did not converge (a = {a}, T = {T}, residual {r:.3g})"
+        )
     sigma0 = float(sigma0)
     x0 = _initial_state(p, a, T, sigma0)
     xs = _rk4_path(p, x0, T, n_steps)
@@ -186,13 +189,21 @@ def pseudo_passive_step(
         [xis[:, 1] / coords.d11(p, xs[:, 1]), xis[:, 2], xis[:, 3], jnp.zeros(n_steps + 1)], axis=1
     )
     return Reference(
-        params=p, a=a, T=T, sigma0=sigma0, t=jnp.linspace(0.0, T, n_steps + 1),
-        x=xs, dx=dxs, xi=xis, dxi=dxis, tau=taus,
+        params=p,
+        a=a,
+        T=T,
+        sigma0=sigma0,
+        t=jnp.linspace(0.0, T, n_steps + 1),
+        x=xs,
+        dx=dxs,
+        xi=xis,
+        dxi=dxis,
+        tau=taus,
     )
 
 
 def _hermite(ref: Reference, t, y, dy):
-    """Cubic Hermite interpolation of nodes y with slopes dy at time t (scalar), clipped to [0, T]."""
+    """Cubic Hermite interpolation of nodes y with slopes dy at scalar t, clipped to [0, T]."""
     n = ref.t.shape[0] - 1
     h = ref.T / n
     t = jnp.clip(t, 0.0, ref.T)

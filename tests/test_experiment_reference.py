@@ -1,0 +1,49 @@
+"""The reference experiment's output contract (issue: reference.json keys, clean CLI errors)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments import reference as exp
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_reference_json_contract(tmp_path):
+    exp.main(["--out", str(tmp_path)])
+    d = json.loads((tmp_path / "reference.json").read_text())
+    assert {"params", "a", "T", "sigma0", "x0", "xT", "mu_lo", "mu_hi"} <= set(d)
+    assert set(d["params"]) == {"m1", "m2", "l1", "l2", "I1", "I2", "g"}
+    assert len(d["x0"]) == len(d["xT"]) == 4 and len(d["mu_lo"]) == len(d["mu_hi"]) == 3
+    assert np.all(np.array(d["mu_lo"]) < np.array(d["mu_hi"]))
+    # x(T) is the mirror of x(0)
+    np.testing.assert_allclose(d["xT"][:2], [d["a"], np.pi - 2 * d["a"]], atol=1e-8)
+    assert (tmp_path / "reference.png").stat().st_size > 10_000
+
+
+def test_invalid_params_exit_nonzero_with_one_line(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text(
+        json.dumps({"m1": 4.0, "m2": 1.0, "l1": 0.25, "l2": 0.25, "I1": -0.3, "I2": 0.01})
+    )
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "experiments.reference",
+            "--params",
+            str(bad),
+            "--out",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "I1 must be positive" in lines[0]
+    assert "Traceback" not in proc.stderr
