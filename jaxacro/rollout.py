@@ -19,10 +19,12 @@ Numerics:
     computed for β are reused for the plant when the plant is the controller's model;
   * step size, chosen by the accuracy test against scipy ``solve_ivp`` (DOP853, rtol 1e-10) on
     the same closed loop with the Table 1 gains (box, ‖K‖ ≈ 2e4, the highest), paper's case:
-    ``DEFAULT_N_STEPS`` = 2048 (h = T/2048 ≈ 0.15 ms): final-state error < 1e-8 unsaturated.
-    With saturation the vector field is only Lipschitz where the clip switches and RK4 drops to
-    low order there (errors ~1e-6 at 2048 steps, not monotone in h); the simulations written to
-    JSON use ``FINE_N_STEPS`` = 16384: error < 1e-6 saturated (``tests/test_rollout.py``).
+    ``DEFAULT_N_STEPS`` = 2048 (h = T/2048 ≈ 0.15 ms) gives final-state errors < 3e-9
+    unsaturated. With saturation the vector field is only Lipschitz where the clip switches and
+    plain RK4 drops to low order there (errors up to ~5e-6 at 2048 steps, not monotone in h);
+    ``locate_switches=True`` splits each step containing a switch at the located switching
+    instant and brings them to < 2e-8 (±10 and ±25 Nm, every design): the simulations written
+    to JSON use it (``tests/test_rollout.py``).
 
 Failure flags (sticky, per trajectory): ``singular`` — a stage state had |s(q)| < ``s_min``
 (s(q) = det Φ2 / d11, paper (24); the transform and α degenerate there); ``nonfinite`` — a new
@@ -56,7 +58,6 @@ from .reference import Reference, reference_state, reference_xi
 
 __all__ = [
     "DEFAULT_N_STEPS",
-    "FINE_N_STEPS",
     "DEFAULT_S_MIN",
     "Flags",
     "Trajectory",
@@ -72,9 +73,6 @@ __all__ = [
 ]
 
 DEFAULT_N_STEPS = 2048
-# The clip of a saturated controller makes the vector field only Lipschitz at the switching
-# instants, where RK4 drops to low order; the simulations written to JSON use this finer step.
-FINE_N_STEPS = 16384
 # |s(q)| along the default reference is about 4.5–4.6; below 0.1 the torque needed for a given w
 # is ~50 times larger than on the reference and T⁻¹ is nearly singular.
 DEFAULT_S_MIN = 0.1
@@ -160,13 +158,23 @@ def _consts(p: Params) -> _Consts:
     return _Consts(th.theta1, th.theta2, th.theta3, th.g * th.theta4, th.g * th.theta5, c, k)
 
 
+class _Eval(NamedTuple):
+    """One kernel evaluation: dx/dt and e as 4-tuples, applied τ2, unsaturated τ2, s(q)."""
+
+    dx: tuple
+    tau: jax.Array
+    tau_u: jax.Array
+    e: tuple
+    s: jax.Array
+
+
 def _kernel(cc: _Consts, cp: _Consts | None, x, xi_ref, K, u_max, s_min, saturate: bool):
     """Controller (params cc) and plant (params cp; None = same as controller) at one state.
 
     Same formulas as ``coords.to_xi``, ``coords.alpha_beta`` and ``model.dynamics``, with the
     trigonometry shared. Works component-wise (x is a 4-tuple of scalars, so that under ``vmap``
     everything is elementwise and fuses; no small matrix products).
-    Returns (dx/dt as a 4-tuple, τ2, e as a 4-tuple, s(q)).
+    Returns an ``_Eval``.
     """
     q1, q2, dq1, dq2 = x
     s1, c1 = jnp.sin(q1), jnp.cos(q1)
@@ -205,9 +213,8 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, xi_ref, K, u_max, s_min, saturat
     beta = -cc.g4 * s1 * dq1 * dq1 - cc.g5 * s12 * w12 * w12 + r1 * a1 + r2 * a2
 
     w = K[0] * e[0] + K[1] * e[1] + K[2] * e[2] + K[3] * e[3]  # w_ref = 0 (pseudo-passive)
-    tau = (w - beta) / alpha
-    if saturate:
-        tau = jnp.clip(tau, -u_max, u_max)
+    tau_u = (w - beta) / alpha
+    tau = jnp.clip(tau_u, -u_max, u_max) if saturate else tau_u
 
     # --- plant: D ddq + C dq + G = (0, τ2), paper (1)
     if cp is None:
@@ -223,7 +230,7 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, xi_ref, K, u_max, s_min, saturat
         pf2 = tau - ph * dq1 * dq1 + cp.g5 * s12
         ddq1 = (pd22 * pf1 - pd12 * pf2) * pinv
         ddq2 = (pd11 * pf2 - pd12 * pf1) * pinv
-    return (dq1, dq2, ddq1, ddq2), tau, e, s
+    return _Eval((dq1, dq2, ddq1, ddq2), tau, tau_u, e, s)
 
 
 def _unpack(x):
@@ -245,9 +252,9 @@ def control(ctrl: Params, x, xi_ref, K, u_max=None):
       τ2 (scalar). Not guarded near s(q) = 0 (unlike the rollout kernel).
     """
     sat = u_max is not None
-    _, tau, _, _ = _kernel(_consts(ctrl), None, _unpack(jnp.asarray(x)), jnp.asarray(xi_ref),
-                           jnp.asarray(K), u_max if sat else 0.0, 0.0, sat)
-    return tau
+    ev = _kernel(_consts(ctrl), None, _unpack(jnp.asarray(x)), jnp.asarray(xi_ref),
+                 jnp.asarray(K), u_max if sat else 0.0, 0.0, sat)
+    return ev.tau
 
 
 def closed_loop_field(plant: Params, x, xi_ref, K, *, ctrl: Params | None = None, u_max=None):
@@ -258,9 +265,9 @@ def closed_loop_field(plant: Params, x, xi_ref, K, *, ctrl: Params | None = None
     sat = u_max is not None
     cc = _consts(plant if ctrl is None else ctrl)
     cp = None if ctrl is None else _consts(plant)
-    dx, _, _, _ = _kernel(cc, cp, _unpack(jnp.asarray(x)), jnp.asarray(xi_ref),
-                          jnp.asarray(K), u_max if sat else 0.0, 0.0, sat)
-    return jnp.stack(dx)
+    ev = _kernel(cc, cp, _unpack(jnp.asarray(x)), jnp.asarray(xi_ref),
+                 jnp.asarray(K), u_max if sat else 0.0, 0.0, sat)
+    return jnp.stack(ev.dx)
 
 
 # --------------------------------------------------------------------------------------------
@@ -278,8 +285,20 @@ def _reference_at_stages(ref: Reference, n_steps: int):
     return xi[0::2], xi[1::2]
 
 
-def _scan(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, store):
-    """Integrates one trajectory; returns (final carry, per-node outputs or None)."""
+def _mode(tau_u, u_max):
+    """Saturation mode of the unsaturated torque: −1, 0 or +1."""
+    return (tau_u > u_max).astype(jnp.int32) - (tau_u < -u_max).astype(jnp.int32)
+
+
+def _scan(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate, store):
+    """Integrates one trajectory; returns (final carry, per-node outputs or None).
+
+    The evaluation at the end of a step is the first stage of the next (4 evaluations a step).
+    With ``locate`` (and saturation), a step in which the saturation mode changes is redone as
+    two RK4 sub-steps split at the switching instant, located by linear interpolation of
+    τ_unsat − (±u_max) between the step's ends; ``lax.cond`` skips this elsewhere (under ``vmap``
+    the cond becomes a select and both branches are computed: about 3× the cost).
+    """
     cc = _consts(ctrl)
     cp = _consts(plant) if mismatch else None
     h = ref.T / n_steps
@@ -291,43 +310,76 @@ def _scan(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, st
     def axpy(x, c, k):
         return tuple(xi + c * ki for xi, ki in zip(x, k))
 
+    def rk4(x, ev1, dt, xr_mid, xr_end):
+        """One RK4 step of size dt from x given the evaluation ev1 at x; the new state, the
+        evaluation there and min |s| over the stages."""
+        ev2 = field(axpy(x, 0.5 * dt, ev1.dx), xr_mid)
+        ev3 = field(axpy(x, 0.5 * dt, ev2.dx), xr_mid)
+        ev4 = field(axpy(x, dt, ev3.dx), xr_end)
+        x_new = tuple(xi + (dt / 6) * (a + 2 * b + 2 * c + d)
+                      for xi, a, b, c, d in zip(x, ev1.dx, ev2.dx, ev3.dx, ev4.dx))
+        ev_new = field(x_new, xr_end)
+        abs_s = jnp.minimum(jnp.minimum(jnp.abs(ev2.s), jnp.abs(ev3.s)),
+                            jnp.minimum(jnp.abs(ev4.s), jnp.abs(ev_new.s)))
+        return x_new, ev_new, abs_s, (ev2, ev3, ev4, ev_new)
+
+    def split_step(x, ev1, t0, ev_end):
+        m0, m1 = _mode(ev1.tau_u, u_max), _mode(ev_end.tau_u, u_max)
+        thr = jnp.where(m0 != 0, m0, m1) * u_max
+        g0, g1 = ev1.tau_u - thr, ev_end.tau_u - thr
+        den = jnp.where(g0 != g1, g0 - g1, 1.0)
+        theta = g0 / den
+        # a double switch inside one step (m0 = m1): split in the middle
+        theta = jnp.where((m0 != m1) & (theta > 0) & (theta < 1), theta, 0.5)
+        dt1 = theta * h
+        dt2 = h - dt1
+        ta = t0 + dt1
+        xi_a = reference_xi(ref, ta)
+        xa, eva, sa, _ = rk4(x, ev1, dt1, reference_xi(ref, t0 + 0.5 * dt1), xi_a)
+        xb, evb, sb, _ = rk4(xa, eva, dt2, reference_xi(ref, ta + 0.5 * dt2),
+                             reference_xi(ref, t0 + h))
+        return xb, evb, jnp.minimum(sa, sb)
+
     def step(carry, inputs):
-        x, flags, peak, min_s = carry
-        xr0, xr_half, xr1 = inputs
-        k1, tau, e, s = field(x, xr0)
-        k2, _, _, s_2 = field(axpy(x, 0.5 * h, k1), xr_half)
-        k3, _, _, s_3 = field(axpy(x, 0.5 * h, k2), xr_half)
-        k4, _, _, s_4 = field(axpy(x, h, k3), xr1)
-        x_new = tuple(
-            xi + (h / 6) * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)
-        )
-        abs_s = jnp.minimum(jnp.minimum(jnp.abs(s), jnp.abs(s_2)),
-                            jnp.minimum(jnp.abs(s_3), jnp.abs(s_4)))
+        x, ev1, flags, peak, min_s = carry
+        t0, xr_half, xr1 = inputs
+        x_new, ev_new, abs_s, stages = rk4(x, ev1, h, xr_half, xr1)
+        if saturate and locate:
+            m0 = _mode(ev1.tau_u, u_max)
+            switch = functools.reduce(jnp.logical_or,
+                                      [_mode(ev.tau_u, u_max) != m0 for ev in stages])
+            x_new, ev_new, abs_s = jax.lax.cond(
+                switch,
+                lambda: split_step(x, ev1, t0, ev_new),
+                lambda: (x_new, ev_new, abs_s),
+            )
         finite = jnp.isfinite(x_new[0] + x_new[1] + x_new[2] + x_new[3])
         new_flags = Flags(flags.singular | (abs_s < s_min), flags.nonfinite | ~finite,
                           flags.fell | (jnp.abs(x_new[0]) >= jnp.pi / 2))
         failed = new_flags.failed
-        x_next = tuple(jnp.where(failed, xo, xn) for xo, xn in zip(x, x_new))  # freeze
-        carry = (x_next, new_flags, jnp.maximum(peak, jnp.abs(tau)),
+        # freeze at the last good state (and keep its evaluation)
+        x_next = tuple(jnp.where(failed, xo, xn) for xo, xn in zip(x, x_new))
+        ev_next = jax.tree_util.tree_map(lambda a, b: jnp.where(failed, a, b), ev1, ev_new)
+        carry = (x_next, ev_next, new_flags, jnp.maximum(peak, jnp.abs(ev1.tau)),
                  jnp.minimum(min_s, abs_s))
-        return carry, ((jnp.stack(x), tau, jnp.stack(e)) if store else None)
+        return carry, ((jnp.stack(x), ev1.tau, jnp.stack(ev1.e)) if store else None)
 
+    x0 = _unpack(x0)
+    ev0 = field(x0, xi_nodes[0])
     no = jnp.zeros((), dtype=bool)
-    inf = jnp.asarray(jnp.inf, dtype=jnp.float64)
-    init = (_unpack(x0), Flags(no, no, no), jnp.zeros((), dtype=jnp.float64), inf)
-    inputs = (xi_nodes[:-1], xi_mid, xi_nodes[1:])
-    (x_f, flags, peak, min_s), ys = jax.lax.scan(step, init, inputs)
-    # torque and error at the last node
-    _, tau_f, e_f, s_f = field(x_f, xi_nodes[-1])
-    flags = flags._replace(singular=flags.singular | (jnp.abs(s_f) < s_min))
-    peak = jnp.maximum(peak, jnp.abs(tau_f))
-    min_s = jnp.minimum(min_s, jnp.abs(s_f))
-    return (jnp.stack(x_f), tau_f, jnp.stack(e_f), flags, peak, min_s), ys
+    init = (x0, ev0, Flags(jnp.abs(ev0.s) < s_min, no, no), jnp.zeros((), dtype=jnp.float64),
+            jnp.abs(ev0.s))
+    t_nodes = jnp.linspace(0.0, ref.T, n_steps + 1)
+    inputs = (t_nodes[:-1], xi_mid, xi_nodes[1:])
+    (x_f, ev_f, flags, peak, min_s), ys = jax.lax.scan(step, init, inputs)
+    peak = jnp.maximum(peak, jnp.abs(ev_f.tau))
+    return (jnp.stack(x_f), ev_f.tau, jnp.stack(ev_f.e), jnp.stack(ev0.e), flags, peak,
+            min_s), ys
 
 
-def _trajectory(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch):
-    (x_f, tau_f, e_f, flags, _, _), (xs, taus, es) = _scan(
-        plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, True)
+def _trajectory(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate):
+    (x_f, tau_f, e_f, _, flags, _, _), (xs, taus, es) = _scan(
+        plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate, True)
     return Trajectory(
         t=jnp.linspace(0.0, ref.T, n_steps + 1),
         x=jnp.concatenate([xs, x_f[None]]),
@@ -337,31 +389,31 @@ def _trajectory(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismat
     )
 
 
-def _summary(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch):
-    (x_f, _, e_f, flags, peak, min_s), _ = _scan(
-        plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, False)
-    xi_ref0 = reference_xi(ref, 0.0)
-    _, _, e0, _ = _kernel(_consts(ctrl), None, _unpack(x0), xi_ref0, K, u_max, s_min, saturate)
+def _summary(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate):
+    (x_f, _, e_f, e0, flags, peak, min_s), _ = _scan(
+        plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate, False)
     x_err = jnp.max(jnp.abs(x_f - reference_state(ref, ref.T)))
-    return Summary(x_final=x_f, e0=jnp.stack(e0), e_final=e_f, x_err_final=x_err, peak_tau=peak,
+    return Summary(x_final=x_f, e0=e0, e_final=e_f, x_err_final=x_err, peak_tau=peak,
                    min_abs_s=min_s, flags=flags)
 
 
-_STATIC = ("n_steps", "saturate", "mismatch")
+_STATIC = ("n_steps", "saturate", "mismatch", "locate")
 
 
 def _single(fn):
     @functools.partial(jax.jit, static_argnames=_STATIC)
-    def run(plant, ctrl, ref, K, x0, u_max, s_min, *, n_steps, saturate, mismatch):
-        return fn(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch)
+    def run(plant, ctrl, ref, K, x0, u_max, s_min, *, n_steps, saturate, mismatch, locate):
+        return fn(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate)
 
     return run
 
 
 def _batched(fn):
     @functools.partial(jax.jit, static_argnames=_STATIC + ("batch_plant",))
-    def run(plant, ctrl, ref, K, x0s, u_max, s_min, *, n_steps, saturate, mismatch, batch_plant):
-        one = functools.partial(fn, n_steps=n_steps, saturate=saturate, mismatch=mismatch)
+    def run(plant, ctrl, ref, K, x0s, u_max, s_min, *, n_steps, saturate, mismatch, locate,
+            batch_plant):
+        one = functools.partial(fn, n_steps=n_steps, saturate=saturate, mismatch=mismatch,
+                                locate=locate)
         in_axes = (0 if batch_plant else None, None, None, None, 0, None, None)
         return jax.vmap(
             lambda p, c, r, k, x, u, s: one(p, c, r, k, x, u, s), in_axes=in_axes
@@ -376,7 +428,7 @@ _trajectory_batch_jit = _batched(_trajectory)
 _summary_batch_jit = _batched(_summary)
 
 
-def _prepare(plant, ref, K, x0, ctrl, u_max, s_min, n_steps):
+def _prepare(plant, ref, K, x0, ctrl, u_max, s_min, n_steps, locate):
     if n_steps < 1:
         raise ValueError(f"n_steps must be positive, got {n_steps}")
     saturate = u_max is not None
@@ -389,7 +441,9 @@ def _prepare(plant, ref, K, x0, ctrl, u_max, s_min, n_steps):
         raise ValueError(f"K must have shape (4,) and x0 (..., 4), got {K.shape} and {x0.shape}")
     args = _as_f64((plant, plant if ctrl is None else ctrl, ref)) + (
         K, x0, f64(u_max if saturate else 0.0), f64(s_min))
-    return args, dict(n_steps=int(n_steps), saturate=saturate, mismatch=mismatch)
+    static = dict(n_steps=int(n_steps), saturate=saturate, mismatch=mismatch,
+                  locate=bool(locate) and saturate)
+    return args, static
 
 
 def rollout(
@@ -402,6 +456,7 @@ def rollout(
     n_steps: int = DEFAULT_N_STEPS,
     u_max: float | None = None,
     s_min: float = DEFAULT_S_MIN,
+    locate_switches: bool = False,
 ) -> Trajectory:
     """Closed-loop tracking of ``ref`` over [0, T] from x0: fixed-step RK4; SPEC §7, paper §4.
 
@@ -414,11 +469,13 @@ def rollout(
       n_steps: RK4 steps over [0, T] (static); default ``DEFAULT_N_STEPS``.
       u_max: saturation ±u_max of τ2 [Nm] (traced: a new value does not recompile), or None.
       s_min: threshold on |s(q)| for the ``singular`` flag (traced).
+      locate_switches: with saturation, split the steps in which the clip switches at the
+        located switching instant (static; restores RK4's accuracy; see ``_scan``).
     Returns:
       ``Trajectory`` with t (N+1,), x (N+1, 4), tau (N+1,), e (N+1, 4), flags.
     Differentiable (jax.grad / jax.jacfwd) with respect to K, x0, u_max and the parameters.
     """
-    args, static = _prepare(plant, ref, K, x0, ctrl, u_max, s_min, n_steps)
+    args, static = _prepare(plant, ref, K, x0, ctrl, u_max, s_min, n_steps, locate_switches)
     return _trajectory_jit(*args, **static)
 
 
@@ -432,6 +489,7 @@ def rollout_batch(
     n_steps: int = DEFAULT_N_STEPS,
     u_max: float | None = None,
     s_min: float = DEFAULT_S_MIN,
+    locate_switches: bool = False,
     batch_plant: bool = False,
 ) -> Trajectory:
     """``rollout`` vmapped over initial states x0s, shape (B, 4) (one compiled program).
@@ -441,7 +499,7 @@ def rollout_batch(
     on every field (t: (B, N+1)). Memory is O(B N): for large batches use
     ``rollout_summary_batch``.
     """
-    args, static = _prepare(plant, ref, K, x0s, ctrl, u_max, s_min, n_steps)
+    args, static = _prepare(plant, ref, K, x0s, ctrl, u_max, s_min, n_steps, locate_switches)
     return _trajectory_batch_jit(*args, **static, batch_plant=batch_plant)
 
 
@@ -455,9 +513,10 @@ def rollout_summary(
     n_steps: int = DEFAULT_N_STEPS,
     u_max: float | None = None,
     s_min: float = DEFAULT_S_MIN,
+    locate_switches: bool = False,
 ) -> Summary:
     """As ``rollout`` but returns only a ``Summary`` (no time series, O(1) memory)."""
-    args, static = _prepare(plant, ref, K, x0, ctrl, u_max, s_min, n_steps)
+    args, static = _prepare(plant, ref, K, x0, ctrl, u_max, s_min, n_steps, locate_switches)
     return _summary_jit(*args, **static)
 
 
@@ -471,10 +530,11 @@ def rollout_summary_batch(
     n_steps: int = DEFAULT_N_STEPS,
     u_max: float | None = None,
     s_min: float = DEFAULT_S_MIN,
+    locate_switches: bool = False,
     batch_plant: bool = False,
 ) -> Summary:
     """``rollout_summary`` vmapped over x0s (B, 4) (and plant leaves (B,) if ``batch_plant``)."""
-    args, static = _prepare(plant, ref, K, x0s, ctrl, u_max, s_min, n_steps)
+    args, static = _prepare(plant, ref, K, x0s, ctrl, u_max, s_min, n_steps, locate_switches)
     return _summary_batch_jit(*args, **static, batch_plant=batch_plant)
 
 

@@ -73,32 +73,36 @@ def test_kernel_matches_core_functions(ref):
                                    dynamics(plant, x, tau), rtol=1e-11, atol=1e-8)
 
 
+def _final_error(ref, design, u_max, locate=True, n=RO.DEFAULT_N_STEPS):
+    K = GAINS[design]
+    x0 = RO.initial_state(ref, (0.2, 0.2))
+    tr = RO.rollout(DEFAULT_PARAMS, ref, K, x0, n_steps=n, u_max=u_max, locate_switches=locate)
+    assert not bool(tr.flags.failed)
+    return np.max(np.abs(np.asarray(tr.x[-1]) - _solve_ivp(ref, K, x0, u_max)))
+
+
 @pytest.mark.parametrize("design", ["box", "h2-sampling"])
 @pytest.mark.parametrize("u_max", [None, 10.0])
 def test_accuracy_against_solve_ivp(ref, design, u_max):
-    """Fixed-step RK4 vs DOP853 (rtol 1e-10) on the same closed loop, the paper's case δ = 0.2.
+    """Fixed-step RK4 (default step) vs DOP853 (rtol 1e-10) on the same closed loop, δ = 0.2.
 
-    Unsaturated at the default step; saturated at the fine step (the clip's kinks).
+    Measured: < 3e-9 unsaturated, < 2e-8 saturated with located switches (every design).
     """
-    K = GAINS[design]
-    x0 = RO.initial_state(ref, (0.2, 0.2))
-    n = RO.DEFAULT_N_STEPS if u_max is None else RO.FINE_N_STEPS
-    tr = RO.rollout(DEFAULT_PARAMS, ref, K, x0, n_steps=n, u_max=u_max)
-    assert not bool(tr.flags.failed)
-    err = np.max(np.abs(np.asarray(tr.x[-1]) - _solve_ivp(ref, K, x0, u_max)))
-    assert err < (1e-8 if u_max is None else 1e-6), err
+    err = _final_error(ref, design, u_max)
+    assert err < (1e-8 if u_max is None else 1e-7), err
+
+
+def test_accuracy_without_switch_location(ref):
+    """Plain RK4 through the clip's kinks: low order, still < 1e-5 at the default step."""
+    assert _final_error(ref, "box", 10.0, locate=False) < 1e-5
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("design", list(GAINS))
 @pytest.mark.parametrize("u_max", [None, 10.0, 25.0])
 def test_accuracy_against_solve_ivp_all_designs(ref, design, u_max):
-    K = GAINS[design]
-    x0 = RO.initial_state(ref, (0.2, 0.2))
-    n = RO.DEFAULT_N_STEPS if u_max is None else RO.FINE_N_STEPS
-    tr = RO.rollout(DEFAULT_PARAMS, ref, K, x0, n_steps=n, u_max=u_max)
-    err = np.max(np.abs(np.asarray(tr.x[-1]) - _solve_ivp(ref, K, x0, u_max)))
-    assert err < (1e-8 if u_max is None else 1e-6), err
+    err = _final_error(ref, design, u_max)
+    assert err < (1e-8 if u_max is None else 1e-7), err
 
 
 @pytest.mark.parametrize("u_max", [None, 10.0])
