@@ -48,6 +48,7 @@ saturation mode static, so changing K, x0, u_max, parameters or the reference ne
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -70,6 +71,7 @@ __all__ = [
     "control",
     "initial_state",
     "stage_times",
+    "sincos",
 ]
 
 DEFAULT_N_STEPS = 2048
@@ -158,6 +160,37 @@ def _consts(p: Params) -> _Consts:
     return _Consts(th.theta1, th.theta2, th.theta3, th.g * th.theta4, th.g * th.theta5, c, k)
 
 
+# sin/cos by Cody–Waite reduction to [−π/4, π/4] and Taylor polynomials (truncation < 5e-17).
+# Why: XLA's float64 sin/cos on CPU are not vectorised inside the fused loop and took ~90% of a
+# batched rollout; this elementwise version is ~10× faster and agrees with numpy to ~1 ulp of
+# the argument (a test). Differentiable (the polynomial's derivative is the other polynomial).
+_PIO2_HI = 1.5707963267948966
+_PIO2_LO = 6.123233995736766e-17
+_SIN_C = tuple((-1.0) ** j / math.factorial(2 * j + 1) for j in range(1, 8))  # r³ … r¹⁵
+_COS_C = tuple((-1.0) ** j / math.factorial(2 * j) for j in range(1, 9))  # r² … r¹⁶
+
+
+def _horner(r2, coeffs):
+    acc = coeffs[-1]
+    for c in coeffs[-2::-1]:
+        acc = c + r2 * acc
+    return acc
+
+
+def sincos(x):
+    """(sin x, cos x) elementwise, float64-accurate for |x| ≲ 1e6 (see the comment above)."""
+    k = jnp.round(x * (2 / math.pi))
+    r = (x - k * _PIO2_HI) - k * _PIO2_LO
+    r2 = r * r
+    s = r + r * r2 * _horner(r2, _SIN_C)
+    c = 1.0 + r2 * _horner(r2, _COS_C)
+    # quadrant k mod 4: odd k swaps sin and cos; the signs follow k mod 4 ∈ {2, 3}, {1, 2}
+    odd = (k - 2 * jnp.floor(0.5 * k)) != 0
+    sign_s = 1.0 - 2.0 * ((k - 4 * jnp.floor(0.25 * k)) >= 2)
+    sign_c = 1.0 - 2.0 * ((k + 1 - 4 * jnp.floor(0.25 * (k + 1))) >= 2)
+    return sign_s * jnp.where(odd, c, s), sign_c * jnp.where(odd, s, c)
+
+
 class _Eval(NamedTuple):
     """One kernel evaluation: dx/dt and e as 4-tuples, applied τ2, unsaturated τ2, s(q)."""
 
@@ -177,8 +210,8 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, xi_ref, K, u_max, s_min, saturat
     Returns an ``_Eval``.
     """
     q1, q2, dq1, dq2 = x
-    s1, c1 = jnp.sin(q1), jnp.cos(q1)
-    s2, c2 = jnp.sin(q2), jnp.cos(q2)
+    s1, c1 = sincos(q1)
+    s2, c2 = sincos(q2)
     s12 = s1 * c2 + c1 * s2
     c12 = c1 * c2 - s1 * s2
 
