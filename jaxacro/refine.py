@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -219,7 +220,7 @@ def make_step(optimizer: optax.GradientTransformation, cfg: LossConfig):
         (value, aux), g = vg(th, K0, plant, ref, x0s)
         updates, opt_state = optimizer.update(g, opt_state, th)
         th = optax.apply_updates(th, updates)
-        return th, opt_state, value, aux, optax.global_norm(g)
+        return th, opt_state, value, aux, optax.tree.norm(g)
 
     return step
 
@@ -303,20 +304,22 @@ class CertifiedSet:
         G = Ci @ L @ Ci.T
         return float(-np.max(np.linalg.eigvalsh(0.5 * (G + np.swapaxes(G, -1, -2)))))
 
-    def project(self, K_t, Q) -> tuple[np.ndarray, np.ndarray, ProjectionInfo]:
+    def project(self, K_t, Q, force_sdp: bool = False):
         """Map a target gain K_t back into the set; Q is the current iterate's Q.
 
         Returns (K, Q, info). If (Q, K_t Q) already satisfies the LMIs, K = K_t and Q is kept
-        (no SDP). Raises ``lmi.LMISolverError`` if the SDP fails.
+        (no SDP, unless ``force_sdp``). Raises ``lmi.LMISolverError`` if the SDP fails.
         """
         K_t = np.asarray(K_t, dtype=np.float64).reshape(4)
         Q = np.asarray(Q, dtype=np.float64)
-        if np.all(np.isfinite(K_t)) and self.lmi_slack(K_t, Q) > 0:
+        if not force_sdp and np.all(np.isfinite(K_t)) and self.lmi_slack(K_t, Q) > 0:
             return K_t, Q, ProjectionInfo(False, 0.0, 0.0)
         t0 = time.perf_counter()
         self._kt.value = (K_t * self.d / self.r)[None]
         try:
-            self._prob.solve(solver=cp.CLARABEL, **self._opts)
+            with warnings.catch_warnings():  # "optimal_inaccurate": the certificate decides
+                warnings.simplefilter("ignore", UserWarning)
+                self._prob.solve(solver=cp.CLARABEL, **self._opts)
         except cp.error.SolverError as err:
             raise lmi.LMISolverError(f"projection SDP failed: {err}") from None
         self.n_solves += 1
@@ -355,7 +358,8 @@ class StepInfo(NamedTuple):
 
     The loss and its diagnostics (loss, peak_smooth, peak_max [Nm], peak_mean [Nm], track,
     failed, min_s) are evaluated at iterate ``it`` (iterate 0 is the start); margin is the
-    certificate margin of iterate ``it`` [1/s]; K its gain; grad_norm; step_s (loss, gradient and
+    certificate margin of iterate ``it`` [1/s]; K its gain, Q (4, 4) its Q (P = Q⁻¹ certifies
+    K); grad_norm; step_s (loss, gradient and
     Adam update) and project_s (map back and certificate) [s]; sdp: whether the SDP ran; sdp_s:
     its solve time [s]; accepted: False if the certificate rejected the mapped point.
     """
@@ -370,6 +374,7 @@ class StepInfo(NamedTuple):
     min_s: float
     margin: float
     K: tuple
+    Q: np.ndarray
     grad_norm: float
     step_s: float
     project_s: float
@@ -450,7 +455,7 @@ def refine(
             best = (value, K, Q, cert, it)
         t1 = time.perf_counter()
         info, accepted = ProjectionInfo(False, 0.0, 0.0), True
-        rec_K, rec_margin = K, cert.margin
+        rec_K, rec_Q, rec_margin = K, Q, cert.margin
         if it < cfg.steps:  # the last evaluation only records the final iterate
             K_t = K0 * (1.0 + np.asarray(th_new))
             Kn, Qn, info = cset.project(K_t, Q)
@@ -462,8 +467,8 @@ def refine(
         project_s = time.perf_counter() - t1
         rec = StepInfo(it, value, float(aux.peak_smooth), float(aux.peak_max),
                        float(aux.peak_mean), float(aux.track), float(aux.failed),
-                       float(aux.min_s), float(rec_margin), tuple(map(float, rec_K)), float(gn),
-                       step_s, project_s, info.sdp, info.sdp_s, accepted)
+                       float(aux.min_s), float(rec_margin), tuple(map(float, rec_K)), rec_Q,
+                       float(gn), step_s, project_s, info.sdp, info.sdp_s, accepted)
         history.append(rec)
         if log is not None and cfg.print_every and (it % cfg.print_every == 0
                                                     or it == cfg.steps):

@@ -1,0 +1,113 @@
+"""Tests of the certified gain refinement (SPEC §9): projection, gradients, compilation, loop."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxacro import lmi, polytopes, rollout
+from jaxacro import reference as R
+from jaxacro import refine as RF
+
+N_STEPS = 256  # short rollouts keep the tests fast (the loss is the same function)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    ref = R.pseudo_passive_step(n_steps=1024)
+    _, mus = R.mu_samples(ref, 60)
+    hull = polytopes.hull(mus)
+    res = lmi.h2(hull.vertices).require()
+    cset = RF.CertifiedSet(hull.vertices, res.Q, res.Y, margin=2e-3, cert_samples=mus)
+    return ref, mus, hull, res, cset
+
+
+def test_projection_of_feasible_point_is_itself(setup):
+    _, _, _, res, cset = setup
+    assert cset.lmi_slack(res.K, res.Q) > 0
+    K, Q, info = cset.project(res.K, res.Q)  # the exact shortcut: no SDP
+    assert not info.sdp and np.array_equal(K, res.K)
+    K, Q, info = cset.project(res.K, res.Q, force_sdp=True)  # the SDP itself
+    assert info.sdp
+    np.testing.assert_allclose(K, res.K, rtol=1e-5)
+    assert info.distance < 1e-5
+
+
+def test_projection_of_infeasible_point_is_certified(setup):
+    _, mus, hull, res, cset = setup
+    K_t = 0.4 * res.K  # far too small a gain: not quadratically stabilising on the hull
+    assert cset.lmi_slack(K_t, res.Q) < 0
+    assert lmi.lyapunov_for_gain(K_t, hull.vertices) is None
+    K, Q, info = cset.project(K_t, res.Q)
+    assert info.sdp and info.distance > 0
+    cert = lmi.certify(K, hull.vertices, mus, Q=Q)
+    assert cert.certified
+    assert cert.margin >= cset.margin * (1 - 1e-3)  # γ is a lower bound of the margin
+    # projecting the projection again changes nothing
+    K2, _, _ = cset.project(K, Q, force_sdp=True)
+    np.testing.assert_allclose(K2, K, rtol=1e-4)
+
+
+def test_loss_gradient_matches_central_differences(setup):
+    ref, _, _, res, _ = setup
+    x0s = rollout.initial_state(ref, np.array([[0.05, -0.05], [0.1, 0.1], [-0.05, 0.08]]))
+    cfg = RF.LossConfig(n_steps=N_STEPS, temp=2.0)
+    plant = ref.params
+
+    def f(K):
+        return RF.loss(K, plant, ref, x0s, cfg)[0]
+
+    K0 = jnp.asarray(res.K)
+    g = np.asarray(jax.jit(jax.grad(f))(K0))
+    fj = jax.jit(f)
+    fd = np.zeros(4)
+    for j in range(4):
+        h = 1e-5 * abs(float(K0[j]))
+        e = jnp.zeros(4).at[j].set(h)
+        fd[j] = (float(fj(K0 + e)) - float(fj(K0 - e))) / (2 * h)
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-9 * np.max(np.abs(fd)))
+
+
+def test_step_does_not_recompile(setup):
+    ref, _, _, res, _ = setup
+    x0s = rollout.initial_state(ref, RF.sample_deltas(2, 0))
+    opt = RF.make_optimizer(0.02)
+    step = RF.make_step(opt, RF.LossConfig(n_steps=N_STEPS))
+    th = jnp.zeros(4)
+    state = opt.init(th)
+    K0 = jnp.asarray(res.K)
+    th1, state1, *_ = step(th, state, K0, ref.params, ref, x0s)
+    step(th1, state1, K0 * 1.01, ref.params, ref, x0s)
+    assert step._cache_size() == 1
+
+
+def test_every_iterate_is_certified(setup):
+    ref, mus, hull, res, cset = setup
+    x0s = rollout.initial_state(ref, RF.sample_deltas(4, 3))
+    out = RF.refine(ref.params, ref, res.Q, res.Y, x0s, cset,
+                    RF.RefineConfig(steps=4, lr=0.05, print_every=0),
+                    RF.LossConfig(n_steps=N_STEPS), log=None)
+    assert len(out.history) == 5
+    assert any(h.sdp for h in out.history[:-1])  # the map back was exercised
+    for h in out.history:
+        assert h.margin >= cset.margin * (1 - 1e-3)
+        # the independent (numpy) certificate, re-run on every iterate's (K, Q)
+        cert = lmi.certify(np.asarray(h.K), hull.vertices, mus, Q=h.Q)
+        assert cert.certified and cert.margin >= cset.margin * (1 - 1e-3)
+    assert out.certificate.certified
+    assert out.history[out.best_it].loss == min(h.loss for h in out.history)
+
+
+def test_smooth_max_bounds():
+    x = jnp.array([[1.0, 3.0], [2.5, -1.0]])
+    m = float(RF.smooth_max(x, 0.1))
+    assert 3.0 <= m <= 3.0 + 0.1 * np.log(4) + 1e-12
+    # masked entries do not count
+    w = jnp.array([[1.0, 0.0], [1.0, 1.0]])
+    assert 2.5 <= float(RF.smooth_max(x, 0.1, where=w)) <= 2.5 + 0.1 * np.log(3) + 1e-12
+
+
+def test_alive_mask_detects_freeze():
+    x = jnp.stack([jnp.arange(5.0)] * 4, axis=-1)
+    x = x.at[3:].set(x[2])  # frozen from node 2 on
+    np.testing.assert_array_equal(np.asarray(RF.alive_mask(x)), [1, 1, 1, 0, 0])
