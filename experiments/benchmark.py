@@ -1,0 +1,408 @@
+"""Throughput of the batched JAX rollout against a one-at-a-time scipy baseline.
+
+    python -m experiments.benchmark [--quick] [--design NAME] --out DIR
+
+The baseline is what a user would otherwise write: the same closed loop (SPEC §7: e = T(x) −
+ξ_ref(t), τ2 = (K e − β)/α, the Acrobot dynamics (1)), written with scalar Python/numpy and
+integrated one trajectory at a time by ``scipy.integrate.solve_ivp(method="RK45", rtol=1e-8,
+atol=1e-10)``. Both evaluate ξ_ref(t) by the same cubic Hermite interpolation of the same
+reference grid, so they integrate the same ODE.
+
+Matched accuracy: both final states are compared with a tight solution of the same ODE
+(``solve_ivp`` DOP853, rtol = atol = 1e-12). The JAX step count is the smallest on a ladder whose
+worst final-state error ‖x(T) − x_tight(T)‖∞ over the accuracy set is not larger than the scipy
+baseline's; both errors are reported.
+
+Test case (decision; the issue leaves it open): the paper's, velocity errors δ uniform in ±20%,
+the H2-sampling design, no saturation (the saturated closed loop has a kink in its vector field,
+where a fixed-step RK4 drops to low order and an adaptive solver needs step rejections: a
+different comparison). Initial errors that leave the regular region within the step (a flag) are
+replaced by fresh draws, so that both integrators run on trajectories that stay meaningful.
+
+Timings: compile first, then the best of several repeats (``block_until_ready``) for batch sizes
+from 1 to 8192 (16384 in the full run); the scipy rate is measured in the same process on the
+accuracy set. Also timed: the gradient of a 1024-trajectory loss with respect to K against one
+forward batch, and stripped-down kernels that say where the time goes.
+
+Writes DIR/benchmark.json (``rows``: name, batch, steps, rollouts_per_s, final_error;
+``speedup_vs_scipy``: the best batched rate over the scipy rate) and DIR/benchmark.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.integrate import solve_ivp
+
+import jaxacro  # noqa: F401  (float64)
+from experiments import cli
+from jaxacro import model
+from jaxacro import reference as R
+from jaxacro import rollout as ro
+from jaxacro.fastmath import sincos
+
+STEP_LADDER = (48, 64, 80, 96, 112, 128, 160, 192, 256, 384, 512, 1024, 2048)
+
+
+# --------------------------------------------------------------------------------------------
+# The baseline: the closed loop in scalar Python/numpy, one trajectory at a time
+
+
+class NumpyClosedLoop:
+    """dx/dt of the tracking closed loop (SPEC §7) for ``solve_ivp``: scalar Python + numpy.
+
+    Same equations as ``jaxacro.rollout`` (ξ = T(x), α, β of SPEC §2, plant of paper (1)); the
+    reference ξ_ref(t) is the cubic Hermite interpolant of ``ref.xi`` / ``ref.dxi``.
+
+    Args:
+      params: plant (= controller) parameters.
+      ref: the reference step.
+      K: gain, shape (4,) (u = K e).
+      u_max: saturation level [Nm] or None.
+    """
+
+    def __init__(self, params: model.Params, ref: R.Reference, K, u_max: float | None = None):
+        th = model.theta(params)
+        self.t1, self.t2, self.t3 = float(th.theta1), float(th.theta2), float(th.theta3)
+        self.g4, self.g5 = float(th.g * th.theta4), float(th.g * th.theta5)
+        s = self.t1 + self.t2
+        self.c = (self.t2 - self.t1) / math.sqrt(s * s - 4 * self.t3**2)
+        self.k = math.sqrt((s - 2 * self.t3) / (s + 2 * self.t3))
+        self.K = [float(v) for v in np.asarray(K)]
+        self.u_max = None if u_max is None else float(u_max)
+        self.T = float(ref.T)
+        self.n = int(ref.t.shape[0]) - 1
+        self.h = self.T / self.n
+        self.xi = np.asarray(ref.xi)
+        self.dxi = np.asarray(ref.dxi)
+
+    def xi_ref(self, t: float) -> np.ndarray:
+        t = min(max(t, 0.0), self.T)
+        i = min(max(int(t / self.h), 0), self.n - 1)
+        s = t / self.h - i
+        s2, s3 = s * s, s * s * s
+        return ((2 * s3 - 3 * s2 + 1) * self.xi[i] + (s3 - 2 * s2 + s) * self.h * self.dxi[i]
+                + (-2 * s3 + 3 * s2) * self.xi[i + 1] + (s3 - s2) * self.h * self.dxi[i + 1])
+
+    def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
+        q1, q2, dq1, dq2 = x
+        s1, c1, s2, c2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)
+        s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+        t1, t2, t3, g4, g5, k = self.t1, self.t2, self.t3, self.g4, self.g5, self.k
+        d11 = t1 + t2 + 2 * t3 * c2
+        d12 = t2 + t3 * c2
+        d22 = t2
+        det = d11 * d22 - d12 * d12
+        r1 = g4 * c1 + g5 * c12
+        r2 = g5 * c12
+        branch = 0.5 * q2 + math.atan((k - 1) * s2 / ((1 + k) + (1 - k) * c2))
+        xi1 = q1 + 0.5 * q2 + self.c * branch
+        xr = self.xi_ref(t)
+        e = (xi1 - xr[0], d11 * dq1 + d12 * dq2 - xr[1], g4 * s1 + g5 * s12 - xr[2],
+             r1 * dq1 + r2 * dq2 - xr[3])
+        alpha = (d11 * r2 - d12 * r1) / det
+        hh = t3 * s2
+        f1 = hh * (2 * dq1 * dq2 + dq2 * dq2) + g4 * s1 + g5 * s12
+        f2 = -hh * dq1 * dq1 + g5 * s12
+        a1 = (d22 * f1 - d12 * f2) / det
+        a2 = (d11 * f2 - d12 * f1) / det
+        beta = -g4 * s1 * dq1 * dq1 - g5 * s12 * (dq1 + dq2) ** 2 + r1 * a1 + r2 * a2
+        w = self.K[0] * e[0] + self.K[1] * e[1] + self.K[2] * e[2] + self.K[3] * e[3]
+        tau = (w - beta) / alpha
+        if self.u_max is not None:
+            tau = min(max(tau, -self.u_max), self.u_max)
+        return np.array([dq1, dq2, a1 - d12 / det * tau, a2 + d11 / det * tau])
+
+
+def scipy_final_state(loop: NumpyClosedLoop, x0, method="RK45", rtol=1e-8, atol=1e-10):
+    """x(T) of one trajectory by ``solve_ivp``; returns (x(T) (4,), number of RHS evaluations)."""
+    sol = solve_ivp(loop, (0.0, loop.T), np.asarray(x0, dtype=float), method=method,
+                    rtol=rtol, atol=atol)
+    if not sol.success:
+        raise ValueError(f"solve_ivp failed: {sol.message}")
+    return sol.y[:, -1], int(sol.nfev)
+
+
+# --------------------------------------------------------------------------------------------
+# Timing helpers
+
+
+def best_time(fn, repeats: int, number: int = 1) -> float:
+    """Best wall time of ``fn()`` over ``repeats`` (each the mean of ``number`` calls) [s]."""
+    jax.block_until_ready(fn())  # compile / warm up
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            jax.block_until_ready(fn())
+        best = min(best, (time.perf_counter() - t0) / number)
+    return best
+
+
+def design_gain(name: str, ref: R.Reference) -> np.ndarray:
+    """The gain K of a named design (see ``experiments.montecarlo.design_gains``)."""
+    from experiments.montecarlo import design_gains
+
+    return design_gains([name], ref)[name]
+
+
+def sample_regular_errors(P, ref, K, n: int, seed: int, span: float = 0.2):
+    """n velocity errors δ ∈ ±span (uniform) whose closed-loop rollout raises no flag."""
+    rng = np.random.default_rng(seed)
+    keep = []
+    while sum(len(k) for k in keep) < n:
+        d = rng.uniform(-span, span, size=(max(2 * n, 64), 2))
+        s = ro.rollout_summary_batch(P, ref, K, ro.initial_state(ref, d), n_steps=512)
+        keep.append(d[~np.asarray(s.flags.failed)])
+    return np.concatenate(keep)[:n]
+
+
+# --------------------------------------------------------------------------------------------
+# Where the time goes: stripped-down kernels with the same scan structure as the rollout
+
+
+def _rk4_scan(field, x0s, n_steps, T, inputs):
+    h = T / n_steps
+
+    def step(x, xr):
+        xa, xb, xc = xr
+        k1 = field(x, xa)
+        k2 = field(x + 0.5 * h * k1, xb)
+        k3 = field(x + 0.5 * h * k2, xb)
+        k4 = field(x + h * k3, xc)
+        return x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4), None
+
+    run = jax.vmap(lambda x: jax.lax.scan(step, x, inputs)[0])
+    return run(x0s)
+
+
+def _stripped_kernels(P, ref, K):
+    """Named jitted functions x0s → x(T): subsets of the closed-loop work (see breakdown)."""
+    cc = ro._consts(P)
+
+    def trig_only(x, xr):  # the four sin/cos of a stage and nothing else
+        s1, c1 = sincos(x[0])
+        s2, c2 = sincos(x[1])
+        return jnp.stack([s1, c1, s2, c2]) * 1e-9
+
+    def plant_only(x, xr):  # open loop (τ2 = 0): trig + the dynamics (1)
+        s1, c1 = sincos(x[0])
+        s2, c2 = sincos(x[1])
+        s12 = s1 * c2 + c1 * s2
+        d11 = cc.t1 + cc.t2 + 2 * cc.t3 * c2
+        d12 = cc.t2 + cc.t3 * c2
+        det = d11 * cc.t2 - d12 * d12
+        h = cc.t3 * s2
+        f1 = h * (2 * x[2] * x[3] + x[3] ** 2) + cc.g4 * s1 + cc.g5 * s12
+        f2 = -h * x[2] ** 2 + cc.g5 * s12
+        return jnp.stack([x[2], x[3], (cc.t2 * f1 - d12 * f2) / det, (d11 * f2 - d12 * f1) / det])
+
+    def trig_jnp(x, xr):  # the same four with jnp.sin / jnp.cos (XLA's float64 kernels)
+        return jnp.stack([jnp.sin(x[0]), jnp.cos(x[0]), jnp.sin(x[1]), jnp.cos(x[1])]) * 1e-9
+
+    def closed_loop(x, xr):  # the rollout's fused controller + plant kernel
+        return ro.closed_loop_field(P, x, xr, K)
+
+    return {"trig only (fastmath.sincos)": trig_only, "trig only (jnp.sin/cos)": trig_jnp,
+            "plant only (open loop, fast trig)": plant_only,
+            "closed loop (rollout kernel)": closed_loop}
+
+
+def breakdown(P, ref, K, x0s, n_steps: int, repeats: int) -> list[dict]:
+    """ns per RK4 stage per trajectory of the stripped kernels, and of the reference lookup."""
+    xi = jax.vmap(lambda t: R.reference_xi(ref, t))(ro.stage_times(ref, n_steps))
+    inputs = (xi[0:-1:2], xi[1::2], xi[2::2])
+    B = x0s.shape[0]
+    out = []
+    for name, field in _stripped_kernels(P, ref, jnp.asarray(K)).items():
+        fn = jax.jit(lambda x0s, f=field: _rk4_scan(f, x0s, n_steps, ref.T, inputs))
+        t = best_time(lambda fn=fn: fn(x0s), repeats)
+        out.append({"kernel": name, "ns_per_stage_per_traj": t / (4 * n_steps * B) * 1e9,
+                    "rollouts_per_s": B / t})
+    lookup = jax.jit(lambda: jax.vmap(lambda t: R.reference_xi(ref, t))(
+        ro.stage_times(ref, n_steps)))
+    t = best_time(lookup, repeats)
+    out.append({"kernel": "reference lookup (once per batch, all stages)",
+                "ns_per_stage_per_traj": t / (4 * n_steps * B) * 1e9, "rollouts_per_s": None,
+                "seconds_per_batch": t})
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 0,
+                  log=print) -> dict:
+    P = model.DEFAULT_PARAMS
+    ref = R.pseudo_passive_step(P)
+    K = np.asarray(design_gain(design, ref), dtype=float)
+    Kj = jnp.asarray(K)
+    repeats = 3 if quick else 7
+    n_acc = 4 if quick else 12
+    batches = [1, 16, 256, 1024, 4096, 8192] if quick else [
+        1, 4, 16, 64, 256, 1024, 2048, 4096, 8192, 16384]
+    B_max = max(batches)
+
+    # accuracy set and the scipy baseline
+    deltas = sample_regular_errors(P, ref, Kj, max(B_max, 1024), seed)
+    x0_all = np.asarray(ro.initial_state(ref, deltas))
+    x0_acc = x0_all[:n_acc]
+    loop = NumpyClosedLoop(P, ref, K)
+    log(f"design {design}, K = {np.array2string(K, precision=6)}; "
+        f"tight solutions (DOP853, rtol 1e-12) of {n_acc} trajectories ...")
+    x_tight = np.array([scipy_final_state(loop, x0, "DOP853", 1e-12, 1e-12)[0] for x0 in x0_acc])
+    log("scipy RK45 baseline ...")
+    nfev = []
+    t_scipy = math.inf
+    for _ in range(2 if quick else 3):
+        t0 = time.perf_counter()
+        res = [scipy_final_state(loop, x0) for x0 in x0_acc]
+        t_scipy = min(t_scipy, (time.perf_counter() - t0) / n_acc)
+    x_scipy = np.array([r[0] for r in res])
+    nfev = [r[1] for r in res]
+    err_scipy = float(np.max(np.abs(x_scipy - x_tight)))
+    rate_scipy = 1.0 / t_scipy
+
+    # matched accuracy: the smallest JAX step count not less accurate than scipy
+    ladder = []
+    n_match = STEP_LADDER[-1]
+    for n in STEP_LADDER:
+        xf = ro.rollout_summary_batch(P, ref, Kj, jnp.asarray(x0_acc), n_steps=n).x_final
+        xf = np.asarray(xf)
+        err = float(np.max(np.abs(xf - x_tight)))
+        ladder.append({"steps": n, "final_error": err})
+        if err <= err_scipy:
+            n_match = n
+            break
+    err_jax = ladder[-1]["final_error"]
+    log(f"scipy RK45: {rate_scipy:.1f} rollouts/s, mean nfev {np.mean(nfev):.0f}, "
+        f"final error {err_scipy:.2e}; JAX RK4 matched at {n_match} steps "
+        f"(final error {err_jax:.2e})")
+
+    rows = [{"name": "scipy_rk45_one_at_a_time", "batch": 1,
+             "steps": float(np.mean(nfev)) / 6, "nfev": float(np.mean(nfev)),
+             "rollouts_per_s": rate_scipy, "final_error": err_scipy}]
+    for B in batches:
+        x0s = jnp.asarray(x0_all[:B])
+        def fn(x0s=x0s):
+            return ro.rollout_summary_batch(P, ref, Kj, x0s, n_steps=n_match).x_final
+
+        t = best_time(fn, repeats, number=max(1, 256 // B) if B < 256 else 1)
+        rows.append({"name": "jax_rk4_batched", "batch": B, "steps": n_match,
+                     "rollouts_per_s": B / t, "final_error": err_jax, "seconds": t})
+        log(f"  batch {B:6d}: {B / t:12.1f} rollouts/s  ({B / t / rate_scipy:8.1f}× scipy)")
+    best = max(r["rollouts_per_s"] for r in rows if r["name"] == "jax_rk4_batched")
+
+    # gradient of a batch loss with respect to K against one forward batch (B = 1024)
+    Bg = 1024
+    x0g = jnp.asarray(x0_all[:Bg])
+
+    def loss(K_):
+        s = ro.rollout_summary_batch(P, ref, K_, x0g, n_steps=n_match)
+        return jnp.mean(jnp.sum(s.e_final**2, axis=-1)) + 1e-3 * jnp.mean(s.peak_tau)
+
+    fwd = jax.jit(loss)
+    grad = jax.jit(jax.grad(loss))
+    t_fwd = best_time(lambda: fwd(Kj), repeats)
+    t_grad = best_time(lambda: grad(Kj), repeats)
+    log(f"gradient of a {Bg}-trajectory loss: {t_grad * 1e3:.1f} ms = "
+        f"{t_grad / t_fwd:.2f}× the forward batch ({t_fwd * 1e3:.1f} ms)")
+
+    # where the time goes
+    Bb = 4096 if not quick else 1024
+    bd = breakdown(P, ref, K, jnp.asarray(x0_all[:Bb]), n_match, repeats)
+    full_ns = next(r["ns_per_stage_per_traj"] for r in bd
+                   if r["kernel"].startswith("closed loop ("))
+    for r in bd:
+        r["fraction_of_closed_loop"] = r["ns_per_stage_per_traj"] / full_ns
+
+    return {
+        "machine": {"cpus": jax.local_device_count(), "platform": platform.platform(),
+                    "processor": platform.processor(), "jax": jax.__version__,
+                    "backend": jax.default_backend()},
+        "design": design, "K": K, "u_max": None, "delta_span": 0.2, "seed": seed,
+        "quick": quick,
+        "baseline": {"method": "solve_ivp RK45", "rtol": 1e-8, "atol": 1e-10,
+                     "trajectories": n_acc, "seconds_per_trajectory": t_scipy,
+                     "mean_nfev": float(np.mean(nfev)), "final_error": err_scipy},
+        "tight_reference": {"method": "solve_ivp DOP853", "rtol": 1e-12, "atol": 1e-12},
+        "jax": {"integrator": "fixed-step RK4 (lax.scan, vmap)", "steps": n_match,
+                "final_error": err_jax, "step_ladder": ladder},
+        "rows": rows,
+        "speedup_vs_scipy": best / rate_scipy,
+        "gradient": {"batch": Bg, "forward_s": t_fwd, "grad_s": t_grad,
+                     "ratio": t_grad / t_fwd},
+        "breakdown": bd,
+    }
+
+
+def write_markdown(res: dict, path) -> None:
+    b = res["baseline"]
+    lines = [
+        "# Rollout throughput: batched JAX RK4 against one-at-a-time scipy RK45",
+        "",
+        f"Design {res['design']}, no saturation, velocity errors δ uniform in ±20% "
+        f"(flag-free draws), default parameters; {res['machine']['cpus']} XLA CPU device(s), "
+        f"{res['machine']['platform']}.",
+        "",
+        f"- scipy baseline: `solve_ivp` RK45, rtol {b['rtol']:g}, atol {b['atol']:g}: "
+        f"{1 / b['seconds_per_trajectory']:.1f} rollouts/s (mean {b['mean_nfev']:.0f} RHS "
+        f"evaluations), worst final-state error {b['final_error']:.2e}",
+        f"- JAX: RK4 with {res['jax']['steps']} steps, worst final-state error "
+        f"{res['jax']['final_error']:.2e} (errors against DOP853 rtol 1e-12, "
+        f"over {b['trajectories']} trajectories)",
+        f"- **speedup (best batched rate / scipy rate): {res['speedup_vs_scipy']:.0f}×**",
+        f"- gradient of a {res['gradient']['batch']}-trajectory loss w.r.t. K: "
+        f"{res['gradient']['ratio']:.2f}× one forward batch "
+        f"({res['gradient']['grad_s'] * 1e3:.1f} ms vs "
+        f"{res['gradient']['forward_s'] * 1e3:.1f} ms)",
+        "",
+        "| name | batch | steps | rollouts/s | × scipy | final error |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    rs = 1 / b["seconds_per_trajectory"]
+    for r in res["rows"]:
+        lines.append(f"| {r['name']} | {r['batch']} | {r['steps']:.0f} | "
+                     f"{r['rollouts_per_s']:.1f} | {r['rollouts_per_s'] / rs:.1f} | "
+                     f"{r['final_error']:.2e} |")
+    lines += ["", "## Step ladder (matched accuracy)", "", "| RK4 steps | final error |",
+              "|---:|---:|"]
+    lines += [f"| {r['steps']} | {r['final_error']:.2e} |" for r in res["jax"]["step_ladder"]]
+    lines += ["", "## Where the time goes", "",
+              "Stripped-down kernels in the rollout's scan structure (RK4, vmap), "
+              "ns per RK4 stage per trajectory:", "",
+              "| kernel | ns / stage / trajectory | fraction of the closed loop |",
+              "|---|---:|---:|"]
+    for r in res["breakdown"]:
+        lines.append(f"| {r['kernel']} | {r['ns_per_stage_per_traj']:.2f} | "
+                     f"{r['fraction_of_closed_loop']:.2f} |")
+    lines += ["", res.get("notes", "")]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.benchmark", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="smoke run (under about a minute)")
+    parser.add_argument("--design", default="h2-sampling", help="design whose gain is used")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the initial errors")
+    parser.add_argument("--out", required=True, help="output folder")
+    args = parser.parse_args(argv)
+    out = cli.out_dir(args.out)
+    res = run_benchmark(args.quick, args.design, args.seed)
+    cli.write_json(out / "benchmark.json", res)
+    write_markdown(res, out / "benchmark.md")
+    print(f"speedup vs scipy: {res['speedup_vs_scipy']:.0f}×; gradient/forward "
+          f"{res['gradient']['ratio']:.2f}; wrote {out / 'benchmark.json'}")
+    return res
+
+
+if __name__ == "__main__":
+    cli.run(main)

@@ -1,0 +1,167 @@
+"""Monte-Carlo sweeps (jaxacro.montecarlo, experiments.montecarlo) and the fast sincos."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxacro import fastmath
+from jaxacro import montecarlo as mc
+from jaxacro import reference as R
+from jaxacro import rollout as ro
+from jaxacro.model import DEFAULT_PARAMS, theta
+
+# An H2-sampling-like gain (u = K e) of the default step; the sweeps' logic does not depend on
+# which stabilising gain is used, and this keeps the tests free of LMI solves.
+K_TEST = np.array([-3345.15468392, -2005.93546863, -296.54269549, -24.37386805])
+N_STEPS = 128
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return R.pseudo_passive_step(n_steps=1024)
+
+
+def test_sincos_matches_numpy_to_1e_15():
+    x = np.concatenate([np.linspace(-100.0, 100.0, 400_001), [0.0, np.pi, -np.pi, 2 * np.pi]])
+    s, c = jax.jit(fastmath.sincos)(jnp.asarray(x))
+    assert np.max(np.abs(np.asarray(s) - np.sin(x))) < 1e-15 * 4
+    assert np.max(np.abs(np.asarray(c) - np.cos(x))) < 1e-15 * 4
+
+
+def test_sincos_derivative_is_exact():
+    x = jnp.linspace(-7.0, 7.0, 101)
+    ds = jax.vmap(jax.grad(lambda v: fastmath.sincos(v)[0]))(x)
+    dc = jax.vmap(jax.grad(lambda v: fastmath.sincos(v)[1]))(x)
+    np.testing.assert_allclose(ds, np.cos(x), atol=1e-15)
+    np.testing.assert_allclose(dc, -np.sin(x), atol=1e-15)
+
+
+def test_draw_is_deterministic_within_spans_and_independent_of_options():
+    a = mc.draw(500, seed=3, dq_span=0.2, q_span=0.05, mismatch=0.1)
+    b = mc.draw(500, seed=3, dq_span=0.2, q_span=0.05, mismatch=0.1)
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(u, v)
+    assert np.max(np.abs(a.delta_dq)) <= 0.2 and np.max(np.abs(a.delta_dq)) > 0.19
+    assert np.max(np.abs(a.delta_q)) <= 0.05
+    assert np.max(np.abs(a.plant_rel)) <= 0.1 and np.max(np.abs(a.plant_rel)) > 0.09
+    # the velocity errors of a seed do not depend on the other options
+    c = mc.draw(500, seed=3)
+    np.testing.assert_array_equal(c.delta_dq, a.delta_dq)
+    assert not np.any(c.delta_q) and not np.any(c.plant_rel)
+    assert not np.array_equal(mc.draw(500, seed=4).delta_dq, a.delta_dq)
+
+
+def test_draw_rejects_bad_input():
+    with pytest.raises(ValueError, match="positive integer"):
+        mc.draw(0, seed=0)
+    with pytest.raises(ValueError, match="non-negative"):
+        mc.draw(4, seed=0, dq_span=-0.1)
+    with pytest.raises(ValueError, match="below 50%"):
+        mc.draw(4, seed=0, mismatch=0.6)
+
+
+def test_perturbed_params_within_pct():
+    s = mc.draw(1000, seed=1, mismatch=0.05)
+    p = mc.perturbed_params(DEFAULT_PARAMS, s.plant_rel)
+    for i, f in enumerate(mc.PERTURBED_FIELDS):
+        v = np.asarray(getattr(p, f))
+        nom = getattr(DEFAULT_PARAMS, f)
+        assert v.shape == (1000,)
+        assert np.all(np.abs(v / nom - 1) <= 0.05 + 1e-15)
+        np.testing.assert_allclose(v, nom * (1 + s.plant_rel[:, i]), rtol=1e-15)
+    np.testing.assert_array_equal(np.asarray(p.g), DEFAULT_PARAMS.g)
+    th = theta(p)
+    assert np.all(th.theta1 * th.theta2 > th.theta3**2)  # D(q) ≻ 0: a physical plant
+
+
+def test_single_trajectory_equals_rollout(ref):
+    s = mc.draw(1, seed=7, dq_span=0.2)
+    o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=10.0, n_steps=N_STEPS)
+    x0 = mc.initial_states(ref, s)[0]
+    np.testing.assert_allclose(x0[2:], np.asarray(ref.x[0, 2:]) * (1 + s.delta_dq[0]))
+    tr = ro.rollout(DEFAULT_PARAMS, ref, K_TEST, x0, n_steps=N_STEPS, u_max=10.0)
+    x_ref_T = np.asarray(R.reference_state(ref, ref.T))
+    np.testing.assert_allclose(o.peak_tau[0], np.max(np.abs(np.asarray(tr.tau))), rtol=1e-12)
+    np.testing.assert_allclose(o.final_error[0], np.max(np.abs(np.asarray(tr.x[-1]) - x_ref_T)),
+                               rtol=1e-12)
+    np.testing.assert_allclose(o.e_final[0], np.linalg.norm(np.asarray(tr.e[-1])), rtol=1e-12)
+    np.testing.assert_allclose(o.e0[0], np.linalg.norm(np.asarray(tr.e[0])), rtol=1e-12)
+    assert o.singular[0] == bool(tr.flags.singular) and o.fell[0] == bool(tr.flags.fell)
+    sat = np.mean(np.abs(np.asarray(tr.tau)) >= 10.0 * (1 - 1e-12))
+    np.testing.assert_allclose(o.sat_fraction[0], sat)
+
+
+def test_zero_errors_zero_mismatch_succeed(ref):
+    s = mc.draw(3, seed=0, dq_span=0.0, q_span=0.0, mismatch=0.0)
+    for u_max in (None, 10.0):
+        o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=u_max, n_steps=N_STEPS)
+        st = mc.statistics(o)
+        assert st.success_rate == 1.0 and st.flagged == 0.0
+        assert np.all(o.final_error < 1e-6) and np.all(o.e0 < 1e-12)
+        assert st.peak_tau["max"] < 1.0  # the pseudo-passive torque, about 0.63 Nm
+
+
+def test_chunking_does_not_change_results(ref):
+    s = mc.draw(7, seed=11, dq_span=0.2, mismatch=0.03)
+    a = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, n_steps=N_STEPS, chunk=3)
+    b = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, n_steps=N_STEPS, chunk=7)
+    for u, v in zip(a, b):
+        np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-14)
+    calls = []
+    mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, n_steps=N_STEPS, chunk=3,
+                progress=lambda d, n: calls.append((d, n)))
+    assert calls == [(3, 7), (6, 7), (7, 7)]
+
+
+def test_mismatch_path_reduces_to_nominal(ref):
+    """Plants perturbed by 1e-13 (batched-plant path) match the nominal plant (shared path)."""
+    s = mc.draw(4, seed=5, dq_span=0.2)
+    tiny = s._replace(plant_rel=np.full_like(s.plant_rel, 1e-13))
+    a = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, n_steps=N_STEPS)
+    b = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, tiny, n_steps=N_STEPS)
+    ok = ~(a.singular | a.fell | a.nonfinite)
+    assert ok.any()
+    np.testing.assert_allclose(a.final_error[ok], b.final_error[ok], rtol=1e-8)
+    np.testing.assert_allclose(a.peak_tau[ok], b.peak_tau[ok], rtol=1e-8)
+
+
+def test_statistics_of_a_hand_made_outcome():
+    f = np.array([False, False, True, False])
+    o = mc.Outcome(peak_tau=np.array([1.0, 2.0, 99.0, 3.0]),
+                   final_error=np.array([0.1, 0.2, 9.0, 0.3]),
+                   e0=np.array([1.0, 1.0, 1.0, 0.0]), e_final=np.array([0.1, 0.9, 5.0, 0.0]),
+                   sat_fraction=np.array([0.0, 0.5, 1.0, 0.25]),
+                   singular=f, nonfinite=np.zeros(4, bool), fell=np.zeros(4, bool),
+                   success=np.array([True, False, False, True]))
+    st = mc.statistics(o)
+    assert st.n == 4 and st.success_rate == 0.5 and st.flagged == 0.25
+    assert st.flags == {"singular": 0.25, "nonfinite": 0.0, "fell": 0.0}
+    assert st.peak_tau["max"] == 3.0 and st.peak_tau["mean"] == 2.0
+    assert st.error_ratio["max"] == pytest.approx(0.9)  # e0 = 0 and the flagged case left out
+    assert st.sat_fraction["mean"] == pytest.approx(0.25)
+
+
+def test_cli_writes_outputs(tmp_path, capsys):
+    from experiments import montecarlo as exp
+
+    rec = exp.main(["--designs", "h2-box", "--n", "6", "--steps", "64", "--chunk", "4",
+                    "--umax", "none", "12", "--mismatch", "2", "--out", str(tmp_path)])
+    for name in ("montecarlo.json", "montecarlo.md", "montecarlo.npz", "montecarlo_cdf.png",
+                 "montecarlo_success_map.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    js = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert [r["u_max"] for r in js["results"]] == ["none", "12"]
+    assert js["config"]["mismatch_pct"] == 2.0 and "criterion" in js
+    assert 0.0 <= rec["results"][0]["stats"]["success_rate"] <= 1.0
+
+
+def test_cli_rejects_bad_input(tmp_path):
+    from experiments import montecarlo as exp
+
+    with pytest.raises(ValueError, match="--n"):
+        exp.main(["--n", "0", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        exp.main(["--designs", "nonsense", "--out", str(tmp_path)])
