@@ -1,0 +1,162 @@
+"""Polytopes in μ-space around the sampled error-dynamics parameters μ(t); SPEC §5, paper §4.
+
+The LMI designs of :mod:`jaxacro.lmi` need a finite list of vertices whose convex hull contains
+every μ(t) of the reference step. Three constructions of the paper:
+
+- :func:`box`   — the axis-aligned bounding box of the samples (8 vertices; paper Fig. 3);
+- :func:`prism` — the two box corners at the ends of the curve plus a square around μ(T/2) in
+  the plane μ2 = μ2(T/2) (6 vertices; paper Fig. 4). The paper sized the square by hand; here its
+  half-width is the smallest for which every sample lies in the polytope (bisection);
+- :func:`hull`  — the convex hull of N equidistant samples (paper Fig. 11, N = 279).
+
+All functions take numpy arrays ``mu_samples`` of shape (n, 3) (from
+``jaxacro.reference.mu_samples``) and return a :class:`Polytope` (immutable).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+
+__all__ = ["Polytope", "box", "prism", "hull", "contains", "PolytopeError"]
+
+
+class PolytopeError(ValueError):
+    """Raised when a polytope cannot be built from the given samples."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Polytope:
+    """A polytope in μ-space given by its vertices.
+
+    Attributes:
+      name: "box", "prism" or "hull".
+      vertices: (m, 3) vertices (μ1, μ2, μ3).
+      n_facets: number of facets (distinct supporting planes; coplanar triangles merged).
+      half_width: the square half-width (prism only), else None.
+      n_samples: number of samples it was built from.
+    """
+
+    name: str
+    vertices: np.ndarray
+    n_facets: int
+    half_width: float | None = None
+    n_samples: int = 0
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+
+def _check_samples(mu_samples) -> np.ndarray:
+    m = np.asarray(mu_samples, dtype=np.float64)
+    if m.ndim != 2 or m.shape[1] != 3 or m.shape[0] < 4:
+        raise PolytopeError(f"mu_samples must have shape (n >= 4, 3), got {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise PolytopeError("mu_samples contains non-finite values")
+    return m
+
+
+def _n_facets(h: ConvexHull, rtol: float = 1e-9) -> int:
+    """Distinct supporting planes of a qhull hull (merges coplanar triangles)."""
+    eq = h.equations / np.linalg.norm(h.equations[:, :3], axis=1, keepdims=True)
+    scale = max(1.0, float(np.max(np.abs(h.points))))
+    key = np.round(eq / (rtol * scale * 1e3), 0)
+    return int(np.unique(key, axis=0).shape[0])
+
+
+def contains(vertices, points, rtol: float = 1e-10) -> np.ndarray:
+    """Whether each point lies in conv(vertices) (boundary included, relative tolerance rtol).
+
+    Uses the facet inequalities of the qhull hull of the vertices. Args: vertices (m, 3),
+    points (n, 3). Returns a bool array (n,).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    h = ConvexHull(v)
+    eq = h.equations  # unit outward normals n·x + c <= 0 inside
+    scale = max(1.0, float(np.max(np.abs(v))))
+    return np.all(p @ eq[:, :3].T + eq[:, 3] <= rtol * scale, axis=1)
+
+
+def box(mu_samples) -> Polytope:
+    """Axis-aligned bounding box of the samples: 8 vertices (SPEC §5, paper Fig. 3)."""
+    m = _check_samples(mu_samples)
+    lo, hi = m.min(axis=0), m.max(axis=0)
+    if np.any(hi - lo <= 0):
+        raise PolytopeError("samples are degenerate (zero extent along some μ axis)")
+    v = np.array([[b[i] for i, b in enumerate(c)] for c in itertools.product((lo, hi), repeat=3)])
+    return Polytope("box", v, 6, None, m.shape[0])
+
+
+def _prism_vertices(m: np.ndarray, h: float, normalised: bool) -> np.ndarray:
+    lo, hi = m.min(axis=0), m.max(axis=0)
+    w = 0.5 * (hi - lo) if normalised else np.ones(3)
+    ends = []
+    for p in (m[0], m[-1]):
+        # the box corner nearest to the end sample of the curve
+        ends.append(np.where(np.abs(p - lo) <= np.abs(p - hi), lo, hi))
+    n = m.shape[0]
+    c = m[(n - 1) // 2] if n % 2 else 0.5 * (m[n // 2 - 1] + m[n // 2])  # μ(T/2)
+    sq = [c + h * np.array([s1 * w[0], 0.0, s3 * w[2]]) for s1 in (-1, 1) for s3 in (-1, 1)]
+    return np.array(ends + sq)
+
+
+def prism(
+    mu_samples, normalised: bool = True, rel_tol: float = 1e-9, max_iter: int = 200
+) -> Polytope:
+    """The paper's prism: 6 vertices, square half-width found by bisection (SPEC §5, Fig. 4).
+
+    Vertices: the two box corners nearest to μ(0) and μ(T), and the corners of a square around
+    μ(T/2) in the plane μ2 = μ2(T/2), edges parallel to the μ1 and μ3 axes.
+
+    Deviation from the literal SPEC (documented decision): with ``normalised=True`` (default) the
+    square is a square in box-normalised coordinates (μ_j − c_j)/w_j, w_j the box half-extents,
+    i.e. its corners are μ(T/2) + h·(±w1, 0, ±w3). A square in raw μ units (``normalised=False``)
+    must reach |μ1| ≈ 2 near the ends of the curve, hence also |μ3| ≈ 2 — ten times the μ3 range —
+    and then contains points with μ1μ3 + μ2 = 0 where (A, B) loses controllability with an
+    unstable mode (μ1 > 0): every LMI design on it is infeasible (paper (52)).
+
+    Containment is monotone in h (the squares are nested), so the smallest h for which every
+    sample is contained is found by bisection with :func:`contains`; the returned h is the upper
+    end of the final bracket, so every sample is contained. ``half_width`` is h (in units of the
+    box half-extents when normalised).
+    """
+    m = _check_samples(mu_samples)
+    span = 1.0 if normalised else float(np.max(m.max(axis=0) - m.min(axis=0)))
+
+    def ok(h):
+        try:
+            return bool(np.all(contains(_prism_vertices(m, h, normalised), m)))
+        except QhullError:
+            return False
+
+    hi = span
+    while not ok(hi):
+        hi *= 2.0
+        if hi > 1e6 * span:
+            raise PolytopeError("no square half-width makes the prism contain every sample")
+    lo = 0.0
+    for _ in range(max_iter):
+        if hi - lo <= rel_tol * hi:
+            break
+        mid = 0.5 * (lo + hi)
+        if ok(mid):
+            hi = mid
+        else:
+            lo = mid
+    v = _prism_vertices(m, hi, normalised)
+    return Polytope("prism", v, _n_facets(ConvexHull(v)), float(hi), m.shape[0])
+
+
+def hull(mu_samples) -> Polytope:
+    """Convex hull of the samples (scipy/qhull): vertices and facet count (SPEC §5, Fig. 11)."""
+    m = _check_samples(mu_samples)
+    try:
+        h = ConvexHull(m)
+    except QhullError as err:
+        raise PolytopeError(f"convex hull failed: {err}") from None
+    return Polytope("hull", m[np.sort(h.vertices)], _n_facets(h), None, m.shape[0])
