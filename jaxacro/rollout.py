@@ -18,13 +18,13 @@ Numerics:
     the addition formulas) once, shared by T(x), α, β and the dynamics; the drift accelerations
     computed for β are reused for the plant when the plant is the controller's model;
   * step size, chosen by the accuracy test against scipy ``solve_ivp`` (DOP853, rtol 1e-10) on
-    the same closed loop with the Table 1 gains (box, ‖K‖ ≈ 2e4, the highest), paper's case:
-    ``DEFAULT_N_STEPS`` = 2048 (h = T/2048 ≈ 0.15 ms) gives final-state errors < 3e-9
+    the same closed loop with the Table 1 gains (box, ‖K‖ ≈ 1.07e5, the highest), paper's case:
+    ``DEFAULT_N_STEPS`` = 2048 (h = T/2048 ≈ 0.15 ms) gives final-state errors < 1e-9
     unsaturated. With saturation the vector field is only Lipschitz where the clip switches and
-    plain RK4 drops to low order there (errors up to ~5e-6 at 2048 steps, not monotone in h);
+    plain RK4 drops to low order there (errors ~1e-6, not monotone in h);
     ``locate_switches=True`` splits each step containing a switch at the located switching
-    instant and brings them to < 2e-8 (±10 and ±25 Nm, every design): the simulations written
-    to JSON use it (``tests/test_rollout.py``).
+    instant: errors < 7e-7 at 2048 steps and < 2e-7 at 4096 (±10 and ±25 Nm, every design;
+    ``tests/test_rollout.py``). The simulations written to JSON use it with 8192 steps.
 
 Failure flags (sticky, per trajectory): ``singular`` — a stage state had |s(q)| < ``s_min``
 (s(q) = det Φ2 / d11, paper (24); the transform and α degenerate there); ``nonfinite`` — a new

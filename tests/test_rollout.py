@@ -13,11 +13,11 @@ from jaxacro import rollout as RO
 from jaxacro.model import DEFAULT_PARAMS, dynamics
 
 # The Table 1 gains at the default parameters (u = K e), hard-coded so that these tests do not
-# depend on the LMI layer: box and prism from quadratic stabilisation (min-norm), the H2 designs
-# on box, prism and hull. The box gain is the highest (‖K‖ ≈ 2e4).
+# depend on the LMI layer: box and prism from quadratic stabilisation (feasibility, CLARABEL),
+# the H2 designs on box, prism and hull. The box gain is the highest (‖K‖ ≈ 1.07e5).
 GAINS = {
-    "box": [-17954.08323302, -9342.49013337, -1045.86213951, -30.47612943],
-    "prism": [-7062.59013089, -4057.59315113, -504.98516769, -21.43998045],
+    "box": [-95074.60294981812, -48345.68449897788, -5097.187984623226, -119.43797033533764],
+    "prism": [-46861.577232663585, -26647.712025501496, -3130.224795423876, -117.06442165567441],
     "h2-box": [-19282.83455482, -9782.35573929, -955.87598524, -43.73505425],
     "h2-prism": [-8906.98754493, -4961.15237615, -543.61713298, -32.98844743],
     "h2-sampling": [-3345.15468392, -2005.93546863, -296.54269549, -24.37386805],
@@ -86,15 +86,15 @@ def _final_error(ref, design, u_max, locate=True, n=RO.DEFAULT_N_STEPS):
 def test_accuracy_against_solve_ivp(ref, design, u_max):
     """Fixed-step RK4 (default step) vs DOP853 (rtol 1e-10) on the same closed loop, δ = 0.2.
 
-    Measured: < 3e-9 unsaturated, < 2e-8 saturated with located switches (every design).
+    Measured: < 1e-9 unsaturated, < 7e-7 saturated with located switches (every design).
     """
     err = _final_error(ref, design, u_max)
-    assert err < (1e-8 if u_max is None else 1e-7), err
+    assert err < (1e-8 if u_max is None else 1e-6), err
 
 
 def test_accuracy_without_switch_location(ref):
-    """Plain RK4 through the clip's kinks: low order, still < 1e-5 at the default step."""
-    assert _final_error(ref, "box", 10.0, locate=False) < 1e-5
+    """Plain RK4 through the clip's kinks: low order, still < 1e-4 at the default step."""
+    assert _final_error(ref, "box", 10.0, locate=False) < 1e-4
 
 
 @pytest.mark.slow
@@ -102,7 +102,7 @@ def test_accuracy_without_switch_location(ref):
 @pytest.mark.parametrize("u_max", [None, 10.0, 25.0])
 def test_accuracy_against_solve_ivp_all_designs(ref, design, u_max):
     err = _final_error(ref, design, u_max)
-    assert err < (1e-8 if u_max is None else 1e-7), err
+    assert err < (1e-8 if u_max is None else 1e-6), err
 
 
 @pytest.mark.parametrize("u_max", [None, 10.0])
