@@ -441,33 +441,44 @@ def certify(K, vertices, samples=None, Q=None, P=None, rtol: float = 1e-10) -> C
     return Certificate(ok, margin, raw, res[0], res[1] if len(res) > 1 else float("nan"), n)
 
 
-def lyapunov_for_gain(K, vertices, margin: float = 1e-6, solver_opts: dict | None = None):
-    """A common P ⪰ I with (A_i+BK)ᵀP + P(A_i+BK) ⪯ −margin·I at every vertex, or None.
+def lyapunov_for_gain(K, vertices, samples=None, max_passes: int = 4, solver_opts=None):
+    """A common Lyapunov matrix for a given gain, as Q = P⁻¹, or None if none is found.
 
-    For checking a gain that came without a Q (e.g. a tuned one). The result must still be
-    passed to :func:`certify`, which does not trust this solve.
+    minimise trace Q s.t. (A_i+BK)Q + Q(A_i+BK)ᵀ + I ⪯ 0 at every vertex (Q ≻ 0 follows when
+    the closed loops are Hurwitz), solved in the iterated diagonally scaled basis of the designs.
+    For checking a gain that came without a Q (e.g. a tuned one). The answer is returned only
+    if :func:`certify` (which does not trust the solve) accepts it on the vertices (and samples).
     """
     K = np.asarray(K, dtype=np.float64).reshape(4)
     A_all = _vertex_matrices(vertices)
-    # basis from the Lyapunov solution at the mean vertex, if the mean closed loop is stable
-    Acl0 = A_all.mean(0) + B_ERR @ K[None]
-    t = np.ones(4)
+    Acl = A_all + B_ERR @ K[None]
+    d = np.ones(4)
+    Acl0 = Acl.mean(axis=0)
     if np.max(np.linalg.eigvals(Acl0).real) < 0:
-        P0 = sla.solve_continuous_lyapunov(Acl0.T, -np.eye(4))
-        if np.all(np.diag(P0) > 0):
-            t = 1.0 / np.sqrt(np.diag(P0))
-    Pt = cp.Variable((4, 4), symmetric=True)
-    Tm = np.diag(t)
-    cons = [Pt >> np.diag(t**2) * 1e-9 / np.max(t**2)]
-    for A in A_all:
-        At = np.diag(1 / t) @ (A + B_ERR @ K[None]) @ Tm
-        cons.append(At.T @ Pt + Pt @ At << -margin * Tm @ Tm / np.max(t**2))
-    prob = cp.Problem(cp.Minimize(cp.trace(Pt)), cons)
-    status, _ = _solve(prob, solver_opts)
-    if status not in _OK or Pt.value is None:
+        Q0 = sla.solve_continuous_lyapunov(Acl0, -np.eye(4))
+        if np.all(np.diag(Q0) > 0):
+            d = np.sqrt(np.diag(Q0))
+    Q, s = None, None
+    for _ in range(max_passes):
+        Qt = cp.Variable((4, 4), symmetric=True)
+        Ti = np.diag(1 / d)
+        cons = []
+        for Ac in Acl:
+            At = Ti @ Ac @ np.diag(d)
+            cons.append(At @ Qt + Qt @ At.T + Ti @ Ti << 0)
+        sc = s if s is not None else float(np.sum(d**2))
+        prob = cp.Problem(cp.Minimize(cp.trace(np.diag(d**2) @ Qt) / sc), cons)
+        status, _ = _solve(prob, solver_opts)
+        if status not in _OK or Qt.value is None:
+            break
+        Qn = np.diag(d) @ Qt.value @ np.diag(d)
+        Q = 0.5 * (Qn + Qn.T)
+        if np.any(np.diag(Q) <= 0):
+            break
+        d, s = np.sqrt(np.diag(Q)), float(np.trace(Q))
+    if Q is None or not certify(K, vertices, samples, Q=Q).certified:
         return None
-    Pv = 0.5 * (Pt.value + Pt.value.T)
-    return Pv / np.outer(t, t)
+    return Q
 
 
 # ----------------------------------------------------------------------------------------------
@@ -511,8 +522,8 @@ def polish_h2(res: LMIResult, vertices, wx=None, wu: float = 1.0, gap_rel: float
 
     def barrier(x):
         Q, Y = unpack(x)
-        L = At @ Q + r * Bt @ Y[None, :]
-        L = L + jnp.swapaxes(L, -1, -2) + R
+        L = At @ Q + (r * Bt @ Y[None, :])[None]
+        L = L + jnp.swapaxes(L, -1, -2) + R[None]
         c1 = jnp.linalg.cholesky(-L)
         c2 = jnp.linalg.cholesky(Q)
         ld = 2 * jnp.sum(jnp.log(jnp.diagonal(c1, axis1=-2, axis2=-1)))

@@ -1,0 +1,254 @@
+"""Table 1 of the paper: the five LMI designs, their certificates, and Figs. 3, 4, 11.
+
+    python -m experiments.table1 [--params FILE] [--n-samples N] --out DIR
+
+Writes DIR/table1.json, DIR/table1.md and DIR/fig3_box.png, DIR/fig4_prism.png,
+DIR/fig11_hull.png (μ(t) inside the box, the prism and the hull). SPEC §5, §6, §8.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from jaxacro import lmi, polytopes, reference
+from jaxacro.model import DEFAULT_PARAMS, Params
+
+DESIGNS = ("box", "prism", "h2-box", "h2-prism", "h2-sampling")
+
+
+def _design_entry(res: lmi.LMIResult, cert: lmi.Certificate | None) -> dict:
+    d = {
+        "K": None if res.K is None else [float(k) for k in res.K],
+        "norm": None if res.K is None else float(np.linalg.norm(res.K)),
+        "n_vertices": int(res.n_vertices),
+        "certified": bool(cert.certified) if cert is not None else False,
+        "margin": None if cert is None else float(cert.margin),
+        "max_eig": None if cert is None else float(cert.max_eig),
+        "solve_s": float(res.solve_s),
+        "setup_s": float(res.setup_s),
+        "status": res.status,
+        "design": res.design,
+        "n_passes": int(res.n_passes),
+        "objective": res.objective,
+    }
+    if res.message:
+        d["message"] = res.message
+    return d
+
+
+def run(params: Params, n_samples: int, polish: bool = False) -> tuple[dict, dict]:
+    """Compute Table 1; returns (json-able table, internals for the figures)."""
+    t0 = time.perf_counter()
+    ref = reference.pseudo_passive_step(params=params)
+    t, mu = reference.mu_samples(ref, n=n_samples)
+    ref_s = time.perf_counter() - t0
+    polys = {
+        "box": polytopes.box(mu),
+        "prism": polytopes.prism(mu),
+        "hull": polytopes.hull(mu),
+    }
+    plan = {
+        "box": ("box", lambda v: lmi.quadratic_stabilisation(v, objective="feasibility")),
+        "prism": ("prism", lambda v: lmi.quadratic_stabilisation(v, objective="feasibility")),
+        "h2-box": ("box", lmi.h2),
+        "h2-prism": ("prism", lmi.h2),
+        "h2-sampling": ("hull", lmi.h2),
+        "box-min-norm": ("box", lmi.quadratic_stabilisation),
+        "prism-min-norm": ("prism", lmi.quadratic_stabilisation),
+    }
+    designs, extra, results = {}, {}, {}
+    for name, (poly, fn) in plan.items():
+        v = polys[poly].vertices
+        res = fn(v)
+        cert = lmi.certify(res.K, v, mu, Q=res.Q) if res.ok else None
+        entry = _design_entry(res, cert)
+        if polish and name.startswith("h2") and res.ok:
+            pol = lmi.polish_h2(res, v)
+            pc = lmi.certify(pol.K, v, mu, Q=pol.Q)
+            entry["K_polished"] = [float(k) for k in pol.K]
+            entry["polished_certified"] = bool(pc.certified)
+            entry["rel_diff_polished"] = float(
+                np.linalg.norm(res.K - pol.K) / np.linalg.norm(pol.K)
+            )
+            entry["polish_s"] = float(pol.solve_s)
+        (designs if name in DESIGNS else extra)[name] = entry
+        results[name] = res
+    h = polys["hull"]
+    table = {
+        "designs": designs,
+        "designs_min_norm": extra,
+        "hull": {"n_samples": int(n_samples), "n_vertices": h.n_vertices, "n_facets": h.n_facets},
+        "prism": {"half_width": polys["prism"].half_width, "normalised": True},
+        "mu_range": {"min": mu.min(axis=0).tolist(), "max": mu.max(axis=0).tolist()},
+        "reference_s": ref_s,
+        "solver": {"name": "CLARABEL", **lmi.CLARABEL_OPTS},
+        "convention": "u = K e, e = xi - xi_ref; K = Y Q^-1; W_x = I4, W_u = 1",
+    }
+    return table, {"mu": mu, "t": t, "polys": polys, "results": results}
+
+
+def _fmt_k(k):
+    return "—" if k is None else "(" + ", ".join(f"{x:.6g}" for x in k) + ")"
+
+
+def markdown(table: dict) -> str:
+    lines = [
+        "# Table 1 — LMI designs (u = K e)",
+        "",
+        "| design | K | ‖K‖ | vertices | certified | margin [1/s] | solve [s] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for group in ("designs", "designs_min_norm"):
+        for name, d in table[group].items():
+            m = "—" if d["margin"] is None else f"{d['margin']:.3g}"
+            nrm = "—" if d["norm"] is None else f"{d['norm']:.6g}"
+            lines.append(
+                f"| {name} | {_fmt_k(d['K'])} | {nrm} | {d['n_vertices']} | "
+                f"{'yes' if d['certified'] else 'NO (' + d['status'] + ')'} | {m} | "
+                f"{d['solve_s']:.2f} |"
+            )
+    h = table["hull"]
+    lines += [
+        "",
+        f"Hull of N = {h['n_samples']} samples: {h['n_vertices']} vertices, "
+        f"{h['n_facets']} facets. Prism half-width h = {table['prism']['half_width']:.6g} "
+        "(in units of the box half-extents).",
+        "",
+        "Notes.",
+        "- box, prism: quadratic stabilisation (paper (51)) as a feasibility problem, Q ⪰ I, "
+        "vertex LMIs ⪯ −I, solved by CLARABEL (zero objective, in the LQR-scaled basis): as in "
+        "the paper, the gain depends on the solver (it is reproducible for a fixed CLARABEL "
+        "version and settings). The deterministic variant (minimise ‖Y‖₂, a bound on ‖K‖₂ since "
+        "Q ⪰ I) is listed as box-min-norm, prism-min-norm; its norms are *smaller* than H2-box's, "
+        "so the paper's order box > prism > H2-box is a property of feasibility solutions.",
+        "- H2: W_x = I4, W_u = 1 (SPEC §6); H2-sampling uses the hull vertices.",
+        "- margin: guaranteed decay rate of V = eᵀQ⁻¹e, −max λ(M, P) with "
+        "M = (A_i+BK)ᵀP + P(A_i+BK), over every vertex and every sample of μ(t), recomputed with "
+        "numpy (not the solver); certified means all negative.",
+    ]
+    acc = [
+        (n, d["rel_diff_polished"]) for n, d in table["designs"].items() if "rel_diff_polished" in d
+    ]
+    if acc:
+        lines.append(
+            "- H2 accuracy: relative difference of CLARABEL's K to a barrier-Newton polished "
+            "optimum (`lmi.polish_h2`): " + ", ".join(f"{n} {v:.1e}" for n, v in acc) + "."
+        )
+    lines.append("")
+    return "\n".join(lines)
+
+
+def figures(internals: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+    from scipy.spatial import ConvexHull
+
+    mu = internals["mu"]
+    paths = []
+    spec = [
+        ("box", "fig3_box.png", "Fig. 3: μ(t) in the box"),
+        ("prism", "fig4_prism.png", "Fig. 4: μ(t) in the prism"),
+        ("hull", "fig11_hull.png", "Fig. 11: μ(t) and its convex hull"),
+    ]
+    for key, fname, title in spec:
+        poly = internals["polys"][key]
+        v = poly.vertices
+        h = ConvexHull(v)
+        fig = plt.figure(figsize=(6.4, 5.6))
+        ax = fig.add_subplot(projection="3d")
+        faces = [v[s] for s in h.simplices]
+        ax.add_collection3d(
+            Poly3DCollection(
+                faces,
+                alpha=0.12 if key != "hull" else 0.25,
+                facecolor="tab:blue",
+                edgecolor="none",
+            )
+        )
+        # true edges: shared by two triangles with different normals
+        edges = {}
+        for i, s in enumerate(h.simplices):
+            for a, b in ((s[0], s[1]), (s[1], s[2]), (s[0], s[2])):
+                edges.setdefault(tuple(sorted((a, b))), []).append(i)
+        first = True
+        for (a, b), fs in edges.items():
+            if len(fs) == 2 and np.allclose(h.equations[fs[0]], h.equations[fs[1]], atol=1e-9):
+                continue
+            ax.plot(
+                *v[[a, b]].T,
+                color="tab:blue",
+                lw=0.4 if key == "hull" else 1.0,
+                label=f"{key} ({poly.n_vertices} vertices)" if first else None,
+            )
+            first = False
+        ax.plot(*mu.T, color="tab:red", lw=2.0, label=f"μ(t), {mu.shape[0]} samples")
+        ax.scatter(*v.T, color="k", s=6 if key == "hull" else 18, depthshade=False)
+        ax.set_xlabel("μ1")
+        ax.set_ylabel("μ2")
+        ax.set_zlabel("μ3")
+        ax.set_title(title)
+        ax.legend(loc="upper left")
+        ax.view_init(elev=22, azim=-58)
+        fig.tight_layout()
+        p = out / fname
+        fig.savefig(p, dpi=130)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--params", type=Path, default=None, help="JSON file of model parameters")
+    ap.add_argument("--n-samples", type=int, default=279, help="samples of μ(t) (default 279)")
+    ap.add_argument("--out", type=Path, required=True, help="output directory")
+    ap.add_argument(
+        "--polish",
+        action="store_true",
+        help="also polish the H2 optima (barrier Newton) and report CLARABEL's accuracy (slow)",
+    )
+    ap.add_argument("--no-figures", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        params = DEFAULT_PARAMS if args.params is None else Params.from_json(args.params)
+    except (ValueError, OSError) as err:
+        print(f"error: invalid --params file {args.params}: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    if args.n_samples < 4:
+        print("error: --n-samples must be at least 4", file=sys.stderr)
+        raise SystemExit(2)
+    args.out.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # cvxpy's "solution may be inaccurate"
+        table, internals = run(params, args.n_samples, polish=args.polish)
+    (args.out / "table1.json").write_text(json.dumps(table, indent=2) + "\n")
+    (args.out / "table1.md").write_text(markdown(table))
+    if not args.no_figures:
+        figures(internals, args.out)
+    print(f"{'design':<15}{'‖K‖':>12}{'vertices':>10}{'certified':>11}{'margin':>11}{'solve s':>9}")
+    for group in ("designs", "designs_min_norm"):
+        for name, d in table[group].items():
+            nrm = float("nan") if d["norm"] is None else d["norm"]
+            m = float("nan") if d["margin"] is None else d["margin"]
+            print(
+                f"{name:<15}{nrm:>12.6g}{d['n_vertices']:>10}{str(d['certified']):>11}"
+                f"{m:>11.3g}{d['solve_s']:>9.2f}"
+            )
+    h = table["hull"]
+    print(f"hull: {h['n_samples']} samples, {h['n_vertices']} vertices, {h['n_facets']} facets")
+    print(f"wrote {args.out / 'table1.json'}, {args.out / 'table1.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    main()

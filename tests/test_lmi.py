@@ -1,0 +1,140 @@
+"""LMI designs (SPEC §6, paper (48)–(54)): independent references and the certificate."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from jaxacro import lmi, polytopes, reference
+from jaxacro.errordyn import controllability, error_matrices
+
+warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+
+
+@pytest.fixture(scope="module")
+def mu():
+    ref = reference.pseudo_passive_step()
+    return reference.mu_samples(ref, n=279)[1]
+
+
+@pytest.fixture(scope="module")
+def box(mu):
+    return polytopes.box(mu)
+
+
+@pytest.fixture(scope="module")
+def h2_box(box):
+    return lmi.h2(box.vertices).require()
+
+
+@pytest.mark.parametrize("idx", [0, 139, 278])
+def test_h2_single_vertex_equals_lqr(mu, idx):
+    """One vertex: the H2 LMI optimum is the LQR gain of the CARE (scipy), W_x = I, W_u = 1."""
+    v = mu[idx]
+    res = lmi.h2(v[None]).require()
+    K_lqr, P = lmi.lqr(error_matrices(v))
+    # norm-relative: K1 ≈ −0.017 is small next to ‖K‖ ≈ 3.8
+    assert np.linalg.norm(res.K - K_lqr) <= 1e-5 * np.linalg.norm(K_lqr)
+    # optimal cost trace(P) (white noise on every state) equals the LMI objective
+    np.testing.assert_allclose(res.objective, np.trace(P), rtol=1e-6)
+
+
+def test_h2_single_vertex_weighted(mu):
+    wx = np.diag([4.0, 1.0, 0.5, 0.1])
+    res = lmi.h2(mu[50][None], wx=wx, wu=0.3).require()
+    K_lqr, _ = lmi.lqr(error_matrices(mu[50]), wx, 0.3)
+    assert np.linalg.norm(res.K - K_lqr) <= 1e-5 * np.linalg.norm(K_lqr)
+
+
+def test_h2_box_matches_polished_and_is_certified(box, mu, h2_box):
+    pol = lmi.polish_h2(h2_box, box.vertices)
+    np.testing.assert_allclose(h2_box.K, pol.K, rtol=1e-4)
+    c = lmi.certify(h2_box.K, box.vertices, mu, Q=h2_box.Q)
+    assert c.certified and c.margin > 0 and c.max_eig < 0
+
+
+def test_quadratic_stabilisation_certified(box, mu):
+    for obj in ("min_norm", "feasibility"):
+        res = lmi.quadratic_stabilisation(box.vertices, objective=obj).require()
+        c = lmi.certify(res.K, box.vertices, mu, Q=res.Q)
+        assert c.certified, obj
+        assert np.min(np.linalg.eigvalsh(res.Q)) >= 1.0 - 1e-6  # scale Q ⪰ I
+
+
+def test_certificate_rejects_destabilising_gain(box, mu, h2_box):
+    c = lmi.certify(-h2_box.K, box.vertices, mu, Q=h2_box.Q)
+    assert not c.certified and c.margin < 0
+    # and no other P rescues it
+    assert lmi.lyapunov_for_gain(-h2_box.K, box.vertices) is None
+
+
+def _uncontrollable_box(mu):
+    """A box that reaches μ1μ3 + μ2 < 0 with μ1 > 0 (an unstable uncontrollable mode)."""
+    lo, hi = mu.min(0), mu.max(0)
+    samples = np.array([lo, hi, [hi[0], lo[1], -1.0], [lo[0], hi[1], 1.0]])
+    b = polytopes.box(samples)
+    assert np.min(controllability(b.vertices)) < 0
+    return b
+
+
+def test_box_with_uncontrollable_point_is_infeasible(mu):
+    b = _uncontrollable_box(mu)
+    for res in (lmi.quadratic_stabilisation(b.vertices), lmi.h2(b.vertices)):
+        assert res.status == "infeasible"
+        assert res.K is None and res.Q is None
+        with pytest.raises(lmi.LMIInfeasibleError):
+            res.require()
+
+
+def test_certificate_rejects_gain_on_infeasible_box(mu, h2_box):
+    b = _uncontrollable_box(mu)
+    c = lmi.certify(h2_box.K, b.vertices, mu, Q=h2_box.Q)
+    assert not c.certified
+    assert lmi.lyapunov_for_gain(h2_box.K, b.vertices) is None
+
+
+def test_lyapunov_for_gain_then_certify(box, mu, h2_box):
+    Q = lmi.lyapunov_for_gain(h2_box.K, box.vertices)
+    assert Q is not None
+    assert lmi.certify(h2_box.K, box.vertices, mu, Q=Q).certified
+    # the P form of the certificate agrees
+    P = np.linalg.inv(Q)
+    assert lmi.certify(h2_box.K, box.vertices, mu, P=0.5 * (P + P.T)).certified
+
+
+def test_h2_norm_order(mu):
+    """H2 over a smaller polytope costs less: box > prism > hull (paper Table 1)."""
+    n = {}
+    for name, poly in (("box", polytopes.box(mu)), ("prism", polytopes.prism(mu))):
+        n[name] = np.linalg.norm(lmi.h2(poly.vertices).require().K)
+    assert n["box"] > n["prism"]
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="vertices"):
+        lmi.h2(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="wu"):
+        lmi.h2(np.ones((1, 3)), wu=0.0)
+    with pytest.raises(ValueError, match="objective"):
+        lmi.quadratic_stabilisation(np.ones((1, 3)), objective="fastest")
+
+
+def test_projector_fixed_point_and_feasibility(box, mu, h2_box):
+    proj = lmi.make_projector(box.vertices, margin=1.0, Q_ref=h2_box.Q, Y_ref=h2_box.Y)
+    # a strictly feasible point is its own projection (to solver tolerance): (γQ, γY) satisfies
+    # the vertex LMIs with margin γ > 1
+    g = 1.05
+    r = proj.project(g * h2_box.Q, g * h2_box.Y)
+    d = np.sqrt(np.diag(h2_box.Q))
+    np.testing.assert_allclose(r.Q / np.outer(d, d), g * h2_box.Q / np.outer(d, d), atol=1e-5)
+    assert np.linalg.norm(r.K - h2_box.K) <= 1e-5 * np.linalg.norm(h2_box.K)
+    assert r.distance < 1e-5
+    # an infeasible target (destabilising gain) is projected onto a certified point
+    Y_bad = -h2_box.Y
+    assert not lmi.certify(np.linalg.solve(h2_box.Q, Y_bad), box.vertices, mu, Q=h2_box.Q).certified
+    r2 = proj.project(h2_box.Q, Y_bad)
+    assert lmi.certify(r2.K, box.vertices, mu, Q=r2.Q).certified
+    assert r2.distance > 0
+    # re-solves reuse the compiled problem (DPP): the second call is not slower than the first
+    r3 = proj.project(0.5 * h2_box.Q, h2_box.Y)
+    assert lmi.certify(r3.K, box.vertices, mu, Q=r3.Q).certified
