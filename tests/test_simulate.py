@@ -1,0 +1,132 @@
+"""The tracking experiments: simulate's JSON re-integrated independently, CLI errors, the
+lowest-level search, Fig. 2 / Fig. 15 and the quick main job (slow)."""
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from experiments import common as C
+from experiments import saturation, simulate
+from jaxacro import coords
+from jaxacro import reference as R
+from jaxacro.model import DEFAULT_PARAMS, Params, dynamics
+
+GAINS = {  # Table 1 at the defaults (see tests/test_rollout.py)
+    "box": [-95074.60294981812, -48345.68449897788, -5097.187984623226, -119.43797033533764],
+    "prism": [-46861.577232663585, -26647.712025501496, -3130.224795423876, -117.06442165567441],
+    "h2-box": [-19282.83455482, -9782.35573929, -955.87598524, -43.73505425],
+    "h2-prism": [-8906.98754493, -4961.15237615, -543.61713298, -32.98844743],
+    "h2-sampling": [-3345.15468392, -2005.93546863, -296.54269549, -24.37386805],
+}
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    gains = {k: {"K": v, "norm": float(np.linalg.norm(v)), "certified": True}
+             for k, v in GAINS.items()}
+    C.write_gains(d, DEFAULT_PARAMS, gains)
+    return d
+
+
+def _reintegrate(rec):
+    """Independent closed loop from the JSON only: params, a, T, K, umax, x0."""
+    p = Params.from_dict(rec["params"])
+    ref = R.pseudo_passive_step(p, rec["a"], rec["T"])
+    K = jnp.asarray(rec["K"])
+    u_max = rec["umax"]
+
+    @jax.jit
+    def rhs(t, x):
+        e = coords.to_xi(p, x) - R.reference_xi(ref, t)
+        a, b = coords.alpha_beta(p, x)
+        tau = (K @ e - b) / a
+        if u_max is not None:
+            tau = jnp.clip(tau, -u_max, u_max)
+        return dynamics(p, x, tau)
+
+    sol = solve_ivp(lambda t, x: np.asarray(rhs(t, x)), (0.0, rec["T"]), np.asarray(rec["x"][0]),
+                    method="DOP853", rtol=1e-10, atol=1e-12)
+    return sol.y[:, -1]
+
+
+@pytest.mark.parametrize("umax", ["10", "none"])
+def test_simulate_json_reintegrates(out, umax):
+    rec = simulate.main(["--design", "h2-box", "--umax", umax, "--n-steps", "1024",
+                         "--out", str(out), "--no-figures"])
+    on_disk = json.loads((out / "simulate_h2-box.json").read_text())
+    for key in ("K", "umax", "t", "x", "tau", "x_ref", "final_error", "peak_tau", "flags"):
+        assert key in on_disk
+    assert on_disk["umax"] == (None if umax == "none" else 10.0)
+    x, x_ref = np.asarray(on_disk["x"]), np.asarray(on_disk["x_ref"])
+    assert x.shape == (1025, 4) and x_ref.shape == (1025, 4) and len(on_disk["t"]) == 1025
+    assert on_disk["final_error"] == pytest.approx(np.max(np.abs(x[-1] - x_ref[-1])), abs=1e-12)
+    np.testing.assert_allclose(x[0, 2:], x_ref[0, 2:] * 1.2, rtol=1e-12)
+    np.testing.assert_allclose(x[0, :2], x_ref[0, :2], rtol=1e-12)
+    assert on_disk["peak_tau"] == pytest.approx(np.max(np.abs(on_disk["tau"])))
+    if umax != "none":
+        assert on_disk["peak_tau"] <= 10.0
+    assert rec["companion"]["umax"] == (10.0 if umax == "none" else None)
+    err = np.max(np.abs(_reintegrate(on_disk) - x[-1]))
+    assert err < 1e-5, err
+
+
+def test_simulate_figure(out):
+    simulate.main(["--design", "h2-sampling", "--delta", "0.1", "-0.1", "--n-steps", "256",
+                   "--out", str(out)])
+    assert (out / "simulate_h2-sampling.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--design", "nope"], "unknown design"),
+    (["--design", "box", "--umax", "-3"], "--umax"),
+    (["--design", "box", "--umax", "lots"], "--umax"),
+    (["--design", "box", "--params", "/nonexistent.json"], "not found"),
+])
+def test_cli_errors(tmp_path, args, message):
+    r = subprocess.run([sys.executable, "-m", "experiments.simulate", *args, "--out",
+                        str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], r.stderr
+
+
+def test_lowest_level_search():
+    """Non-monotone criterion: the lowest level is where it holds from there on upwards."""
+    def ev(u):
+        return {"umax": u, "ok": (u >= 7.3) or (2.5 <= u < 3.5)}
+
+    grid = [ev(u) for u in (2.0, 3.0, 4.0, 6.0, 9.0, 12.0)] + [{"umax": None, "ok": True}]
+    res = saturation.lowest_level(grid, "ok", ev, n_bisect=30)
+    assert res["level"] == pytest.approx(7.3, abs=1e-6)
+    grid[-1]["ok"] = False
+    assert saturation.lowest_level(grid, "ok", ev) is None
+
+
+def test_figures(out):
+    from experiments import figures
+
+    paths = figures.make_figures(DEFAULT_PARAMS, "h2-sampling", out=out, n_frames=4,
+                                 n_steps=256)
+    assert all(p.stat().st_size > 10_000 for p in paths)
+    assert paths[1].suffix == ".gif"
+
+
+@pytest.mark.slow
+def test_reproduce_quick(tmp_path):
+    from experiments import reproduce
+
+    res = reproduce.main(["--quick", "--out", str(tmp_path)])
+    readme = (tmp_path / "README.md").read_text()
+    for name in C.DESIGNS:
+        assert f"simulate_{name}.png" in readme
+        assert (tmp_path / f"simulate_{name}.json").exists()
+    for fig in ("fig2_singular_set.png", "fig15_walking.gif", "saturation.png"):
+        assert fig in readme and (tmp_path / fig).exists()
+    assert set(res["saturation"]["designs"]) == set(C.DESIGNS)
