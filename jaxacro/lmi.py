@@ -612,20 +612,24 @@ class ProjectionResult(NamedTuple):
 
 
 class Projector:
-    """Euclidean projection (in a scaled norm) onto {(Q, Y): Q ⪰ q_min·I,
+    """Euclidean projection (in a scaled norm) onto {(Q, Y): T⁻¹QT⁻¹ ⪰ q_min·I,
     A_iQ + BY + (A_iQ + BY)ᵀ ⪯ −margin·I for all i}; the problem is built once (DPP).
 
-    The norm is the Frobenius norm in the scaled basis of the reference solution (Q_ref, Y_ref):
-    ‖T⁻¹(Q − Q0)T⁻¹‖²_F + ‖(Y − Y0)T⁻¹‖²/r², T = diag(sqrt(diag Q_ref)), so all entries count
-    on the scale of the reference (a raw Frobenius norm would see only Q44 ≈ 5e5). The targets
-    are cvxpy Parameters: :meth:`project` re-solves without recompiling.
+    T = diag(sqrt(diag Q_ref)) is the scaled basis of a reference solution (Q_ref, Y_ref) (by
+    default the H2 design on the vertices). The norm is the Frobenius norm in that basis,
+    ‖T⁻¹(Q − Q0)T⁻¹‖²_F + ‖(Y − Y0)T⁻¹‖²/r², so all entries count on the scale of the reference
+    (a raw Frobenius norm would see only Q44 ≈ 5e5). The scale constraint is also in that basis:
+    Q̃ ⪰ q_min·I, q_min = ``q_min_rel``·λmin(Q̃_ref) by default 0.1·λmin — it keeps Q away from
+    singular (a plain Q ⪰ εI lets the projection of a far target reach Q ≈ εI, K ≈ 1e12, which
+    no float64 certificate can confirm). The targets are cvxpy Parameters: :meth:`project`
+    re-solves without recompiling.
     """
 
     def __init__(
         self,
         vertices,
         margin=1.0,
-        q_min=1e-9,
+        q_min_rel=0.1,
         Q_ref=None,
         Y_ref=None,
         solver_opts: dict | None = None,
@@ -634,18 +638,21 @@ class Projector:
         if Q_ref is None or Y_ref is None:
             ref = h2(vertices).require()
             Q_ref, Y_ref = ref.Q, ref.Y
-        self.d, self.r = _scaling_from(np.asarray(Q_ref), np.asarray(Y_ref).reshape(4))
-        self.margin, self.q_min = float(margin), float(q_min)
+        Q_ref = np.asarray(Q_ref, dtype=np.float64)
+        self.d, self.r = _scaling_from(Q_ref, np.asarray(Y_ref).reshape(4))
+        lam = float(np.min(np.linalg.eigvalsh(Q_ref / np.outer(self.d, self.d))))
+        if not lam > 0:
+            raise ValueError("Q_ref must be positive definite")
+        self.margin, self.q_min = float(margin), float(q_min_rel) * lam
         self.n_vertices = A_all.shape[0]
         self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
         self._opts = CLARABEL_OPTS if solver_opts is None else solver_opts
         d, r = self.d, self.r
-        Ti = np.diag(1 / d)
         self._Qt = cp.Variable((4, 4), symmetric=True, name="Qt")
         self._Yh = cp.Variable((1, 4), name="Yh")
         self._Q0 = cp.Parameter((4, 4), symmetric=True, name="Q0t")
         self._Y0 = cp.Parameter((1, 4), name="Y0h")
-        cons = [self._Qt >> self.q_min * (Ti @ Ti)]
+        cons = [self._Qt >> self.q_min * np.eye(4)]
         cons += _lyap_lmis(A_all, d, r, self._Qt, self._Yh, self.margin * np.eye(4))
         obj = cp.sum_squares(self._Qt - self._Q0) + cp.sum_squares(self._Yh - self._Y0)
         self._prob = cp.Problem(cp.Minimize(obj), cons)
@@ -672,7 +679,7 @@ class Projector:
 
 
 def make_projector(
-    vertices, margin=1.0, q_min=1e-9, Q_ref=None, Y_ref=None, solver_opts: dict | None = None
+    vertices, margin=1.0, q_min_rel=0.1, Q_ref=None, Y_ref=None, solver_opts: dict | None = None
 ) -> Projector:
     """Build the projection SDP once; see :class:`Projector`."""
-    return Projector(vertices, margin, q_min, Q_ref, Y_ref, solver_opts)
+    return Projector(vertices, margin, q_min_rel, Q_ref, Y_ref, solver_opts)

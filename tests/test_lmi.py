@@ -127,7 +127,8 @@ def test_projector_fixed_point_and_feasibility(box, mu, h2_box):
     r = proj.project(g * h2_box.Q, g * h2_box.Y)
     d = np.sqrt(np.diag(h2_box.Q))
     np.testing.assert_allclose(r.Q / np.outer(d, d), g * h2_box.Q / np.outer(d, d), atol=1e-5)
-    assert np.linalg.norm(r.K - h2_box.K) <= 1e-5 * np.linalg.norm(h2_box.K)
+    # K = Y Q⁻¹ is sensitive along the flat directions: solver tolerance gives ~1e-5 relative
+    assert np.linalg.norm(r.K - h2_box.K) <= 1e-4 * np.linalg.norm(h2_box.K)
     assert r.distance < 1e-5
     # an infeasible target (destabilising gain) is projected onto a certified point
     Y_bad = -h2_box.Y
@@ -135,6 +136,6 @@ def test_projector_fixed_point_and_feasibility(box, mu, h2_box):
     r2 = proj.project(h2_box.Q, Y_bad)
     assert lmi.certify(r2.K, box.vertices, mu, Q=r2.Q).certified
     assert r2.distance > 0
-    # re-solves reuse the compiled problem (DPP): the second call is not slower than the first
+    # another target: the same compiled problem is re-solved (DPP Parameters)
     r3 = proj.project(0.5 * h2_box.Q, h2_box.Y)
     assert lmi.certify(r3.K, box.vertices, mu, Q=r3.Q).certified
