@@ -70,7 +70,11 @@ def write_readme(out: Path, sims: dict, sat_md: str, timings: dict, quick: bool)
         "",
     ]
     t1 = out / "table1.md"
-    lines += [t1.read_text().strip() if t1.exists() else "(table1.md missing)", ""]
+    t1_md = t1.read_text().strip() if t1.exists() else "(table1.md missing)"
+    # demote the headings of the included table1.md below this README's sections
+    t1_md = "\n".join("###" + ln.lstrip("#") if ln.startswith("#") else ln
+                       for ln in t1_md.splitlines())
+    lines += [t1_md, ""]
     lines += ["Figures: " + _links(out, ["fig3_box.png", "fig4_prism.png", "fig11_hull.png"]),
               ""]
     lines += [

@@ -24,7 +24,7 @@ Numerics:
     plain RK4 drops to low order there (errors ~1e-6, not monotone in h);
     ``locate_switches=True`` splits each step containing a switch at the located switching
     instant: errors < 7e-7 at 2048 steps and < 2e-7 at 4096 (±10 and ±25 Nm, every design;
-    ``tests/test_rollout.py``). The simulations written to JSON use it with 8192 steps.
+    ``tests/test_rollout.py``). The simulations written to JSON use it with 4096 steps.
 
 Failure flags (sticky, per trajectory): ``singular`` — a stage state had |s(q)| < ``s_min``
 (s(q) = det Φ2 / d11, paper (24); the transform and α degenerate there); ``nonfinite`` — a new
@@ -48,12 +48,12 @@ saturation mode static, so changing K, x0, u_max, parameters or the reference ne
 from __future__ import annotations
 
 import functools
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from .fastmath import arctan, sincos
 from .model import Params, theta
 from .reference import Reference, reference_state, reference_xi
 
@@ -160,35 +160,10 @@ def _consts(p: Params) -> _Consts:
     return _Consts(th.theta1, th.theta2, th.theta3, th.g * th.theta4, th.g * th.theta5, c, k)
 
 
-# sin/cos by Cody–Waite reduction to [−π/4, π/4] and Taylor polynomials (truncation < 5e-17).
-# Why: XLA's float64 sin/cos on CPU are not vectorised inside the fused loop and took ~90% of a
-# batched rollout; this elementwise version is ~10× faster and agrees with numpy to ~1 ulp of
-# the argument (a test). Differentiable (the polynomial's derivative is the other polynomial).
-_PIO2_HI = 1.5707963267948966
-_PIO2_LO = 6.123233995736766e-17
-_SIN_C = tuple((-1.0) ** j / math.factorial(2 * j + 1) for j in range(1, 8))  # r³ … r¹⁵
-_COS_C = tuple((-1.0) ** j / math.factorial(2 * j) for j in range(1, 9))  # r² … r¹⁶
-
-
-def _horner(r2, coeffs):
-    acc = coeffs[-1]
-    for c in coeffs[-2::-1]:
-        acc = c + r2 * acc
-    return acc
-
-
-def sincos(x):
-    """(sin x, cos x) elementwise, float64-accurate for |x| ≲ 1e6 (see the comment above)."""
-    k = jnp.round(x * (2 / math.pi))
-    r = (x - k * _PIO2_HI) - k * _PIO2_LO
-    r2 = r * r
-    s = r + r * r2 * _horner(r2, _SIN_C)
-    c = 1.0 + r2 * _horner(r2, _COS_C)
-    # quadrant k mod 4: odd k swaps sin and cos; the signs follow k mod 4 ∈ {2, 3}, {1, 2}
-    odd = (k - 2 * jnp.floor(0.5 * k)) != 0
-    sign_s = 1.0 - 2.0 * ((k - 4 * jnp.floor(0.25 * k)) >= 2)
-    sign_c = 1.0 - 2.0 * ((k + 1 - 4 * jnp.floor(0.25 * (k + 1))) >= 2)
-    return sign_s * jnp.where(odd, c, s), sign_c * jnp.where(odd, s, c)
+# sin/cos and arctan: vectorisable float64 polynomials (jaxacro.fastmath). XLA:CPU's own float64
+# sin/cos/atan2 made up ~80% of a batched rollout; the fastmath versions are polynomials whose
+# results XLA materialises once per stage instead of recomputing them in every consumer fusion
+# (about 2.3× faster batches than plain polynomials, 5× faster than jnp.sin/cos/arctan).
 
 
 class _Eval(NamedTuple):
@@ -223,7 +198,7 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, xi_ref, K, u_max, s_min, saturat
     r1 = cc.g4 * c1 + cc.g5 * c12
     r2 = cc.g5 * c12
     # continuous branch of q2/2 + c arctan(k tan(q2/2)) (see coords._f)
-    branch = 0.5 * q2 + jnp.arctan((cc.k - 1) * s2 / ((1 + cc.k) + (1 - cc.k) * c2))
+    branch = 0.5 * q2 + arctan((cc.k - 1) * s2 / ((1 + cc.k) + (1 - cc.k) * c2))
     e = (
         q1 + 0.5 * q2 + cc.c * branch - xi_ref[0],
         d11 * dq1 + d12 * dq2 - xi_ref[1],

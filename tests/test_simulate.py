@@ -58,8 +58,9 @@ def _reintegrate(rec):
 
 @pytest.mark.parametrize("umax", ["10", "none"])
 def test_simulate_json_reintegrates(out, umax):
+    figs = [] if umax == "10" else ["--no-figures"]
     rec = simulate.main(["--design", "h2-box", "--umax", umax, "--n-steps", "1024",
-                         "--out", str(out), "--no-figures"])
+                         "--out", str(out), *figs])
     on_disk = json.loads((out / "simulate_h2-box.json").read_text())
     for key in ("K", "umax", "t", "x", "tau", "x_ref", "final_error", "peak_tau", "flags"):
         assert key in on_disk
@@ -75,12 +76,8 @@ def test_simulate_json_reintegrates(out, umax):
     assert rec["companion"]["umax"] == (10.0 if umax == "none" else None)
     err = np.max(np.abs(_reintegrate(on_disk) - x[-1]))
     assert err < 1e-5, err
-
-
-def test_simulate_figure(out):
-    simulate.main(["--design", "h2-sampling", "--delta", "0.1", "-0.1", "--n-steps", "256",
-                   "--out", str(out)])
-    assert (out / "simulate_h2-sampling.png").stat().st_size > 10_000
+    if not figs:
+        assert (out / "simulate_h2-box.png").stat().st_size > 10_000
 
 
 @pytest.mark.parametrize("args, message", [
