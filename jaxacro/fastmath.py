@@ -1,17 +1,24 @@
-"""Vectorisable float64 sin/cos for the rollout kernel.
+"""Vectorisable float64 sin/cos and arctan for the batched rollout kernel on XLA:CPU.
 
-Why this exists: on XLA:CPU, ``jnp.sin``/``jnp.cos`` in float64 cost about 20 ns per element
-(they do not vectorise), which made them ~80% of the closed-loop rollout time; and a polynomial
-written with plain ``jnp`` arithmetic is *duplicated* by XLA's fusion pass into every consumer
-fusion (about ten per RK4 stage), which wastes the gain. ``sincos`` below is a pure polynomial
-(vectorises to AVX-512) whose result is pinned with ``lax.optimization_barrier`` so it is
-computed once per stage. Accuracy: within 1e-15 absolute of ``numpy.sin``/``numpy.cos`` for
-|x| ≤ 100 (tested in ``tests/test_montecarlo.py``).
+Why this exists (measured with ``experiments.benchmark``, see its breakdown):
 
-Method: u = x − 2π·round(x / 2π) ∈ [−π, π] (two-part 2π); r = u/2 ∈ [−π/2, π/2]; Taylor
-polynomials of sin r to degree 21 and cos r to degree 22 (truncation error < (π/2)^23 / 23!
-≈ 1.2e-18); then the double-angle formulas sin u = 2 sin r cos r and
-cos u = (cos r − sin r)(cos r + sin r).
+* XLA:CPU's float64 ``sin``, ``cos`` and ``atan2`` are far slower inside a fused loop than a
+  polynomial: they made up ~80% of a batched closed-loop rollout.
+* A polynomial written with plain ``jnp`` arithmetic consists of *cheap* ops, which XLA's fusion
+  pass duplicates into every consumer fusion (about ten per RK4 stage), recomputing it each time.
+  Ending each result with a division by an exact runtime 1 (``x / (1 + 0·x)``) makes its last op
+  *expensive*, so XLA materialises it once instead (``lax.optimization_barrier`` does not help:
+  the CPU pipeline removes barriers before fusion). This halves the cost of a stage.
+
+Accuracy (``tests/test_montecarlo.py``): sincos within 4e-16 of ``numpy`` for |x| ≤ 1e3,
+arctan within 2 ulp; a non-finite argument gives NaN (1 + 0·x is NaN there).
+
+Methods:
+  sincos: k = round(2x/π), r = x − k·π/2 (Cody–Waite, two-part π/2) ∈ [−π/4, π/4]; Taylor
+    polynomials of sin r (to r¹⁵) and cos r (to r¹⁶), truncation < 5e-17; quadrant from k mod 4.
+  arctan: Cephes-style reduction |z| ≤ tan(π/8) → t = |z|; ≤ tan(3π/8) → (|z| − 1)/(|z| + 1)
+    and + π/4; else −1/|z| and + π/2 (one division for all three), then the Taylor series of
+    arctan t to t³⁹ (|t| ≤ 0.4142: truncation < 1.4e-17), sign restored.
 """
 
 from __future__ import annotations
@@ -21,46 +28,56 @@ import math
 import jax
 import jax.numpy as jnp
 
-__all__ = ["sincos"]
+__all__ = ["sincos", "arctan"]
 
-_INV_TWO_PI = 1.0 / (2.0 * math.pi)
-# 2π = _TWO_PI_HI + _TWO_PI_LO (Cody–Waite): _TWO_PI_HI has 32 significant bits, so k·_TWO_PI_HI
-# is exact for |k| < 2^20 and the reduction loses nothing to the rounding of 2π.
-_TWO_PI_HI = 6.2831853069365025
-_TWO_PI_LO = 2.430840202602477e-10
-# Taylor coefficients in z = r², highest first (Horner).
-_SIN = tuple((-1) ** j / math.factorial(2 * j + 1) for j in range(10, -1, -1))
-_COS = tuple((-1) ** j / math.factorial(2 * j) for j in range(11, -1, -1))
+_PIO2_HI = 1.5707963267948966
+_PIO2_LO = 6.123233995736766e-17
+_SIN_C = tuple((-1.0) ** j / math.factorial(2 * j + 1) for j in range(1, 8))  # r³ … r¹⁵
+_COS_C = tuple((-1.0) ** j / math.factorial(2 * j) for j in range(1, 9))  # r² … r¹⁶
+_ATAN_C = tuple((-1.0) ** j / (2 * j + 1) for j in range(1, 20))  # t³ … t³⁹
+_TAN_PI_8 = 0.41421356237309503
+_TAN_3PI_8 = 2.414213562373095
+_PIO4 = math.pi / 4
 
 
-def _sincos_poly(x):
-    k = jnp.floor(x * _INV_TWO_PI + 0.5)
-    u = (x - k * _TWO_PI_HI) - k * _TWO_PI_LO
-    r = 0.5 * u
-    z = r * r
-    ps = _SIN[0]
-    for c in _SIN[1:]:
-        ps = ps * z + c
-    pc = _COS[0]
-    for c in _COS[1:]:
-        pc = pc * z + c
-    sh = r * ps
-    return 2.0 * sh * pc, (pc - sh) * (pc + sh)
+def _horner(z, coeffs):
+    acc = coeffs[-1]
+    for c in coeffs[-2::-1]:
+        acc = c + z * acc
+    return acc
+
+
+def _materialised_one(x):
+    """An exact 1 that XLA cannot fold: dividing by it makes a result 'expensive' (see above)."""
+    return 1.0 + 0.0 * x
+
+
+def _sincos(x):
+    k = jnp.floor(x * (2 / math.pi) + 0.5)
+    r = (x - k * _PIO2_HI) - k * _PIO2_LO
+    r2 = r * r
+    s = r + r * r2 * _horner(r2, _SIN_C)
+    c = 1.0 + r2 * _horner(r2, _COS_C)
+    # quadrant k mod 4: odd k swaps sin and cos; the signs follow k mod 4 ∈ {2, 3}, {1, 2}
+    odd = (k - 2 * jnp.floor(0.5 * k)) != 0
+    sign_s = 1.0 - 2.0 * ((k - 4 * jnp.floor(0.25 * k)) >= 2)
+    sign_c = 1.0 - 2.0 * ((k + 1 - 4 * jnp.floor(0.25 * (k + 1))) >= 2)
+    one = _materialised_one(x)
+    return sign_s * jnp.where(odd, c, s) / one, sign_c * jnp.where(odd, s, c) / one
 
 
 @jax.custom_jvp
 def sincos(x):
-    """(sin x, cos x) elementwise, float64, polynomial (see the module docstring).
+    """(sin x, cos x) elementwise, float64 (see the module docstring).
 
-    Differentiable: the derivative rule is the exact d sin = cos dx, d cos = −sin dx (not the
-    derivative of the polynomial), so gradients cost one multiply per output.
+    The derivative rule is the exact d sin = cos dx, d cos = −sin dx.
 
     Args:
       x: array of any shape (float64).
     Returns:
       (sin x, cos x), each of the shape of x.
     """
-    return jax.lax.optimization_barrier(_sincos_poly(x))
+    return _sincos(x)
 
 
 @sincos.defjvp
@@ -68,3 +85,34 @@ def _sincos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     s, c = sincos(x)
     return (s, c), (c * dx, -s * dx)
+
+
+def _arctan(z):
+    a = jnp.abs(z)
+    mid = a > _TAN_PI_8
+    big = a > _TAN_3PI_8
+    num = jnp.where(big, -1.0, jnp.where(mid, a - 1.0, a))
+    den = jnp.where(big, a, jnp.where(mid, a + 1.0, 1.0))
+    t = num / den
+    off = jnp.where(big, 2 * _PIO4, jnp.where(mid, _PIO4, 0.0))
+    t2 = t * t
+    r = off + (t + t * t2 * _horner(t2, _ATAN_C))
+    return jnp.where(z < 0, -r, r) / _materialised_one(z)
+
+
+@jax.custom_jvp
+def arctan(z):
+    """arctan z elementwise, float64 (see the module docstring); d arctan = dz / (1 + z²).
+
+    Args:
+      z: array of any shape (float64).
+    Returns:
+      arctan z in (−π/2, π/2), the shape of z.
+    """
+    return _arctan(z)
+
+
+@arctan.defjvp
+def _arctan_jvp(primals, tangents):
+    (z,), (dz,) = primals, tangents
+    return arctan(z), dz / (1.0 + z * z)

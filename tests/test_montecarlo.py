@@ -24,19 +24,30 @@ def ref():
     return R.pseudo_passive_step(n_steps=1024)
 
 
-def test_sincos_matches_numpy_to_1e_15():
-    x = np.concatenate([np.linspace(-100.0, 100.0, 400_001), [0.0, np.pi, -np.pi, 2 * np.pi]])
+def test_sincos_matches_numpy():
+    x = np.concatenate([np.linspace(-1e3, 1e3, 400_001), [0.0, np.pi, -np.pi, 2 * np.pi]])
     s, c = jax.jit(fastmath.sincos)(jnp.asarray(x))
-    assert np.max(np.abs(np.asarray(s) - np.sin(x))) < 1e-15 * 4
-    assert np.max(np.abs(np.asarray(c) - np.cos(x))) < 1e-15 * 4
+    np.testing.assert_allclose(s, np.sin(x), rtol=0, atol=4e-16)
+    np.testing.assert_allclose(c, np.cos(x), rtol=0, atol=4e-16)
 
 
-def test_sincos_derivative_is_exact():
+def test_arctan_matches_numpy_to_2_ulp():
+    z = np.concatenate([np.linspace(-5.0, 5.0, 200_001), np.geomspace(1e-300, 1e300, 2001),
+                        -np.geomspace(1e-300, 1e300, 2001),
+                        [0.0, 0.41421356237309503, 2.414213562373095, 1.0, -1.0]])
+    a = np.asarray(jax.jit(fastmath.arctan)(jnp.asarray(z)))
+    want = np.arctan(z)
+    assert np.all(np.abs(a - want) <= 2 * np.spacing(np.abs(want)) + 1e-300)
+
+
+def test_fastmath_derivatives_are_exact():
     x = jnp.linspace(-7.0, 7.0, 101)
     ds = jax.vmap(jax.grad(lambda v: fastmath.sincos(v)[0]))(x)
     dc = jax.vmap(jax.grad(lambda v: fastmath.sincos(v)[1]))(x)
+    da = jax.vmap(jax.grad(fastmath.arctan))(x)
     np.testing.assert_allclose(ds, np.cos(x), atol=1e-15)
     np.testing.assert_allclose(dc, -np.sin(x), atol=1e-15)
+    np.testing.assert_allclose(da, 1 / (1 + np.asarray(x) ** 2), rtol=1e-15)
 
 
 def test_draw_is_deterministic_within_spans_and_independent_of_options():
@@ -82,13 +93,18 @@ def test_single_trajectory_equals_rollout(ref):
     o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=10.0, n_steps=N_STEPS)
     x0 = mc.initial_states(ref, s)[0]
     np.testing.assert_allclose(x0[2:], np.asarray(ref.x[0, 2:]) * (1 + s.delta_dq[0]))
-    tr = ro.rollout(DEFAULT_PARAMS, ref, K_TEST, x0, n_steps=N_STEPS, u_max=10.0)
+    # what experiments.simulate runs: one rollout, saturation switches located
+    tr = ro.rollout(DEFAULT_PARAMS, ref, K_TEST, x0, n_steps=N_STEPS, u_max=10.0,
+                    locate_switches=True)
     x_ref_T = np.asarray(R.reference_state(ref, ref.T))
     np.testing.assert_allclose(o.peak_tau[0], np.max(np.abs(np.asarray(tr.tau))), rtol=1e-12)
     np.testing.assert_allclose(o.final_error[0], np.max(np.abs(np.asarray(tr.x[-1]) - x_ref_T)),
                                rtol=1e-12)
     np.testing.assert_allclose(o.e_final[0], np.linalg.norm(np.asarray(tr.e[-1])), rtol=1e-12)
     np.testing.assert_allclose(o.e0[0], np.linalg.norm(np.asarray(tr.e[0])), rtol=1e-12)
+    x0_err = np.max(np.abs(x0 - np.asarray(R.reference_state(ref, 0.0))))
+    np.testing.assert_allclose(o.x0_error[0], x0_err, rtol=1e-12)
+    assert o.success[0] == (not bool(tr.flags.failed) and o.final_error[0] <= x0_err + 1e-6)
     assert o.singular[0] == bool(tr.flags.singular) and o.fell[0] == bool(tr.flags.fell)
     sat = np.mean(np.abs(np.asarray(tr.tau)) >= 10.0 * (1 - 1e-12))
     np.testing.assert_allclose(o.sat_fraction[0], sat)
@@ -97,7 +113,8 @@ def test_single_trajectory_equals_rollout(ref):
 def test_zero_errors_zero_mismatch_succeed(ref):
     s = mc.draw(3, seed=0, dq_span=0.0, q_span=0.0, mismatch=0.0)
     for u_max in (None, 10.0):
-        o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=u_max, n_steps=N_STEPS)
+        o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=u_max, n_steps=N_STEPS,
+                        locate_switches=False)
         st = mc.statistics(o)
         assert st.success_rate == 1.0 and st.flagged == 0.0
         assert np.all(o.final_error < 1e-6) and np.all(o.e0 < 1e-12)
@@ -132,6 +149,7 @@ def test_statistics_of_a_hand_made_outcome():
     f = np.array([False, False, True, False])
     o = mc.Outcome(peak_tau=np.array([1.0, 2.0, 99.0, 3.0]),
                    final_error=np.array([0.1, 0.2, 9.0, 0.3]),
+                   x0_error=np.array([0.2, 0.1, 1.0, 0.3]),
                    e0=np.array([1.0, 1.0, 1.0, 0.0]), e_final=np.array([0.1, 0.9, 5.0, 0.0]),
                    sat_fraction=np.array([0.0, 0.5, 1.0, 0.25]),
                    singular=f, nonfinite=np.zeros(4, bool), fell=np.zeros(4, bool),
@@ -144,6 +162,7 @@ def test_statistics_of_a_hand_made_outcome():
     assert st.sat_fraction["mean"] == pytest.approx(0.25)
 
 
+@pytest.mark.slow
 def test_cli_writes_outputs(tmp_path, capsys):
     from experiments import montecarlo as exp
 
