@@ -8,8 +8,9 @@ For each design and saturation level ("none" = unsaturated), N trajectories from
 (``jaxacro.montecarlo.draw``): relative velocity errors δ uniform in ±dq-span (default ±20%, the
 paper's test case), position errors uniform in ±q-span rad (default 0), and with --mismatch PCT
 a plant whose m1, m2, l1, l2, I1, I2 are each off by a uniform factor in ±PCT% while the
-controller keeps the nominal model. Success: no flag and ‖e(T)‖₂ ≤ ρ‖e(0)‖₂ + tol in the
-linearising coordinates (ρ = 0.5, tol = 1e-6; the criterion of ``experiments.refine``).
+controller keeps the nominal model. Success: no flag and ‖x(T) − x_ref(T)‖∞ ≤
+ρ‖x(0) − x_ref(0)‖∞ + tol (ρ = 1, tol = 1e-6; the criterion of ``experiments.simulate``).
+Saturated runs locate the saturation switches (``--no-locate`` to skip: ~3× faster).
 
 Writes DIR/montecarlo.json (configuration, criterion, gains, statistics per design and level),
 DIR/montecarlo.md (the table), DIR/montecarlo.npz (per-trajectory outcomes), and the plots
@@ -37,21 +38,21 @@ from jaxacro import rollout as ro  # noqa: E402
 DESIGNS = ("box", "prism", "h2-box", "h2-prism", "h2-sampling")
 
 
-def design_gains(names, ref: R.Reference) -> dict:
+def design_gains(names, ref: R.Reference, out=None) -> dict:
     """name → gain K (4,) for the paper's designs (SPEC §6), computed for ``ref``'s μ(t).
 
-    Uses ``experiments.common.design_gain`` when the project provides it (one source of truth
-    for the design names), otherwise builds the polytopes and solves the LMIs here.
+    Uses ``experiments.common.gain`` (the Table 1 designs, one source of truth) when the
+    project provides it, otherwise builds the polytopes and solves the LMIs here.
     """
     unknown = [n for n in names if n not in DESIGNS]
     if unknown:
         raise ValueError(f"unknown design(s) {unknown}; choose from {list(DESIGNS)}")
     try:
-        from experiments.common import design_gain  # type: ignore[attr-defined]
+        from experiments.common import gain  # type: ignore[attr-defined]
     except ImportError:
-        design_gain = None
-    if design_gain is not None:
-        return {n: np.asarray(design_gain(n, ref), dtype=float) for n in names}
+        gain = None
+    if gain is not None:
+        return {n: np.asarray(gain(ref.params, n, out), dtype=float) for n in names}
 
     from jaxacro import lmi, polytopes
 
@@ -86,7 +87,8 @@ def _level_name(u) -> str:
 
 
 def run_sweeps(params, ref, gains: dict, levels, sample: mc.Sample, *, n_steps: int,
-               chunk: int, rho: float, tol: float, verbose: bool = True) -> dict:
+               chunk: int, rho: float, tol: float, locate: bool = True,
+               verbose: bool = True) -> dict:
     """{(design, level name): Outcome} for every design and saturation level."""
     out = {}
     for name, K in gains.items():
@@ -94,8 +96,8 @@ def run_sweeps(params, ref, gains: dict, levels, sample: mc.Sample, *, n_steps: 
             label = f"{name:12s} u_max={_level_name(u):>5s}"
             prog = mc.progress_printer(label) if verbose else None
             out[(name, _level_name(u))] = mc.evaluate(
-                params, ref, K, sample, u_max=u, n_steps=n_steps, chunk=chunk, rho=rho, tol=tol,
-                progress=prog)
+                params, ref, K, sample, u_max=u, n_steps=n_steps, locate_switches=locate,
+                chunk=chunk, rho=rho, tol=tol, progress=prog)
     return out
 
 
@@ -140,7 +142,7 @@ def plot_success_map(outcomes: dict, sample: mc.Sample, designs, levels, path) -
             flagged = o.singular | o.nonfinite | o.fell
             miss = ~flagged & ~o.success
             for mask, col, lab in ((o.success, "tab:green", "success"),
-                                   (miss, "tab:orange", "error not contracted"),
+                                   (miss, "tab:orange", "final error > initial"),
                                    (flagged, "tab:red", "flagged")):
                 ax.scatter(d[mask, 0], d[mask, 1], s=size, c=col, label=lab, linewidths=0)
             sat = "no sat." if lv == "none" else f"±{lv} Nm"
@@ -169,7 +171,7 @@ def write_markdown(record: dict, path) -> None:
         f"Success: {record['criterion']}",
         "",
         "| design | u_max [Nm] | success | flagged | peak τ mean | peak τ p95 | peak τ max "
-        "| ‖x(T)−x_ref(T)‖∞ p50 | p95 | max | ‖e(T)‖/‖e(0)‖ p50 | time saturated (mean) |",
+        "| ‖x(T)−x_ref(T)‖∞ p50 | p95 | max | ‖e(T)‖₂/‖e(0)‖₂ p50 | time saturated (mean) |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in record["results"]:
@@ -205,11 +207,14 @@ def main(argv: list[str] | None = None) -> dict:
                         help="position errors in ±RAD (default 0)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rho", type=float, default=mc.DEFAULT_RHO,
-                        help=f"success: ‖e(T)‖ ≤ RHO ‖e(0)‖ + TOL (default {mc.DEFAULT_RHO})")
+                        help="success: ‖x(T) − x_ref(T)‖∞ ≤ RHO ‖x(0) − x_ref(0)‖∞ + TOL "
+                        f"(default {mc.DEFAULT_RHO:g})")
     parser.add_argument("--tol", type=float, default=mc.DEFAULT_TOL,
                         help=f"absolute floor of the success test (default {mc.DEFAULT_TOL:g})")
     parser.add_argument("--steps", type=int, default=ro.DEFAULT_N_STEPS, help="RK4 steps")
     parser.add_argument("--chunk", type=int, default=512, help="trajectories per batch")
+    parser.add_argument("--no-locate", action="store_true",
+                        help="do not locate saturation switches (faster, less accurate)")
     parser.add_argument("--out", required=True, help="output folder")
     args = parser.parse_args(argv)
     if args.n < 1:
@@ -220,20 +225,21 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     params = cli.load_params(args.params)
     ref = R.pseudo_passive_step(params)
-    gains = design_gains(args.designs, ref)
+    gains = design_gains(args.designs, ref, out)
     sample = mc.draw(args.n, args.seed, args.dq_span, args.q_span, args.mismatch / 100)
     levels = list(dict.fromkeys(args.umax))  # de-duplicated, order kept
     outcomes = run_sweeps(params, ref, gains, levels, sample, n_steps=args.steps,
-                          chunk=args.chunk, rho=args.rho, tol=args.tol)
+                          chunk=args.chunk, rho=args.rho, tol=args.tol,
+                          locate=not args.no_locate)
     lv_names = [_level_name(u) for u in levels]
     criterion = (f"no flag (singular |s(q)| < {ro.DEFAULT_S_MIN:g}, nonfinite, fell |q1| ≥ π/2) "
-                 f"and ‖e(T)‖₂ ≤ {args.rho:g}·‖e(0)‖₂ + {args.tol:g}, e = ξ(x) − ξ_ref "
-                 "(linearising coordinates)")
+                 f"and ‖x(T) − x_ref(T)‖∞ ≤ {args.rho:g}·‖x(0) − x_ref(0)‖∞ + {args.tol:g}")
     record = {
         "config": {"designs": args.designs, "n": args.n, "u_max": lv_names,
                    "mismatch_pct": args.mismatch, "dq_span": args.dq_span,
                    "q_span": args.q_span, "seed": args.seed, "rho": args.rho, "tol": args.tol,
-                   "n_steps": args.steps, "chunk": args.chunk, "params": params.to_dict()},
+                   "n_steps": args.steps, "locate_switches": not args.no_locate,
+                   "chunk": args.chunk, "params": params.to_dict()},
         "criterion": criterion,
         "gains": gains,
         "results": [{"design": d, "u_max": lv, "stats": mc.statistics(outcomes[(d, lv)])._asdict()}

@@ -7,15 +7,16 @@ nominal model) are drawn up front from one seed, integrated by the vmapped rollo
 fixed size (the last chunk padded, so one compiled program serves the whole sweep), and reduced
 to per-trajectory outcomes at once: memory is O(chunk · n_steps), independent of N.
 
-Success (stated criterion, the one of ``experiments.refine``; CLI ``--rho``, ``--tol``): no
-failure flag (singular / nonfinite / fell, see ``jaxacro.rollout.Flags``) and the tracking error
-in the linearising coordinates contracts over the step,
+Success (stated criterion, the one of ``experiments.simulate`` / ``experiments.common``; CLI
+``--rho``, ``--tol``): no failure flag (singular / nonfinite / fell, see
+``jaxacro.rollout.Flags``) and the state error at the end of the step is at most the initial one,
 
-    ‖e(T)‖₂ ≤ ρ ‖e(0)‖₂ + tol,      e = ξ(x) − ξ_ref,   ρ = ``DEFAULT_RHO`` = 0.5,
+    ‖x(T) − x_ref(T)‖∞ ≤ ρ ‖x(0) − x_ref(0)‖∞ + tol,     ρ = ``DEFAULT_RHO`` = 1,
 
-where the absolute floor tol = ``DEFAULT_TOL`` = 1e-6 only matters when e(0) = 0 (then the
-integration error of the reference, ~1e-9, must stay below it). The final state error
-‖x(T) − x_ref(T)‖∞ is reported alongside.
+where the absolute floor tol = ``DEFAULT_TOL`` = 1e-6 only matters when x(0) = x_ref(0) (then
+the integration error, ~1e-9, must stay below it). The contraction ‖e(T)‖₂ / ‖e(0)‖₂ of the
+error in the linearising coordinates (the criterion of ``experiments.refine``, ρ = 0.5) is
+reported alongside.
 
 Public API:
   ``Sample``, ``draw``            the random inputs of a sweep (numpy, deterministic per seed)
@@ -55,7 +56,7 @@ __all__ = [
     "statistics",
 ]
 
-DEFAULT_RHO = 0.5
+DEFAULT_RHO = 1.0
 DEFAULT_TOL = 1e-6
 PERTURBED_FIELDS = ("m1", "m2", "l1", "l2", "I1", "I2")  # g is not perturbed
 
@@ -142,14 +143,16 @@ class Outcome(NamedTuple):
 
     peak_tau:     max |τ2| over the nodes [Nm] (the applied, saturated torque).
     final_error:  ‖x(T) − x_ref(T)‖∞.
+    x0_error:     ‖x(0) − x_ref(0)‖∞.
     e0, e_final:  ‖ξ(x(0)) − ξ_ref(0)‖₂ and ‖ξ(x(T)) − ξ_ref(T)‖₂.
     sat_fraction: fraction of the nodes at which |τ2| = u_max (0 without saturation).
     singular, nonfinite, fell: the rollout's flags (bool).
-    success:      no flag and e_final ≤ ρ e0 + tol (bool).
+    success:      no flag and final_error ≤ ρ x0_error + tol (bool).
     """
 
     peak_tau: np.ndarray
     final_error: np.ndarray
+    x0_error: np.ndarray
     e0: np.ndarray
     e_final: np.ndarray
     sat_fraction: np.ndarray
@@ -159,11 +162,12 @@ class Outcome(NamedTuple):
     success: np.ndarray
 
 
-def _chunk_summary(traj: ro.Trajectory, x_ref_T, u_max):
+def _chunk_summary(traj: ro.Trajectory, x_ref_0, x_ref_T, u_max):
     """Reduces a batch of trajectories to the per-trajectory fields of ``Outcome``."""
     abs_tau = jnp.abs(traj.tau)
     peak = jnp.max(abs_tau, axis=-1)
     fin = jnp.max(jnp.abs(traj.x[:, -1] - x_ref_T[None]), axis=-1)
+    ini = jnp.max(jnp.abs(traj.x[:, 0] - x_ref_0[None]), axis=-1)
     e0 = jnp.linalg.norm(traj.e[:, 0], axis=-1)
     ef = jnp.linalg.norm(traj.e[:, -1], axis=-1)
     if u_max is None:
@@ -171,7 +175,7 @@ def _chunk_summary(traj: ro.Trajectory, x_ref_T, u_max):
     else:
         sat = jnp.mean((abs_tau >= u_max * (1 - 1e-12)).astype(jnp.float64), axis=-1)
     f = traj.flags
-    return peak, fin, e0, ef, sat, f.singular, f.nonfinite, f.fell
+    return peak, fin, ini, e0, ef, sat, f.singular, f.nonfinite, f.fell
 
 
 def evaluate(
@@ -182,6 +186,7 @@ def evaluate(
     *,
     u_max: float | None = None,
     n_steps: int = ro.DEFAULT_N_STEPS,
+    locate_switches: bool = True,
     chunk: int = 1024,
     rho: float = DEFAULT_RHO,
     tol: float = DEFAULT_TOL,
@@ -197,8 +202,10 @@ def evaluate(
       sample: from ``draw``.
       u_max: saturation level [Nm] or None.
       n_steps: RK4 steps over [0, T].
+      locate_switches: split the steps where the saturation switches (``jaxacro.rollout``;
+        accurate saturated runs, about 3× the cost under vmap); ignored without saturation.
       chunk: trajectories per compiled batch (memory is O(chunk · n_steps)).
-      rho, tol: success criterion ‖e(T)‖₂ ≤ rho ‖e(0)‖₂ + tol (and no flag).
+      rho, tol: success criterion ‖x(T) − x_ref(T)‖∞ ≤ rho ‖x(0) − x_ref(0)‖∞ + tol, no flag.
       progress: called as progress(done, total) after each chunk.
     Returns:
       ``Outcome`` with arrays of shape (N,).
@@ -211,7 +218,9 @@ def evaluate(
     x0 = initial_states(ref, sample)
     mismatch = bool(np.any(sample.plant_rel != 0))
     plants = perturbed_params(plant, sample.plant_rel) if mismatch else None
+    x_ref_0 = reference_state(ref, 0.0)
     x_ref_T = reference_state(ref, ref.T)
+    opts = dict(n_steps=n_steps, u_max=u_max, locate_switches=locate_switches)
     K = jnp.asarray(K, dtype=jnp.float64)
     c = min(chunk, N)
     parts = []
@@ -221,19 +230,18 @@ def evaluate(
         if mismatch:
             pl = jax.tree.map(lambda v: jnp.asarray(v[idx]), plants)
             traj = ro.rollout_batch(pl, ref, K, jnp.asarray(x0[idx]), ctrl=plant,
-                                    n_steps=n_steps, u_max=u_max, batch_plant=True)
+                                    batch_plant=True, **opts)
         else:
-            traj = ro.rollout_batch(plant, ref, K, jnp.asarray(x0[idx]), n_steps=n_steps,
-                                    u_max=u_max)
-        out = _chunk_summary(traj, x_ref_T, u_max)
+            traj = ro.rollout_batch(plant, ref, K, jnp.asarray(x0[idx]), **opts)
+        out = _chunk_summary(traj, x_ref_0, x_ref_T, u_max)
         m = min(c, N - start)
         parts.append([np.asarray(v)[:m] for v in out])
         del traj
         if progress is not None:
             progress(start + m, N)
-    peak, fin, e0, ef, sat, sg, nf, fl = (np.concatenate(p) for p in zip(*parts))
-    success = ~(sg | nf | fl) & (ef <= rho * e0 + tol)
-    return Outcome(peak, fin, e0, ef, sat, sg, nf, fl, success)
+    peak, fin, ini, e0, ef, sat, sg, nf, fl = (np.concatenate(p) for p in zip(*parts))
+    success = ~(sg | nf | fl) & (fin <= rho * ini + tol)
+    return Outcome(peak, fin, ini, e0, ef, sat, sg, nf, fl, success)
 
 
 class Stats(NamedTuple):
