@@ -1,14 +1,12 @@
 """LMI designs (SPEC §6, paper (48)–(54)): independent references and the certificate."""
 
-import warnings
-
 import numpy as np
 import pytest
 
 from jaxacro import lmi, polytopes, reference
 from jaxacro.errordyn import controllability, error_matrices
 
-warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+pytestmark = pytest.mark.filterwarnings("ignore:Solution may be inaccurate")
 
 
 @pytest.fixture(scope="module")
@@ -139,3 +137,33 @@ def test_projector_fixed_point_and_feasibility(box, mu, h2_box):
     # another target: the same compiled problem is re-solved (DPP Parameters)
     r3 = proj.project(0.5 * h2_box.Q, h2_box.Y)
     assert lmi.certify(r3.K, box.vertices, mu, Q=r3.Q).certified
+
+
+@pytest.mark.slow
+def test_table1_experiment(tmp_path):
+    """The Table 1 script: JSON keys, every design certified, the paper's order of norms."""
+    import json
+
+    from experiments import table1
+
+    table1.main(["--out", str(tmp_path), "--no-figures"])
+    t = json.loads((tmp_path / "table1.json").read_text())
+    d = t["designs"]
+    assert set(d) == {"box", "prism", "h2-box", "h2-prism", "h2-sampling"}
+    for e in d.values():
+        assert len(e["K"]) == 4 and e["certified"] and e["margin"] > 0
+    n = [d[k]["norm"] for k in ("box", "prism", "h2-box", "h2-prism", "h2-sampling")]
+    assert n == sorted(n, reverse=True)
+    assert t["hull"] == {"n_samples": 279, "n_vertices": 279, "n_facets": 554}
+    assert (tmp_path / "table1.md").exists()
+
+
+def test_table1_bad_params_file(tmp_path, capsys):
+    from experiments import table1
+
+    bad = tmp_path / "p.json"
+    bad.write_text('{"m1": 1.0}')
+    with pytest.raises(SystemExit) as exc:
+        table1.main(["--params", str(bad), "--out", str(tmp_path)])
+    assert exc.value.code != 0
+    assert "missing parameter" in capsys.readouterr().err
