@@ -7,8 +7,8 @@ polytope figures (experiments.table1), the simulations of every design with and 
 saturation (experiments.simulate), the lowest workable saturation levels
 (experiments.saturation), Fig. 2 and the Fig. 15 animation (experiments.figures); then writes
 DIR/README.md summarising every table with links to every figure. --quick (for CI, about a
-minute) skips the H2 polishing check, uses 2048 RK4 steps for the simulations, a coarser
-saturation grid and a shorter animation.
+minute) uses 2048 RK4 steps (instead of 4096) for the simulations
+and the saturation study, a coarser saturation grid and a shorter animation.
 """
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
     _done(t0, timings, "reference")
 
     t0 = _step("Table 1 (LMI designs, certificates, Figs. 3, 4, 11)", 2, n)
-    table1.main(["--out", str(out), *p_args, *(["--no-polish"] if args.quick else [])])
+    table1.main(["--out", str(out), *p_args])
     C.write_gains(out, params, C.gains_from_table(json.loads((out / "table1.json").read_text())))
     _done(t0, timings, "table1")
 
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> dict:
     _done(t0, timings, "simulations")
 
     t0 = _step("lowest workable saturation levels", 4, n)
-    res = saturation.study(params, n_grid=8 if args.quick else 24, gains_dir=out,
+    res = saturation.study(params, n_grid=8 if args.quick else 24, gains_dir=out, n_steps=n_steps,
                            progress=lambda m: print("    " + m, flush=True))
     cli.write_json(out / "saturation.json", res)
     sat_md = saturation.markdown(res)

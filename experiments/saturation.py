@@ -36,10 +36,10 @@ from jaxacro import rollout as RO  # noqa: E402
 
 
 def _evaluate(params, ref, K, x0, x_ref_T, e0, x_unsat_T, u_max, n_steps):
-    s = RO.rollout_summary(params, ref, K, x0, n_steps=n_steps, u_max=u_max,
-                           locate_switches=True)
-    failed = bool(s.flags.failed)
-    xT = np.asarray(s.x_final)
+    # the same compiled program as the simulations (trajectory rollout, located switches)
+    tr = RO.rollout(params, ref, K, x0, n_steps=n_steps, u_max=u_max, locate_switches=True)
+    failed = bool(tr.flags.failed)
+    xT = np.asarray(tr.x[-1])
     err = float(np.max(np.abs(xT - x_ref_T)))
     dev = float(np.max(np.abs(xT - x_unsat_T))) if x_unsat_T is not None else 0.0
     return {
@@ -76,7 +76,7 @@ def lowest_level(grid: list[dict], ok_key: str, evaluate, n_bisect: int = 12):
     return {"level": hi, "bracket": [lo, hi]}
 
 
-def study(params, designs=C.DESIGNS, delta=C.PAPER_DELTA, n_steps: int = RO.DEFAULT_N_STEPS,
+def study(params, designs=C.DESIGNS, delta=C.PAPER_DELTA, n_steps: int = C.SIM_N_STEPS,
           n_grid: int = 24, gains_dir=None, progress=print) -> dict:
     ref = C.reference(params)
     x0 = RO.initial_state(ref, delta)
@@ -86,9 +86,9 @@ def study(params, designs=C.DESIGNS, delta=C.PAPER_DELTA, n_steps: int = RO.DEFA
     for name in designs:
         t0 = time.perf_counter()
         K = C.gain(params, name, gains_dir)
-        un = RO.rollout_summary(params, ref, K, x0, n_steps=n_steps)
-        x_un_T = np.asarray(un.x_final)
-        peak = float(un.peak_tau)
+        un = RO.rollout(params, ref, K, x0, n_steps=n_steps, locate_switches=True)
+        x_un_T = np.asarray(un.x[-1])
+        peak = float(np.max(np.abs(np.asarray(un.tau))))
 
         def evaluate(u, K=K, x_un_T=x_un_T):
             return _evaluate(params, ref, K, x0, x_ref_T, e0, x_un_T, u, n_steps)
