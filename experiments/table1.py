@@ -167,32 +167,39 @@ def figures(internals: dict, out: Path) -> list[Path]:
         fig = plt.figure(figsize=(6.4, 5.6))
         ax = fig.add_subplot(projection="3d")
         faces = [v[s] for s in h.simplices]
+        is_hull = key == "hull"
         ax.add_collection3d(
             Poly3DCollection(
                 faces,
-                alpha=0.12 if key != "hull" else 0.25,
+                alpha=0.18 if is_hull else 0.12,
                 facecolor="tab:blue",
-                edgecolor="none",
+                edgecolor="tab:blue" if is_hull else "none",
+                linewidths=0.15,
+                label=f"hull ({poly.n_vertices} vertices, {poly.n_facets} facets)"
+                if is_hull
+                else None,
             )
         )
-        # true edges: shared by two triangles with different normals
-        edges = {}
-        for i, s in enumerate(h.simplices):
-            for a, b in ((s[0], s[1]), (s[1], s[2]), (s[0], s[2])):
-                edges.setdefault(tuple(sorted((a, b))), []).append(i)
-        first = True
-        for (a, b), fs in edges.items():
-            if len(fs) == 2 and np.allclose(h.equations[fs[0]], h.equations[fs[1]], atol=1e-9):
-                continue
-            ax.plot(
-                *v[[a, b]].T,
-                color="tab:blue",
-                lw=0.4 if key == "hull" else 1.0,
-                label=f"{key} ({poly.n_vertices} vertices)" if first else None,
-            )
-            first = False
-        ax.plot(*mu.T, color="tab:red", lw=2.0, label=f"μ(t), {mu.shape[0]} samples")
-        ax.scatter(*v.T, color="k", s=6 if key == "hull" else 18, depthshade=False)
+        if not is_hull:
+            # true edges: shared by two triangles with different normals
+            edges = {}
+            for i, s in enumerate(h.simplices):
+                for a, b in ((s[0], s[1]), (s[1], s[2]), (s[0], s[2])):
+                    edges.setdefault(tuple(sorted((a, b))), []).append(i)
+            first = True
+            for (a, b), fs in edges.items():
+                eq = h.equations
+                if len(fs) == 2 and np.allclose(eq[fs[0]], eq[fs[1]], atol=1e-9):
+                    continue
+                ax.plot(
+                    *v[[a, b]].T,
+                    color="tab:blue",
+                    lw=1.0,
+                    label=f"{key} ({poly.n_vertices} vertices)" if first else None,
+                )
+                first = False
+            ax.scatter(*v.T, color="k", s=18, depthshade=False, label="vertices")
+        ax.plot(*mu.T, color="tab:red", lw=2.5, zorder=10, label=f"μ(t), {mu.shape[0]} samples")
         ax.set_xlabel("μ1")
         ax.set_ylabel("μ2")
         ax.set_zlabel("μ3")
