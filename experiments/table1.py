@@ -136,6 +136,16 @@ def markdown(table: dict) -> str:
     acc = [
         (n, d["rel_diff_polished"]) for n, d in table["designs"].items() if "rel_diff_polished" in d
     ]
+    lines.append(
+        "- prism: the square around μ(T/2) is a square in box-normalised (μ1, μ3) coordinates "
+        "(a raw-units square must reach |μ3| ≈ 2, contains points with μ1μ3 + μ2 = 0 and makes "
+        "every design infeasible); see `polytopes.prism`."
+    )
+    if not acc:
+        lines.append(
+            "- H2 accuracy: run with --polish to compare CLARABEL's K with a barrier-Newton "
+            "polished optimum (`lmi.polish_h2`)."
+        )
     if acc:
         lines.append(
             "- H2 accuracy: relative difference of CLARABEL's K to a barrier-Newton polished "
