@@ -205,7 +205,7 @@ def _design(
             if best is None or n == 1:
                 best = None
                 break
-            continue  # a rescaled pass failed; keep the previous solution
+            break  # a rescaled pass failed: keep the previous solution
         if status not in _OK or Qt.value is None:
             if best is not None:
                 break
