@@ -379,7 +379,11 @@ def _scan(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, lo
             jnp.abs(ev0.s))
     t_nodes = jnp.linspace(0.0, ref.T, n_steps + 1)
     inputs = (t_nodes[:-1], xi_mid, xi_nodes[1:])
-    (x_f, ev_f, flags, peak, min_s), ys = jax.lax.scan(step, init, inputs)
+    # Reverse mode recomputes each step from its carry (jax.checkpoint) instead of storing every
+    # stage's intermediates: same values, half the cost of a gradient on CPU (the stored
+    # residuals were memory traffic), O(n_steps · carry) memory.
+    (x_f, ev_f, flags, peak, min_s), ys = jax.lax.scan(
+        jax.checkpoint(step, prevent_cse=False), init, inputs)
     peak = jnp.maximum(peak, jnp.abs(ev_f.tau))
     return (jnp.stack(x_f), ev_f.tau, jnp.stack(ev_f.e), jnp.stack(ev0.e), flags, peak,
             min_s), ys
