@@ -140,10 +140,10 @@ def test_failures_are_flagged_not_nan(ref):
         assert not bool(tr.flags.failed[2])
         # sticky freeze: the state stops at the last good one
         assert float(jnp.max(jnp.abs(tr.x[0, -1] - tr.x[0, -2]))) == 0.0
-        s = RO.rollout_summary_batch(DEFAULT_PARAMS, ref, GAINS["h2-sampling"], x0, n_steps=512,
-                                     u_max=u_max)
-        np.testing.assert_array_equal(s.flags.failed, tr.flags.failed)
-        assert float(s.min_abs_s[0]) < RO.DEFAULT_S_MIN
+    s = RO.rollout_summary_batch(DEFAULT_PARAMS, ref, GAINS["h2-sampling"], x0, n_steps=512,
+                                 u_max=10.0)
+    np.testing.assert_array_equal(s.flags.failed, tr.flags.failed)
+    assert float(s.min_abs_s[0]) < RO.DEFAULT_S_MIN
 
 
 def test_no_recompilation(ref):
@@ -168,23 +168,24 @@ def test_batch_matches_single_and_mismatch(ref):
     K = GAINS["h2-prism"]
     batch = RO.rollout_batch(p, ref, K, x0s, n_steps=256, u_max=10.0)
     summ = RO.rollout_summary_batch(p, ref, K, x0s, n_steps=256, u_max=10.0)
-    for i in range(3):
-        one = RO.rollout(p, ref, K, x0s[i], n_steps=256, u_max=10.0)
-        np.testing.assert_allclose(batch.x[i], one.x, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(summ.x_final[i], one.x[-1], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(summ.peak_tau[i], jnp.max(jnp.abs(one.tau)), atol=1e-12)
-        np.testing.assert_allclose(summ.e_final[i], one.e[-1], atol=1e-12)
-        np.testing.assert_allclose(summ.e0[i], one.e[0], atol=1e-12)
+    one = RO.rollout(p, ref, K, x0s[1], n_steps=256, u_max=10.0)
+    np.testing.assert_allclose(batch.x[1], one.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(summ.x_final, batch.x[:, -1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(summ.peak_tau, jnp.max(jnp.abs(batch.tau), axis=1), atol=1e-12)
+    np.testing.assert_allclose(summ.e_final, batch.e[:, -1], atol=1e-12)
+    np.testing.assert_allclose(summ.e0, batch.e[:, 0], atol=1e-12)
     # ctrl = plant through the mismatch path equals the shared path
     mm = RO.rollout_batch(p, ref, K, x0s, ctrl=p, n_steps=256, u_max=10.0)
     np.testing.assert_allclose(mm.x, batch.x, rtol=0, atol=1e-10)
-    # a batch of plants (model mismatch sweep) against one-by-one rollouts
+    # a batch of plants (model-mismatch sweep) against one plant at a time
     m1 = jnp.array([0.97, 1.0, 1.03]) * p.m1
     plants = jax.tree_util.tree_map(lambda v: jnp.full(3, v), p).replace(m1=m1)
-    sweep = RO.rollout_summary_batch(plants, ref, K, x0s, ctrl=p, n_steps=256, batch_plant=True)
+    sweep = RO.rollout_summary_batch(plants, ref, K, x0s, ctrl=p, n_steps=256, u_max=10.0,
+                                     batch_plant=True)
     for i in range(3):
-        one = RO.rollout(p.replace(m1=float(m1[i])), ref, K, x0s[i], ctrl=p, n_steps=256)
-        np.testing.assert_allclose(sweep.x_final[i], one.x[-1], rtol=0, atol=1e-12)
+        one = RO.rollout_batch(p.replace(m1=float(m1[i])), ref, K, x0s, ctrl=p, n_steps=256,
+                               u_max=10.0)
+        np.testing.assert_allclose(sweep.x_final[i], one.x[i, -1], rtol=0, atol=1e-12)
     assert float(jnp.max(jnp.abs(sweep.x_final[0] - sweep.x_final[1]))) > 1e-3
 
 

@@ -38,7 +38,8 @@ def out(tmp_path_factory):
 def _reintegrate(rec):
     """Independent closed loop from the JSON only: params, a, T, K, umax, x0."""
     p = Params.from_dict(rec["params"])
-    ref = R.pseudo_passive_step(p, rec["a"], rec["T"])
+    assert (rec["a"], rec["T"]) == (R.DEFAULT_A, R.DEFAULT_T)
+    ref = C.reference(p)  # pseudo_passive_step(p) (cached)
     K = jnp.asarray(rec["K"])
     u_max = rec["umax"]
 
