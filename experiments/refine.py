@@ -11,11 +11,12 @@ unsaturated and with ±u_max (10 Nm) saturation. Writes DIR/refine.json (``start
 ``history`` of the main start; ``starts`` with the same for every start) and DIR/refine.md with
 the comparison tables and figures.
 
-Success criterion (stated here; SPEC §10): a held-out case succeeds if no failure flag tripped
-(singular, non-finite, fell) and the tracking error contracts over the step,
-‖e(T)‖ ≤ ρ‖e(0)‖ with ρ = 0.5 (``--rho``). The peak torque of a case is max_t |τ2(t)| up to a
-failure (after it the rollout holds a frozen state). ``lowest_saturation``: the smallest u_max
-at which every held-out case succeeds (grid then bisection; null if none up to 1000 Nm).
+Success criterion: the project's (``experiments.common``): no failure flag (singular,
+non-finite, fell) and ‖x(T) − x_ref(T)‖∞ ≤ ρ‖x(0) − x_ref(0)‖∞, ρ = 1 (``--rho``). The peak
+torque of a case is max_t |τ2(t)| up to a failure (after it the rollout holds a frozen state).
+``lowest_saturation``: the smallest u_max such that every held-out case succeeds at every level
+above it (geometric grid up to the unsaturated peak, then ``experiments.saturation.lowest_level``;
+null if the unsaturated batch does not succeed everywhere).
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments import cli  # noqa: E402
+from experiments import common as C  # noqa: E402
+from experiments import saturation as S  # noqa: E402
 from jaxacro import lmi, polytopes, rollout  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro import refine as RF  # noqa: E402
@@ -41,44 +44,67 @@ def _polytope(name, mus):
     return {"box": polytopes.box, "prism": polytopes.prism, "hull": polytopes.hull}[name](mus)
 
 
-def evaluate(plant, ref, K, x0s, u_max=None, rho=0.5):
-    """Per-case peak |τ2| (up to a failure), success and relative final error on a batch."""
-    tr = rollout.rollout_batch(plant, ref, np.asarray(K), x0s, u_max=u_max)
+def evaluate(plant, ref, K, x0s, u_max=None, rho=C.RHO):
+    """Per-case peak |τ2| (up to a failure), success (``experiments.common``'s criterion) and the
+    final error ratios on a batch; saturated runs locate the clip switches as the simulations."""
+    tr = rollout.rollout_batch(plant, ref, np.asarray(K), x0s, u_max=u_max,
+                               locate_switches=u_max is not None)
     alive = np.asarray(RF.alive_mask(tr.x))
     peak = np.max(np.abs(np.asarray(tr.tau)) * alive, axis=1)
+    x = np.asarray(tr.x)
+    x_ref = np.asarray(C.reference_on(ref, np.array([0.0, ref.T])))
+    x0_err = np.max(np.abs(x[:, 0] - x_ref[0]), axis=1)
+    xT_err = np.max(np.abs(x[:, -1] - x_ref[-1]), axis=1)
     e = np.asarray(tr.e)
-    ratio = np.linalg.norm(e[:, -1], axis=1) / np.linalg.norm(e[:, 0], axis=1)
+    e_ratio = np.linalg.norm(e[:, -1], axis=1) / np.linalg.norm(e[:, 0], axis=1)
     failed = np.asarray(tr.flags.failed)
-    success = (~failed) & (ratio <= rho)
-    return {"peak": peak, "success": success, "ratio": ratio, "failed": failed, "traj": tr}
+    success = (~failed) & (xT_err <= rho * x0_err)
+    return {"peak": peak, "success": success, "ratio": xT_err / x0_err, "e_ratio": e_ratio,
+            "failed": failed, "traj": tr}
 
 
-def _all_succeed(plant, ref, K, x0s, u_max, rho):
-    sm = rollout.rollout_summary_batch(plant, ref, np.asarray(K), x0s, u_max=u_max)
-    ratio = np.linalg.norm(np.asarray(sm.e_final), axis=1) / np.linalg.norm(
-        np.asarray(sm.e0), axis=1)
-    return bool(np.all(~np.asarray(sm.flags.failed) & (ratio <= rho)))
+def lowest_saturation(plant, ref, K, x0s, rho=C.RHO, u_lo=2.0, n_grid=16):
+    """Smallest u_max [Nm] such that every case succeeds at every level ≥ it: a geometric grid
+    from u_lo to the unsaturated peak, then ``experiments.saturation.lowest_level`` (bisection
+    between the last failing and the first passing level); None if the unsaturated batch fails."""
+    def ok(u):
+        return {"umax": u, "ok": bool(np.all(evaluate(plant, ref, K, x0s, u, rho)["success"]))}
 
-
-def lowest_saturation(plant, ref, K, x0s, rho=0.5, u_lo=0.5, u_hi=1000.0, iters=10):
-    """Smallest u_max [Nm] at which every case succeeds: the lowest level of a geometric grid
-    that works, refined by bisection against the grid level below it; None if none works."""
-    grid = np.geomspace(u_lo, u_hi, 28)
-    ok = [g for g in grid if _all_succeed(plant, ref, K, x0s, float(g), rho)]
-    if not ok:
+    top = ok(None)
+    if not top["ok"]:
         return None
-    hi = float(ok[0])
-    i = int(np.searchsorted(grid, hi))
-    if i == 0:
-        return hi
-    lo = float(grid[i - 1])
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        if _all_succeed(plant, ref, K, x0s, mid, rho):
-            hi = mid
-        else:
-            lo = mid
-    return hi
+    u_hi = float(np.max(evaluate(plant, ref, K, x0s, None, rho)["peak"]))
+    levels = np.geomspace(u_lo, max(u_hi, 1.01 * u_lo), n_grid)
+    grid = [ok(float(u)) for u in levels] + [top]
+    res = S.lowest_level(grid, "ok", ok)
+    return None if res is None else float(res["level"])
+
+
+def outside_check(K, vertices, eps=1e-6):
+    """A plain quadratic-stability check as an outside checker would write it, independent of
+    the refinement's Q: find P ⪰ I with (A_i + BK)ᵀP + P(A_i + BK) ⪯ −eps·I at every vertex
+    (cvxpy + CLARABEL, unscaled), then recompute the eigenvalues with numpy."""
+    import cvxpy as cp
+
+    from jaxacro.errordyn import B_ERR, error_matrices
+
+    K = np.asarray(K, dtype=np.float64).reshape(1, 4)
+    Acl = error_matrices(np.asarray(vertices)) + B_ERR @ K
+    P = cp.Variable((4, 4), symmetric=True)
+    cons = [P >> np.eye(4)] + [A.T @ P + P @ A << -eps * np.eye(4) for A in Acl]
+    prob = cp.Problem(cp.Minimize(0), cons)
+    try:
+        prob.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError as err:
+        return {"status": f"solver error: {err}", "passed": False}
+    if P.value is None:
+        return {"status": prob.status, "passed": False}
+    Pv = 0.5 * (P.value + P.value.T)
+    M = np.swapaxes(Acl, -1, -2) @ Pv + Pv @ Acl
+    max_eig = float(np.max(np.linalg.eigvalsh(M)))
+    min_p = float(np.min(np.linalg.eigvalsh(Pv)))
+    return {"status": prob.status, "max_eig": max_eig, "min_eig_P": min_p,
+            "passed": bool(max_eig < 0 and min_p > 0)}
 
 
 def _heldout_record(ev, ev_sat, low, u_max):
@@ -92,6 +118,7 @@ def _heldout_record(ev, ev_sat, low, u_max):
             "success_rate": float(np.mean(e["success"])),
             "failure_rate": float(np.mean(e["failed"])),
             "final_error_mean": float(np.mean(e["ratio"])),
+            "final_xi_error_mean": float(np.mean(e["e_ratio"])),
             "touches_saturation": int(np.sum(e["peak"] >= u_max)),
         }
 
@@ -127,8 +154,7 @@ def run_start(name, args, plant, ref, mus, poly, hull, x_train, x_held, log):
     plot = {}
     for key, K, Q in (("start", out.K0, res.Q), ("tuned", out.K, out.Q)):
         cert = lmi.certify(K, hull.vertices, mus, Q=Q)
-        P = lmi.lyapunov_for_gain(K, hull.vertices)
-        cert_p = lmi.certify(K, hull.vertices, mus, P=P) if P is not None else None
+        outside = outside_check(K, hull.vertices)
         ev = evaluate(plant, ref, K, x_held, None, args.rho)
         ev_sat = evaluate(plant, ref, K, x_held, args.u_max, args.rho)
         low = lowest_saturation(plant, ref, K, x_held, args.rho)
@@ -137,12 +163,13 @@ def run_start(name, args, plant, ref, mus, poly, hull, x_train, x_held, log):
             "Q": Q,
             "certificate_margin": float(cert.margin),
             "certified": bool(cert.certified),
-            "certificate_margin_independent_P": None if cert_p is None else float(cert_p.margin),
+            "outside_check": outside,
             "heldout": _heldout_record(ev, ev_sat, low, args.u_max),
         }
         plot[key] = (ev, ev_sat)
         h = rec[key]["heldout"]
-        log(f"[{name}] {key}: margin {cert.margin:.2e}, held-out peak mean "
+        log(f"[{name}] {key}: margin {cert.margin:.2e} (outside check "
+            f"{'passed' if outside['passed'] else 'FAILED'}), held-out peak mean "
             f"{h['peak_tau_mean']:.2f} Nm, max {h['peak_tau_max']:.2f} Nm, success "
             f"{h['success_rate']:.2f} (±{args.u_max:g} Nm: {h['saturated']['success_rate']:.2f})"
             f", lowest saturation {low}")
@@ -224,9 +251,10 @@ def _fmt(v, f="{:.2f}"):
 
 def _table(records, u_max):
     lines = [
-        "| start | gain | K | margin [1/s] | peak τ mean / max [Nm] | success | final ‖e(T)‖/‖e(0)‖"
-        f" | ±{u_max:g} Nm: peak mean / success | lowest saturation [Nm] |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| start | gain | K | margin [1/s] | outside check | peak τ mean / median / max [Nm] "
+        f"| success | failed | final error ratio | ±{u_max:g} Nm: success | lowest saturation "
+        "[Nm] |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in records:
         for key in ("start", "tuned"):
@@ -234,11 +262,13 @@ def _table(records, u_max):
             h = g["heldout"]
             s = h["saturated"]
             K = ", ".join(f"{k:.4g}" for k in np.asarray(g["K"]))
+            oc = "passed" if g["outside_check"]["passed"] else "FAILED"
             lines.append(
-                f"| {r['design']} | {key} | ({K}) | {g['certificate_margin']:.2e} | "
-                f"{h['peak_tau_mean']:.2f} / {h['peak_tau_max']:.2f} | {h['success_rate']:.3f} | "
-                f"{h['final_error_mean']:.3f} | {s['peak_tau_mean']:.2f} / "
-                f"{s['success_rate']:.3f} | {_fmt(h['lowest_saturation'])} |")
+                f"| {r['design']} | {key} | ({K}) | {g['certificate_margin']:.2e} | {oc} | "
+                f"{h['peak_tau_mean']:.1f} / {h['peak_tau_median']:.1f} / "
+                f"{h['peak_tau_max']:.3g} | {h['success_rate']:.3f} | {h['failure_rate']:.3f} | "
+                f"{h['final_error_mean']:.3f} | {s['success_rate']:.3f} | "
+                f"{_fmt(h['lowest_saturation'])} |")
     return "\n".join(lines)
 
 
@@ -256,7 +286,8 @@ def main(argv=None):
     ap.add_argument("--temp", type=float, default=0.5, help="smooth-max temperature [Nm]")
     ap.add_argument("--margin", type=float, default=2e-3, help="decay-rate margin γ [1/s]")
     ap.add_argument("--u-max", type=float, default=10.0, dest="u_max")
-    ap.add_argument("--rho", type=float, default=0.5, help="success: ‖e(T)‖ ≤ ρ‖e(0)‖")
+    ap.add_argument("--rho", type=float, default=C.RHO,
+                    help="success: ‖x(T) − x_ref(T)‖∞ ≤ ρ‖x(0) − x_ref(0)‖∞ (experiments.common)")
     ap.add_argument("--print-every", type=int, default=5, dest="print_every")
     ap.add_argument("--out", required=True)
     cli.add_params_argument(ap)
@@ -306,8 +337,10 @@ def main(argv=None):
                      "seed_train": args.seed, "seed_heldout": args.seed + 1,
                      "delta_bound": 0.2, "n_steps": rollout.DEFAULT_N_STEPS,
                      "quick": args.quick},
-        "success_criterion": (f"no failure flag and ||e(T)|| <= {args.rho} ||e(0)||; "
-                              "peak torque up to a failure"),
+        "success_criterion": (f"experiments.common: no failure flag and "
+                              f"max|x(T) - x_ref(T)| <= {args.rho} max|x(0) - x_ref(0)|; "
+                              "peak torque up to a failure; final_error_mean: mean of that "
+                              "ratio; final_xi_error_mean: mean ||e(T)||/||e(0)|| (xi coords)"),
         "wall_s": wall,
     }
     cli.write_json(out / "refine.json", doc)
@@ -315,10 +348,14 @@ def main(argv=None):
           f"Projection onto the {poly.name} LMIs ({poly.n_vertices} vertices) with decay-rate "
           f"margin γ = {args.margin} 1/s; {args.steps} projected-Adam steps (lr {args.lr}) on "
           f"{n_train} training cases (seed {args.seed}); evaluation on {n_held} held-out cases "
-          f"(seed {args.seed + 1}), δ ~ U[±0.2]². Success: no failure flag and "
-          f"‖e(T)‖ ≤ {args.rho}‖e(0)‖. Peak τ: max |τ2| up to a failure. Margin: "
+          f"(seed {args.seed + 1}), δ ~ U[±0.2]². Success (``experiments.common``): no failure "
+          f"flag and ‖x(T) − x_ref(T)‖∞ ≤ {args.rho}·‖x(0) − x_ref(0)‖∞; final error: the mean "
+          "of that ratio. Peak τ: max |τ2| up to a failure. Margin: "
           "`lmi.certify` on the hull vertices and the 279 μ(t) samples (every iterate "
-          "certified).\n",
+          "certified); outside check: a plain CLARABEL search for P ⪰ I with "
+          "(A_i+BK)ᵀP + P(A_i+BK) ⪯ −10⁻⁶ I on the hull vertices, eigenvalues rechecked. "
+          "The mean peak torque is dominated by the few cases that fail (near s(q) = 0 the "
+          "commanded torque reaches 10⁴ Nm before the flag trips); the median shows the bulk.\n",
           _table(records, args.u_max), "",
           "| start | step (grad + Adam) [s] | map back [s] | SDP needed | SDP solve [s] | "
           "rejected | compile [s] | total [s] |",

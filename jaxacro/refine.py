@@ -6,7 +6,7 @@ gradient descent through the vmapped closed-loop rollout of :mod:`jaxacro.rollou
 
 * **Loss** (:func:`loss`): a smooth maximum over time and over the training batch of |τ2|
   (log-sum-exp with a temperature in Nm: max ≤ smax ≤ max + temp·log n) divided by a torque
-  scale, plus a tracking term, the batch mean of (‖e(T)‖ / ‖e(0)‖)² (e = ξ − ξ_ref), plus a
+  scale, plus a tracking term, the batch mean of (‖x(T) − x_ref(T)‖ / ‖x(0) − x_ref(0)‖)², plus a
   barrier on |s(q)| (paper (24)) for trajectories that head for the singular set. The gradient of
   a hard max would go to one sample and one time; the smooth one spreads over the near-peaks.
 * **Variables and step** (:func:`make_step`): the relative gain change θ, K = K₀ ⊙ (1 + θ)
@@ -57,10 +57,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import lmi, rollout
+from . import lmi, montecarlo, rollout
 from .errordyn import B_ERR, error_matrices
 from .model import Params, theta
-from .reference import Reference
+from .reference import Reference, reference_state
 
 __all__ = [
     "LossConfig",
@@ -89,7 +89,7 @@ class LossConfig(NamedTuple):
 
     temp: temperature of the smooth maximum [Nm] (smaller: closer to the hard max).
     tau_scale: torque scale [Nm] dividing the smooth peak (makes the peak term O(1)).
-    w_track: weight of the tracking term mean_b (‖e_b(T)‖ / ‖e_b(0)‖)².
+    w_track: weight of the tracking term mean_b (‖x_b(T) − x_ref(T)‖ / ‖x_b(0) − x_ref(0)‖)².
     w_sing: weight of the barrier that keeps |s(q)| (paper (24)) away from 0.
     s_warn, s_width: the barrier is softplus((s_warn − min_t |s(q(t))|) / s_width) [1].
     fail_penalty: the (constant) tracking term of a failed trajectory.
@@ -160,7 +160,8 @@ def loss(K, plant: Params, ref: Reference, x0s, cfg: LossConfig):
         L = smax_{b,t}(c·tanh(|τ_b(t)|/c); temp) / tau_scale + w_track · mean_b ρ_b
             + w_sing · mean_b softplus((s_warn − min_t |s(q_b(t))|) / s_width),
 
-    ρ_b = (‖e_b(T)‖ / ‖e_b(0)‖)² (e = ξ − ξ_ref) for a trajectory that stays regular and the
+    ρ_b = (‖x_b(T) − x_ref(T)‖ / ‖x_b(0) − x_ref(0)‖)² (a smooth version of the project's
+    success criterion, ``experiments.common``) for a trajectory that stays regular and the
     constant fail_penalty for one that fails. The smooth max and the minimum of |s| run over the
     nodes before a failure only: after it the rollout's torques are those of a frozen state and
     carry no meaning; the barrier gives a failing trajectory a gradient that points away from the
@@ -180,8 +181,9 @@ def loss(K, plant: Params, ref: Reference, x0s, cfg: LossConfig):
     a = cfg.tau_cap * jnp.tanh(a / cfg.tau_cap)
     peak_s = smooth_max(a, cfg.temp, where=alive)
     failed = tr.flags.failed
-    e0 = jnp.sum(tr.e[:, 0] ** 2, axis=-1)
-    eT = jnp.sum(tr.e[:, -1] ** 2, axis=-1)
+    x_ref_T = reference_state(ref, ref.T)
+    e0 = jnp.sum((tr.x[:, 0] - ref.x[0][None]) ** 2, axis=-1)
+    eT = jnp.sum((tr.x[:, -1] - x_ref_T[None]) ** 2, axis=-1)
     rho = jnp.where(failed, cfg.fail_penalty, eT / e0)
     track = jnp.mean(rho)
     s_alive = jnp.where(alive > 0, _abs_s(plant, tr.x), jnp.inf)
@@ -487,7 +489,9 @@ def refine(
 
 
 def sample_deltas(n: int, seed: int, bound: float = 0.2) -> np.ndarray:
-    """n relative velocity errors δ ~ U[−bound, bound]², seeded; dq(0) = dq_ref(0)·(1 + δ)."""
-    if n < 1 or not bound > 0:
-        raise ValueError("need n >= 1 and bound > 0")
-    return np.random.default_rng(seed).uniform(-bound, bound, size=(n, 2))
+    """n relative velocity errors δ ~ U[−bound, bound]², seeded; dq(0) = dq_ref(0)·(1 + δ).
+
+    The sampling of the Monte-Carlo sweeps (``montecarlo.draw(n, seed).delta_dq``), so a
+    held-out batch of seed s is the first n cases of the sweep of seed s.
+    """
+    return montecarlo.draw(n, seed, dq_span=bound).delta_dq
