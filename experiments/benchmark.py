@@ -19,6 +19,10 @@ where a fixed-step RK4 drops to low order and an adaptive solver needs step reje
 different comparison). Initial errors that leave the regular region within the step (a flag) are
 replaced by fresh draws, so that both integrators run on trajectories that stay meaningful.
 
+Devices: run as a script, it asks XLA for one CPU device per core (unless XLA_FLAGS already sets
+a device count); batches of 1024 and more are then also timed split over the devices (rows
+``jax_rk4_batched_<n>_devices``), next to the single-device rows.
+
 Timings: compile first, then the best of several repeats (``block_until_ready``) for batch sizes
 from 1 to 8192 (16384 in the full run); the scipy rate is measured in the same process on the
 accuracy set. Also timed: the gradient of a 1024-trajectory loss with respect to K against one
@@ -30,22 +34,31 @@ Writes DIR/benchmark.json (``rows``: name, batch, steps, rollouts_per_s, final_e
 
 from __future__ import annotations
 
-import argparse
-import math
-import platform
-import time
+import os
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-from scipy.integrate import solve_ivp
+if __name__ == "__main__" and "host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    # One XLA CPU device per core (set before JAX starts its backend), so that a batch can be
+    # split over the cores; the single-device rows are measured as well.
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
+                               f"device_count={os.cpu_count() or 1}").strip()
 
-import jaxacro  # noqa: F401  (float64)
-from experiments import cli
-from jaxacro import model
-from jaxacro import reference as R
-from jaxacro import rollout as ro
-from jaxacro.fastmath import sincos
+import argparse  # noqa: E402
+import math  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+from scipy.integrate import solve_ivp  # noqa: E402
+
+import jaxacro  # noqa: E402, F401  (float64)
+from experiments import cli  # noqa: E402
+from jaxacro import model  # noqa: E402
+from jaxacro import reference as R  # noqa: E402
+from jaxacro import rollout as ro  # noqa: E402
+from jaxacro.fastmath import arctan, sincos  # noqa: E402
 
 STEP_LADDER = (48, 64, 80, 96, 112, 128, 160, 192, 256, 384, 512, 1024, 2048)
 
@@ -206,20 +219,37 @@ def _stripped_kernels(P, ref, K):
     def trig_jnp(x, xr):  # the same four with jnp.sin / jnp.cos (XLA's float64 kernels)
         return jnp.stack([jnp.sin(x[0]), jnp.cos(x[0]), jnp.sin(x[1]), jnp.cos(x[1])]) * 1e-9
 
+    def atan_fast(x, xr):  # the one arctan of ξ1 = p(q) per stage
+        return jnp.stack([arctan(x[0]), x[1], x[2], x[3]]) * 1e-9
+
+    def atan_jnp(x, xr):
+        return jnp.stack([jnp.arctan(x[0]), x[1], x[2], x[3]]) * 1e-9
+
     def closed_loop(x, xr):  # the rollout's fused controller + plant kernel
         return ro.closed_loop_field(P, x, xr, K)
 
-    return {"trig only (fastmath.sincos)": trig_only, "trig only (jnp.sin/cos)": trig_jnp,
-            "plant only (open loop, fast trig)": plant_only,
-            "closed loop (rollout kernel)": closed_loop}
+    return {"2 sincos per stage (fastmath)": trig_only,
+            "2 sincos per stage (jnp.sin/cos)": trig_jnp,
+            "1 arctan per stage (fastmath)": atan_fast,
+            "1 arctan per stage (jnp.arctan)": atan_jnp,
+            "plant only (open loop τ2 = 0, fastmath trig)": plant_only,
+            "closed-loop kernel only (no flags / summary)": closed_loop}
 
 
 def breakdown(P, ref, K, x0s, n_steps: int, repeats: int) -> list[dict]:
-    """ns per RK4 stage per trajectory of the stripped kernels, and of the reference lookup."""
+    """ns per RK4 stage per trajectory of the full rollout, of stripped kernels with the same
+    scan/vmap structure, and of the reference lookup (done once per batch)."""
     xi = jax.vmap(lambda t: R.reference_xi(ref, t))(ro.stage_times(ref, n_steps))
     inputs = (xi[0:-1:2], xi[1::2], xi[2::2])
     B = x0s.shape[0]
-    out = []
+    Kj = jnp.asarray(K)
+
+    def full(x0s=x0s):
+        return ro.rollout_summary_batch(P, ref, Kj, x0s, n_steps=n_steps).x_final
+
+    t = best_time(full, repeats)
+    out = [{"kernel": "full rollout (rollout_summary_batch: kernel + flags + summary)",
+            "ns_per_stage_per_traj": t / (4 * n_steps * B) * 1e9, "rollouts_per_s": B / t}]
     for name, field in _stripped_kernels(P, ref, jnp.asarray(K)).items():
         fn = jax.jit(lambda x0s, f=field: _rk4_scan(f, x0s, n_steps, ref.T, inputs))
         t = best_time(lambda fn=fn: fn(x0s), repeats)
@@ -235,6 +265,38 @@ def breakdown(P, ref, K, x0s, n_steps: int, repeats: int) -> list[dict]:
 
 
 # --------------------------------------------------------------------------------------------
+
+
+def where_time_goes(bd: list[dict], n_steps: int) -> str:
+    """A sentence on the breakdown (from the measured rows)."""
+    ns = {r["kernel"]: r["ns_per_stage_per_traj"] for r in bd}
+    full = bd[0]["ns_per_stage_per_traj"]
+    kern = ns["closed-loop kernel only (no flags / summary)"]
+    trig = ns["2 sincos per stage (fastmath)"]
+    atan = ns["1 arctan per stage (fastmath)"]
+    plant = ns["plant only (open loop τ2 = 0, fastmath trig)"]
+    slow = ns["2 sincos per stage (jnp.sin/cos)"] + ns["1 arctan per stage (jnp.arctan)"]
+    look = next(r for r in bd if r["kernel"].startswith("reference lookup"))
+    return (
+        f"Where the time goes (per RK4 stage and trajectory, {n_steps} steps): the full rollout "
+        f"costs {full:.1f} ns, of which the closed-loop kernel is {kern:.1f} ns "
+        f"({100 * kern / full:.0f}%; the rest is the per-step flags, freezing and summary). "
+        f"Within a stage-like scan, the two sin/cos alone cost {trig:.1f} ns and the arctan "
+        f"{atan:.1f} ns (with XLA's jnp.sin/cos/arctan: {slow:.1f} ns together); the open-loop "
+        f"plant with its trig {plant:.1f} ns, so the controller (ξ = T(x), α, β, K e, the 2×2 "
+        f"solve in closed form) adds about {max(kern - plant, 0):.1f} ns. The reference ξ_ref "
+        f"is looked up once per batch for all stage times ({look['seconds_per_batch'] * 1e3:.2f}"
+        f" ms per batch), not per trajectory. Stripped kernels include the scan's own cost, so "
+        f"the parts do not add up exactly.")
+
+
+def _shard(x0s):
+    """x0s (B, 4) split over all local devices along the batch (if B divides evenly)."""
+    n = jax.local_device_count()
+    if n < 2 or x0s.shape[0] % n:
+        return None
+    mesh = Mesh(np.array(jax.local_devices()), ("batch",))
+    return jax.device_put(x0s, NamedSharding(mesh, PartitionSpec("batch", None)))
 
 
 def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 0,
@@ -258,14 +320,18 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
         f"tight solutions (DOP853, rtol 1e-12) of {n_acc} trajectories ...")
     x_tight = np.array([scipy_final_state(loop, x0, "DOP853", 1e-12, 1e-12)[0] for x0 in x0_acc])
     log("scipy RK45 baseline ...")
-    nfev = []
-    t_scipy = math.inf
-    for _ in range(2 if quick else 3):
-        t0 = time.perf_counter()
-        res = [scipy_final_state(loop, x0) for x0 in x0_acc]
-        t_scipy = min(t_scipy, (time.perf_counter() - t0) / n_acc)
+    # per trajectory, the best of several repeats (robust to other load on the machine)
+    times = np.full(n_acc, math.inf)
+    for _ in range(3 if quick else 5):
+        for i, x0 in enumerate(x0_acc):
+            t0 = time.perf_counter()
+            res_i = scipy_final_state(loop, x0)
+            times[i] = min(times[i], time.perf_counter() - t0)
+    res = [scipy_final_state(loop, x0) for x0 in x0_acc]
+    t_scipy = float(np.mean(times))
     x_scipy = np.array([r[0] for r in res])
     nfev = [r[1] for r in res]
+    del res_i
     err_scipy = float(np.max(np.abs(x_scipy - x_tight)))
     rate_scipy = 1.0 / t_scipy
 
@@ -297,7 +363,18 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
         rows.append({"name": "jax_rk4_batched", "batch": B, "steps": n_match,
                      "rollouts_per_s": B / t, "final_error": err_jax, "seconds": t})
         log(f"  batch {B:6d}: {B / t:12.1f} rollouts/s  ({B / t / rate_scipy:8.1f}× scipy)")
-    best = max(r["rollouts_per_s"] for r in rows if r["name"] == "jax_rk4_batched")
+        x0sh = _shard(x0s) if B >= 1024 else None
+        if x0sh is not None:  # the same batch split over the CPU devices (one thread each)
+            def fsh(x0sh=x0sh):
+                return ro.rollout_summary_batch(P, ref, Kj, x0sh, n_steps=n_match).x_final
+
+            t = best_time(fsh, repeats)
+            rows.append({"name": f"jax_rk4_batched_{jax.local_device_count()}_devices",
+                         "batch": B, "steps": n_match, "rollouts_per_s": B / t,
+                         "final_error": err_jax, "seconds": t})
+            log(f"  batch {B:6d} on {jax.local_device_count()} devices: {B / t:12.1f} rollouts/s"
+                f"  ({B / t / rate_scipy:8.1f}× scipy)")
+    best = max(r["rollouts_per_s"] for r in rows if r["name"].startswith("jax_rk4_batched"))
 
     # gradient of a batch loss with respect to K against one forward batch (B = 1024)
     Bg = 1024
@@ -317,13 +394,15 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
     # where the time goes
     Bb = 4096 if not quick else 1024
     bd = breakdown(P, ref, K, jnp.asarray(x0_all[:Bb]), n_match, repeats)
-    full_ns = next(r["ns_per_stage_per_traj"] for r in bd
-                   if r["kernel"].startswith("closed loop ("))
+    full_ns = bd[0]["ns_per_stage_per_traj"]
     for r in bd:
-        r["fraction_of_closed_loop"] = r["ns_per_stage_per_traj"] / full_ns
+        r["fraction_of_rollout"] = r["ns_per_stage_per_traj"] / full_ns
+    notes = where_time_goes(bd, n_match)
+    log(notes)
 
     return {
-        "machine": {"cpus": jax.local_device_count(), "platform": platform.platform(),
+        "machine": {"cpus": os.cpu_count(), "devices": jax.local_device_count(),
+                    "platform": platform.platform(),
                     "processor": platform.processor(), "jax": jax.__version__,
                     "backend": jax.default_backend()},
         "design": design, "K": K, "u_max": None, "delta_span": 0.2, "seed": seed,
@@ -339,6 +418,7 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
         "gradient": {"batch": Bg, "forward_s": t_fwd, "grad_s": t_grad,
                      "ratio": t_grad / t_fwd},
         "breakdown": bd,
+        "notes": notes,
     }
 
 
@@ -348,7 +428,7 @@ def write_markdown(res: dict, path) -> None:
         "# Rollout throughput: batched JAX RK4 against one-at-a-time scipy RK45",
         "",
         f"Design {res['design']}, no saturation, velocity errors δ uniform in ±20% "
-        f"(flag-free draws), default parameters; {res['machine']['cpus']} XLA CPU device(s), "
+        f"(flag-free draws), default parameters; {res['machine']['cpus']} CPU core(s), "
         f"{res['machine']['platform']}.",
         "",
         f"- scipy baseline: `solve_ivp` RK45, rtol {b['rtol']:g}, atol {b['atol']:g}: "
@@ -377,11 +457,11 @@ def write_markdown(res: dict, path) -> None:
     lines += ["", "## Where the time goes", "",
               "Stripped-down kernels in the rollout's scan structure (RK4, vmap), "
               "ns per RK4 stage per trajectory:", "",
-              "| kernel | ns / stage / trajectory | fraction of the closed loop |",
+              "| kernel | ns / stage / trajectory | fraction of the full rollout |",
               "|---|---:|---:|"]
     for r in res["breakdown"]:
         lines.append(f"| {r['kernel']} | {r['ns_per_stage_per_traj']:.2f} | "
-                     f"{r['fraction_of_closed_loop']:.2f} |")
+                     f"{r['fraction_of_rollout']:.2f} |")
     lines += ["", res.get("notes", "")]
     path.write_text("\n".join(lines) + "\n")
 

@@ -14,8 +14,8 @@ Accuracy (``tests/test_montecarlo.py``): sincos within 4e-16 of ``numpy`` for |x
 arctan within 2 ulp; a non-finite argument gives NaN (1 + 0·x is NaN there).
 
 Methods:
-  sincos: k = round(2x/π), r = x − k·π/2 (Cody–Waite, two-part π/2) ∈ [−π/4, π/4]; Taylor
-    polynomials of sin r (to r¹⁵) and cos r (to r¹⁶), truncation < 5e-17; quadrant from k mod 4.
+  sincos: k = round(x/π), r = x − kπ (Cody–Waite, two-part π) ∈ [−π/2, π/2]; sin x = (−1)^k
+    sin r, cos x = (−1)^k cos r with Taylor polynomials to r²¹ and r²² (truncation < 1.2e-18).
   arctan: Cephes-style reduction |z| ≤ tan(π/8) → t = |z|; ≤ tan(3π/8) → (|z| − 1)/(|z| + 1)
     and + π/4; else −1/|z| and + π/2 (one division for all three), then the Taylor series of
     arctan t to t³⁹ (|t| ≤ 0.4142: truncation < 1.4e-17), sign restored.
@@ -30,10 +30,10 @@ import jax.numpy as jnp
 
 __all__ = ["sincos", "arctan"]
 
-_PIO2_HI = 1.5707963267948966
-_PIO2_LO = 6.123233995736766e-17
-_SIN_C = tuple((-1.0) ** j / math.factorial(2 * j + 1) for j in range(1, 8))  # r³ … r¹⁵
-_COS_C = tuple((-1.0) ** j / math.factorial(2 * j) for j in range(1, 9))  # r² … r¹⁶
+_PI_HI = 3.141592653589793
+_PI_LO = 1.2246467991473532e-16  # π − _PI_HI
+_SIN_C = tuple((-1.0) ** j / math.factorial(2 * j + 1) for j in range(1, 11))  # r³ … r²¹
+_COS_C = tuple((-1.0) ** j / math.factorial(2 * j) for j in range(1, 12))  # r² … r²²
 _ATAN_C = tuple((-1.0) ** j / (2 * j + 1) for j in range(1, 20))  # t³ … t³⁹
 _TAN_PI_8 = 0.41421356237309503
 _TAN_3PI_8 = 2.414213562373095
@@ -53,17 +53,15 @@ def _materialised_one(x):
 
 
 def _sincos(x):
-    k = jnp.floor(x * (2 / math.pi) + 0.5)
-    r = (x - k * _PIO2_HI) - k * _PIO2_LO
+    k = jnp.floor(x * (1 / math.pi) + 0.5)
+    r = (x - k * _PI_HI) - k * _PI_LO  # r ∈ [−π/2, π/2], x = r + kπ
     r2 = r * r
-    s = r + r * r2 * _horner(r2, _SIN_C)
-    c = 1.0 + r2 * _horner(r2, _COS_C)
-    # quadrant k mod 4: odd k swaps sin and cos; the signs follow k mod 4 ∈ {2, 3}, {1, 2}
-    odd = (k - 2 * jnp.floor(0.5 * k)) != 0
-    sign_s = 1.0 - 2.0 * ((k - 4 * jnp.floor(0.25 * k)) >= 2)
-    sign_c = 1.0 - 2.0 * ((k + 1 - 4 * jnp.floor(0.25 * (k + 1))) >= 2)
+    sign = 1.0 - 2.0 * ((k - 2 * jnp.floor(0.5 * k)) != 0)  # (−1)^k
     one = _materialised_one(x)
-    return sign_s * jnp.where(odd, c, s) / one, sign_c * jnp.where(odd, s, c) / one
+    # each output needs only its own polynomial (no quadrant swap), so neither is computed twice
+    s = sign * (r + r * r2 * _horner(r2, _SIN_C)) / one
+    c = sign * (1.0 + r2 * _horner(r2, _COS_C)) / one
+    return s, c
 
 
 @jax.custom_jvp
