@@ -509,7 +509,8 @@ def rollout_batch(
     With ``batch_plant=True`` every leaf of ``plant`` has shape (B,) as well (model-mismatch
     sweeps; pass the nominal model as ``ctrl``). Returns a ``Trajectory`` with a leading axis B
     on every field (t: (B, N+1)). Memory is O(B N): for large batches use
-    ``rollout_summary_batch``.
+    ``rollout_summary_batch``. Under ``vmap`` the ``locate_switches`` cond evaluates both
+    branches (about 3× the cost): leave it off for Monte-Carlo batches.
     """
     args, static = _prepare(plant, ref, K, x0s, ctrl, u_max, s_min, n_steps, locate_switches)
     return _trajectory_batch_jit(*args, **static, batch_plant=batch_plant)
