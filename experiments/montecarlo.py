@@ -14,7 +14,7 @@ Saturated runs locate the saturation switches (``--no-locate`` to skip: ~3× fas
 
 Writes DIR/montecarlo.json (configuration, criterion, gains, statistics per design and level),
 DIR/montecarlo.md (the table), DIR/montecarlo.npz (per-trajectory outcomes), and the plots
-DIR/montecarlo_cdf.png (CDFs of peak torque and final error per design) and
+DIR/montecarlo_cdf.png (CDFs of peak torque, final error and time saturated per design) and
 DIR/montecarlo_success_map.png (success over the (δ1, δ2) plane).
 """
 
@@ -102,16 +102,16 @@ def run_sweeps(params, ref, gains: dict, levels, sample: mc.Sample, *, n_steps: 
 
 
 def plot_cdfs(outcomes: dict, designs, levels, path) -> None:
-    fig, axes = plt.subplots(len(levels), 2, figsize=(11, 3.6 * len(levels)), squeeze=False,
+    fig, axes = plt.subplots(len(levels), 3, figsize=(16, 3.6 * len(levels)), squeeze=False,
                              constrained_layout=True)
     for i, lv in enumerate(levels):
         for name in designs:
             o = outcomes[(name, lv)]
             ok = ~(o.singular | o.nonfinite | o.fell)
-            for j, v in enumerate((o.peak_tau[ok], o.final_error[ok])):
-                if v.size == 0:
+            for j, v in enumerate((o.peak_tau[ok], o.final_error[ok], o.sat_fraction[ok])):
+                if v.size == 0 or (j == 2 and lv == "none"):
                     continue
-                v = np.sort(np.maximum(v, 1e-16))
+                v = np.sort(np.maximum(v, 1e-16) if j < 2 else v)
                 axes[i, j].step(v, np.arange(1, v.size + 1) / o.success.size, where="post",
                                 label=f"{name} ({100 * ok.mean():.0f}% flag-free)")
         sat = "unsaturated" if lv == "none" else f"|τ2| ≤ {lv} Nm"
@@ -119,6 +119,12 @@ def plot_cdfs(outcomes: dict, designs, levels, path) -> None:
                        ylabel="fraction of all trajectories", title=f"peak torque CDF, {sat}")
         axes[i, 1].set(xscale="log", xlabel="final error ‖x(T) − x_ref(T)‖∞ [rad, rad/s]",
                        ylabel="fraction of all trajectories", title=f"final error CDF, {sat}")
+        axes[i, 2].set(xlabel="fraction of the step with |τ2| = u_max",
+                       ylabel="fraction of all trajectories", title=f"time saturated CDF, {sat}",
+                       xlim=(0, 1))
+        if lv == "none":
+            axes[i, 2].text(0.5, 0.5, "no saturation", ha="center", va="center",
+                            transform=axes[i, 2].transAxes, color="0.4")
         for ax in axes[i]:
             ax.grid(alpha=0.3, which="both")
             ax.set_ylim(0, 1.02)
