@@ -174,7 +174,7 @@ def run_start(name, args, plant, ref, mus, poly, hull, x_train, x_held, log):
             f"{h['success_rate']:.2f} (±{args.u_max:g} Nm: {h['saturated']['success_rate']:.2f})"
             f", lowest saturation {low}")
     rec["history"] = {f: [getattr(h, f) for h in hist] for f in
-                      ("it", "loss", "peak_smooth", "peak_max", "peak_mean", "track", "failed",
+                      ("it", "loss", "peak_smooth", "peak_max", "peak_mean", "track", "failed", "K",
                        "margin", "step_s", "project_s", "sdp", "sdp_s", "accepted")}
     return rec, plot
 

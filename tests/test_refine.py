@@ -111,3 +111,29 @@ def test_alive_mask_detects_freeze():
     x = jnp.stack([jnp.arange(5.0)] * 4, axis=-1)
     x = x.at[3:].set(x[2])  # frozen from node 2 on
     np.testing.assert_array_equal(np.asarray(RF.alive_mask(x)), [1, 1, 1, 0, 0])
+
+
+def test_experiment_rejects_bad_arguments(tmp_path):
+    from experiments import refine as E
+
+    with pytest.raises(ValueError):
+        E.main(["--steps", "-1", "--out", str(tmp_path)])
+
+
+@pytest.mark.slow
+def test_experiment_writes_the_comparison(tmp_path):
+    import json
+
+    from experiments import refine as E
+
+    E.main(["--quick", "--start", "h2-sampling", "--steps", "2", "--train", "4",
+            "--heldout", "6", "--out", str(tmp_path)])
+    doc = json.loads((tmp_path / "refine.json").read_text())
+    for key in ("start", "tuned"):
+        g = doc[key]
+        assert len(g["K"]) == 4 and g["certificate_margin"] > 0 and g["outside_check"]["passed"]
+        for f in ("peak_tau_mean", "peak_tau_max", "success_rate", "final_error_mean",
+                  "lowest_saturation"):
+            assert f in g["heldout"]
+    assert len(doc["history"]["loss"]) == 3
+    assert (tmp_path / "refine.md").read_text().count("| h2-sampling |") == 2
