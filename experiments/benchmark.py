@@ -60,7 +60,7 @@ from jaxacro import reference as R  # noqa: E402
 from jaxacro import rollout as ro  # noqa: E402
 from jaxacro.fastmath import arctan, sincos  # noqa: E402
 
-STEP_LADDER = (48, 64, 80, 96, 112, 128, 160, 192, 256, 384, 512, 1024, 2048)
+STEP_LADDER = (64, 96, 128, 160, 192, 256, 384, 512, 1024, 2048)
 
 
 # --------------------------------------------------------------------------------------------
@@ -305,9 +305,9 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
     ref = R.pseudo_passive_step(P)
     K = np.asarray(design_gain(design, ref), dtype=float)
     Kj = jnp.asarray(K)
-    repeats = 3 if quick else 7
+    repeats = 2 if quick else 7
     n_acc = 4 if quick else 12
-    batches = [1, 16, 256, 1024, 4096, 8192] if quick else [
+    batches = [1, 16, 256, 1024, 4096] if quick else [
         1, 4, 16, 64, 256, 1024, 2048, 4096, 8192, 16384]
     B_max = max(batches)
 
@@ -322,7 +322,7 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
     log("scipy RK45 baseline ...")
     # per trajectory, the best of several repeats (robust to other load on the machine)
     times = np.full(n_acc, math.inf)
-    for _ in range(3 if quick else 5):
+    for _ in range(2 if quick else 5):
         for i, x0 in enumerate(x0_acc):
             t0 = time.perf_counter()
             res_i = scipy_final_state(loop, x0)

@@ -54,7 +54,7 @@ def test_best_time_and_markdown(tmp_path):
         "rows": [{"name": "scipy", "batch": 1, "steps": 50, "rollouts_per_s": 200.0,
                   "final_error": 1e-7}],
         "breakdown": [{"kernel": "k", "ns_per_stage_per_traj": 10.0,
-                       "fraction_of_closed_loop": 1.0}],
+                       "fraction_of_rollout": 1.0}],
     }
     bm.write_markdown(res, tmp_path / "b.md")
     assert "300×" in (tmp_path / "b.md").read_text()
