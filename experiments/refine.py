@@ -278,7 +278,7 @@ def main(argv=None):
     ap.add_argument("--polytope", default="hull", choices=["hull", "prism", "box"])
     ap.add_argument("--steps", type=int, default=None, help="iterations (default 60; quick 15)")
     ap.add_argument("--quick", action="store_true", help="small batches and few steps")
-    ap.add_argument("--train", type=int, default=None, help="training batch (default 32)")
+    ap.add_argument("--train", type=int, default=None, help="training batch (default 64; quick 16)")
     ap.add_argument("--heldout", type=int, default=None, help="held-out batch (default 256)")
     ap.add_argument("--seed", type=int, default=0, help="training seed; held-out uses seed+1")
     ap.add_argument("--lr", type=float, default=0.03)
@@ -294,7 +294,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.steps is None:
         args.steps = 15 if args.quick else 60
-    n_train = args.train or (16 if args.quick else 32)
+    n_train = args.train or (16 if args.quick else 64)
     n_held = args.heldout or (64 if args.quick else 256)
     if args.steps < 0 or n_train < 1 or n_held < 1:
         raise ValueError("--steps must be >= 0 and the batches non-empty")
