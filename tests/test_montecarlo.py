@@ -184,3 +184,18 @@ def test_cli_rejects_bad_input(tmp_path):
         exp.main(["--n", "0", "--out", str(tmp_path)])
     with pytest.raises(SystemExit):
         exp.main(["--designs", "nonsense", "--out", str(tmp_path)])
+
+
+@pytest.mark.parametrize("u_max", [None, 10.0])
+def test_single_trajectory_equals_experiments_simulate(ref, u_max):
+    """N = 1 reproduces ``experiments.simulate``'s run record (same rollout, same criterion)."""
+    from experiments import common as C
+
+    s = mc.draw(1, seed=2, dq_span=0.2)
+    o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=u_max, n_steps=N_STEPS)
+    tr = C.simulate(DEFAULT_PARAMS, ref, K_TEST, s.delta_dq[0], u_max, n_steps=N_STEPS)
+    rec = C.run_record(tr, C.reference_on(ref, np.asarray(tr.t)), u_max)
+    np.testing.assert_allclose(o.peak_tau[0], rec["peak_tau"], rtol=1e-12)
+    np.testing.assert_allclose(o.final_error[0], rec["final_error"], rtol=1e-10)
+    np.testing.assert_allclose(o.x0_error[0], rec["initial_error"], rtol=1e-12)
+    assert bool(o.success[0]) == rec["tracks"]
