@@ -7,7 +7,9 @@ For each start, :func:`jaxacro.refine.refine` reduces a smooth peak torque (plus
 over a training batch of initial errors by projected Adam through the rollout, every iterate
 certified on the vertices of ``--polytope``. Start and tuned gains are then compared on a
 separate held-out batch (another seed, the same distribution: velocity errors δ ~ U[±20%]²),
-unsaturated and with ±u_max (10 Nm) saturation. Writes DIR/refine.json (``start``, ``tuned``,
+unsaturated and with ±u_max (10 Nm) saturation. Default: all three starts, 60 steps, 64 training
+and 256 held-out cases (about 3 min on 2 cores); ``--quick``: h2-sampling only, 30 steps, 32 and
+128 cases (about 45 s). Writes DIR/refine.json (``start``, ``tuned``,
 ``history`` of the main start; ``starts`` with the same for every start) and DIR/refine.md with
 the comparison tables and figures.
 
@@ -274,12 +276,15 @@ def _table(records, u_max):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--start", default="all", choices=list(STARTS) + ["all"])
+    ap.add_argument("--start", default=None, choices=list(STARTS) + ["all"],
+                    help="start design (default: all; with --quick: h2-sampling)")
     ap.add_argument("--polytope", default="hull", choices=["hull", "prism", "box"])
-    ap.add_argument("--steps", type=int, default=None, help="iterations (default 60; quick 15)")
-    ap.add_argument("--quick", action="store_true", help="small batches and few steps")
-    ap.add_argument("--train", type=int, default=None, help="training batch (default 64; quick 16)")
-    ap.add_argument("--heldout", type=int, default=None, help="held-out batch (default 256)")
+    ap.add_argument("--steps", type=int, default=None, help="iterations (default 60; quick 30)")
+    ap.add_argument("--quick", action="store_true",
+                    help="h2-sampling only, 30 steps, 32 training and 128 held-out cases")
+    ap.add_argument("--train", type=int, default=None, help="training batch (default 64; quick 32)")
+    ap.add_argument("--heldout", type=int, default=None,
+                    help="held-out batch (default 256; quick 128)")
     ap.add_argument("--seed", type=int, default=0, help="training seed; held-out uses seed+1")
     ap.add_argument("--lr", type=float, default=0.03)
     ap.add_argument("--w-track", type=float, default=0.1, dest="w_track")
@@ -293,9 +298,11 @@ def main(argv=None):
     cli.add_params_argument(ap)
     args = ap.parse_args(argv)
     if args.steps is None:
-        args.steps = 15 if args.quick else 60
-    n_train = args.train or (16 if args.quick else 64)
-    n_held = args.heldout or (64 if args.quick else 256)
+        args.steps = 30 if args.quick else 60
+    if args.start is None:
+        args.start = "h2-sampling" if args.quick else "all"
+    n_train = args.train or (32 if args.quick else 64)
+    n_held = args.heldout or (128 if args.quick else 256)
     if args.steps < 0 or n_train < 1 or n_held < 1:
         raise ValueError("--steps must be >= 0 and the batches non-empty")
     out = cli.out_dir(args.out)
