@@ -3,6 +3,12 @@
 Reproduces and extends M. Anderle, S. Čelikovský, D. Henrion, J. Zikmund, "Advanced LMI based
 analysis and design for Acrobot walking", Int. J. Control 83(8), 2010.
 
+Modules, one idea each: ``model`` (the Acrobot), ``coords`` (ξ = T(x), α, β), ``reference``
+(the pseudo-passive step), ``errordyn`` (μ(t), A(μ)), ``polytopes`` and ``lmi`` (designs and
+certificates), ``rollout`` (the batched closed loop), ``montecarlo`` (robustness sweeps),
+``refine`` (certified gradient refinement) and ``fastmath`` (vectorisable float64 sin/cos/arctan).
+``jaxacro.plotting`` (matplotlib) is not imported here.
+
 Importing jaxacro turns on float64 in JAX (gains reach 1e5 and LMI margins are small).
 """
 
@@ -12,22 +18,44 @@ jax.config.update("jax_enable_x64", True)
 
 from . import coords as coords  # noqa: E402
 from . import errordyn as errordyn  # noqa: E402
+from . import fastmath as fastmath  # noqa: E402
+from . import lmi as lmi  # noqa: E402
 from . import model as model  # noqa: E402
+from . import montecarlo as montecarlo  # noqa: E402
+from . import polytopes as polytopes  # noqa: E402
 from . import reference as reference  # noqa: E402
+from . import refine as refine  # noqa: E402
+from . import rollout as rollout  # noqa: E402
+from .lmi import Certificate as Certificate  # noqa: E402
+from .lmi import LMIResult as LMIResult  # noqa: E402
+from .lmi import certify as certify  # noqa: E402
 from .model import DEFAULT_PARAMS as DEFAULT_PARAMS  # noqa: E402
 from .model import Params as Params  # noqa: E402
 from .reference import Reference as Reference  # noqa: E402
 from .reference import pseudo_passive_step as pseudo_passive_step  # noqa: E402
+from .rollout import Trajectory as Trajectory  # noqa: E402
+from .rollout import rollout_batch as rollout_batch  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
     "DEFAULT_PARAMS",
+    "Certificate",
+    "LMIResult",
     "Params",
     "Reference",
+    "Trajectory",
+    "certify",
     "coords",
     "errordyn",
+    "fastmath",
+    "lmi",
     "model",
+    "montecarlo",
+    "polytopes",
     "pseudo_passive_step",
     "reference",
+    "refine",
+    "rollout",
+    "rollout_batch",
 ]
