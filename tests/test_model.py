@@ -1,5 +1,6 @@
 """The Acrobot model (SPEC §1) against independent references: Lagrangian, energy, scipy."""
 
+import functools
 import json
 
 import jax
@@ -18,6 +19,20 @@ def _random_states(n, seed=0):
     q = rng.uniform([-1.0, 1.5], [1.0, 4.8], size=(n, 2))
     dq = rng.uniform(-8, 8, size=(n, 2))
     return np.concatenate([q, dq], axis=1)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _rk4(f, x0, h, n):
+    """x(n h) by n fixed steps of classical RK4 for dx/dt = f(x)."""
+
+    def step(x, _):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), None
+
+    return jax.lax.scan(step, x0, None, length=n)[0]
 
 
 def test_dynamics_match_euler_lagrange_by_autodiff():
@@ -46,17 +61,8 @@ def test_dynamics_match_euler_lagrange_by_autodiff():
 def test_energy_conserved_rk4_long_rollout():
     """Unforced motion over 5 s of fixed-step RK4 (h = 1e-4 s): relative energy drift < 1e-9."""
     f = jax.jit(lambda x: dynamics(P, x, 0.0))
-    h, n = 1e-4, 50_000
-
-    def step(x, _):
-        k1 = f(x)
-        k2 = f(x + 0.5 * h * k1)
-        k3 = f(x + 0.5 * h * k2)
-        k4 = f(x + h * k3)
-        return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), None
-
     x0 = jnp.array([-0.3, np.pi + 0.4, 2.0, -3.0])
-    xT, _ = jax.jit(lambda x: jax.lax.scan(step, x, None, length=n))(x0)
+    xT = _rk4(f, x0, 1e-4, 50_000)
     e0, eT = float(energy(P, x0)), float(energy(P, xT))
     assert abs(eT - e0) / abs(e0) < 1e-9
 
@@ -78,16 +84,7 @@ def test_unforced_motion_matches_solve_ivp_and_conserves_energy():
     assert np.max(np.abs(e - e[0])) / abs(e[0]) < 1e-8
 
     # Independent integrator: fixed-step RK4 agrees with the adaptive solution at t = 2 s.
-    h, n = 2e-4, 10_000
-
-    def step(x, _):
-        k1 = f(x)
-        k2 = f(x + 0.5 * h * k1)
-        k3 = f(x + 0.5 * h * k2)
-        k4 = f(x + h * k3)
-        return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), None
-
-    xT, _ = jax.lax.scan(step, jnp.asarray(x0), None, length=n)
+    xT = _rk4(f, jnp.asarray(x0), 2e-4, 10_000)
     np.testing.assert_allclose(xT, sol.y[:, -1], atol=1e-7)
 
 
