@@ -219,13 +219,3 @@ def test_initial_state_and_validation(ref):
         RO.rollout(DEFAULT_PARAMS, ref, GAINS["box"], x0, u_max=-1.0)
     with pytest.raises(ValueError, match="n_steps"):
         RO.rollout(DEFAULT_PARAMS, ref, GAINS["box"], x0, n_steps=0)
-
-
-def test_sincos_matches_numpy():
-    x = np.concatenate([np.linspace(-20, 20, 400001),
-                        np.random.default_rng(2).uniform(-1e3, 1e3, 10000)])
-    s, c = jax.jit(RO.sincos)(jnp.asarray(x))
-    np.testing.assert_allclose(s, np.sin(x), rtol=0, atol=3e-16)
-    np.testing.assert_allclose(c, np.cos(x), rtol=0, atol=3e-16)
-    ds = jax.vmap(jax.grad(lambda v: RO.sincos(v)[0]))(jnp.asarray(x[::100]))
-    np.testing.assert_allclose(ds, np.cos(x[::100]), rtol=0, atol=1e-13)

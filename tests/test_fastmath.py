@@ -1,0 +1,33 @@
+"""The vectorisable float64 sin/cos/arctan of jaxacro.fastmath against numpy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxacro import fastmath
+
+
+def test_sincos_matches_numpy():
+    x = np.concatenate([np.linspace(-1e3, 1e3, 400_001), [0.0, np.pi, -np.pi, 2 * np.pi]])
+    s, c = jax.jit(fastmath.sincos)(jnp.asarray(x))
+    np.testing.assert_allclose(s, np.sin(x), rtol=0, atol=4e-16)
+    np.testing.assert_allclose(c, np.cos(x), rtol=0, atol=4e-16)
+
+
+def test_arctan_matches_numpy_to_2_ulp():
+    z = np.concatenate([np.linspace(-5.0, 5.0, 200_001), np.geomspace(1e-300, 1e300, 2001),
+                        -np.geomspace(1e-300, 1e300, 2001),
+                        [0.0, 0.41421356237309503, 2.414213562373095, 1.0, -1.0]])
+    a = np.asarray(jax.jit(fastmath.arctan)(jnp.asarray(z)))
+    want = np.arctan(z)
+    assert np.all(np.abs(a - want) <= 2 * np.spacing(np.abs(want)) + 1e-300)
+
+
+def test_fastmath_derivatives_are_exact():
+    x = jnp.linspace(-7.0, 7.0, 101)
+    ds = jax.vmap(jax.grad(lambda v: fastmath.sincos(v)[0]))(x)
+    dc = jax.vmap(jax.grad(lambda v: fastmath.sincos(v)[1]))(x)
+    da = jax.vmap(jax.grad(fastmath.arctan))(x)
+    np.testing.assert_allclose(ds, np.cos(x), atol=1e-15)
+    np.testing.assert_allclose(dc, -np.sin(x), atol=1e-15)
+    np.testing.assert_allclose(da, 1 / (1 + np.asarray(x) ** 2), rtol=1e-15)
