@@ -39,8 +39,10 @@ import os
 if __name__ == "__main__" and "host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     # One XLA CPU device per core (set before JAX starts its backend), so that a batch can be
     # split over the cores; the single-device rows are measured as well.
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
-                               f"device_count={os.cpu_count() or 1}").strip()
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
+        f"device_count={os.cpu_count() or 1}"
+    ).strip()
 
 import argparse  # noqa: E402
 import math  # noqa: E402
@@ -100,8 +102,12 @@ class NumpyClosedLoop:
         i = min(max(int(t / self.h), 0), self.n - 1)
         s = t / self.h - i
         s2, s3 = s * s, s * s * s
-        return ((2 * s3 - 3 * s2 + 1) * self.xi[i] + (s3 - 2 * s2 + s) * self.h * self.dxi[i]
-                + (-2 * s3 + 3 * s2) * self.xi[i + 1] + (s3 - s2) * self.h * self.dxi[i + 1])
+        return (
+            (2 * s3 - 3 * s2 + 1) * self.xi[i]
+            + (s3 - 2 * s2 + s) * self.h * self.dxi[i]
+            + (-2 * s3 + 3 * s2) * self.xi[i + 1]
+            + (s3 - s2) * self.h * self.dxi[i + 1]
+        )
 
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
         q1, q2, dq1, dq2 = x
@@ -117,8 +123,12 @@ class NumpyClosedLoop:
         branch = 0.5 * q2 + math.atan((k - 1) * s2 / ((1 + k) + (1 - k) * c2))
         xi1 = q1 + 0.5 * q2 + self.c * branch
         xr = self.xi_ref(t)
-        e = (xi1 - xr[0], d11 * dq1 + d12 * dq2 - xr[1], g4 * s1 + g5 * s12 - xr[2],
-             r1 * dq1 + r2 * dq2 - xr[3])
+        e = (
+            xi1 - xr[0],
+            d11 * dq1 + d12 * dq2 - xr[1],
+            g4 * s1 + g5 * s12 - xr[2],
+            r1 * dq1 + r2 * dq2 - xr[3],
+        )
         alpha = (d11 * r2 - d12 * r1) / det
         hh = t3 * s2
         f1 = hh * (2 * dq1 * dq2 + dq2 * dq2) + g4 * s1 + g5 * s12
@@ -135,8 +145,9 @@ class NumpyClosedLoop:
 
 def scipy_final_state(loop: NumpyClosedLoop, x0, method="RK45", rtol=1e-8, atol=1e-10):
     """x(T) of one trajectory by ``solve_ivp``; returns (x(T) (4,), number of RHS evaluations)."""
-    sol = solve_ivp(loop, (0.0, loop.T), np.asarray(x0, dtype=float), method=method,
-                    rtol=rtol, atol=atol)
+    sol = solve_ivp(
+        loop, (0.0, loop.T), np.asarray(x0, dtype=float), method=method, rtol=rtol, atol=atol
+    )
     if not sol.success:
         raise ValueError(f"solve_ivp failed: {sol.message}")
     return sol.y[:, -1], int(sol.nfev)
@@ -228,12 +239,14 @@ def _stripped_kernels(P, ref, K):
     def closed_loop(x, xr):  # the rollout's fused controller + plant kernel
         return ro.closed_loop_field(P, x, xr, K)
 
-    return {"2 sincos per stage (fastmath)": trig_only,
-            "2 sincos per stage (jnp.sin/cos)": trig_jnp,
-            "1 arctan per stage (fastmath)": atan_fast,
-            "1 arctan per stage (jnp.arctan)": atan_jnp,
-            "plant only (open loop τ2 = 0, fastmath trig)": plant_only,
-            "closed-loop kernel only (no flags / summary)": closed_loop}
+    return {
+        "2 sincos per stage (fastmath)": trig_only,
+        "2 sincos per stage (jnp.sin/cos)": trig_jnp,
+        "1 arctan per stage (fastmath)": atan_fast,
+        "1 arctan per stage (jnp.arctan)": atan_jnp,
+        "plant only (open loop τ2 = 0, fastmath trig)": plant_only,
+        "closed-loop kernel only (no flags / summary)": closed_loop,
+    }
 
 
 def breakdown(P, ref, K, x0s, n_steps: int, repeats: int) -> list[dict]:
@@ -248,19 +261,35 @@ def breakdown(P, ref, K, x0s, n_steps: int, repeats: int) -> list[dict]:
         return ro.rollout_summary_batch(P, ref, Kj, x0s, n_steps=n_steps).x_final
 
     t = best_time(full, repeats)
-    out = [{"kernel": "full rollout (rollout_summary_batch: kernel + flags + summary)",
-            "ns_per_stage_per_traj": t / (4 * n_steps * B) * 1e9, "rollouts_per_s": B / t}]
+    out = [
+        {
+            "kernel": "full rollout (rollout_summary_batch: kernel + flags + summary)",
+            "ns_per_stage_per_traj": t / (4 * n_steps * B) * 1e9,
+            "rollouts_per_s": B / t,
+        }
+    ]
     for name, field in _stripped_kernels(P, ref, jnp.asarray(K)).items():
         fn = jax.jit(lambda x0s, f=field: _rk4_scan(f, x0s, n_steps, ref.T, inputs))
         t = best_time(lambda fn=fn: fn(x0s), repeats)
-        out.append({"kernel": name, "ns_per_stage_per_traj": t / (4 * n_steps * B) * 1e9,
-                    "rollouts_per_s": B / t})
-    lookup = jax.jit(lambda: jax.vmap(lambda t: R.reference_xi(ref, t))(
-        ro.stage_times(ref, n_steps)))
+        out.append(
+            {
+                "kernel": name,
+                "ns_per_stage_per_traj": t / (4 * n_steps * B) * 1e9,
+                "rollouts_per_s": B / t,
+            }
+        )
+    lookup = jax.jit(
+        lambda: jax.vmap(lambda t: R.reference_xi(ref, t))(ro.stage_times(ref, n_steps))
+    )
     t = best_time(lookup, repeats)
-    out.append({"kernel": "reference lookup (once per batch, all stages)",
-                "ns_per_stage_per_traj": t / (4 * n_steps * B) * 1e9, "rollouts_per_s": None,
-                "seconds_per_batch": t})
+    out.append(
+        {
+            "kernel": "reference lookup (once per batch, all stages)",
+            "ns_per_stage_per_traj": t / (4 * n_steps * B) * 1e9,
+            "rollouts_per_s": None,
+            "seconds_per_batch": t,
+        }
+    )
     return out
 
 
@@ -287,7 +316,8 @@ def where_time_goes(bd: list[dict], n_steps: int) -> str:
         f"solve in closed form) adds about {max(kern - plant, 0):.1f} ns. The reference ξ_ref "
         f"is looked up once per batch for all stage times ({look['seconds_per_batch'] * 1e3:.2f}"
         f" ms per batch), not per trajectory. Stripped kernels include the scan's own cost, so "
-        f"the parts do not add up exactly.")
+        f"the parts do not add up exactly."
+    )
 
 
 def _shard(x0s):
@@ -299,16 +329,18 @@ def _shard(x0s):
     return jax.device_put(x0s, NamedSharding(mesh, PartitionSpec("batch", None)))
 
 
-def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 0,
-                  log=print) -> dict:
+def run_benchmark(
+    quick: bool = False, design: str = "h2-sampling", seed: int = 0, log=print
+) -> dict:
     P = model.DEFAULT_PARAMS
     ref = R.pseudo_passive_step(P)
     K = np.asarray(design_gain(design, ref), dtype=float)
     Kj = jnp.asarray(K)
     repeats = 2 if quick else 7
     n_acc = 4 if quick else 12
-    batches = [1, 16, 256, 1024, 4096] if quick else [
-        1, 4, 16, 64, 256, 1024, 2048, 4096, 8192, 16384]
+    batches = (
+        [1, 16, 256, 1024, 4096] if quick else [1, 4, 16, 64, 256, 1024, 2048, 4096, 8192, 16384]
+    )
     B_max = max(batches)
 
     # accuracy set and the scipy baseline
@@ -316,8 +348,10 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
     x0_all = np.asarray(ro.initial_state(ref, deltas))
     x0_acc = x0_all[:n_acc]
     loop = NumpyClosedLoop(P, ref, K)
-    log(f"design {design}, K = {np.array2string(K, precision=6)}; "
-        f"tight solutions (DOP853, rtol 1e-12) of {n_acc} trajectories ...")
+    log(
+        f"design {design}, K = {np.array2string(K, precision=6)}; "
+        f"tight solutions (DOP853, rtol 1e-12) of {n_acc} trajectories ..."
+    )
     x_tight = np.array([scipy_final_state(loop, x0, "DOP853", 1e-12, 1e-12)[0] for x0 in x0_acc])
     log("scipy RK45 baseline ...")
     # per trajectory, the best of several repeats (robust to other load on the machine)
@@ -347,33 +381,61 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
             n_match = n
             break
     err_jax = ladder[-1]["final_error"]
-    log(f"scipy RK45: {rate_scipy:.1f} rollouts/s, mean nfev {np.mean(nfev):.0f}, "
+    log(
+        f"scipy RK45: {rate_scipy:.1f} rollouts/s, mean nfev {np.mean(nfev):.0f}, "
         f"final error {err_scipy:.2e}; JAX RK4 matched at {n_match} steps "
-        f"(final error {err_jax:.2e})")
+        f"(final error {err_jax:.2e})"
+    )
 
-    rows = [{"name": "scipy_rk45_one_at_a_time", "batch": 1,
-             "steps": float(np.mean(nfev)) / 6, "nfev": float(np.mean(nfev)),
-             "rollouts_per_s": rate_scipy, "final_error": err_scipy}]
+    rows = [
+        {
+            "name": "scipy_rk45_one_at_a_time",
+            "batch": 1,
+            "steps": float(np.mean(nfev)) / 6,
+            "nfev": float(np.mean(nfev)),
+            "rollouts_per_s": rate_scipy,
+            "final_error": err_scipy,
+        }
+    ]
     for B in batches:
         x0s = jnp.asarray(x0_all[:B])
+
         def fn(x0s=x0s):
             return ro.rollout_summary_batch(P, ref, Kj, x0s, n_steps=n_match).x_final
 
         t = best_time(fn, repeats, number=max(1, 256 // B) if B < 256 else 1)
-        rows.append({"name": "jax_rk4_batched", "batch": B, "steps": n_match,
-                     "rollouts_per_s": B / t, "final_error": err_jax, "seconds": t})
+        rows.append(
+            {
+                "name": "jax_rk4_batched",
+                "batch": B,
+                "steps": n_match,
+                "rollouts_per_s": B / t,
+                "final_error": err_jax,
+                "seconds": t,
+            }
+        )
         log(f"  batch {B:6d}: {B / t:12.1f} rollouts/s  ({B / t / rate_scipy:8.1f}× scipy)")
         x0sh = _shard(x0s) if B >= 1024 else None
         if x0sh is not None:  # the same batch split over the CPU devices (one thread each)
+
             def fsh(x0sh=x0sh):
                 return ro.rollout_summary_batch(P, ref, Kj, x0sh, n_steps=n_match).x_final
 
             t = best_time(fsh, repeats)
-            rows.append({"name": f"jax_rk4_batched_{jax.local_device_count()}_devices",
-                         "batch": B, "steps": n_match, "rollouts_per_s": B / t,
-                         "final_error": err_jax, "seconds": t})
-            log(f"  batch {B:6d} on {jax.local_device_count()} devices: {B / t:12.1f} rollouts/s"
-                f"  ({B / t / rate_scipy:8.1f}× scipy)")
+            rows.append(
+                {
+                    "name": f"jax_rk4_batched_{jax.local_device_count()}_devices",
+                    "batch": B,
+                    "steps": n_match,
+                    "rollouts_per_s": B / t,
+                    "final_error": err_jax,
+                    "seconds": t,
+                }
+            )
+            log(
+                f"  batch {B:6d} on {jax.local_device_count()} devices: {B / t:12.1f} rollouts/s"
+                f"  ({B / t / rate_scipy:8.1f}× scipy)"
+            )
     best = max(r["rollouts_per_s"] for r in rows if r["name"].startswith("jax_rk4_batched"))
 
     # gradient of a batch loss with respect to K against one forward batch (B = 1024)
@@ -388,8 +450,10 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
     grad = jax.jit(jax.grad(loss))
     t_fwd = best_time(lambda: fwd(Kj), repeats)
     t_grad = best_time(lambda: grad(Kj), repeats)
-    log(f"gradient of a {Bg}-trajectory loss: {t_grad * 1e3:.1f} ms = "
-        f"{t_grad / t_fwd:.2f}× the forward batch ({t_fwd * 1e3:.1f} ms)")
+    log(
+        f"gradient of a {Bg}-trajectory loss: {t_grad * 1e3:.1f} ms = "
+        f"{t_grad / t_fwd:.2f}× the forward batch ({t_fwd * 1e3:.1f} ms)"
+    )
 
     # where the time goes
     Bb = 4096 if not quick else 1024
@@ -401,22 +465,39 @@ def run_benchmark(quick: bool = False, design: str = "h2-sampling", seed: int = 
     log(notes)
 
     return {
-        "machine": {"cpus": os.cpu_count(), "devices": jax.local_device_count(),
-                    "platform": platform.platform(),
-                    "processor": platform.processor(), "jax": jax.__version__,
-                    "backend": jax.default_backend()},
-        "design": design, "K": K, "u_max": None, "delta_span": 0.2, "seed": seed,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "devices": jax.local_device_count(),
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "jax": jax.__version__,
+            "backend": jax.default_backend(),
+        },
+        "design": design,
+        "K": K,
+        "u_max": None,
+        "delta_span": 0.2,
+        "seed": seed,
         "quick": quick,
-        "baseline": {"method": "solve_ivp RK45", "rtol": 1e-8, "atol": 1e-10,
-                     "trajectories": n_acc, "seconds_per_trajectory": t_scipy,
-                     "mean_nfev": float(np.mean(nfev)), "final_error": err_scipy},
+        "baseline": {
+            "method": "solve_ivp RK45",
+            "rtol": 1e-8,
+            "atol": 1e-10,
+            "trajectories": n_acc,
+            "seconds_per_trajectory": t_scipy,
+            "mean_nfev": float(np.mean(nfev)),
+            "final_error": err_scipy,
+        },
         "tight_reference": {"method": "solve_ivp DOP853", "rtol": 1e-12, "atol": 1e-12},
-        "jax": {"integrator": "fixed-step RK4 (lax.scan, vmap)", "steps": n_match,
-                "final_error": err_jax, "step_ladder": ladder},
+        "jax": {
+            "integrator": "fixed-step RK4 (lax.scan, vmap)",
+            "steps": n_match,
+            "final_error": err_jax,
+            "step_ladder": ladder,
+        },
         "rows": rows,
         "speedup_vs_scipy": best / rate_scipy,
-        "gradient": {"batch": Bg, "forward_s": t_fwd, "grad_s": t_grad,
-                     "ratio": t_grad / t_fwd},
+        "gradient": {"batch": Bg, "forward_s": t_fwd, "grad_s": t_grad, "ratio": t_grad / t_fwd},
         "breakdown": bd,
         "notes": notes,
     }
@@ -448,28 +529,43 @@ def write_markdown(res: dict, path) -> None:
     ]
     rs = 1 / b["seconds_per_trajectory"]
     for r in res["rows"]:
-        lines.append(f"| {r['name']} | {r['batch']} | {r['steps']:.0f} | "
-                     f"{r['rollouts_per_s']:.1f} | {r['rollouts_per_s'] / rs:.1f} | "
-                     f"{r['final_error']:.2e} |")
-    lines += ["", "## Step ladder (matched accuracy)", "", "| RK4 steps | final error |",
-              "|---:|---:|"]
+        lines.append(
+            f"| {r['name']} | {r['batch']} | {r['steps']:.0f} | "
+            f"{r['rollouts_per_s']:.1f} | {r['rollouts_per_s'] / rs:.1f} | "
+            f"{r['final_error']:.2e} |"
+        )
+    lines += [
+        "",
+        "## Step ladder (matched accuracy)",
+        "",
+        "| RK4 steps | final error |",
+        "|---:|---:|",
+    ]
     lines += [f"| {r['steps']} | {r['final_error']:.2e} |" for r in res["jax"]["step_ladder"]]
-    lines += ["", "## Where the time goes", "",
-              "Stripped-down kernels in the rollout's scan structure (RK4, vmap), "
-              "ns per RK4 stage per trajectory:", "",
-              "| kernel | ns / stage / trajectory | fraction of the full rollout |",
-              "|---|---:|---:|"]
+    lines += [
+        "",
+        "## Where the time goes",
+        "",
+        "Stripped-down kernels in the rollout's scan structure (RK4, vmap), "
+        "ns per RK4 stage per trajectory:",
+        "",
+        "| kernel | ns / stage / trajectory | fraction of the full rollout |",
+        "|---|---:|---:|",
+    ]
     for r in res["breakdown"]:
-        lines.append(f"| {r['kernel']} | {r['ns_per_stage_per_traj']:.2f} | "
-                     f"{r['fraction_of_rollout']:.2f} |")
+        lines.append(
+            f"| {r['kernel']} | {r['ns_per_stage_per_traj']:.2f} | {r['fraction_of_rollout']:.2f} |"
+        )
     lines += ["", res.get("notes", "")]
     path.write_text("\n".join(lines) + "\n")
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(
-        prog="python -m experiments.benchmark", description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        prog="python -m experiments.benchmark",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--quick", action="store_true", help="smoke run (under about a minute)")
     parser.add_argument("--design", default="h2-sampling", help="design whose gain is used")
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial errors")
@@ -479,8 +575,10 @@ def main(argv: list[str] | None = None) -> dict:
     res = run_benchmark(args.quick, args.design, args.seed)
     cli.write_json(out / "benchmark.json", res)
     write_markdown(res, out / "benchmark.md")
-    print(f"speedup vs scipy: {res['speedup_vs_scipy']:.0f}×; gradient/forward "
-          f"{res['gradient']['ratio']:.2f}; wrote {out / 'benchmark.json'}")
+    print(
+        f"speedup vs scipy: {res['speedup_vs_scipy']:.0f}×; gradient/forward "
+        f"{res['gradient']['ratio']:.2f}; wrote {out / 'benchmark.json'}"
+    )
     return res
 
 

@@ -20,9 +20,16 @@ from experiments import common as C
 from jaxacro import plotting
 
 
-def make_figures(params, name: str = "h2-sampling", delta=C.PAPER_DELTA, u_max=C.PAPER_UMAX,
-                 out=None, n_frames: int = 60, gains_dir=None,
-                 n_steps: int = C.SIM_N_STEPS) -> list:
+def make_figures(
+    params,
+    name: str = "h2-sampling",
+    delta=C.PAPER_DELTA,
+    u_max=C.PAPER_UMAX,
+    out=None,
+    n_frames: int = 60,
+    gains_dir=None,
+    n_steps: int = C.SIM_N_STEPS,
+) -> list:
     ref = C.reference(params)
     K = C.gain(params, name, gains_dir if gains_dir is not None else out)
     tr_u = C.simulate(params, ref, K, delta, None, n_steps)
@@ -37,18 +44,28 @@ def make_figures(params, name: str = "h2-sampling", delta=C.PAPER_DELTA, u_max=C
     f2 = plotting.singular_set_figure(params, paths, out / "fig2_singular_set.png")
     t = np.asarray(tr_s.t)
     title = f"{name}, {u_txt}, δ = ({delta[0]:g}, {delta[1]:g}): actual vs reference"
-    f15 = plotting.walking_animation(params, t, np.asarray(tr_s.x), C.reference_on(ref, t),
-                                     out / "fig15_walking.gif", title=title, n_frames=n_frames)
+    f15 = plotting.walking_animation(
+        params,
+        t,
+        np.asarray(tr_s.x),
+        C.reference_on(ref, t),
+        out / "fig15_walking.gif",
+        title=title,
+        n_frames=n_frames,
+    )
     return [f2, f15]
 
 
 def main(argv: list[str] | None = None) -> list:
     parser = argparse.ArgumentParser(
-        prog="python -m experiments.figures", description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        prog="python -m experiments.figures",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--design", default="h2-sampling", help=f"one of {', '.join(C.DESIGNS)}")
-    parser.add_argument("--delta", nargs=2, type=float, default=list(C.PAPER_DELTA),
-                        metavar=("D1", "D2"))
+    parser.add_argument(
+        "--delta", nargs=2, type=float, default=list(C.PAPER_DELTA), metavar=("D1", "D2")
+    )
     parser.add_argument("--umax", default=str(C.PAPER_UMAX), help="[Nm] or 'none'")
     parser.add_argument("--frames", type=int, default=60, help="GIF frames (default 60)")
     cli.add_params_argument(parser)

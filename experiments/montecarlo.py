@@ -86,9 +86,20 @@ def _level_name(u) -> str:
     return "none" if u is None else f"{u:g}"
 
 
-def run_sweeps(params, ref, gains: dict, levels, sample: mc.Sample, *, n_steps: int,
-               chunk: int, rho: float, tol: float, locate: bool = True,
-               verbose: bool = True) -> dict:
+def run_sweeps(
+    params,
+    ref,
+    gains: dict,
+    levels,
+    sample: mc.Sample,
+    *,
+    n_steps: int,
+    chunk: int,
+    rho: float,
+    tol: float,
+    locate: bool = True,
+    verbose: bool = True,
+) -> dict:
     """{(design, level name): Outcome} for every design and saturation level."""
     out = {}
     for name, K in gains.items():
@@ -96,14 +107,25 @@ def run_sweeps(params, ref, gains: dict, levels, sample: mc.Sample, *, n_steps: 
             label = f"{name:12s} u_max={_level_name(u):>5s}"
             prog = mc.progress_printer(label) if verbose else None
             out[(name, _level_name(u))] = mc.evaluate(
-                params, ref, K, sample, u_max=u, n_steps=n_steps, locate_switches=locate,
-                chunk=chunk, rho=rho, tol=tol, progress=prog)
+                params,
+                ref,
+                K,
+                sample,
+                u_max=u,
+                n_steps=n_steps,
+                locate_switches=locate,
+                chunk=chunk,
+                rho=rho,
+                tol=tol,
+                progress=prog,
+            )
     return out
 
 
 def plot_cdfs(outcomes: dict, designs, levels, path) -> None:
-    fig, axes = plt.subplots(len(levels), 3, figsize=(16, 3.6 * len(levels)), squeeze=False,
-                             constrained_layout=True)
+    fig, axes = plt.subplots(
+        len(levels), 3, figsize=(16, 3.6 * len(levels)), squeeze=False, constrained_layout=True
+    )
     for i, lv in enumerate(levels):
         for name in designs:
             o = outcomes[(name, lv)]
@@ -112,33 +134,64 @@ def plot_cdfs(outcomes: dict, designs, levels, path) -> None:
                 if v.size == 0 or (j == 2 and lv == "none"):
                     continue
                 v = np.sort(np.maximum(v, 1e-16) if j < 2 else v)
-                axes[i, j].step(v, np.arange(1, v.size + 1) / o.success.size, where="post",
-                                label=f"{name} ({100 * ok.mean():.0f}% flag-free)")
+                axes[i, j].step(
+                    v,
+                    np.arange(1, v.size + 1) / o.success.size,
+                    where="post",
+                    label=f"{name} ({100 * ok.mean():.0f}% flag-free)",
+                )
         sat = "unsaturated" if lv == "none" else f"|τ2| ≤ {lv} Nm"
-        axes[i, 0].set(xscale="log", xlabel="peak |τ2| over the step [Nm]",
-                       ylabel="fraction of all trajectories", title=f"peak torque CDF, {sat}")
-        axes[i, 1].set(xscale="log", xlabel="final error ‖x(T) − x_ref(T)‖∞ [rad, rad/s]",
-                       ylabel="fraction of all trajectories", title=f"final error CDF, {sat}")
-        axes[i, 2].set(xlabel="fraction of the step with |τ2| = u_max",
-                       ylabel="fraction of all trajectories", title=f"time saturated CDF, {sat}",
-                       xlim=(0, 1))
+        axes[i, 0].set(
+            xscale="log",
+            xlabel="peak |τ2| over the step [Nm]",
+            ylabel="fraction of all trajectories",
+            title=f"peak torque CDF, {sat}",
+        )
+        axes[i, 1].set(
+            xscale="log",
+            xlabel="final error ‖x(T) − x_ref(T)‖∞ [rad, rad/s]",
+            ylabel="fraction of all trajectories",
+            title=f"final error CDF, {sat}",
+        )
+        axes[i, 2].set(
+            xlabel="fraction of the step with |τ2| = u_max",
+            ylabel="fraction of all trajectories",
+            title=f"time saturated CDF, {sat}",
+            xlim=(0, 1),
+        )
         if lv == "none":
-            axes[i, 2].text(0.5, 0.5, "no saturation", ha="center", va="center",
-                            transform=axes[i, 2].transAxes, color="0.4")
+            axes[i, 2].text(
+                0.5,
+                0.5,
+                "no saturation",
+                ha="center",
+                va="center",
+                transform=axes[i, 2].transAxes,
+                color="0.4",
+            )
         for ax in axes[i]:
             ax.grid(alpha=0.3, which="both")
             ax.set_ylim(0, 1.02)
         axes[i, 1].legend(fontsize=8, loc="upper left")
-    fig.suptitle("Monte-Carlo sweep: CDFs over flag-free trajectories (curves end below 1 "
-                 "by the flagged fraction)")
+    fig.suptitle(
+        "Monte-Carlo sweep: CDFs over flag-free trajectories (curves end below 1 "
+        "by the flagged fraction)"
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def plot_success_map(outcomes: dict, sample: mc.Sample, designs, levels, path) -> None:
     nd = len(designs)
-    fig, axes = plt.subplots(len(levels), nd, figsize=(3.2 * nd + 0.5, 3.3 * len(levels)),
-                             squeeze=False, sharex=True, sharey=True, constrained_layout=True)
+    fig, axes = plt.subplots(
+        len(levels),
+        nd,
+        figsize=(3.2 * nd + 0.5, 3.3 * len(levels)),
+        squeeze=False,
+        sharex=True,
+        sharey=True,
+        constrained_layout=True,
+    )
     d = 100 * sample.delta_dq
     size = max(1.0, min(12.0, 6000.0 / sample.n))
     for i, lv in enumerate(levels):
@@ -147,9 +200,11 @@ def plot_success_map(outcomes: dict, sample: mc.Sample, designs, levels, path) -
             ax = axes[i, j]
             flagged = o.singular | o.nonfinite | o.fell
             miss = ~flagged & ~o.success
-            for mask, col, lab in ((o.success, "tab:green", "success"),
-                                   (miss, "tab:orange", "final error > initial"),
-                                   (flagged, "tab:red", "flagged")):
+            for mask, col, lab in (
+                (o.success, "tab:green", "success"),
+                (miss, "tab:orange", "final error > initial"),
+                (flagged, "tab:red", "flagged"),
+            ):
                 ax.scatter(d[mask, 0], d[mask, 1], s=size, c=col, label=lab, linewidths=0)
             sat = "no sat." if lv == "none" else f"±{lv} Nm"
             ax.set_title(f"{name}, {sat}: {100 * o.success.mean():.1f}%", fontsize=10)
@@ -189,38 +244,75 @@ def write_markdown(record: dict, path) -> None:
             f"{s['peak_tau']['max']:.3g} | {s['final_error']['p50']:.2e} | "
             f"{s['final_error']['p95']:.2e} | {s['final_error']['max']:.2e} | "
             f"{s['error_ratio']['p50']:.3g} | "
-            f"{100 * s['sat_fraction']['mean']:.1f}% |")
-    lines += ["", "Peak torque [Nm], final errors and time saturated are over flag-free "
-              "trajectories; torque peaks are of the applied (saturated) τ2.",
-              f"Wall time {record['wall_s']:.1f} s."]
+            f"{100 * s['sat_fraction']['mean']:.1f}% |"
+        )
+    lines += [
+        "",
+        "Peak torque [Nm], final errors and time saturated are over flag-free "
+        "trajectories; torque peaks are of the applied (saturated) τ2.",
+        f"Wall time {record['wall_s']:.1f} s.",
+    ]
     path.write_text("\n".join(lines) + "\n")
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m experiments.montecarlo", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.montecarlo",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     cli.add_params_argument(parser)
-    parser.add_argument("--designs", nargs="+", default=list(DESIGNS), choices=DESIGNS,
-                        metavar="NAME", help=f"designs (default all: {' '.join(DESIGNS)})")
+    parser.add_argument(
+        "--designs",
+        nargs="+",
+        default=list(DESIGNS),
+        choices=DESIGNS,
+        metavar="NAME",
+        help=f"designs (default all: {' '.join(DESIGNS)})",
+    )
     parser.add_argument("--n", type=int, default=2048, help="trajectories per design and level")
-    parser.add_argument("--umax", nargs="+", type=_umax_arg, default=[None, 10.0],
-                        metavar="U", help="saturation levels [Nm] or 'none' (default: none 10)")
-    parser.add_argument("--mismatch", type=float, default=0.0, metavar="PCT",
-                        help="plant parameters off by up to ±PCT%% (default 0)")
-    parser.add_argument("--dq-span", type=float, default=0.2,
-                        help="relative velocity errors in ±F (default 0.2)")
-    parser.add_argument("--q-span", type=float, default=0.0,
-                        help="position errors in ±RAD (default 0)")
+    parser.add_argument(
+        "--umax",
+        nargs="+",
+        type=_umax_arg,
+        default=[None, 10.0],
+        metavar="U",
+        help="saturation levels [Nm] or 'none' (default: none 10)",
+    )
+    parser.add_argument(
+        "--mismatch",
+        type=float,
+        default=0.0,
+        metavar="PCT",
+        help="plant parameters off by up to ±PCT%% (default 0)",
+    )
+    parser.add_argument(
+        "--dq-span", type=float, default=0.2, help="relative velocity errors in ±F (default 0.2)"
+    )
+    parser.add_argument(
+        "--q-span", type=float, default=0.0, help="position errors in ±RAD (default 0)"
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rho", type=float, default=mc.DEFAULT_RHO,
-                        help="success: ‖x(T) − x_ref(T)‖∞ ≤ RHO ‖x(0) − x_ref(0)‖∞ + TOL "
-                        f"(default {mc.DEFAULT_RHO:g})")
-    parser.add_argument("--tol", type=float, default=mc.DEFAULT_TOL,
-                        help=f"absolute floor of the success test (default {mc.DEFAULT_TOL:g})")
+    parser.add_argument(
+        "--rho",
+        type=float,
+        default=mc.DEFAULT_RHO,
+        help="success: ‖x(T) − x_ref(T)‖∞ ≤ RHO ‖x(0) − x_ref(0)‖∞ + TOL "
+        f"(default {mc.DEFAULT_RHO:g})",
+    )
+    parser.add_argument(
+        "--tol",
+        type=float,
+        default=mc.DEFAULT_TOL,
+        help=f"absolute floor of the success test (default {mc.DEFAULT_TOL:g})",
+    )
     parser.add_argument("--steps", type=int, default=ro.DEFAULT_N_STEPS, help="RK4 steps")
     parser.add_argument("--chunk", type=int, default=512, help="trajectories per batch")
-    parser.add_argument("--no-locate", action="store_true",
-                        help="do not locate saturation switches (faster, less accurate)")
+    parser.add_argument(
+        "--no-locate",
+        action="store_true",
+        help="do not locate saturation switches (faster, less accurate)",
+    )
     parser.add_argument("--out", required=True, help="output folder")
     args = parser.parse_args(argv)
     if args.n < 1:
@@ -234,38 +326,71 @@ def main(argv: list[str] | None = None) -> dict:
     gains = design_gains(args.designs, ref, out)
     sample = mc.draw(args.n, args.seed, args.dq_span, args.q_span, args.mismatch / 100)
     levels = list(dict.fromkeys(args.umax))  # de-duplicated, order kept
-    outcomes = run_sweeps(params, ref, gains, levels, sample, n_steps=args.steps,
-                          chunk=args.chunk, rho=args.rho, tol=args.tol,
-                          locate=not args.no_locate)
+    outcomes = run_sweeps(
+        params,
+        ref,
+        gains,
+        levels,
+        sample,
+        n_steps=args.steps,
+        chunk=args.chunk,
+        rho=args.rho,
+        tol=args.tol,
+        locate=not args.no_locate,
+    )
     lv_names = [_level_name(u) for u in levels]
-    criterion = (f"no flag (singular |s(q)| < {ro.DEFAULT_S_MIN:g}, nonfinite, fell |q1| ≥ π/2) "
-                 f"and ‖x(T) − x_ref(T)‖∞ ≤ {args.rho:g}·‖x(0) − x_ref(0)‖∞ + {args.tol:g}")
+    criterion = (
+        f"no flag (singular |s(q)| < {ro.DEFAULT_S_MIN:g}, nonfinite, fell |q1| ≥ π/2) "
+        f"and ‖x(T) − x_ref(T)‖∞ ≤ {args.rho:g}·‖x(0) − x_ref(0)‖∞ + {args.tol:g}"
+    )
     record = {
-        "config": {"designs": args.designs, "n": args.n, "u_max": lv_names,
-                   "mismatch_pct": args.mismatch, "dq_span": args.dq_span,
-                   "q_span": args.q_span, "seed": args.seed, "rho": args.rho, "tol": args.tol,
-                   "n_steps": args.steps, "locate_switches": not args.no_locate,
-                   "chunk": args.chunk, "params": params.to_dict()},
+        "config": {
+            "designs": args.designs,
+            "n": args.n,
+            "u_max": lv_names,
+            "mismatch_pct": args.mismatch,
+            "dq_span": args.dq_span,
+            "q_span": args.q_span,
+            "seed": args.seed,
+            "rho": args.rho,
+            "tol": args.tol,
+            "n_steps": args.steps,
+            "locate_switches": not args.no_locate,
+            "chunk": args.chunk,
+            "params": params.to_dict(),
+        },
         "criterion": criterion,
         "gains": gains,
-        "results": [{"design": d, "u_max": lv, "stats": mc.statistics(outcomes[(d, lv)])._asdict()}
-                    for d in args.designs for lv in lv_names],
+        "results": [
+            {"design": d, "u_max": lv, "stats": mc.statistics(outcomes[(d, lv)])._asdict()}
+            for d in args.designs
+            for lv in lv_names
+        ],
     }
     plot_cdfs(outcomes, args.designs, lv_names, out / "montecarlo_cdf.png")
     plot_success_map(outcomes, sample, args.designs, lv_names, out / "montecarlo_success_map.png")
     np.savez_compressed(
-        out / "montecarlo.npz", delta_dq=sample.delta_dq, delta_q=sample.delta_q,
+        out / "montecarlo.npz",
+        delta_dq=sample.delta_dq,
+        delta_q=sample.delta_q,
         plant_rel=sample.plant_rel,
-        **{f"{d}|{lv}|{f}": getattr(outcomes[(d, lv)], f)
-           for d in args.designs for lv in lv_names for f in mc.Outcome._fields})
+        **{
+            f"{d}|{lv}|{f}": getattr(outcomes[(d, lv)], f)
+            for d in args.designs
+            for lv in lv_names
+            for f in mc.Outcome._fields
+        },
+    )
     record["wall_s"] = time.perf_counter() - t0
     cli.write_json(out / "montecarlo.json", record)
     write_markdown(record, out / "montecarlo.md")
     for r in record["results"]:
         s = r["stats"]
-        print(f"{r['design']:12s} u_max={r['u_max']:>5s}: success {100 * s['success_rate']:5.1f}%  "
-              f"flagged {100 * s['flagged']:5.1f}%  peak τ p95 {s['peak_tau']['p95']:8.3g} Nm  "
-              f"final err p50 {s['final_error']['p50']:.2e}")
+        print(
+            f"{r['design']:12s} u_max={r['u_max']:>5s}: success {100 * s['success_rate']:5.1f}%  "
+            f"flagged {100 * s['flagged']:5.1f}%  peak τ p95 {s['peak_tau']['p95']:8.3g} Nm  "
+            f"final err p50 {s['final_error']['p50']:.2e}"
+        )
     print(f"wrote {out / 'montecarlo.json'} ({record['wall_s']:.0f} s)")
     return record
 

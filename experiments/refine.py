@@ -49,8 +49,9 @@ def _polytope(name, mus):
 def evaluate(plant, ref, K, x0s, u_max=None, rho=C.RHO):
     """Per-case peak |τ2| (up to a failure), success (``experiments.common``'s criterion) and the
     final error ratios on a batch; saturated runs locate the clip switches as the simulations."""
-    tr = rollout.rollout_batch(plant, ref, np.asarray(K), x0s, u_max=u_max,
-                               locate_switches=u_max is not None)
+    tr = rollout.rollout_batch(
+        plant, ref, np.asarray(K), x0s, u_max=u_max, locate_switches=u_max is not None
+    )
     alive = np.asarray(RF.alive_mask(tr.x))
     peak = np.max(np.abs(np.asarray(tr.tau)) * alive, axis=1)
     x = np.asarray(tr.x)
@@ -61,14 +62,21 @@ def evaluate(plant, ref, K, x0s, u_max=None, rho=C.RHO):
     e_ratio = np.linalg.norm(e[:, -1], axis=1) / np.linalg.norm(e[:, 0], axis=1)
     failed = np.asarray(tr.flags.failed)
     success = (~failed) & (xT_err <= rho * x0_err)
-    return {"peak": peak, "success": success, "ratio": xT_err / x0_err, "e_ratio": e_ratio,
-            "failed": failed, "traj": tr}
+    return {
+        "peak": peak,
+        "success": success,
+        "ratio": xT_err / x0_err,
+        "e_ratio": e_ratio,
+        "failed": failed,
+        "traj": tr,
+    }
 
 
 def lowest_saturation(plant, ref, K, x0s, rho=C.RHO, u_lo=2.0, n_grid=16):
     """Smallest u_max [Nm] such that every case succeeds at every level ≥ it: a geometric grid
     from u_lo to the unsaturated peak, then ``experiments.saturation.lowest_level`` (bisection
     between the last failing and the first passing level); None if the unsaturated batch fails."""
+
     def ok(u):
         return {"umax": u, "ok": bool(np.all(evaluate(plant, ref, K, x0s, u, rho)["success"]))}
 
@@ -105,8 +113,12 @@ def outside_check(K, vertices, eps=1e-6):
     M = np.swapaxes(Acl, -1, -2) @ Pv + Pv @ Acl
     max_eig = float(np.max(np.linalg.eigvalsh(M)))
     min_p = float(np.min(np.linalg.eigvalsh(Pv)))
-    return {"status": prob.status, "max_eig": max_eig, "min_eig_P": min_p,
-            "passed": bool(max_eig < 0 and min_p > 0)}
+    return {
+        "status": prob.status,
+        "max_eig": max_eig,
+        "min_eig_P": min_p,
+        "passed": bool(max_eig < 0 and min_p > 0),
+    }
 
 
 def _heldout_record(ev, ev_sat, low, u_max):
@@ -115,8 +127,9 @@ def _heldout_record(ev, ev_sat, low, u_max):
             "peak_tau_mean": float(np.mean(e["peak"])),
             "peak_tau_max": float(np.max(e["peak"])),
             "peak_tau_median": float(np.median(e["peak"])),
-            "peak_tau_mean_success": (float(np.mean(e["peak"][e["success"]]))
-                                      if np.any(e["success"]) else None),
+            "peak_tau_mean_success": (
+                float(np.mean(e["peak"][e["success"]])) if np.any(e["success"]) else None
+            ),
             "success_rate": float(np.mean(e["success"])),
             "failure_rate": float(np.mean(e["failed"])),
             "final_error_mean": float(np.mean(e["ratio"])),
@@ -133,26 +146,31 @@ def _heldout_record(ev, ev_sat, low, u_max):
 def run_start(name, args, plant, ref, mus, poly, hull, x_train, x_held, log):
     """Design, refine and evaluate one start; returns its JSON record and the plotting data."""
     res = lmi.h2(_polytope(STARTS[name], mus).vertices).require()
-    cset = RF.CertifiedSet(poly.vertices, res.Q, res.Y, margin=args.margin,
-                           cert_samples=mus)
+    cset = RF.CertifiedSet(poly.vertices, res.Q, res.Y, margin=args.margin, cert_samples=mus)
     cfg = RF.RefineConfig(steps=args.steps, lr=args.lr, print_every=args.print_every)
     loss_cfg = RF.LossConfig(w_track=args.w_track, temp=args.temp)
-    log(f"[{name}] K0 = {np.array2string(res.K, precision=2)}; projecting onto the "
-        f"{poly.name} LMIs ({poly.n_vertices} vertices), margin γ = {args.margin}")
+    log(
+        f"[{name}] K0 = {np.array2string(res.K, precision=2)}; projecting onto the "
+        f"{poly.name} LMIs ({poly.n_vertices} vertices), margin γ = {args.margin}"
+    )
     t0 = time.perf_counter()
     out = RF.refine(plant, ref, res.Q, res.Y, x_train, cset, cfg, loss_cfg, log=log)
     refine_s = time.perf_counter() - t0
     hist = out.history
     steps = hist[:-1]
     sdp_times = [h.sdp_s for h in steps if h.sdp]
-    rec = {"design": name, "refine_s": refine_s, "compile_s": out.compile_s,
-           "projector_build_s": out.projector_build_s, "best_it": out.best_it,
-           "step_s_mean": float(np.mean([h.step_s for h in steps[1:]])) if len(steps) > 1
-           else None,
-           "project_s_mean": float(np.mean([h.project_s for h in steps])) if steps else None,
-           "sdp_fraction": float(np.mean([h.sdp for h in steps])) if steps else None,
-           "sdp_s_mean": float(np.mean(sdp_times)) if sdp_times else None,
-           "rejected": int(sum(not h.accepted for h in steps))}
+    rec = {
+        "design": name,
+        "refine_s": refine_s,
+        "compile_s": out.compile_s,
+        "projector_build_s": out.projector_build_s,
+        "best_it": out.best_it,
+        "step_s_mean": float(np.mean([h.step_s for h in steps[1:]])) if len(steps) > 1 else None,
+        "project_s_mean": float(np.mean([h.project_s for h in steps])) if steps else None,
+        "sdp_fraction": float(np.mean([h.sdp for h in steps])) if steps else None,
+        "sdp_s_mean": float(np.mean(sdp_times)) if sdp_times else None,
+        "rejected": int(sum(not h.accepted for h in steps)),
+    }
     plot = {}
     for key, K, Q in (("start", out.K0, res.Q), ("tuned", out.K, out.Q)):
         cert = lmi.certify(K, hull.vertices, mus, Q=Q)
@@ -170,14 +188,32 @@ def run_start(name, args, plant, ref, mus, poly, hull, x_train, x_held, log):
         }
         plot[key] = (ev, ev_sat)
         h = rec[key]["heldout"]
-        log(f"[{name}] {key}: margin {cert.margin:.2e} (outside check "
+        log(
+            f"[{name}] {key}: margin {cert.margin:.2e} (outside check "
             f"{'passed' if outside['passed'] else 'FAILED'}), held-out peak mean "
             f"{h['peak_tau_mean']:.2f} Nm, max {h['peak_tau_max']:.2f} Nm, success "
             f"{h['success_rate']:.2f} (±{args.u_max:g} Nm: {h['saturated']['success_rate']:.2f})"
-            f", lowest saturation {low}")
-    rec["history"] = {f: [getattr(h, f) for h in hist] for f in
-                      ("it", "loss", "peak_smooth", "peak_max", "peak_mean", "track", "failed", "K",
-                       "margin", "step_s", "project_s", "sdp", "sdp_s", "accepted")}
+            f", lowest saturation {low}"
+        )
+    rec["history"] = {
+        f: [getattr(h, f) for h in hist]
+        for f in (
+            "it",
+            "loss",
+            "peak_smooth",
+            "peak_max",
+            "peak_mean",
+            "track",
+            "failed",
+            "K",
+            "margin",
+            "step_s",
+            "project_s",
+            "sdp",
+            "sdp_s",
+            "accepted",
+        )
+    }
     return rec, plot
 
 
@@ -196,8 +232,11 @@ def _plot_history(rec, path):
     ax[1].legend(fontsize=8)
     ax[2].plot(h["it"], h["margin"], "g.-")
     ax[2].set_yscale("log")
-    ax[2].set(xlabel="iteration", ylabel="certificate margin [1/s]",
-              title="certificate margin (every iterate)")
+    ax[2].set(
+        xlabel="iteration",
+        ylabel="certificate margin [1/s]",
+        title="certificate margin (every iterate)",
+    )
     fig.suptitle(f"refinement from {rec['design']}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -214,8 +253,14 @@ def _plot_traces(plot, deltas, path, u_max, n=4):
                 ax.plot(np.asarray(tr.t[j]), np.asarray(tr.tau[j]), c, label=key)
             ax.axhline(u_max, color="k", lw=0.6, ls="--")
             ax.axhline(-u_max, color="k", lw=0.6, ls="--")
-            lim = max(3 * u_max, 1.1 * max(float(np.max(np.abs(np.asarray(
-                plot[k][sat]["traj"].tau[j])))) for k in ("tuned",)))
+            lim = max(
+                3 * u_max,
+                1.1
+                * max(
+                    float(np.max(np.abs(np.asarray(plot[k][sat]["traj"].tau[j]))))
+                    for k in ("tuned",)
+                ),
+            )
             ax.set_ylim(-lim, lim)
             ax.set_title(f"δ = ({deltas[j, 0]:+.2f}, {deltas[j, 1]:+.2f}), {lab}", fontsize=8)
             if row == 1:
@@ -236,8 +281,13 @@ def _plot_distributions(plot, path, u_max):
         bins = np.geomspace(max(allp.min(), 0.1), max(allp.max(), 1.0) * 1.01, 40)
         for key, c in (("start", "C0"), ("tuned", "C3")):
             p = plot[key][sat]["peak"]
-            a.hist(p, bins=bins, alpha=0.55, color=c,
-                   label=f"{key}: mean {p.mean():.1f}, max {p.max():.1f} Nm")
+            a.hist(
+                p,
+                bins=bins,
+                alpha=0.55,
+                color=c,
+                label=f"{key}: mean {p.mean():.1f}, max {p.max():.1f} Nm",
+            )
         a.axvline(u_max, color="k", ls="--", lw=0.8)
         a.set_xscale("log")
         a.set(xlabel="peak |τ2| on the held-out batch [Nm]", ylabel="cases", title=lab)
@@ -270,29 +320,42 @@ def _table(records, u_max):
                 f"{h['peak_tau_mean']:.1f} / {h['peak_tau_median']:.1f} / "
                 f"{h['peak_tau_max']:.3g} | {h['success_rate']:.3f} | {h['failure_rate']:.3f} | "
                 f"{h['final_error_mean']:.3f} | {s['success_rate']:.3f} | "
-                f"{_fmt(h['lowest_saturation'])} |")
+                f"{_fmt(h['lowest_saturation'])} |"
+            )
     return "\n".join(lines)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--start", default=None, choices=list(STARTS) + ["all"],
-                    help="start design (default: all; with --quick: h2-sampling)")
+    ap.add_argument(
+        "--start",
+        default=None,
+        choices=list(STARTS) + ["all"],
+        help="start design (default: all; with --quick: h2-sampling)",
+    )
     ap.add_argument("--polytope", default="hull", choices=["hull", "prism", "box"])
     ap.add_argument("--steps", type=int, default=None, help="iterations (default 60; quick 30)")
-    ap.add_argument("--quick", action="store_true",
-                    help="h2-sampling only, 30 steps, 32 training and 128 held-out cases")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="h2-sampling only, 30 steps, 32 training and 128 held-out cases",
+    )
     ap.add_argument("--train", type=int, default=None, help="training batch (default 64; quick 32)")
-    ap.add_argument("--heldout", type=int, default=None,
-                    help="held-out batch (default 256; quick 128)")
+    ap.add_argument(
+        "--heldout", type=int, default=None, help="held-out batch (default 256; quick 128)"
+    )
     ap.add_argument("--seed", type=int, default=0, help="training seed; held-out uses seed+1")
     ap.add_argument("--lr", type=float, default=0.03)
     ap.add_argument("--w-track", type=float, default=0.1, dest="w_track")
     ap.add_argument("--temp", type=float, default=0.5, help="smooth-max temperature [Nm]")
     ap.add_argument("--margin", type=float, default=2e-3, help="decay-rate margin γ [1/s]")
     ap.add_argument("--u-max", type=float, default=10.0, dest="u_max")
-    ap.add_argument("--rho", type=float, default=C.RHO,
-                    help="success: ‖x(T) − x_ref(T)‖∞ ≤ ρ‖x(0) − x_ref(0)‖∞ (experiments.common)")
+    ap.add_argument(
+        "--rho",
+        type=float,
+        default=C.RHO,
+        help="success: ‖x(T) − x_ref(T)‖∞ ≤ ρ‖x(0) − x_ref(0)‖∞ (experiments.common)",
+    )
     ap.add_argument("--print-every", type=int, default=5, dest="print_every")
     ap.add_argument("--out", required=True)
     cli.add_params_argument(ap)
@@ -335,49 +398,71 @@ def main(argv=None):
         "tuned": main_rec["tuned"],
         "history": main_rec["history"],
         "starts": {r["design"]: r for r in records},
-        "polytope": {"name": poly.name, "n_vertices": poly.n_vertices,
-                     "vertices": poly.vertices},
+        "polytope": {"name": poly.name, "n_vertices": poly.n_vertices, "vertices": poly.vertices},
         "hull_vertices": hull.vertices,
-        "settings": {"steps": args.steps, "lr": args.lr, "w_track": args.w_track,
-                     "temp": args.temp, "margin": args.margin, "u_max": args.u_max,
-                     "rho": args.rho, "train": n_train, "heldout": n_held,
-                     "seed_train": args.seed, "seed_heldout": args.seed + 1,
-                     "delta_bound": 0.2, "n_steps": rollout.DEFAULT_N_STEPS,
-                     "quick": args.quick},
-        "success_criterion": (f"experiments.common: no failure flag and "
-                              f"max|x(T) - x_ref(T)| <= {args.rho} max|x(0) - x_ref(0)|; "
-                              "peak torque up to a failure; final_error_mean: mean of that "
-                              "ratio; final_xi_error_mean: mean ||e(T)||/||e(0)|| (xi coords)"),
+        "settings": {
+            "steps": args.steps,
+            "lr": args.lr,
+            "w_track": args.w_track,
+            "temp": args.temp,
+            "margin": args.margin,
+            "u_max": args.u_max,
+            "rho": args.rho,
+            "train": n_train,
+            "heldout": n_held,
+            "seed_train": args.seed,
+            "seed_heldout": args.seed + 1,
+            "delta_bound": 0.2,
+            "n_steps": rollout.DEFAULT_N_STEPS,
+            "quick": args.quick,
+        },
+        "success_criterion": (
+            f"experiments.common: no failure flag and "
+            f"max|x(T) - x_ref(T)| <= {args.rho} max|x(0) - x_ref(0)|; "
+            "peak torque up to a failure; final_error_mean: mean of that "
+            "ratio; final_xi_error_mean: mean ||e(T)||/||e(0)|| (xi coords)"
+        ),
         "wall_s": wall,
     }
     cli.write_json(out / "refine.json", doc)
-    md = ["# Certified vs tuned gains (SPEC §9)\n",
-          f"Projection onto the {poly.name} LMIs ({poly.n_vertices} vertices) with decay-rate "
-          f"margin γ = {args.margin} 1/s; {args.steps} projected-Adam steps (lr {args.lr}) on "
-          f"{n_train} training cases (seed {args.seed}); evaluation on {n_held} held-out cases "
-          f"(seed {args.seed + 1}), δ ~ U[±0.2]². Success (``experiments.common``): no failure "
-          f"flag and ‖x(T) − x_ref(T)‖∞ ≤ {args.rho}·‖x(0) − x_ref(0)‖∞; final error: the mean "
-          "of that ratio. Peak τ: max |τ2| up to a failure. Margin: "
-          "`lmi.certify` on the hull vertices and the 279 μ(t) samples (every iterate "
-          "certified); outside check: a plain CLARABEL search for P ⪰ I with "
-          "(A_i+BK)ᵀP + P(A_i+BK) ⪯ −10⁻⁶ I on the hull vertices, eigenvalues rechecked. "
-          "The mean peak torque is dominated by the few cases that fail (near s(q) = 0 the "
-          "commanded torque reaches 10⁴ Nm before the flag trips); the median shows the bulk.\n",
-          _table(records, args.u_max), "",
-          "| start | step (grad + Adam) [s] | map back [s] | SDP needed | SDP solve [s] | "
-          "rejected | compile [s] | total [s] |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    md = [
+        "# Certified vs tuned gains (SPEC §9)\n",
+        f"Projection onto the {poly.name} LMIs ({poly.n_vertices} vertices) with decay-rate "
+        f"margin γ = {args.margin} 1/s; {args.steps} projected-Adam steps (lr {args.lr}) on "
+        f"{n_train} training cases (seed {args.seed}); evaluation on {n_held} held-out cases "
+        f"(seed {args.seed + 1}), δ ~ U[±0.2]². Success (``experiments.common``): no failure "
+        f"flag and ‖x(T) − x_ref(T)‖∞ ≤ {args.rho}·‖x(0) − x_ref(0)‖∞; final error: the mean "
+        "of that ratio. Peak τ: max |τ2| up to a failure. Margin: "
+        "`lmi.certify` on the hull vertices and the 279 μ(t) samples (every iterate "
+        "certified); outside check: a plain CLARABEL search for P ⪰ I with "
+        "(A_i+BK)ᵀP + P(A_i+BK) ⪯ −10⁻⁶ I on the hull vertices, eigenvalues rechecked. "
+        "The mean peak torque is dominated by the few cases that fail (near s(q) = 0 the "
+        "commanded torque reaches 10⁴ Nm before the flag trips); the median shows the bulk.\n",
+        _table(records, args.u_max),
+        "",
+        "| start | step (grad + Adam) [s] | map back [s] | SDP needed | SDP solve [s] | "
+        "rejected | compile [s] | total [s] |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in records:
-        md.append(f"| {r['design']} | {_fmt(r['step_s_mean'], '{:.3f}')} | "
-                  f"{_fmt(r['project_s_mean'], '{:.3f}')} | {_fmt(r['sdp_fraction'])} | "
-                  f"{_fmt(r['sdp_s_mean'], '{:.3f}')} | {r['rejected']} | "
-                  f"{r['compile_s']:.1f} | {r['refine_s']:.1f} |")
+        md.append(
+            f"| {r['design']} | {_fmt(r['step_s_mean'], '{:.3f}')} | "
+            f"{_fmt(r['project_s_mean'], '{:.3f}')} | {_fmt(r['sdp_fraction'])} | "
+            f"{_fmt(r['sdp_s_mean'], '{:.3f}')} | {r['rejected']} | "
+            f"{r['compile_s']:.1f} | {r['refine_s']:.1f} |"
+        )
     for r in records:
         tag = r["design"].replace("-", "_")
-        md += ["", f"## {r['design']}", "",
-               f"![history](refine_history_{tag}.png)", "",
-               f"![traces](refine_traces_{tag}.png)", "",
-               f"![peaks](refine_peaks_{tag}.png)"]
+        md += [
+            "",
+            f"## {r['design']}",
+            "",
+            f"![history](refine_history_{tag}.png)",
+            "",
+            f"![traces](refine_traces_{tag}.png)",
+            "",
+            f"![peaks](refine_peaks_{tag}.png)",
+        ]
     md += ["", f"Wall time {wall:.0f} s."]
     (out / "refine.md").write_text("\n".join(md) + "\n")
     print(f"wrote {out / 'refine.json'} and {out / 'refine.md'} ({wall:.0f} s)")

@@ -72,11 +72,11 @@ def write_readme(out: Path, sims: dict, sat_md: str, timings: dict, quick: bool)
     t1 = out / "table1.md"
     t1_md = t1.read_text().strip() if t1.exists() else "(table1.md missing)"
     # demote the headings of the included table1.md below this README's sections
-    t1_md = "\n".join("###" + ln.lstrip("#") if ln.startswith("#") else ln
-                       for ln in t1_md.splitlines())
+    t1_md = "\n".join(
+        "###" + ln.lstrip("#") if ln.startswith("#") else ln for ln in t1_md.splitlines()
+    )
     lines += [t1_md, ""]
-    lines += ["Figures: " + _links(out, ["fig3_box.png", "fig4_prism.png", "fig11_hull.png"]),
-              ""]
+    lines += ["Figures: " + _links(out, ["fig3_box.png", "fig4_prism.png", "fig11_hull.png"]), ""]
     lines += [
         "## Tracking simulations (SPEC §7; paper Figs. 5–10, 12–14)",
         "",
@@ -96,7 +96,8 @@ def write_readme(out: Path, sims: dict, sat_md: str, timings: dict, quick: bool)
             f"{u['final_error']:.4g} | {u['error_ratio']:.3f} | {_fmt_flags(u['flags'])} | "
             f"{s['final_error']:.4g} | {s['error_ratio']:.3f} | {_fmt_flags(s['flags'])} | "
             f"{u['tracks']} / {s['tracks']} | [png](simulate_{name}.png), "
-            f"[json](simulate_{name}.json) |")
+            f"[json](simulate_{name}.json) |"
+        )
     lines += [
         "",
         "## Lowest workable saturation level (paper §4: box ≈ ±25 Nm, the others ±10 Nm)",
@@ -112,8 +113,9 @@ def write_readme(out: Path, sims: dict, sat_md: str, timings: dict, quick: bool)
         "## All figures",
         "",
     ]
-    lines += [f"- [{p.name}]({p.name})" for p in sorted(out.glob("*.png")) + sorted(
-        out.glob("*.gif"))]
+    lines += [
+        f"- [{p.name}]({p.name})" for p in sorted(out.glob("*.png")) + sorted(out.glob("*.gif"))
+    ]
     path = out / "README.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -121,8 +123,10 @@ def write_readme(out: Path, sims: dict, sat_md: str, timings: dict, quick: bool)
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(
-        prog="python -m experiments.reproduce", description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        prog="python -m experiments.reproduce",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--quick", action="store_true", help="CI mode, about a minute")
     cli.add_params_argument(parser)
     parser.add_argument("--out", required=True, help="output folder (e.g. results)")
@@ -150,17 +154,25 @@ def main(argv: list[str] | None = None) -> dict:
     n_steps = 2048 if args.quick else C.SIM_N_STEPS
     sims = {}
     for name in C.DESIGNS:
-        sims[name] = simulate.simulate_design(params, name, C.PAPER_DELTA, C.PAPER_UMAX, out,
-                                              n_steps)
+        sims[name] = simulate.simulate_design(
+            params, name, C.PAPER_DELTA, C.PAPER_UMAX, out, n_steps
+        )
         s, u = sims[name], sims[name]["companion"]
-        print(f"      {name:<12} unsat: ratio {u['error_ratio']:.3f}, peak {u['peak_tau']:.4g} "
-              f"Nm; ±10 Nm: ratio {s['error_ratio']:.3f}, flags {_fmt_flags(s['flags'])}",
-              flush=True)
+        print(
+            f"      {name:<12} unsat: ratio {u['error_ratio']:.3f}, peak {u['peak_tau']:.4g} "
+            f"Nm; ±10 Nm: ratio {s['error_ratio']:.3f}, flags {_fmt_flags(s['flags'])}",
+            flush=True,
+        )
     _done(t0, timings, "simulations")
 
     t0 = _step("lowest workable saturation levels", 4, n)
-    res = saturation.study(params, n_grid=8 if args.quick else 24, gains_dir=out, n_steps=n_steps,
-                           progress=lambda m: print("    " + m, flush=True))
+    res = saturation.study(
+        params,
+        n_grid=8 if args.quick else 24,
+        gains_dir=out,
+        n_steps=n_steps,
+        progress=lambda m: print("    " + m, flush=True),
+    )
     cli.write_json(out / "saturation.json", res)
     sat_md = saturation.markdown(res)
     (out / "saturation.md").write_text(sat_md)
@@ -168,8 +180,15 @@ def main(argv: list[str] | None = None) -> dict:
     _done(t0, timings, "saturation")
 
     t0 = _step("Fig. 2 (singular set) and Fig. 15 (animation)", 5, n)
-    figures_exp.make_figures(params, "h2-sampling", C.PAPER_DELTA, C.PAPER_UMAX, out,
-                             n_frames=20 if args.quick else 60, n_steps=n_steps)
+    figures_exp.make_figures(
+        params,
+        "h2-sampling",
+        C.PAPER_DELTA,
+        C.PAPER_UMAX,
+        out,
+        n_frames=20 if args.quick else 60,
+        n_steps=n_steps,
+    )
     _done(t0, timings, "figures")
 
     t0 = _step("README.md", 6, n)

@@ -76,8 +76,15 @@ def lowest_level(grid: list[dict], ok_key: str, evaluate, n_bisect: int = 12):
     return {"level": hi, "bracket": [lo, hi]}
 
 
-def study(params, designs=C.DESIGNS, delta=C.PAPER_DELTA, n_steps: int = C.SIM_N_STEPS,
-          n_grid: int = 24, gains_dir=None, progress=print) -> dict:
+def study(
+    params,
+    designs=C.DESIGNS,
+    delta=C.PAPER_DELTA,
+    n_steps: int = C.SIM_N_STEPS,
+    n_grid: int = 24,
+    gains_dir=None,
+    progress=print,
+) -> dict:
     ref = C.reference(params)
     x0 = RO.initial_state(ref, delta)
     x_ref0, x_ref_T = np.asarray(ref.x[0]), np.asarray(ref.x[-1])
@@ -108,8 +115,14 @@ def study(params, designs=C.DESIGNS, delta=C.PAPER_DELTA, n_steps: int = C.SIM_N
         }
         out[name] = rec
         progress(f"  saturation: {name:<12} done in {time.perf_counter() - t0:.1f} s")
-    return {"delta": list(delta), "initial_error": e0, "rho": C.RHO, "tol_sat": C.TOL_SAT,
-            "n_steps": n_steps, "designs": out}
+    return {
+        "delta": list(delta),
+        "initial_error": e0,
+        "rho": C.RHO,
+        "tol_sat": C.TOL_SAT,
+        "n_steps": n_steps,
+        "designs": out,
+    }
 
 
 def _lvl(d):
@@ -127,14 +140,15 @@ def markdown(res: dict) -> str:
         lines.append(
             f"| {name} | {d['norm']:.4g} | {u['peak_tau']:.4g} | {u['ratio']:.3f} | "
             f"{p['ratio']:.3f} | {'FAILED' if p['failed'] else '-'} | "
-            f"{_lvl(d['lowest_tracking'])} | {_lvl(d['lowest_tolerant'])} |")
+            f"{_lvl(d['lowest_tracking'])} | {_lvl(d['lowest_tolerant'])} |"
+        )
     lines += [
         "",
         f"ratio = ‖x(T) − x_ref(T)‖∞ / ‖x(0) − x_ref(0)‖∞ for δ = {tuple(res['delta'])} "
         f"(initial error {res['initial_error']:.4g}). *tracks*: no flag and ratio ≤ "
         f"{res['rho']:g}; *tolerant*: no flag and ‖x_sat(T) − x_unsat(T)‖∞ ≤ "
         f"{res['tol_sat']:g}·‖x(0) − x_ref(0)‖∞. Lowest level: the smallest L such that the "
-        "criterion holds for every u_max ≥ L (grid + bisection); \"none\": the unsaturated "
+        'criterion holds for every u_max ≥ L (grid + bisection); "none": the unsaturated '
         "run itself fails it.",
     ]
     return "\n".join(lines) + "\n"
@@ -147,8 +161,14 @@ def figure(res: dict, path) -> None:
         u = [e["umax"] for e in g]
         (line,) = ax[0].loglog(u, [e["ratio"] for e in g], "-o", ms=3, label=name)
         ax[0].axhline(d["unsaturated"]["ratio"], color=line.get_color(), ls=":", lw=1)
-        ax[1].loglog(u, [max(e["deviation_ratio"], 1e-6) for e in g], "-o", ms=3, label=name,
-                     color=line.get_color())
+        ax[1].loglog(
+            u,
+            [max(e["deviation_ratio"], 1e-6) for e in g],
+            "-o",
+            ms=3,
+            label=name,
+            color=line.get_color(),
+        )
         bad = [e for e in g if e["failed"]]
         if bad:
             ax[0].plot([e["umax"] for e in bad], [e["ratio"] for e in bad], "x", color="r")
@@ -159,21 +179,28 @@ def figure(res: dict, path) -> None:
         a.set_xlabel("saturation level u_max [Nm]")
         a.grid(alpha=0.3, which="both")
         a.legend(fontsize=8)
-    ax[0].set(ylabel="‖x(T) − x_ref(T)‖∞ / ‖x(0) − x_ref(0)‖∞",
-              title="final tracking error (dotted: unsaturated; ×: flagged)")
-    ax[1].set(ylabel="‖x_sat(T) − x_unsat(T)‖∞ / ‖x(0) − x_ref(0)‖∞",
-              title="effect of saturation on the final state")
+    ax[0].set(
+        ylabel="‖x(T) − x_ref(T)‖∞ / ‖x(0) − x_ref(0)‖∞",
+        title="final tracking error (dotted: unsaturated; ×: flagged)",
+    )
+    ax[1].set(
+        ylabel="‖x_sat(T) − x_unsat(T)‖∞ / ‖x(0) − x_ref(0)‖∞",
+        title="effect of saturation on the final state",
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(
-        prog="python -m experiments.saturation", description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        prog="python -m experiments.saturation",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--designs", nargs="+", default=list(C.DESIGNS), metavar="NAME")
-    parser.add_argument("--delta", nargs=2, type=float, default=list(C.PAPER_DELTA),
-                        metavar=("D1", "D2"))
+    parser.add_argument(
+        "--delta", nargs=2, type=float, default=list(C.PAPER_DELTA), metavar=("D1", "D2")
+    )
     parser.add_argument("--n-grid", type=int, default=24, help="grid levels (default 24)")
     cli.add_params_argument(parser)
     parser.add_argument("--out", required=True, help="output folder")

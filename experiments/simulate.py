@@ -31,9 +31,16 @@ def _label(u_max):
     return "unsaturated" if u_max is None else f"saturated ±{u_max:g} Nm"
 
 
-def simulate_design(params, name: str, delta=C.PAPER_DELTA, u_max=C.PAPER_UMAX,
-                    out: Path | None = None, n_steps: int = C.SIM_N_STEPS,
-                    figures: bool = True, gains_dir: Path | None = None) -> dict:
+def simulate_design(
+    params,
+    name: str,
+    delta=C.PAPER_DELTA,
+    u_max=C.PAPER_UMAX,
+    out: Path | None = None,
+    n_steps: int = C.SIM_N_STEPS,
+    figures: bool = True,
+    gains_dir: Path | None = None,
+) -> dict:
     """Runs design NAME (primary run at u_max, companion run) and writes JSON + figure."""
     C.check_design(name)
     ref = C.reference(params)
@@ -58,9 +65,9 @@ def simulate_design(params, name: str, delta=C.PAPER_DELTA, u_max=C.PAPER_UMAX,
         "sigma0": ref.sigma0,
         "n_steps": n_steps,
         "integrator": "fixed-step RK4 on [0, T], reference at every stage time, "
-                      "steps containing a saturation switch split at the located switch",
+        "steps containing a saturation switch split at the located switch",
         "control_law": "tau = clip((K @ (to_xi(x) - xi_ref(t)) - beta(x)) / alpha(x), "
-                       "-umax, umax); e = xi - xi_ref, u = K e",
+        "-umax, umax); e = xi - xi_ref, u = K e",
         "success_criterion": f"no flag and final_error <= {C.RHO:g} * initial_error",
         "companion": C.run_record(tr2, x_ref, companion_u),
     }
@@ -70,27 +77,45 @@ def simulate_design(params, name: str, delta=C.PAPER_DELTA, u_max=C.PAPER_UMAX,
         if figures:
             runs = []
             for r, u in ((tr, u_max), (tr2, companion_u)):
-                runs.append(plotting.Run(
-                    label=_label(u) + (" (FAILED: flag)" if bool(r.flags.failed) else ""),
-                    kind="unsaturated" if u is None else "saturated", t=t,
-                    x=np.asarray(r.x), tau=np.asarray(r.tau), failed_at=C.failed_at(r)))
+                runs.append(
+                    plotting.Run(
+                        label=_label(u) + (" (FAILED: flag)" if bool(r.flags.failed) else ""),
+                        kind="unsaturated" if u is None else "saturated",
+                        t=t,
+                        x=np.asarray(r.x),
+                        tau=np.asarray(r.tau),
+                        failed_at=C.failed_at(r),
+                    )
+                )
             runs.sort(key=lambda r: r.kind != "unsaturated")
-            title = (f"{name}: K = ({', '.join(f'{k:.4g}' for k in K)}), "
-                     f"δ = ({delta[0]:g}, {delta[1]:g})")
-            plotting.tracking_figure(t, x_ref, C.reference_torque_on(ref, t), runs, title,
-                                     out / f"simulate_{name}.png")
+            title = (
+                f"{name}: K = ({', '.join(f'{k:.4g}' for k in K)}), "
+                f"δ = ({delta[0]:g}, {delta[1]:g})"
+            )
+            plotting.tracking_figure(
+                t, x_ref, C.reference_torque_on(ref, t), runs, title, out / f"simulate_{name}.png"
+            )
     return rec
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(
-        prog="python -m experiments.simulate", description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        prog="python -m experiments.simulate",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--design", required=True, help=f"one of {', '.join(C.DESIGNS)}")
-    parser.add_argument("--delta", nargs=2, type=float, default=list(C.PAPER_DELTA),
-                        metavar=("D1", "D2"), help="relative velocity errors (default 0.2 0.2)")
-    parser.add_argument("--umax", default=str(C.PAPER_UMAX),
-                        help="saturation level [Nm] or 'none' (default 10)")
+    parser.add_argument(
+        "--delta",
+        nargs=2,
+        type=float,
+        default=list(C.PAPER_DELTA),
+        metavar=("D1", "D2"),
+        help="relative velocity errors (default 0.2 0.2)",
+    )
+    parser.add_argument(
+        "--umax", default=str(C.PAPER_UMAX), help="saturation level [Nm] or 'none' (default 10)"
+    )
     cli.add_params_argument(parser)
     parser.add_argument("--n-steps", type=int, default=C.SIM_N_STEPS, help="RK4 steps")
     parser.add_argument("--no-figures", action="store_true")
@@ -105,14 +130,25 @@ def main(argv: list[str] | None = None) -> dict:
     params = cli.load_params(args.params)
     out = cli.out_dir(args.out)
     t0 = time.perf_counter()
-    rec = simulate_design(params, args.design, tuple(args.delta), u_max, out, args.n_steps,
-                          figures=not args.no_figures)
-    print(f"{'run':<24}{'final ‖x−x_ref‖∞':>18}{'ratio':>8}{'peak |τ2| [Nm]':>16}"
-          f"{'flags':>10}{'tracks':>8}")
+    rec = simulate_design(
+        params,
+        args.design,
+        tuple(args.delta),
+        u_max,
+        out,
+        args.n_steps,
+        figures=not args.no_figures,
+    )
+    print(
+        f"{'run':<24}{'final ‖x−x_ref‖∞':>18}{'ratio':>8}{'peak |τ2| [Nm]':>16}"
+        f"{'flags':>10}{'tracks':>8}"
+    )
     for r in (rec, rec["companion"]):
         flags = ",".join(k for k, v in r["flags"].items() if v and k != "failed") or "-"
-        print(f"{_label(r['umax']):<24}{r['final_error']:>18.4g}{r['error_ratio']:>8.3f}"
-              f"{r['peak_tau']:>16.4g}{flags:>10}{str(r['tracks']):>8}")
+        print(
+            f"{_label(r['umax']):<24}{r['final_error']:>18.4g}{r['error_ratio']:>8.3f}"
+            f"{r['peak_tau']:>16.4g}{flags:>10}{str(r['tracks']):>8}"
+        )
     print(f"wrote {out / f'simulate_{args.design}.json'} ({time.perf_counter() - t0:.1f} s)")
     return rec
 

@@ -78,8 +78,9 @@ class Sample(NamedTuple):
         return int(self.delta_dq.shape[0])
 
 
-def draw(n: int, seed: int, dq_span: float = 0.2, q_span: float = 0.0,
-         mismatch: float = 0.0) -> Sample:
+def draw(
+    n: int, seed: int, dq_span: float = 0.2, q_span: float = 0.0, mismatch: float = 0.0
+) -> Sample:
     """Draws a ``Sample``: δ ~ U(±dq_span), δq ~ U(±q_span) [rad], plant ~ U(±mismatch).
 
     All three arrays are always drawn, in this order, from ``numpy.random.default_rng(seed)``
@@ -95,8 +96,11 @@ def draw(n: int, seed: int, dq_span: float = 0.2, q_span: float = 0.0,
     """
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise ValueError(f"the number of trajectories must be a positive integer, got {n}")
-    for name, v in (("velocity-error span", dq_span), ("position-error span", q_span),
-                    ("mismatch", mismatch)):
+    for name, v in (
+        ("velocity-error span", dq_span),
+        ("position-error span", q_span),
+        ("mismatch", mismatch),
+    ):
         if not (math.isfinite(v) and v >= 0):
             raise ValueError(f"{name} must be finite and non-negative, got {v}")
     if mismatch >= 0.5:
@@ -127,8 +131,9 @@ def perturbed_params(nominal: Params, plant_rel: np.ndarray) -> Params:
     """
     rel = np.asarray(plant_rel, dtype=np.float64)
     n = rel.shape[0]
-    vals = {f: float(getattr(nominal, f)) * (1.0 + rel[:, i])
-            for i, f in enumerate(PERTURBED_FIELDS)}
+    vals = {
+        f: float(getattr(nominal, f)) * (1.0 + rel[:, i]) for i, f in enumerate(PERTURBED_FIELDS)
+    }
     vals["g"] = np.full(n, float(nominal.g))
     p = Params(**vals)  # array leaves: not validated by the constructor, so check here
     th = theta(p)
@@ -229,8 +234,9 @@ def evaluate(
         idx = np.minimum(idx, N - 1)  # pad the last chunk by repeating its last sample
         if mismatch:
             pl = jax.tree.map(lambda v: jnp.asarray(v[idx]), plants)
-            traj = ro.rollout_batch(pl, ref, K, jnp.asarray(x0[idx]), ctrl=plant,
-                                    batch_plant=True, **opts)
+            traj = ro.rollout_batch(
+                pl, ref, K, jnp.asarray(x0[idx]), ctrl=plant, batch_plant=True, **opts
+            )
         else:
             traj = ro.rollout_batch(plant, ref, K, jnp.asarray(x0[idx]), **opts)
         out = _chunk_summary(traj, x_ref_0, x_ref_T, u_max)
@@ -266,8 +272,12 @@ class Stats(NamedTuple):
 def _dist(v: np.ndarray) -> dict:
     if v.size == 0:
         return {k: math.nan for k in ("mean", "p50", "p95", "max")}
-    return {"mean": float(np.mean(v)), "p50": float(np.percentile(v, 50)),
-            "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
+    return {
+        "mean": float(np.mean(v)),
+        "p50": float(np.percentile(v, 50)),
+        "p95": float(np.percentile(v, 95)),
+        "max": float(np.max(v)),
+    }
 
 
 def statistics(o: Outcome) -> Stats:
@@ -279,8 +289,11 @@ def statistics(o: Outcome) -> Stats:
         n=int(o.success.size),
         success_rate=float(np.mean(o.success)),
         flagged=float(np.mean(failed)),
-        flags={"singular": float(np.mean(o.singular)), "nonfinite": float(np.mean(o.nonfinite)),
-               "fell": float(np.mean(o.fell))},
+        flags={
+            "singular": float(np.mean(o.singular)),
+            "nonfinite": float(np.mean(o.nonfinite)),
+            "fell": float(np.mean(o.fell)),
+        },
         peak_tau=_dist(o.peak_tau[ok]),
         final_error=_dist(o.final_error[ok]),
         sat_fraction=_dist(o.sat_fraction[ok]),

@@ -57,17 +57,19 @@ def tracking_figure(t_ref, x_ref, tau_ref, runs: Sequence[Run], title: str, path
     for r in runs:
         ax[0, 0].plot(r.t, r.tau, label=r.label, **STYLE[r.kind])
         x_ref_r = np.stack([np.interp(r.t, t_ref, x_ref[:, j]) for j in range(4)], axis=1)
-        ax[0, 1].semilogy(r.t, np.max(np.abs(np.asarray(r.x) - x_ref_r), axis=1) + 1e-16,
-                          label=r.label, **STYLE[r.kind])
+        ax[0, 1].semilogy(
+            r.t,
+            np.max(np.abs(np.asarray(r.x) - x_ref_r), axis=1) + 1e-16,
+            label=r.label,
+            **STYLE[r.kind],
+        )
     ax[0, 0].set(title="hip torque τ2", xlabel="t [s]", ylabel="τ2 [Nm]")
     peak = max([float(np.max(np.abs(r.tau))) for r in runs] + [1.0])
     if peak > 50:  # large unsaturated transients would flatten the saturated curve
         ax[0, 0].set_yscale("symlog", linthresh=10.0)
         ax[0, 0].set_title("hip torque τ2 (symlog scale, linear in ±10 Nm)")
-    ax[0, 1].set(title="state error ‖x − x_ref‖∞", xlabel="t [s]",
-                 ylabel="error [rad, rad/s]")
-    names = (("q1 (stance leg)", "rad"), ("q2 (hip)", "rad"),
-             ("dq1", "rad/s"), ("dq2", "rad/s"))
+    ax[0, 1].set(title="state error ‖x − x_ref‖∞", xlabel="t [s]", ylabel="error [rad, rad/s]")
+    names = (("q1 (stance leg)", "rad"), ("q2 (hip)", "rad"), ("dq1", "rad/s"), ("dq2", "rad/s"))
     for j, (name, unit) in enumerate(names):
         a = ax[1 + j // 2, j % 2]
         a.plot(t_ref, x_ref[:, j], label="reference", **STYLE["reference"])
@@ -87,8 +89,9 @@ def tracking_figure(t_ref, x_ref, tau_ref, runs: Sequence[Run], title: str, path
     return path
 
 
-def singular_set_figure(p: Params, paths: Sequence[tuple[str, np.ndarray, dict]], path,
-                        n_grid: int = 401) -> Path:
+def singular_set_figure(
+    p: Params, paths: Sequence[tuple[str, np.ndarray, dict]], path, n_grid: int = 401
+) -> Path:
     """The singular set s(q) = 0 and the Lemma 2.1 region in the (q1, q2) plane (paper Fig. 2).
 
     Args:
@@ -105,8 +108,15 @@ def singular_set_figure(p: Params, paths: Sequence[tuple[str, np.ndarray, dict]]
     fig.colorbar(cf, ax=ax, label="s(q) = det Φ2 / d11 [N m]")
     ax.contour(Q1, Q2, S, levels=[0.0], colors="k", linewidths=2)
     # Lemma 2.1 region: |q1| < π/2 and π/2 < q1 + q2 < 3π/2 (a parallelogram)
-    c = np.array([[-np.pi / 2, np.pi], [np.pi / 2, 0.0], [np.pi / 2, np.pi],
-                  [-np.pi / 2, 2 * np.pi], [-np.pi / 2, np.pi]])
+    c = np.array(
+        [
+            [-np.pi / 2, np.pi],
+            [np.pi / 2, 0.0],
+            [np.pi / 2, np.pi],
+            [-np.pi / 2, 2 * np.pi],
+            [-np.pi / 2, np.pi],
+        ]
+    )
     ax.plot(c[:, 0], c[:, 1], color="tab:green", lw=2.5)
     ax.plot([], [], color="k", lw=2, label="singular set s(q) = 0")
     ax.plot([], [], color="tab:green", lw=2.5, label="Lemma 2.1 region boundary")
@@ -114,8 +124,13 @@ def singular_set_figure(p: Params, paths: Sequence[tuple[str, np.ndarray, dict]]
         q = np.asarray(q)
         ax.plot(q[:, 0], q[:, 1], label=label, **kw)
         ax.plot(q[0, 0], q[0, 1], "o", color=kw.get("color", "k"), ms=5)
-    ax.set(xlabel="q1 [rad]", ylabel="q2 [rad]", xlim=(-np.pi, np.pi), ylim=(0, 2 * np.pi),
-           title="Singular set and the Lemma 2.1 region (Fig. 2)")
+    ax.set(
+        xlabel="q1 [rad]",
+        ylabel="q2 [rad]",
+        xlim=(-np.pi, np.pi),
+        ylim=(0, 2 * np.pi),
+        title="Singular set and the Lemma 2.1 region (Fig. 2)",
+    )
     ax.legend(loc="lower left", fontsize=8, framealpha=0.9)
     path = Path(path)
     fig.savefig(path, dpi=110)
@@ -132,8 +147,9 @@ def _links(p: Params, x):
     return hip, foot
 
 
-def walking_animation(p: Params, t, x, x_ref, path, title: str = "", n_frames: int = 60,
-                      fps: int = 15) -> Path:
+def walking_animation(
+    p: Params, t, x, x_ref, path, title: str = "", n_frames: int = 60, fps: int = 15
+) -> Path:
     """GIF of the step: the actual Acrobot (solid) against the reference (dashed); Fig. 15.
 
     Args:
@@ -146,12 +162,18 @@ def walking_animation(p: Params, t, x, x_ref, path, title: str = "", n_frames: i
     L = p.l1 + p.l2
     fig, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
     ax.axhline(0.0, color="0.4", lw=1)
-    ax.set(xlim=(-1.2 * L, 1.2 * L), ylim=(-0.35 * L, 1.1 * L), aspect="equal",
-           xlabel="horizontal position [m]", ylabel="height [m]")
+    ax.set(
+        xlim=(-1.2 * L, 1.2 * L),
+        ylim=(-0.35 * L, 1.1 * L),
+        aspect="equal",
+        xlabel="horizontal position [m]",
+        ylabel="height [m]",
+    )
     (ref_line,) = ax.plot([], [], "k--", lw=2, label="reference")
     (act_line,) = ax.plot([], [], "-o", color="tab:orange", lw=3, ms=5, label="actual")
-    (trail,) = ax.plot([], [], "-", color="tab:orange", lw=0.8, alpha=0.6,
-                       label="actual swing foot path")
+    (trail,) = ax.plot(
+        [], [], "-", color="tab:orange", lw=0.8, alpha=0.6, label="actual swing foot path"
+    )
     text = ax.text(0.02, 0.95, "", transform=ax.transAxes, va="top")
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title(title, fontsize=9)

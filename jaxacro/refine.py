@@ -191,8 +191,14 @@ def loss(K, plant: Params, ref: Reference, x0s, cfg: LossConfig):
     barrier = jnp.mean(jax.nn.softplus((cfg.s_warn - min_s) / cfg.s_width))
     value = peak_s / cfg.tau_scale + cfg.w_track * track + cfg.w_sing * barrier
     peaks = jnp.max(jnp.abs(tr.tau) * alive, axis=1)
-    aux = LossAux(peak_s, jnp.max(peaks), jnp.mean(peaks), track,
-                  jnp.mean(failed.astype(jnp.float64)), jnp.min(min_s))
+    aux = LossAux(
+        peak_s,
+        jnp.max(peaks),
+        jnp.mean(peaks),
+        track,
+        jnp.mean(failed.astype(jnp.float64)),
+        jnp.min(min_s),
+    )
     return value, aux
 
 
@@ -212,6 +218,7 @@ def make_step(optimizer: optax.GradientTransformation, cfg: LossConfig):
     optimiser and the loss configuration are closed over, everything else is a traced argument,
     so the function compiles once per batch shape (``step._cache_size() == 1`` after two calls).
     """
+
     def f(th, K0, plant, ref, x0s):
         return loss(K0 * (1.0 + th), plant, ref, x0s, cfg)
 
@@ -253,8 +260,16 @@ class CertifiedSet:
       solver_opts: CLARABEL settings (default ``lmi.CLARABEL_OPTS``).
     """
 
-    def __init__(self, vertices, Q0, Y0, margin: float = 2e-3, q_min: float = 1e-4,
-                 cert_samples=None, solver_opts: dict | None = None):
+    def __init__(
+        self,
+        vertices,
+        Q0,
+        Y0,
+        margin: float = 2e-3,
+        q_min: float = 1e-4,
+        cert_samples=None,
+        solver_opts: dict | None = None,
+    ):
         self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
         if not margin > 0:
             raise ValueError("margin must be positive")
@@ -434,8 +449,10 @@ def refine(
     K0 = np.linalg.solve(Q, np.asarray(Y0, dtype=np.float64).reshape(4))
     cert0 = cset.certify(K0, Q)
     if not cert0.certified or cset.lmi_slack(K0, Q) < 0:
-        raise ValueError(f"the start gain is not certified with margin {cset.margin} "
-                         f"(certificate margin {cert0.margin:.3g})")
+        raise ValueError(
+            f"the start gain is not certified with margin {cset.margin} "
+            f"(certificate margin {cert0.margin:.3g})"
+        )
     opt = make_optimizer(cfg.lr, cfg.clip)
     step = make_step(opt, loss_cfg)
     K0j = jnp.asarray(K0)
@@ -467,21 +484,38 @@ def refine(
                 K, Q, cert = Kn, Qn, c
                 th, opt_state = jnp.asarray(Kn / K0 - 1.0), opt_state_new
         project_s = time.perf_counter() - t1
-        rec = StepInfo(it, value, float(aux.peak_smooth), float(aux.peak_max),
-                       float(aux.peak_mean), float(aux.track), float(aux.failed),
-                       float(aux.min_s), float(rec_margin), tuple(map(float, rec_K)), rec_Q,
-                       float(gn), step_s, project_s, info.sdp, info.sdp_s, accepted)
+        rec = StepInfo(
+            it,
+            value,
+            float(aux.peak_smooth),
+            float(aux.peak_max),
+            float(aux.peak_mean),
+            float(aux.track),
+            float(aux.failed),
+            float(aux.min_s),
+            float(rec_margin),
+            tuple(map(float, rec_K)),
+            rec_Q,
+            float(gn),
+            step_s,
+            project_s,
+            info.sdp,
+            info.sdp_s,
+            accepted,
+        )
         history.append(rec)
-        if log is not None and cfg.print_every and (it % cfg.print_every == 0
-                                                    or it == cfg.steps):
-            log(f"it {it:4d}  loss {value:8.4f}  peak max {rec.peak_max:7.2f} Nm  "
+        if log is not None and cfg.print_every and (it % cfg.print_every == 0 or it == cfg.steps):
+            log(
+                f"it {it:4d}  loss {value:8.4f}  peak max {rec.peak_max:7.2f} Nm  "
                 f"mean {rec.peak_mean:6.2f} Nm  track {rec.track:7.3f}  failed {rec.failed:4.2f}"
                 f"  min|s| {rec.min_s:4.2f}  margin {rec.margin:.2e}  |g| {rec.grad_norm:7.1e}"
                 f"  step {step_s:4.2f}s  map {project_s:4.2f}s{' (SDP)' if info.sdp else ''}"
-                f"{'' if accepted else '  REJECTED'}")
+                f"{'' if accepted else '  REJECTED'}"
+            )
     _, Kb, Qb, certb, best_it = best
-    return RefineResult(K0, np.asarray(Kb), Qb, certb, cert0, history, best_it, compile_s,
-                        cset.build_s)
+    return RefineResult(
+        K0, np.asarray(Kb), Qb, certb, cert0, history, best_it, compile_s, cset.build_s
+    )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -260,8 +260,16 @@ def control(ctrl: Params, x, xi_ref, K, u_max=None):
       τ2 (scalar). Not guarded near s(q) = 0 (unlike the rollout kernel).
     """
     sat = u_max is not None
-    ev = _kernel(_consts(ctrl), None, _unpack(jnp.asarray(x)), jnp.asarray(xi_ref),
-                 jnp.asarray(K), u_max if sat else 0.0, 0.0, sat)
+    ev = _kernel(
+        _consts(ctrl),
+        None,
+        _unpack(jnp.asarray(x)),
+        jnp.asarray(xi_ref),
+        jnp.asarray(K),
+        u_max if sat else 0.0,
+        0.0,
+        sat,
+    )
     return ev.tau
 
 
@@ -273,8 +281,16 @@ def closed_loop_field(plant: Params, x, xi_ref, K, *, ctrl: Params | None = None
     sat = u_max is not None
     cc = _consts(plant if ctrl is None else ctrl)
     cp = None if ctrl is None else _consts(plant)
-    ev = _kernel(cc, cp, _unpack(jnp.asarray(x)), jnp.asarray(xi_ref),
-                 jnp.asarray(K), u_max if sat else 0.0, 0.0, sat)
+    ev = _kernel(
+        cc,
+        cp,
+        _unpack(jnp.asarray(x)),
+        jnp.asarray(xi_ref),
+        jnp.asarray(K),
+        u_max if sat else 0.0,
+        0.0,
+        sat,
+    )
     return jnp.stack(ev.dx)
 
 
@@ -324,11 +340,15 @@ def _scan(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, lo
         ev2 = field(axpy(x, 0.5 * dt, ev1.dx), xr_mid)
         ev3 = field(axpy(x, 0.5 * dt, ev2.dx), xr_mid)
         ev4 = field(axpy(x, dt, ev3.dx), xr_end)
-        x_new = tuple(xi + (dt / 6) * (a + 2 * b + 2 * c + d)
-                      for xi, a, b, c, d in zip(x, ev1.dx, ev2.dx, ev3.dx, ev4.dx))
+        x_new = tuple(
+            xi + (dt / 6) * (a + 2 * b + 2 * c + d)
+            for xi, a, b, c, d in zip(x, ev1.dx, ev2.dx, ev3.dx, ev4.dx)
+        )
         ev_new = field(x_new, xr_end)
-        abs_s = jnp.minimum(jnp.minimum(jnp.abs(ev2.s), jnp.abs(ev3.s)),
-                            jnp.minimum(jnp.abs(ev4.s), jnp.abs(ev_new.s)))
+        abs_s = jnp.minimum(
+            jnp.minimum(jnp.abs(ev2.s), jnp.abs(ev3.s)),
+            jnp.minimum(jnp.abs(ev4.s), jnp.abs(ev_new.s)),
+        )
         return x_new, ev_new, abs_s, (ev2, ev3, ev4, ev_new)
 
     def split_step(x, ev1, t0, ev_end):
@@ -344,8 +364,9 @@ def _scan(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, lo
         ta = t0 + dt1
         xi_a = reference_xi(ref, ta)
         xa, eva, sa, _ = rk4(x, ev1, dt1, reference_xi(ref, t0 + 0.5 * dt1), xi_a)
-        xb, evb, sb, _ = rk4(xa, eva, dt2, reference_xi(ref, ta + 0.5 * dt2),
-                             reference_xi(ref, t0 + h))
+        xb, evb, sb, _ = rk4(
+            xa, eva, dt2, reference_xi(ref, ta + 0.5 * dt2), reference_xi(ref, t0 + h)
+        )
         return xb, evb, jnp.minimum(sa, sb)
 
     def step(carry, inputs):
@@ -354,44 +375,59 @@ def _scan(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, lo
         x_new, ev_new, abs_s, stages = rk4(x, ev1, h, xr_half, xr1)
         if saturate and locate:
             m0 = _mode(ev1.tau_u, u_max)
-            switch = functools.reduce(jnp.logical_or,
-                                      [_mode(ev.tau_u, u_max) != m0 for ev in stages])
+            switch = functools.reduce(
+                jnp.logical_or, [_mode(ev.tau_u, u_max) != m0 for ev in stages]
+            )
             x_new, ev_new, abs_s = jax.lax.cond(
                 switch,
                 lambda: split_step(x, ev1, t0, ev_new),
                 lambda: (x_new, ev_new, abs_s),
             )
         finite = jnp.isfinite(x_new[0] + x_new[1] + x_new[2] + x_new[3])
-        new_flags = Flags(flags.singular | (abs_s < s_min), flags.nonfinite | ~finite,
-                          flags.fell | (jnp.abs(x_new[0]) >= jnp.pi / 2))
+        new_flags = Flags(
+            flags.singular | (abs_s < s_min),
+            flags.nonfinite | ~finite,
+            flags.fell | (jnp.abs(x_new[0]) >= jnp.pi / 2),
+        )
         failed = new_flags.failed
         # freeze at the last good state (and keep its evaluation)
         x_next = tuple(jnp.where(failed, xo, xn) for xo, xn in zip(x, x_new))
         ev_next = jax.tree_util.tree_map(lambda a, b: jnp.where(failed, a, b), ev1, ev_new)
-        carry = (x_next, ev_next, new_flags, jnp.maximum(peak, jnp.abs(ev1.tau)),
-                 jnp.minimum(min_s, abs_s))
+        carry = (
+            x_next,
+            ev_next,
+            new_flags,
+            jnp.maximum(peak, jnp.abs(ev1.tau)),
+            jnp.minimum(min_s, abs_s),
+        )
         return carry, ((jnp.stack(x), ev1.tau, jnp.stack(ev1.e)) if store else None)
 
     x0 = _unpack(x0)
     ev0 = field(x0, xi_nodes[0])
     no = jnp.zeros((), dtype=bool)
-    init = (x0, ev0, Flags(jnp.abs(ev0.s) < s_min, no, no), jnp.zeros((), dtype=jnp.float64),
-            jnp.abs(ev0.s))
+    init = (
+        x0,
+        ev0,
+        Flags(jnp.abs(ev0.s) < s_min, no, no),
+        jnp.zeros((), dtype=jnp.float64),
+        jnp.abs(ev0.s),
+    )
     t_nodes = jnp.linspace(0.0, ref.T, n_steps + 1)
     inputs = (t_nodes[:-1], xi_mid, xi_nodes[1:])
     # Reverse mode recomputes each step from its carry (jax.checkpoint) instead of storing every
     # stage's intermediates: same values, half the cost of a gradient on CPU (the stored
     # residuals were memory traffic), O(n_steps · carry) memory.
     (x_f, ev_f, flags, peak, min_s), ys = jax.lax.scan(
-        jax.checkpoint(step, prevent_cse=False), init, inputs)
+        jax.checkpoint(step, prevent_cse=False), init, inputs
+    )
     peak = jnp.maximum(peak, jnp.abs(ev_f.tau))
-    return (jnp.stack(x_f), ev_f.tau, jnp.stack(ev_f.e), jnp.stack(ev0.e), flags, peak,
-            min_s), ys
+    return (jnp.stack(x_f), ev_f.tau, jnp.stack(ev_f.e), jnp.stack(ev0.e), flags, peak, min_s), ys
 
 
 def _trajectory(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate):
     (x_f, tau_f, e_f, _, flags, _, _), (xs, taus, es) = _scan(
-        plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate, True)
+        plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate, True
+    )
     return Trajectory(
         t=jnp.linspace(0.0, ref.T, n_steps + 1),
         x=jnp.concatenate([xs, x_f[None]]),
@@ -403,10 +439,18 @@ def _trajectory(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismat
 
 def _summary(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate):
     (x_f, _, e_f, e0, flags, peak, min_s), _ = _scan(
-        plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate, False)
+        plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, locate, False
+    )
     x_err = jnp.max(jnp.abs(x_f - reference_state(ref, ref.T)))
-    return Summary(x_final=x_f, e0=e0, e_final=e_f, x_err_final=x_err, peak_tau=peak,
-                   min_abs_s=min_s, flags=flags)
+    return Summary(
+        x_final=x_f,
+        e0=e0,
+        e_final=e_f,
+        x_err_final=x_err,
+        peak_tau=peak,
+        min_abs_s=min_s,
+        flags=flags,
+    )
 
 
 _STATIC = ("n_steps", "saturate", "mismatch", "locate")
@@ -422,14 +466,16 @@ def _single(fn):
 
 def _batched(fn):
     @functools.partial(jax.jit, static_argnames=_STATIC + ("batch_plant",))
-    def run(plant, ctrl, ref, K, x0s, u_max, s_min, *, n_steps, saturate, mismatch, locate,
-            batch_plant):
-        one = functools.partial(fn, n_steps=n_steps, saturate=saturate, mismatch=mismatch,
-                                locate=locate)
+    def run(
+        plant, ctrl, ref, K, x0s, u_max, s_min, *, n_steps, saturate, mismatch, locate, batch_plant
+    ):
+        one = functools.partial(
+            fn, n_steps=n_steps, saturate=saturate, mismatch=mismatch, locate=locate
+        )
         in_axes = (0 if batch_plant else None, None, None, None, 0, None, None)
-        return jax.vmap(
-            lambda p, c, r, k, x, u, s: one(p, c, r, k, x, u, s), in_axes=in_axes
-        )(plant, ctrl, ref, K, x0s, u_max, s_min)
+        return jax.vmap(lambda p, c, r, k, x, u, s: one(p, c, r, k, x, u, s), in_axes=in_axes)(
+            plant, ctrl, ref, K, x0s, u_max, s_min
+        )
 
     return run
 
@@ -452,9 +498,14 @@ def _prepare(plant, ref, K, x0, ctrl, u_max, s_min, n_steps, locate):
     if K.shape != (4,) or x0.shape[-1:] != (4,):
         raise ValueError(f"K must have shape (4,) and x0 (..., 4), got {K.shape} and {x0.shape}")
     args = _as_f64((plant, plant if ctrl is None else ctrl, ref)) + (
-        K, x0, f64(u_max if saturate else 0.0), f64(s_min))
-    static = dict(n_steps=int(n_steps), saturate=saturate, mismatch=mismatch,
-                  locate=bool(locate) and saturate)
+        K,
+        x0,
+        f64(u_max if saturate else 0.0),
+        f64(s_min),
+    )
+    static = dict(
+        n_steps=int(n_steps), saturate=saturate, mismatch=mismatch, locate=bool(locate) and saturate
+    )
     return args, static
 
 
@@ -564,4 +615,3 @@ def initial_state(ref: Reference, delta=(0.2, 0.2)):
     dq = jnp.broadcast_to(x_ref0[2:], delta.shape) * (1.0 + delta)
     q = jnp.broadcast_to(x_ref0[:2], delta.shape)
     return jnp.concatenate([q, dq], axis=-1)
-

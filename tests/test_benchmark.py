@@ -44,17 +44,27 @@ def test_best_time_and_markdown(tmp_path):
     t = bm.best_time(lambda: jax.numpy.ones(3), repeats=2)
     assert 0 < t < 1
     res = {
-        "design": "h2-sampling", "machine": {"cpus": 1, "platform": "x"},
-        "baseline": {"rtol": 1e-8, "atol": 1e-10, "seconds_per_trajectory": 0.005,
-                     "mean_nfev": 300.0, "final_error": 1e-7, "trajectories": 2},
-        "jax": {"steps": 192, "final_error": 5e-8, "step_ladder": [
-            {"steps": 192, "final_error": 5e-8}]},
+        "design": "h2-sampling",
+        "machine": {"cpus": 1, "platform": "x"},
+        "baseline": {
+            "rtol": 1e-8,
+            "atol": 1e-10,
+            "seconds_per_trajectory": 0.005,
+            "mean_nfev": 300.0,
+            "final_error": 1e-7,
+            "trajectories": 2,
+        },
+        "jax": {
+            "steps": 192,
+            "final_error": 5e-8,
+            "step_ladder": [{"steps": 192, "final_error": 5e-8}],
+        },
         "speedup_vs_scipy": 300.0,
         "gradient": {"batch": 1024, "ratio": 3.0, "grad_s": 0.3, "forward_s": 0.1},
-        "rows": [{"name": "scipy", "batch": 1, "steps": 50, "rollouts_per_s": 200.0,
-                  "final_error": 1e-7}],
-        "breakdown": [{"kernel": "k", "ns_per_stage_per_traj": 10.0,
-                       "fraction_of_rollout": 1.0}],
+        "rows": [
+            {"name": "scipy", "batch": 1, "steps": 50, "rollouts_per_s": 200.0, "final_error": 1e-7}
+        ],
+        "breakdown": [{"kernel": "k", "ns_per_stage_per_traj": 10.0, "fraction_of_rollout": 1.0}],
     }
     bm.write_markdown(res, tmp_path / "b.md")
     assert "300×" in (tmp_path / "b.md").read_text()

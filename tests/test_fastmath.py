@@ -15,9 +15,14 @@ def test_sincos_matches_numpy():
 
 
 def test_arctan_matches_numpy_to_2_ulp():
-    z = np.concatenate([np.linspace(-5.0, 5.0, 200_001), np.geomspace(1e-300, 1e300, 2001),
-                        -np.geomspace(1e-300, 1e300, 2001),
-                        [0.0, 0.41421356237309503, 2.414213562373095, 1.0, -1.0]])
+    z = np.concatenate(
+        [
+            np.linspace(-5.0, 5.0, 200_001),
+            np.geomspace(1e-300, 1e300, 2001),
+            -np.geomspace(1e-300, 1e300, 2001),
+            [0.0, 0.41421356237309503, 2.414213562373095, 1.0, -1.0],
+        ]
+    )
     a = np.asarray(jax.jit(fastmath.arctan)(jnp.asarray(z)))
     want = np.arctan(z)
     assert np.all(np.abs(a - want) <= 2 * np.spacing(np.abs(want)) + 1e-300)

@@ -65,12 +65,14 @@ def test_single_trajectory_equals_rollout(ref):
     x0 = mc.initial_states(ref, s)[0]
     np.testing.assert_allclose(x0[2:], np.asarray(ref.x[0, 2:]) * (1 + s.delta_dq[0]))
     # what experiments.simulate runs: one rollout, saturation switches located
-    tr = ro.rollout(DEFAULT_PARAMS, ref, K_TEST, x0, n_steps=N_STEPS, u_max=10.0,
-                    locate_switches=True)
+    tr = ro.rollout(
+        DEFAULT_PARAMS, ref, K_TEST, x0, n_steps=N_STEPS, u_max=10.0, locate_switches=True
+    )
     x_ref_T = np.asarray(R.reference_state(ref, ref.T))
     np.testing.assert_allclose(o.peak_tau[0], np.max(np.abs(np.asarray(tr.tau))), rtol=1e-12)
-    np.testing.assert_allclose(o.final_error[0], np.max(np.abs(np.asarray(tr.x[-1]) - x_ref_T)),
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        o.final_error[0], np.max(np.abs(np.asarray(tr.x[-1]) - x_ref_T)), rtol=1e-12
+    )
     np.testing.assert_allclose(o.e_final[0], np.linalg.norm(np.asarray(tr.e[-1])), rtol=1e-12)
     np.testing.assert_allclose(o.e0[0], np.linalg.norm(np.asarray(tr.e[0])), rtol=1e-12)
     x0_err = np.max(np.abs(x0 - np.asarray(R.reference_state(ref, 0.0))))
@@ -84,8 +86,9 @@ def test_single_trajectory_equals_rollout(ref):
 def test_zero_errors_zero_mismatch_succeed(ref):
     s = mc.draw(3, seed=0, dq_span=0.0, q_span=0.0, mismatch=0.0)
     for u_max in (None, 10.0):
-        o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=u_max, n_steps=N_STEPS,
-                        locate_switches=False)
+        o = mc.evaluate(
+            DEFAULT_PARAMS, ref, K_TEST, s, u_max=u_max, n_steps=N_STEPS, locate_switches=False
+        )
         st = mc.statistics(o)
         assert st.success_rate == 1.0 and st.flagged == 0.0
         assert np.all(o.final_error < 1e-6) and np.all(o.e0 < 1e-12)
@@ -99,8 +102,15 @@ def test_chunking_does_not_change_results(ref):
     for u, v in zip(a, b):
         np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-14)
     calls = []
-    mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, n_steps=N_STEPS, chunk=3,
-                progress=lambda d, n: calls.append((d, n)))
+    mc.evaluate(
+        DEFAULT_PARAMS,
+        ref,
+        K_TEST,
+        s,
+        n_steps=N_STEPS,
+        chunk=3,
+        progress=lambda d, n: calls.append((d, n)),
+    )
     assert calls == [(3, 7), (6, 7), (7, 7)]
 
 
@@ -118,13 +128,18 @@ def test_mismatch_path_reduces_to_nominal(ref):
 
 def test_statistics_of_a_hand_made_outcome():
     f = np.array([False, False, True, False])
-    o = mc.Outcome(peak_tau=np.array([1.0, 2.0, 99.0, 3.0]),
-                   final_error=np.array([0.1, 0.2, 9.0, 0.3]),
-                   x0_error=np.array([0.2, 0.1, 1.0, 0.3]),
-                   e0=np.array([1.0, 1.0, 1.0, 0.0]), e_final=np.array([0.1, 0.9, 5.0, 0.0]),
-                   sat_fraction=np.array([0.0, 0.5, 1.0, 0.25]),
-                   singular=f, nonfinite=np.zeros(4, bool), fell=np.zeros(4, bool),
-                   success=np.array([True, False, False, True]))
+    o = mc.Outcome(
+        peak_tau=np.array([1.0, 2.0, 99.0, 3.0]),
+        final_error=np.array([0.1, 0.2, 9.0, 0.3]),
+        x0_error=np.array([0.2, 0.1, 1.0, 0.3]),
+        e0=np.array([1.0, 1.0, 1.0, 0.0]),
+        e_final=np.array([0.1, 0.9, 5.0, 0.0]),
+        sat_fraction=np.array([0.0, 0.5, 1.0, 0.25]),
+        singular=f,
+        nonfinite=np.zeros(4, bool),
+        fell=np.zeros(4, bool),
+        success=np.array([True, False, False, True]),
+    )
     st = mc.statistics(o)
     assert st.n == 4 and st.success_rate == 0.5 and st.flagged == 0.25
     assert st.flags == {"singular": 0.25, "nonfinite": 0.0, "fell": 0.0}
@@ -137,10 +152,32 @@ def test_statistics_of_a_hand_made_outcome():
 def test_cli_writes_outputs(tmp_path, capsys):
     from experiments import montecarlo as exp
 
-    rec = exp.main(["--designs", "h2-box", "--n", "6", "--steps", "64", "--chunk", "4",
-                    "--umax", "none", "12", "--mismatch", "2", "--out", str(tmp_path)])
-    for name in ("montecarlo.json", "montecarlo.md", "montecarlo.npz", "montecarlo_cdf.png",
-                 "montecarlo_success_map.png"):
+    rec = exp.main(
+        [
+            "--designs",
+            "h2-box",
+            "--n",
+            "6",
+            "--steps",
+            "64",
+            "--chunk",
+            "4",
+            "--umax",
+            "none",
+            "12",
+            "--mismatch",
+            "2",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    for name in (
+        "montecarlo.json",
+        "montecarlo.md",
+        "montecarlo.npz",
+        "montecarlo_cdf.png",
+        "montecarlo_success_map.png",
+    ):
         assert (tmp_path / name).stat().st_size > 0
     js = json.loads((tmp_path / "montecarlo.json").read_text())
     assert [r["u_max"] for r in js["results"]] == ["none", "12"]

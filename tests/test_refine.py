@@ -86,9 +86,17 @@ def test_step_does_not_recompile(setup):
 def test_every_iterate_is_certified(setup):
     ref, mus, hull, res, cset = setup
     x0s = rollout.initial_state(ref, RF.sample_deltas(4, 3))
-    out = RF.refine(ref.params, ref, res.Q, res.Y, x0s, cset,
-                    RF.RefineConfig(steps=4, lr=0.05, print_every=0),
-                    RF.LossConfig(n_steps=N_STEPS), log=None)
+    out = RF.refine(
+        ref.params,
+        ref,
+        res.Q,
+        res.Y,
+        x0s,
+        cset,
+        RF.RefineConfig(steps=4, lr=0.05, print_every=0),
+        RF.LossConfig(n_steps=N_STEPS),
+        log=None,
+    )
     assert len(out.history) == 5
     assert any(h.sdp for h in out.history[:-1])  # the map back was exercised
     for h in out.history:
@@ -128,14 +136,32 @@ def test_experiment_writes_the_comparison(tmp_path):
 
     from experiments import refine as E
 
-    E.main(["--quick", "--start", "h2-sampling", "--steps", "2", "--train", "4",
-            "--heldout", "6", "--out", str(tmp_path)])
+    E.main(
+        [
+            "--quick",
+            "--start",
+            "h2-sampling",
+            "--steps",
+            "2",
+            "--train",
+            "4",
+            "--heldout",
+            "6",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     doc = json.loads((tmp_path / "refine.json").read_text())
     for key in ("start", "tuned"):
         g = doc[key]
         assert len(g["K"]) == 4 and g["certificate_margin"] > 0 and g["outside_check"]["passed"]
-        for f in ("peak_tau_mean", "peak_tau_max", "success_rate", "final_error_mean",
-                  "lowest_saturation"):
+        for f in (
+            "peak_tau_mean",
+            "peak_tau_max",
+            "success_rate",
+            "final_error_mean",
+            "lowest_saturation",
+        ):
             assert f in g["heldout"]
     assert len(doc["history"]["loss"]) == 3
     md = (tmp_path / "refine.md").read_text()

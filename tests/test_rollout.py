@@ -47,8 +47,14 @@ def _reference_rhs(ref, K, u_max):
 
 
 def _solve_ivp(ref, K, x0, u_max):
-    sol = solve_ivp(_reference_rhs(ref, K, u_max), (0.0, ref.T), np.asarray(x0),
-                    method="DOP853", rtol=1e-10, atol=1e-12)
+    sol = solve_ivp(
+        _reference_rhs(ref, K, u_max),
+        (0.0, ref.T),
+        np.asarray(x0),
+        method="DOP853",
+        rtol=1e-10,
+        atol=1e-12,
+    )
     assert sol.success
     return sol.y[:, -1]
 
@@ -63,14 +69,20 @@ def test_kernel_matches_core_functions(ref):
         a, b = coords.alpha_beta(p, x)
         tau = (K @ (coords.to_xi(p, x) - xr) - b) / a
         np.testing.assert_allclose(RO.control(p, x, xr, K), tau, rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(RO.control(p, x, xr, K, u_max=3.0), jnp.clip(tau, -3, 3),
-                                   rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(RO.closed_loop_field(p, x, xr, K), dynamics(p, x, tau),
-                                   rtol=1e-11, atol=1e-8)
+        np.testing.assert_allclose(
+            RO.control(p, x, xr, K, u_max=3.0), jnp.clip(tau, -3, 3), rtol=1e-12, atol=1e-9
+        )
+        np.testing.assert_allclose(
+            RO.closed_loop_field(p, x, xr, K), dynamics(p, x, tau), rtol=1e-11, atol=1e-8
+        )
         # model mismatch: controller on nominal, plant heavier
         plant = p.replace(m2=1.05 * p.m2, I1=0.97 * p.I1)
-        np.testing.assert_allclose(RO.closed_loop_field(plant, x, xr, K, ctrl=p),
-                                   dynamics(plant, x, tau), rtol=1e-11, atol=1e-8)
+        np.testing.assert_allclose(
+            RO.closed_loop_field(plant, x, xr, K, ctrl=p),
+            dynamics(plant, x, tau),
+            rtol=1e-11,
+            atol=1e-8,
+        )
 
 
 def _final_error(ref, design, u_max, locate=True, n=RO.DEFAULT_N_STEPS):
@@ -120,28 +132,35 @@ def test_zero_error_stays_on_reference(ref, u_max):
 def test_saturation_is_respected(ref):
     d = np.random.default_rng(1).uniform(-0.2, 0.2, (16, 2))
     for u_max in (2.0, 10.0):
-        tr = RO.rollout_batch(DEFAULT_PARAMS, ref, GAINS["box"], RO.initial_state(ref, d),
-                              n_steps=512, u_max=u_max)
+        tr = RO.rollout_batch(
+            DEFAULT_PARAMS, ref, GAINS["box"], RO.initial_state(ref, d), n_steps=512, u_max=u_max
+        )
         assert float(jnp.max(jnp.abs(tr.tau))) <= u_max
         assert float(jnp.max(jnp.abs(tr.tau))) == pytest.approx(u_max)  # it does saturate
 
 
 def test_failures_are_flagged_not_nan(ref):
     """A slow stance leg (δ1 = −0.2) drives the loop to s(q) = 0; a state tipping over falls."""
-    x0 = jnp.stack([RO.initial_state(ref, (-0.2, 0.15)),
-                    jnp.array([-1.4, np.pi + 0.5, -8.0, 0.0]),
-                    RO.initial_state(ref, (0.0, 0.0))])
+    x0 = jnp.stack(
+        [
+            RO.initial_state(ref, (-0.2, 0.15)),
+            jnp.array([-1.4, np.pi + 0.5, -8.0, 0.0]),
+            RO.initial_state(ref, (0.0, 0.0)),
+        ]
+    )
     for u_max in (None, 10.0):
-        tr = RO.rollout_batch(DEFAULT_PARAMS, ref, GAINS["h2-sampling"], x0, n_steps=512,
-                              u_max=u_max)
+        tr = RO.rollout_batch(
+            DEFAULT_PARAMS, ref, GAINS["h2-sampling"], x0, n_steps=512, u_max=u_max
+        )
         assert bool(jnp.all(jnp.isfinite(tr.x))) and bool(jnp.all(jnp.isfinite(tr.tau)))
         assert bool(tr.flags.singular[0]) and bool(tr.flags.failed[0])
         assert bool(tr.flags.fell[1])
         assert not bool(tr.flags.failed[2])
         # sticky freeze: the state stops at the last good one
         assert float(jnp.max(jnp.abs(tr.x[0, -1] - tr.x[0, -2]))) == 0.0
-    s = RO.rollout_summary_batch(DEFAULT_PARAMS, ref, GAINS["h2-sampling"], x0, n_steps=512,
-                                 u_max=10.0)
+    s = RO.rollout_summary_batch(
+        DEFAULT_PARAMS, ref, GAINS["h2-sampling"], x0, n_steps=512, u_max=10.0
+    )
     np.testing.assert_array_equal(s.flags.failed, tr.flags.failed)
     assert float(s.min_abs_s[0]) < RO.DEFAULT_S_MIN
 
@@ -180,11 +199,13 @@ def test_batch_matches_single_and_mismatch(ref):
     # a batch of plants (model-mismatch sweep) against one plant at a time
     m1 = jnp.array([0.97, 1.0, 1.03]) * p.m1
     plants = jax.tree_util.tree_map(lambda v: jnp.full(3, v), p).replace(m1=m1)
-    sweep = RO.rollout_summary_batch(plants, ref, K, x0s, ctrl=p, n_steps=256, u_max=10.0,
-                                     batch_plant=True)
+    sweep = RO.rollout_summary_batch(
+        plants, ref, K, x0s, ctrl=p, n_steps=256, u_max=10.0, batch_plant=True
+    )
     for i in range(3):
-        one = RO.rollout_batch(p.replace(m1=float(m1[i])), ref, K, x0s, ctrl=p, n_steps=256,
-                               u_max=10.0)
+        one = RO.rollout_batch(
+            p.replace(m1=float(m1[i])), ref, K, x0s, ctrl=p, n_steps=256, u_max=10.0
+        )
         np.testing.assert_allclose(sweep.x_final[i], one.x[i, -1], rtol=0, atol=1e-12)
     assert float(jnp.max(jnp.abs(sweep.x_final[0] - sweep.x_final[1]))) > 1e-3
 

@@ -29,8 +29,9 @@ GAINS = {  # Table 1 at the defaults (see tests/test_rollout.py)
 @pytest.fixture(scope="module")
 def out(tmp_path_factory):
     d = tmp_path_factory.mktemp("sim")
-    gains = {k: {"K": v, "norm": float(np.linalg.norm(v)), "certified": True}
-             for k, v in GAINS.items()}
+    gains = {
+        k: {"K": v, "norm": float(np.linalg.norm(v)), "certified": True} for k, v in GAINS.items()
+    }
     C.write_gains(d, DEFAULT_PARAMS, gains)
     return d
 
@@ -52,16 +53,23 @@ def _reintegrate(rec):
             tau = jnp.clip(tau, -u_max, u_max)
         return dynamics(p, x, tau)
 
-    sol = solve_ivp(lambda t, x: np.asarray(rhs(t, x)), (0.0, rec["T"]), np.asarray(rec["x"][0]),
-                    method="DOP853", rtol=1e-10, atol=1e-12)
+    sol = solve_ivp(
+        lambda t, x: np.asarray(rhs(t, x)),
+        (0.0, rec["T"]),
+        np.asarray(rec["x"][0]),
+        method="DOP853",
+        rtol=1e-10,
+        atol=1e-12,
+    )
     return sol.y[:, -1]
 
 
 @pytest.mark.parametrize("umax", ["10", "none"])
 def test_simulate_json_reintegrates(out, umax):
     figs = [] if umax == "10" else ["--no-figures"]
-    rec = simulate.main(["--design", "h2-box", "--umax", umax, "--n-steps", "1024",
-                         "--out", str(out), *figs])
+    rec = simulate.main(
+        ["--design", "h2-box", "--umax", umax, "--n-steps", "1024", "--out", str(out), *figs]
+    )
     on_disk = json.loads((out / "simulate_h2-box.json").read_text())
     for key in ("K", "umax", "t", "x", "tau", "x_ref", "final_error", "peak_tau", "flags"):
         assert key in on_disk
@@ -81,15 +89,22 @@ def test_simulate_json_reintegrates(out, umax):
         assert (out / "simulate_h2-box.png").stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--design", "nope"], "unknown design"),
-    (["--design", "box", "--umax", "-3"], "--umax"),
-    (["--design", "box", "--umax", "lots"], "--umax"),
-    (["--design", "box", "--params", "/nonexistent.json"], "not found"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--design", "nope"], "unknown design"),
+        (["--design", "box", "--umax", "-3"], "--umax"),
+        (["--design", "box", "--umax", "lots"], "--umax"),
+        (["--design", "box", "--params", "/nonexistent.json"], "not found"),
+    ],
+)
 def test_cli_errors(tmp_path, args, message):
-    r = subprocess.run([sys.executable, "-m", "experiments.simulate", *args, "--out",
-                        str(tmp_path)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "experiments.simulate", *args, "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], r.stderr
@@ -97,6 +112,7 @@ def test_cli_errors(tmp_path, args, message):
 
 def test_lowest_level_search():
     """Non-monotone criterion: the lowest level is where it holds from there on upwards."""
+
     def ev(u):
         return {"umax": u, "ok": (u >= 7.3) or (2.5 <= u < 3.5)}
 
@@ -110,8 +126,7 @@ def test_lowest_level_search():
 def test_figures(out):
     from experiments import figures
 
-    paths = figures.make_figures(DEFAULT_PARAMS, "h2-sampling", out=out, n_frames=4,
-                                 n_steps=256)
+    paths = figures.make_figures(DEFAULT_PARAMS, "h2-sampling", out=out, n_frames=4, n_steps=256)
     assert all(p.stat().st_size > 10_000 for p in paths)
     assert paths[1].suffix == ".gif"
 
