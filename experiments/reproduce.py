@@ -41,7 +41,34 @@ def _links(out: Path, names) -> str:
     return " · ".join(f"[{n}]({n})" for n in names if (out / n).exists())
 
 
-def write_readme(out: Path, sims: dict, sat_md: str, timings: dict, quick: bool) -> Path:
+# A second test case: the 20% error on the swing-leg velocity dq2 alone (δ1 = 0). The paper does
+# not print its δ; with δ1 ≠ 0 the error in σ (the angular momentum about the stance foot, which
+# the hip torque reaches only through the chain ξ4 → ξ3 → ξ2) dominates and no design tracks
+# within one step at ±10 Nm. See README.md, "What we find".
+SWING_DELTA = (0.0, 0.2)
+
+
+def _swing_summary(res: dict) -> str:
+    """One sentence on the δ = SWING_DELTA study, computed from its results."""
+    d = res["designs"]
+    tracks = [n for n, r in d.items() if r["paper_level"]["tracks"]]
+    unsat = [n for n, r in d.items() if r["unsaturated"]["peak_tau"] <= C.PAPER_UMAX]
+    return (
+        f"Designs that track at ±{C.PAPER_UMAX:g} Nm: {', '.join(tracks) or 'none'}; designs "
+        f"whose unsaturated torque stays within ±{C.PAPER_UMAX:g} Nm (saturated and unsaturated "
+        f"responses coincide): {', '.join(unsat) or 'none'}."
+    )
+
+
+def write_readme(
+    out: Path,
+    sims: dict,
+    sat_md: str,
+    sat_swing_md: str,
+    res_swing: dict,
+    timings: dict,
+    quick: bool,
+) -> Path:
     ref = json.loads((out / "reference.json").read_text())
     lines = [
         "# jaxacro — reproduction of Anderle, Čelikovský, Henrion & Zikmund (2010)",
@@ -105,6 +132,14 @@ def write_readme(out: Path, sims: dict, sat_md: str, timings: dict, quick: bool)
         sat_md.strip(),
         "",
         "Figure: " + _links(out, ["saturation.png"]),
+        "",
+        f"### The same with the error on the swing-leg velocity only, δ = {SWING_DELTA}",
+        "",
+        _swing_summary(res_swing),
+        "",
+        sat_swing_md.strip(),
+        "",
+        "Figure: " + _links(out, ["saturation_swing.png"]),
         "",
         "## Singular set (Fig. 2) and walking animation (Fig. 15)",
         "",
@@ -177,6 +212,18 @@ def main(argv: list[str] | None = None) -> dict:
     sat_md = saturation.markdown(res)
     (out / "saturation.md").write_text(sat_md)
     saturation.figure(res, out / "saturation.png")
+    res_swing = saturation.study(
+        params,
+        delta=SWING_DELTA,
+        n_grid=8 if args.quick else 24,
+        gains_dir=out,
+        n_steps=n_steps,
+        progress=lambda m: print("    " + m + f" (δ = {SWING_DELTA})", flush=True),
+    )
+    cli.write_json(out / "saturation_swing.json", res_swing)
+    sat_swing_md = saturation.markdown(res_swing)
+    (out / "saturation_swing.md").write_text(sat_swing_md)
+    saturation.figure(res_swing, out / "saturation_swing.png")
     _done(t0, timings, "saturation")
 
     t0 = _step("Fig. 2 (singular set) and Fig. 15 (animation)", 5, n)
@@ -192,11 +239,13 @@ def main(argv: list[str] | None = None) -> dict:
     _done(t0, timings, "figures")
 
     t0 = _step("README.md", 6, n)
-    readme = write_readme(out, sims, sat_md, timings, args.quick)
+    readme = write_readme(out, sims, sat_md, sat_swing_md, res_swing, timings, args.quick)
     _done(t0, timings, "readme")
 
     print()
     print(sat_md)
+    print(f"δ = {SWING_DELTA}:")
+    print(sat_swing_md)
     print(f"wrote {readme} (total {sum(timings.values()):.0f} s)")
     return {"simulations": sims, "saturation": res, "timings": timings}
 

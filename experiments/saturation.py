@@ -126,7 +126,10 @@ def study(
 
 
 def _lvl(d):
-    return "none" if d is None else f"{d['level']:.3g}"
+    if d is None:
+        return "none"
+    # an open lower bracket: the smallest grid level already succeeds
+    return f"≤ {d['level']:.3g}" if d["bracket"][0] is None else f"{d['level']:.3g}"
 
 
 def markdown(res: dict) -> str:
