@@ -10,8 +10,11 @@ Why this exists (measured with ``experiments.benchmark``, see its breakdown):
   *expensive*, so XLA materialises it once instead (``lax.optimization_barrier`` does not help:
   the CPU pipeline removes barriers before fusion). This halves the cost of a stage.
 
-Accuracy (``tests/test_montecarlo.py``): sincos within 4e-16 of ``numpy`` for |x| ≤ 1e3,
-arctan within 2 ulp; a non-finite argument gives NaN (1 + 0·x is NaN there).
+Accuracy (``tests/test_fastmath.py``): under ``jit``, sincos within 4e-16 of ``numpy`` for
+|x| ≤ 1e3 and arctan within 2 ulp; a non-finite argument gives NaN (1 + 0·x is NaN there).
+The two-part π of the reduction has a full-precision high part, so k·π_hi is exact only for
+small k: un-jitted (no fused multiply-add) the error grows to about 6e-14 at |x| = 1e3. The
+rollout's angles stay within a few π, where the reduction is exact either way.
 
 Methods:
   sincos: k = round(x/π), r = x − kπ (Cody–Waite, two-part π) ∈ [−π/2, π/2]; sin x = (−1)^k

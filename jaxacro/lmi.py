@@ -202,10 +202,7 @@ def _design(
         status, msg = _solve(prob, solver_opts)
         iters = getattr(prob.solver_stats, "num_iters", 0) or 0
         if status in _INFEASIBLE:
-            if best is None or n == 1:
-                best = None
-                break
-            break  # a rescaled pass failed: keep the previous solution
+            break  # infeasible at once (best is None), or a rescaled pass failed: keep best
         if status not in _OK or Qt.value is None:
             if best is not None:
                 break
@@ -412,15 +409,15 @@ def certify(K, vertices, samples=None, Q=None, P=None, rtol: float = 1e-10) -> C
         Pt = P * np.outer(t, t)
     Pt = 0.5 * (Pt + Pt.T)
     P_full = Pt / np.outer(t, t)
-    mus = [np.asarray(vertices, dtype=np.float64).reshape(-1, 3)]
+    # shapes and finiteness checked with a clear error (a NaN could never pass, but should say so)
+    A_sets = [_vertex_matrices(vertices)]
     if samples is not None:
-        mus.append(np.asarray(samples, dtype=np.float64).reshape(-1, 3))
+        A_sets.append(_vertex_matrices(samples))
     pmin = float(np.min(np.linalg.eigvalsh(Pt)))
     res = []
     raw = -np.inf
     scale = 0.0
-    for mu_ in mus:
-        A = error_matrices(mu_)
+    for A in A_sets:
         Acl = A + B_ERR @ K[None]
         At = Acl * (t[None, :] / t[:, None])[None]  # T⁻¹ Acl T
         Mt = np.swapaxes(At, -1, -2) @ Pt + Pt @ At
@@ -437,7 +434,7 @@ def certify(K, vertices, samples=None, Q=None, P=None, rtol: float = 1e-10) -> C
         raw = max(raw, float(np.max(np.linalg.eigvalsh(0.5 * (M + np.swapaxes(M, -1, -2))))))
     margin = min(res)
     ok = bool(pmin > 0 and np.isfinite(margin) and margin > rtol * max(scale, 1.0))
-    n = sum(m.shape[0] for m in mus)
+    n = sum(A.shape[0] for A in A_sets)
     return Certificate(ok, margin, raw, res[0], res[1] if len(res) > 1 else float("nan"), n)
 
 

@@ -105,6 +105,8 @@ def draw(
             raise ValueError(f"{name} must be finite and non-negative, got {v}")
     if mismatch >= 0.5:
         raise ValueError(f"mismatch must be below 50%, got {100 * mismatch:g}%")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise ValueError(f"seed must be an integer (results are reproducible), got {seed!r}")
     rng = np.random.default_rng(seed)
     u_dq = rng.uniform(-1.0, 1.0, size=(n, 2))
     u_q = rng.uniform(-1.0, 1.0, size=(n, 2))

@@ -184,7 +184,8 @@ def loss(K, plant: Params, ref: Reference, x0s, cfg: LossConfig):
     x_ref_T = reference_state(ref, ref.T)
     e0 = jnp.sum((tr.x[:, 0] - ref.x[0][None]) ** 2, axis=-1)
     eT = jnp.sum((tr.x[:, -1] - x_ref_T[None]) ** 2, axis=-1)
-    rho = jnp.where(failed, cfg.fail_penalty, eT / e0)
+    # a case with zero initial error has e0 = 0: floor the squared norm at 1e-12
+    rho = jnp.where(failed, cfg.fail_penalty, eT / jnp.maximum(e0, 1e-12))
     track = jnp.mean(rho)
     s_alive = jnp.where(alive > 0, _abs_s(plant, tr.x), jnp.inf)
     min_s = jnp.min(s_alive, axis=1)
@@ -482,7 +483,10 @@ def refine(
             accepted = bool(c.certified)
             if accepted:
                 K, Q, cert = Kn, Qn, c
-                th, opt_state = jnp.asarray(Kn / K0 - 1.0), opt_state_new
+                th = jnp.asarray(Kn / K0 - 1.0)
+            # the optimiser state advances even on a rejection (the iterate stays the last
+            # certified one): otherwise the next, pure step would repeat the rejected target
+            opt_state = opt_state_new
         project_s = time.perf_counter() - t1
         rec = StepInfo(
             it,

@@ -398,7 +398,7 @@ def _scan(plant, ctrl, ref, K, x0, u_max, s_min, n_steps, saturate, mismatch, lo
             ev_next,
             new_flags,
             jnp.maximum(peak, jnp.abs(ev1.tau)),
-            jnp.minimum(min_s, abs_s),
+            jnp.fmin(min_s, abs_s),  # fmin: a non-finite stage state leaves it finite
         )
         return carry, ((jnp.stack(x), ev1.tau, jnp.stack(ev1.e)) if store else None)
 
@@ -486,12 +486,22 @@ _trajectory_batch_jit = _batched(_trajectory)
 _summary_batch_jit = _batched(_summary)
 
 
-def _prepare(plant, ref, K, x0, ctrl, u_max, s_min, n_steps, locate):
+def _prepare(
+    plant, ref, K, x0, ctrl, u_max, s_min, n_steps, locate, batched=False, batch_plant=False
+):
     if n_steps < 1:
         raise ValueError(f"n_steps must be positive, got {n_steps}")
     saturate = u_max is not None
-    if saturate and not (float(u_max) > 0):
+    # values are checked when concrete (u_max and s_min may be traced, e.g. under jax.grad)
+    if saturate and not isinstance(u_max, jax.core.Tracer) and not (float(u_max) > 0):
         raise ValueError(f"u_max must be positive or None, got {u_max}")
+    if not isinstance(s_min, jax.core.Tracer) and not (float(s_min) > 0):
+        raise ValueError(f"s_min must be positive (it guards α ≠ 0), got {s_min}")
+    if batch_plant and ctrl is None:
+        raise ValueError("batch_plant=True needs the controller's nominal model as ctrl")
+    if jnp.ndim(x0) != (2 if batched else 1):
+        want = "(B, 4) for a batch" if batched else "(4,) for one trajectory"
+        raise ValueError(f"x0 must have shape {want}, got {jnp.shape(x0)}")
     mismatch = ctrl is not None
     f64 = functools.partial(jnp.asarray, dtype=jnp.float64)
     K, x0 = f64(K), f64(x0)
@@ -563,7 +573,9 @@ def rollout_batch(
     ``rollout_summary_batch``. Under ``vmap`` the ``locate_switches`` cond evaluates both
     branches (about 3× the cost): leave it off for Monte-Carlo batches.
     """
-    args, static = _prepare(plant, ref, K, x0s, ctrl, u_max, s_min, n_steps, locate_switches)
+    args, static = _prepare(
+        plant, ref, K, x0s, ctrl, u_max, s_min, n_steps, locate_switches, True, batch_plant
+    )
     return _trajectory_batch_jit(*args, **static, batch_plant=batch_plant)
 
 
@@ -598,7 +610,9 @@ def rollout_summary_batch(
     batch_plant: bool = False,
 ) -> Summary:
     """``rollout_summary`` vmapped over x0s (B, 4) (and plant leaves (B,) if ``batch_plant``)."""
-    args, static = _prepare(plant, ref, K, x0s, ctrl, u_max, s_min, n_steps, locate_switches)
+    args, static = _prepare(
+        plant, ref, K, x0s, ctrl, u_max, s_min, n_steps, locate_switches, True, batch_plant
+    )
     return _summary_batch_jit(*args, **static, batch_plant=batch_plant)
 
 
