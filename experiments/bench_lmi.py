@@ -119,7 +119,9 @@ def markdown(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.bench_lmi", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--n-project", type=int, default=20)
     ap.add_argument("--out", type=Path, required=True)

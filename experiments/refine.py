@@ -65,6 +65,7 @@ def evaluate(plant, ref, K, x0s, u_max=None, rho=C.RHO):
     return {
         "peak": peak,
         "success": success,
+        "final_error": xT_err,
         "ratio": xT_err / x0_err,
         "e_ratio": e_ratio,
         "failed": failed,
@@ -132,7 +133,8 @@ def _heldout_record(ev, ev_sat, low, u_max):
             ),
             "success_rate": float(np.mean(e["success"])),
             "failure_rate": float(np.mean(e["failed"])),
-            "final_error_mean": float(np.mean(e["ratio"])),
+            "final_error_mean": float(np.mean(e["final_error"])),  # ‖x(T) − x_ref(T)‖∞
+            "final_error_ratio_mean": float(np.mean(e["ratio"])),
             "final_xi_error_mean": float(np.mean(e["e_ratio"])),
             "touches_saturation": int(np.sum(e["peak"] >= u_max)),
         }
@@ -319,14 +321,21 @@ def _table(records, u_max):
                 f"| {r['design']} | {key} | ({K}) | {g['certificate_margin']:.2e} | {oc} | "
                 f"{h['peak_tau_mean']:.1f} / {h['peak_tau_median']:.1f} / "
                 f"{h['peak_tau_max']:.3g} | {h['success_rate']:.3f} | {h['failure_rate']:.3f} | "
-                f"{h['final_error_mean']:.3f} | {s['success_rate']:.3f} | "
+                f"{h['final_error_ratio_mean']:.3f} | {s['success_rate']:.3f} | "
                 f"{_fmt(h['lowest_saturation'])} |"
             )
+    lines += [
+        "",
+        "Lowest saturation: the smallest u_max at which every held-out case succeeds; "
+        "— when no level works (some cases fail even unsaturated).",
+    ]
     return "\n".join(lines)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.refine", description=__doc__.split("\n")[0]
+    )
     ap.add_argument(
         "--start",
         default=None,
@@ -419,8 +428,9 @@ def main(argv=None):
         "success_criterion": (
             f"experiments.common: no failure flag and "
             f"max|x(T) - x_ref(T)| <= {args.rho} max|x(0) - x_ref(0)|; "
-            "peak torque up to a failure; final_error_mean: mean of that "
-            "ratio; final_xi_error_mean: mean ||e(T)||/||e(0)|| (xi coords)"
+            "peak torque up to a failure; final_error_mean: mean of max|x(T) - x_ref(T)|; "
+            "final_error_ratio_mean: mean of that over max|x(0) - x_ref(0)|; "
+            "final_xi_error_mean: mean ||e(T)||/||e(0)|| (xi coords)"
         ),
         "wall_s": wall,
     }

@@ -225,7 +225,9 @@ def figures(internals: dict, out: Path) -> list[Path]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.table1", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--params", type=Path, default=None, help="JSON file of model parameters")
     ap.add_argument("--n-samples", type=int, default=279, help="samples of μ(t) (default 279)")
     ap.add_argument("--out", type=Path, required=True, help="output directory")

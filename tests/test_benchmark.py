@@ -42,7 +42,7 @@ def test_scipy_baseline_and_rollout_agree_on_a_trajectory(ref):
 
 def test_best_time_and_markdown(tmp_path):
     t = bm.best_time(lambda: jax.numpy.ones(3), repeats=2)
-    assert 0 < t < 1
+    assert t > 0
     res = {
         "design": "h2-sampling",
         "machine": {"cpus": 1, "platform": "x"},

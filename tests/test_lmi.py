@@ -46,7 +46,7 @@ def test_h2_single_vertex_weighted(mu):
 
 def test_h2_box_matches_polished_and_is_certified(box, mu, h2_box):
     pol = lmi.polish_h2(h2_box, box.vertices)
-    np.testing.assert_allclose(h2_box.K, pol.K, rtol=1e-4)
+    np.testing.assert_allclose(h2_box.K, pol.K, rtol=1e-5)
     c = lmi.certify(h2_box.K, box.vertices, mu, Q=h2_box.Q)
     assert c.certified and c.margin > 0 and c.max_eig < 0
 
@@ -101,7 +101,7 @@ def test_lyapunov_for_gain_then_certify(box, mu, h2_box):
 
 
 def test_h2_norm_order(mu):
-    """H2 over a smaller polytope costs less: box > prism > hull (paper Table 1)."""
+    """H2 over a smaller polytope costs less: box > prism (paper Table 1)."""
     n = {}
     for name, poly in (("box", polytopes.box(mu)), ("prism", polytopes.prism(mu))):
         n[name] = np.linalg.norm(lmi.h2(poly.vertices).require().K)

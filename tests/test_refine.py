@@ -50,6 +50,17 @@ def test_projection_of_infeasible_point_is_certified(setup):
     np.testing.assert_allclose(K2, K, rtol=1e-4)
 
 
+def test_projection_sdp_is_built_once_and_resolved(setup):
+    """The SDP is compiled by cvxpy once (DPP): later targets only change a Parameter."""
+    _, _, _, res, cset = setup
+    prob = cset._prob
+    cset.project(0.5 * res.K, res.Q, force_sdp=True)
+    compiled = prob._cache.param_prog
+    assert compiled is not None
+    cset.project(0.45 * res.K, res.Q, force_sdp=True)
+    assert cset._prob is prob and prob._cache.param_prog is compiled
+
+
 def test_loss_gradient_matches_central_differences(setup):
     ref, _, _, res, _ = setup
     x0s = rollout.initial_state(ref, np.array([[0.05, -0.05], [0.1, 0.1], [-0.05, 0.08]]))

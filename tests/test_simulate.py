@@ -13,6 +13,7 @@ from scipy.integrate import solve_ivp
 
 from experiments import common as C
 from experiments import saturation, simulate
+from experiments.benchmark import NumpyClosedLoop
 from jaxacro import coords
 from jaxacro import reference as R
 from jaxacro.model import DEFAULT_PARAMS, Params, dynamics
@@ -53,15 +54,12 @@ def _reintegrate(rec):
             tau = jnp.clip(tau, -u_max, u_max)
         return dynamics(p, x, tau)
 
-    sol = solve_ivp(
-        lambda t, x: np.asarray(rhs(t, x)),
-        (0.0, rec["T"]),
-        np.asarray(rec["x"][0]),
-        method="DOP853",
-        rtol=1e-10,
-        atol=1e-12,
-    )
-    return sol.y[:, -1]
+    x0, span = np.asarray(rec["x"][0]), (0.0, rec["T"])
+    opts = dict(method="DOP853", rtol=1e-10, atol=1e-12)
+    sol = solve_ivp(lambda t, x: np.asarray(rhs(t, x)), span, x0, **opts)
+    # and a second, scalar-Python implementation of the same closed loop (experiments.benchmark)
+    sol2 = solve_ivp(NumpyClosedLoop(p, ref, rec["K"], u_max), span, x0, **opts)
+    return sol.y[:, -1], sol2.y[:, -1]
 
 
 @pytest.mark.parametrize("umax", ["10", "none"])
@@ -83,8 +81,9 @@ def test_simulate_json_reintegrates(out, umax):
     if umax != "none":
         assert on_disk["peak_tau"] <= 10.0
     assert rec["companion"]["umax"] == (10.0 if umax == "none" else None)
-    err = np.max(np.abs(_reintegrate(on_disk) - x[-1]))
-    assert err < 1e-5, err
+    for x_T in _reintegrate(on_disk):
+        err = np.max(np.abs(x_T - x[-1]))
+        assert err < 1e-5, err
     if not figs:
         assert (out / "simulate_h2-box.png").stat().st_size > 10_000
 
