@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from table1_gains import GAINS
 
 from jaxacro import montecarlo as mc
 from jaxacro import reference as R
@@ -12,7 +13,7 @@ from jaxacro.model import DEFAULT_PARAMS, theta
 
 # An H2-sampling-like gain (u = K e) of the default step; the sweeps' logic does not depend on
 # which stabilising gain is used, and this keeps the tests free of LMI solves.
-K_TEST = np.array([-3345.15468392, -2005.93546863, -296.54269549, -24.37386805])
+K_TEST = np.array(GAINS["h2-sampling"])
 N_STEPS = 128
 
 

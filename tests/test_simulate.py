@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+from table1_gains import GAINS
 
 from experiments import common as C
 from experiments import saturation, simulate
@@ -17,14 +18,6 @@ from experiments.benchmark import NumpyClosedLoop
 from jaxacro import coords
 from jaxacro import reference as R
 from jaxacro.model import DEFAULT_PARAMS, Params, dynamics
-
-GAINS = {  # Table 1 at the defaults (see tests/test_rollout.py)
-    "box": [-95074.60294981812, -48345.68449897788, -5097.187984623226, -119.43797033533764],
-    "prism": [-46861.577232663585, -26647.712025501496, -3130.224795423876, -117.06442165567441],
-    "h2-box": [-19282.83455482, -9782.35573929, -955.87598524, -43.73505425],
-    "h2-prism": [-8906.98754493, -4961.15237615, -543.61713298, -32.98844743],
-    "h2-sampling": [-3345.15468392, -2005.93546863, -296.54269549, -24.37386805],
-}
 
 
 @pytest.fixture(scope="module")
