@@ -38,7 +38,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-import warnings
 from typing import NamedTuple
 
 import cvxpy as cp
@@ -47,12 +46,15 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sla
 
-from . import coords
+from . import coords, integrators, poincare
 from . import montecarlo as mc
 from . import rollout as ro
+from . import walking as wk
 from .errordyn import B_ERR, error_matrices
-from .errors import InputError, LMIInfeasibleError, LMISolverError
-from .lmi import CLARABEL_OPTS, lqr, whitened_max_eig
+from .errordyn import mu as mu_of
+from .errors import InputError, LMIInfeasibleError, LMISolverError, Status
+from .gait import Gait, gait_state, reference_torque_of, step_index, w_ref
+from .lmi import _solve, lqr, whitened_max_eig
 from .model import Params
 from .reference import Reference, pseudo_passive_torque, reference_state
 
@@ -75,6 +77,24 @@ __all__ = [
     "sample_ellipse",
     "plant_check",
     "region_constraints",
+    "STEP_LAMBDA",
+    "WALK_TOL",
+    "impact_jacobian",
+    "step_transitions",
+    "impact_growth",
+    "WalkingModel",
+    "walking_model",
+    "max_common_rate",
+    "min_impact_growth",
+    "AcrossImpact",
+    "certify_across_impact",
+    "StepMapCheck",
+    "StepMapCertificate",
+    "step_rows",
+    "check_step_map",
+    "certify_step_map",
+    "WalkCheck",
+    "walk_check",
 ]
 
 # Default decay rate of V [1/s]. The common quadratic Lyapunov functions of the Table 1 gains
@@ -88,8 +108,6 @@ EPS_BOUND = 1e-6
 RADIUS_SHRINK = 1e-9  # the reported radius is (1 − RADIUS_SHRINK)·(largest radius for P)
 KINDS = ("linear", "sector")
 
-_OK = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
-_INFEASIBLE = (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE, cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE)
 # The two δ-box corners that matter (E is symmetric: −c is in E iff c is).
 _CORNERS = np.array([[1.0, 1.0], [1.0, -1.0]])
 
@@ -131,13 +149,35 @@ def _alphas(p: Params, xs):
     return jax.vmap(lambda x: coords.alpha(p, x))(xs)
 
 
+class _Track(NamedTuple):
+    """What the saturation model needs of a reference step or a gait's step: the model, the
+    nodes t (n,), x (n, 4), τ_ref (n,) and w_ref (n,) over [0, T]."""
+
+    params: Params
+    t: np.ndarray
+    x: np.ndarray
+    tau: np.ndarray
+    w: np.ndarray
+
+
+def _track(ref) -> _Track:
+    """The reference step (w_ref = 0) or the step of a :class:`jaxacro.gait.Gait` (nodes up to
+    T; w_ref the gait's polynomial)."""
+    if isinstance(ref, Gait):
+        n = step_index(ref) + 1
+        t = ref.t[:n]
+        return _Track(ref.walker, t, ref.x[:n], ref.tau[:n], w_ref(ref.w_coeffs, t))
+    return _Track(ref.params, ref.t, ref.x, ref.tau, jnp.zeros_like(ref.t))
+
+
 def saturation_model(
     ref: Reference, u_max: float, model: str = "frozen", every: int = 32
 ) -> SaturationModel:
     """ū = min over the reference nodes of |α_ref(t)| (u_max − |τ_ref(t)|); docs/saturation.md §2.
 
     Args:
-      ref: the reference step (nodes every T/n; the minimum is taken over all of them).
+      ref: the reference step (nodes every T/n; the minimum is taken over all of them), or a
+        :class:`jaxacro.gait.Gait` (its step's nodes; docs/saturation.md §10).
       u_max: torque limit [Nm]; must exceed max_t |τ_ref(t)| (else the reference itself
         saturates and no error is certifiable).
       model: "frozen" (the default, α and β at the reference) or "first_order" (the first-order
@@ -151,8 +191,9 @@ def saturation_model(
         u = float(u_max)
     except (TypeError, ValueError):
         raise InputError(f"u_max must be a number [Nm], got {u_max!r}") from None
-    alpha = np.asarray(_alphas(ref.params, ref.x))
-    tau = np.asarray(ref.tau)
+    tr = _track(ref)
+    alpha = np.asarray(_alphas(tr.params, tr.x))
+    tau = np.asarray(tr.tau)
     tmax = float(np.max(np.abs(tau)))
     if not (np.isfinite(u) and u > tmax):
         raise InputError(
@@ -160,7 +201,7 @@ def saturation_model(
         )
     wl = np.abs(alpha) * (u - np.abs(tau))
     i = int(np.argmin(wl))
-    t = np.asarray(ref.t)
+    t = np.asarray(tr.t)
     if model == "frozen":
         offsets, limits = np.zeros((1, 4)), np.array([wl[i]])
     elif model == "first_order":
@@ -177,9 +218,11 @@ def initial_error_map(ref: Reference) -> np.ndarray:
 
     ξ1, ξ3 depend on q only, and (ξ2, ξ4) = Φ2(q) dq (docs/saturation.md §3), so e(0) is exactly
     linear in δ: rows 2 and 4 of J are Φ2(q_ref(0)) diag(dq_ref(0)), rows 1 and 3 are zero.
+    ``ref``: the reference step or a :class:`jaxacro.gait.Gait` (x_ref(0) its post-impact state).
     """
-    x0 = np.asarray(ref.x[0], dtype=np.float64)
-    m = np.asarray(coords.phi2(ref.params, jnp.asarray(x0[:2])))
+    tr = _track(ref)
+    x0 = np.asarray(tr.x[0], dtype=np.float64)
+    m = np.asarray(coords.phi2(tr.params, jnp.asarray(x0[:2])))
     J = np.zeros((4, 2))
     J[1] = m[0] * x0[2:]
     J[3] = m[1] * x0[2:]
@@ -190,19 +233,36 @@ def torque_sensitivity(ref: Reference, every: int = 16) -> np.ndarray:
     """c(t) = ∂τ_pp/∂e at the reference, τ_pp(x) = −β(x)/α(x): the first-order change of the
     pseudo-passive torque with the error, which the saturation model neglects (α, β frozen at
     x_ref; docs/saturation.md §2). c = (∂ξ/∂x)⁻ᵀ ∇_x τ_pp at every ``every``-th reference node.
+    On a :class:`jaxacro.gait.Gait`, τ_pp(x) = (w_ref(t) − β(x))/α(x) (docs/saturation.md §10).
 
     Returns:
       c, shape (n, 4) [Nm per unit of e].
     """
-    return np.asarray(_sensitivities(ref.params, ref.x[:: max(1, int(every))]))
+    tr = _track(ref)
+    k = slice(None, None, max(1, int(every)))
+    if isinstance(ref, Gait):
+        return np.asarray(_sensitivities_w(tr.params, tr.x[k], tr.w[k]))
+    return np.asarray(_sensitivities(tr.params, tr.x[k]))
+
+
+def _xi_solve(p, x, grad):
+    """(∂ξ/∂x)⁻ᵀ grad: a gradient in x as a gradient in e."""
+    jx = jax.jacfwd(lambda y: coords.to_xi(p, y))(x)
+    return jnp.linalg.solve(jx.T, grad)
+
+
+@jax.jit
+def _sensitivities_w(p, xs, ws):
+    def one(x, w):
+        return _xi_solve(p, x, jax.grad(lambda y: reference_torque_of(p, y, w))(x))
+
+    return jax.vmap(one)(xs, ws)
 
 
 @jax.jit
 def _sensitivities(p: Params, xs):
     def one(x):
-        g = jax.grad(lambda y: pseudo_passive_torque(p, y))(x)
-        jx = jax.jacfwd(lambda y: coords.to_xi(p, y))(x)
-        return jnp.linalg.solve(jx.T, g)
+        return _xi_solve(p, x, jax.grad(lambda y: pseudo_passive_torque(p, y))(x))
 
     return jax.vmap(one)(xs)
 
@@ -442,19 +502,6 @@ class EllipsoidCertificate:
         return self
 
 
-def _solve(prob: cp.Problem, solver_opts):
-    """Solve with CLARABEL (explicit tolerances); (cvxpy status, detail). cvxpy's "may be
-    inaccurate" warning is silenced: the status says so and :func:`check` decides."""
-    opts = CLARABEL_OPTS if solver_opts is None else solver_opts
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            prob.solve(solver=cp.CLARABEL, **opts)
-    except cp.error.SolverError as err:
-        return "solver_error", str(err).split("\n")[0]
-    return prob.status, ""
-
-
 def _neg(M, eps):
     """M ⪯ −eps·I for a (symmetric) cvxpy block, symmetrised explicitly (eps a Parameter)."""
     return 0.5 * (M + M.T) << -eps * np.eye(M.shape[0])
@@ -469,7 +516,7 @@ class _SDP(NamedTuple):
 
 
 @functools.lru_cache(maxsize=16)
-def _sdp(m: int, kind: str, synth: bool, nk: int) -> _SDP:
+def _sdp(m: int, kind: str, synth: bool, nk: int, impact: bool = False) -> _SDP:
     """The scaled SDP for m vertices and nk inclusion rows (docs/saturation.md §4–§5), built once
     per (m, kind, synth, nk).
 
@@ -481,6 +528,7 @@ def _sdp(m: int, kind: str, synth: bool, nk: int) -> _SDP:
       [[Q̃, hᵀ], [h, 1 − ε']] ⪰ 0,   [[1 − ε', r ṽᵀ], [r ṽ, Q̃]] ⪰ 0,  ṽ = D⁻¹ J c,
 
     with C_i = Ã_i Q̃, Ã_i = D⁻¹(A_i + BK)D, and h = (KD/ū)Q̃ (− ŵ) for a given K;
+    with ``impact`` also [[γ Q̃, Ξ̃ Q̃], [Q̃ Ξ̃ᵀ, Q̃]] ⪰ 0, Ξ̃ = D⁻¹ΞD (Ξ Q Ξᵀ ⪯ γ Q, §10);
     C_i = Ã_i Q̃ + (ū/d4) e4 ŷ, Ã_i = D⁻¹A_iD, and h = ŷ (− ŵ) for the synthesis; maximise r.
     For each inclusion row k (offset F_k, limit ū_k) h_k = s_k(h + (F_kD/ū)Q̃), s_k = ū/ū_k:
     the parameters are rows_k = s_k(K + F_k)D/ū (given K) or s_k F_k D/ū (synthesis) and s_k.
@@ -527,18 +575,23 @@ def _sdp(m: int, kind: str, synth: bool, nk: int) -> _SDP:
     for j in range(2):
         v = cp.reshape(par["v"][:, j], (4, 1), order="C")
         cons.append(cp.bmat([[one, r * v.T], [r * v, Qt]]) >> 0)
+    if impact:
+        par["Xi"] = cp.Parameter((4, 4), name="Xi")
+        par["gamma"] = cp.Parameter(nonneg=True, name="gamma")
+        XQ = par["Xi"] @ Qt
+        cons.append(cp.bmat([[par["gamma"] * Qt, XQ], [XQ.T, Qt]]) >> 0)
     prob = cp.Problem(cp.Maximize(r), cons)
     return _SDP(prob, par, var)
 
 
-def _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts):
+def _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts, impact=None):
     """Set the parameters of the cached SDP for the scaling d and solve it.
 
     Returns (status, message, recovered (Q, P, K, G, T) or None)."""
     synth = K is None
     ub = sat.w_limit
     nk = sat.offsets.shape[0]
-    sdp = _sdp(A_all.shape[0], kind, synth, nk)
+    sdp = _sdp(A_all.shape[0], kind, synth, nk, impact is not None)
     Di, D = np.diag(1.0 / d), np.diag(d)
     At = np.einsum("ij,njk,kl->nil", Di, A_all if synth else A_all + B_ERR @ K[None], D)
     p = sdp.par
@@ -553,15 +606,18 @@ def _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts):
         p["ub_d4"].value = ub / d[3]
     if kind == "sector":
         p["d4_ub"].value = d[3] / ub
+    if impact is not None:
+        p["Xi"].value = Di @ impact[0] @ D
+        p["gamma"].value = impact[1] * (1.0 - EPS_BOUND)
     status, msg = _solve(sdp.problem, solver_opts)
     v = sdp.var
-    if status not in _OK or v["Qt"].value is None:
+    if not status.ok or v["Qt"].value is None:
         return status, msg, None
     try:
         Qs = 0.5 * (v["Qt"].value + v["Qt"].value.T)
         Qsi = np.linalg.inv(Qs)
     except np.linalg.LinAlgError:
-        return "solver_error", "singular Q", None
+        return Status.SOLVER_ERROR, "singular Q", None
     Q = D @ Qs @ D
     P = Di @ Qsi @ Di
     Kn = K if not synth else ub * (v["yh"].value.reshape(4) @ Qsi) / d
@@ -591,9 +647,21 @@ def _start_scaling(A_all, K, ub, rate) -> np.ndarray:
     return np.sqrt(np.diag(Q0)) * c
 
 
-def _run(kind, K, vertices, J, sat, rate, samples, max_passes, solver_opts) -> EllipsoidCertificate:
+def _run(
+    kind,
+    K,
+    vertices,
+    J,
+    sat,
+    rate=DEFAULT_RATE,
+    samples=None,
+    max_passes: int = 3,
+    solver_opts: dict | None = None,
+    impact=None,
+) -> EllipsoidCertificate:
     """Scaled solves, rescaled from each solution; the best (largest r) that passes
-    :func:`check` is returned, else the reason why none did."""
+    :func:`check` is returned, else the reason why none did. ``impact`` = (Ξ, γ) adds
+    Ξ Q Ξᵀ ⪯ γ Q (docs/saturation.md §10), re-checked as :func:`impact_growth` ≤ γ."""
     t0 = time.perf_counter()
     if kind not in KINDS:
         raise InputError(f"kind must be one of {KINDS}, got {kind!r}")
@@ -609,18 +677,24 @@ def _run(kind, K, vertices, J, sat, rate, samples, max_passes, solver_opts) -> E
     A_all = error_matrices(V)
     ub = sat.w_limit
     d = _start_scaling(A_all, K, ub, rate)
-    best, status, msg, n = None, "solver_error", "", 0
+    if impact is not None:
+        impact = (np.asarray(impact[0], dtype=np.float64), float(impact[1]))
+    best, status, msg, n = None, Status.SOLVER_ERROR, "", 0
     for n in range(1, max_passes + 1):
-        status, msg, sol = _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts)
+        status, msg, sol = _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts, impact)
         if sol is None:
             break
         Q, P, Kn, G, T = sol
         if not (np.all(np.isfinite(P)) and np.all(np.isfinite(Kn))):
-            status, msg = "solver_error", "non-finite solution"
+            status, msg = Status.SOLVER_ERROR, "non-finite solution"
             break
         radius = (1.0 - RADIUS_SHRINK) * box_radius(P, J) if np.all(np.diag(P) > 0) else 0.0
         chk = check(Kn, P, V, J, sat, rate, radius, G, T, samples)
-        if chk.certified:
+        growth = impact_growth(P, impact[0]) if impact is not None and chk.certified else 0.0
+        if impact is not None and chk.certified and not growth <= impact[1]:
+            chk = chk._replace(certified=False)
+            msg = f"numpy re-check failed (impact growth {growth:.6g} > {impact[1]:.6g})"
+        elif chk.certified:
             prev = best[1] if best is not None else None
             if best is None or radius > best[1]:
                 best = (P, radius, Kn, G, T, chk)
@@ -640,14 +714,13 @@ def _run(kind, K, vertices, J, sat, rate, samples, max_passes, solver_opts) -> E
     if best is None:
         st = (
             "infeasible"
-            if status in _INFEASIBLE
-            else ("check_failed" if status in _OK else "solver_error")
+            if status is Status.INFEASIBLE
+            else ("check_failed" if status.ok else "solver_error")
         )
-        msg = msg or (
-            f"no ellipsoid satisfies the {kind} conditions at rate {rate:g}/s"
-            if st == "infeasible"
-            else f"CLARABEL status {status!r}"
-        )
+        if st == "infeasible":
+            msg = f"no ellipsoid satisfies the {kind} conditions at rate {rate:g}/s {msg}"
+        elif not msg:
+            msg = f"CLARABEL status {status!r}"
         return EllipsoidCertificate(
             kind,
             st,
@@ -721,45 +794,28 @@ def certify_linear(
     return _run("linear", K, vertices, J, sat, rate, samples, max_passes, solver_opts)
 
 
-def certify_sector(
-    K,
-    vertices,
-    J,
-    sat: SaturationModel,
-    rate: float = DEFAULT_RATE,
-    samples=None,
-    max_passes: int = 3,
-    solver_opts: dict | None = None,
-) -> EllipsoidCertificate:
+def certify_sector(K, vertices, J, sat: SaturationModel, rate=DEFAULT_RATE, **options):
     """The largest δ-box certified with saturation allowed on E, by the generalised sector
     condition (Gomes da Silva & Tarbouriech 2005; docs/saturation.md §4, (b)).
 
     maximise r  s.t.  [[(A_i+BK)Q + Q(A_i+BK)ᵀ + rate·Q, Wᵀ − BS], [W − SBᵀ, −2S]] ≺ 0 ∀ i,
                       [[Q, (KQ − W)ᵀ], [KQ − W, ū²]] ⪰ 0,  the corner LMIs;
-    with P = Q⁻¹, G = W Q⁻¹ and the multiplier T = S⁻¹. Args and Returns as
-    :func:`certify_linear`.
+    with P = Q⁻¹, G = W Q⁻¹ and the multiplier T = S⁻¹. Args (``options``: samples,
+    max_passes, solver_opts) and Returns as :func:`certify_linear`.
     """
-    return _run("sector", K, vertices, J, sat, rate, samples, max_passes, solver_opts)
+    return _run("sector", K, vertices, J, sat, rate, **options)
 
 
-def design(
-    vertices,
-    J,
-    sat: SaturationModel,
-    rate: float = DEFAULT_RATE,
-    kind: str = "sector",
-    samples=None,
-    max_passes: int = 3,
-    solver_opts: dict | None = None,
-) -> EllipsoidCertificate:
+def design(vertices, J, sat: SaturationModel, rate=DEFAULT_RATE, kind="sector", **options):
     """Saturation-aware synthesis: the gain of largest certified δ-box (docs/saturation.md §6).
 
     The LMIs of :func:`certify_sector` (or :func:`certify_linear`) with Y = KQ as a further
     variable, jointly convex in (Q, Y, W, S, r): A_iQ + BY + (·)ᵀ replaces (A_i + BK)Q + (·)ᵀ and
     Y − W (or Y) the inclusion row; K = Y Q⁻¹. Returns the :class:`EllipsoidCertificate` of the
     design itself (K in ``.K``); re-certify K with :func:`certify_sector` on another polytope.
+    ``options``: samples, max_passes, solver_opts as :func:`certify_linear`.
     """
-    return _run(kind, None, vertices, J, sat, rate, samples, max_passes, solver_opts)
+    return _run(kind, None, vertices, J, sat, rate, **options)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -969,3 +1025,648 @@ def region_constraints(vertices, J, sat: SaturationModel, region: float, rate=DE
         return cons
 
     return extra
+
+
+# ----------------------------------------------------------------------------------------------
+# Walking: certified errors across the impact (docs/saturation.md §10)
+
+STEP_LAMBDA = 0.9  # default contraction of √V per step that the step-map certificate states
+WALK_TOL = 1e-3  # a walk converges when ‖x⁺_N − x_ref(0)‖₂ ≤ WALK_TOL · ‖x⁺_0 − x_ref(0)‖₂
+GROWTH_RTOL = 0.02  # relative bracket of the bisection on the impact growth γ
+GROWTH_MAX = 1e4  # the bisection on γ gives up above it ("at least GROWTH_MAX")
+
+
+def impact_jacobian(g: Gait) -> np.ndarray:
+    """Ξ (4, 4): the error after the impact, e⁺ = Ξ e(T) to first order, in ξ-error coordinates
+    (the impact Jacobian times the saltation factor, docs/walking.md §6). It is the return-map
+    Jacobian M = Ξ Φ(T, 0) of ``poincare.jacobian_linear`` over an empty step (Φ = I)."""
+    return poincare.jacobian_linear(g, np.zeros(4), n_steps=0)
+
+
+@jax.jit
+def _transitions(g: Gait, K):
+    n = step_index(g)
+    h = g.T / n
+    BK = jnp.asarray(B_ERR) @ K[None, :]
+
+    def field(Phi, t):
+        return (error_matrices(mu_of(g.walker, gait_state(g, t))) + BK) @ Phi
+
+    step = integrators.rk4(field, h)
+
+    def body(Phi, k):
+        nxt = step(Phi, k * h)
+        return nxt, nxt
+
+    eye = jnp.eye(4, dtype=g.x0.dtype)
+    _, Phis = jax.lax.scan(body, eye, jnp.arange(n, dtype=g.x0.dtype))
+    return jnp.concatenate([eye[None], Phis])
+
+
+def step_transitions(g: Gait, K) -> np.ndarray:
+    """Φ(t_k, 0) at the step's nodes t_k = k T/n, k = 0 … n, shape (n+1, 4, 4): RK4 on
+    dΦ/dt = (A(μ(t)) + BK) Φ on the gait's grid (the integration of ``poincare.jacobian_linear``,
+    so that Ξ Φ(T, 0) is its M)."""
+    return np.asarray(_transitions(g, jnp.asarray(_gain(K), dtype=g.x0.dtype)))
+
+
+def impact_growth(P, Xi) -> float:
+    """λmax(ΞᵀPΞ, P): the largest factor by which the impact Ξ multiplies V = eᵀPe."""
+    t, Pt = _unit_diag(np.asarray(P, dtype=np.float64))
+    Xt = np.asarray(Xi) * (t[None, :] / t[:, None])  # diag(t)⁻¹ Ξ diag(t)
+    return float(whitened_max_eig(Xt.T @ Pt @ Xt, Pt))
+
+
+class WalkingModel(NamedTuple):
+    """What the walking certificates need of a gait at a torque limit (docs/saturation.md §10).
+
+    Fields: T [s]; J (4, 2), e(0) = J δ at the start of a step; Xi (4, 4), :func:`impact_jacobian`;
+    t (n+1,) the step's nodes; alpha, tau (n+1,) α_ref and τ_ref there; c (n+1, 4) the
+    first-order torque change c(t) = ∂τ/∂e (:func:`torque_sensitivity`); limits (n+1,)
+    ū(t) = |α_ref|(u_max − |τ_ref|); u_max [Nm]; sat: the frozen :class:`SaturationModel`
+    (ū = min_t ū(t)) of the in-step certificates.
+    """
+
+    T: float
+    J: np.ndarray
+    Xi: np.ndarray
+    t: np.ndarray
+    alpha: np.ndarray
+    tau: np.ndarray
+    c: np.ndarray
+    limits: np.ndarray
+    u_max: float
+    sat: SaturationModel
+
+
+def walking_model(g: Gait, u_max: float) -> WalkingModel:
+    """The :class:`WalkingModel` of gait g at ±u_max (InputError if u_max ≤ max |τ_ref|)."""
+    if not isinstance(g, Gait):
+        raise InputError("g must be a jaxacro.gait.Gait")
+    sat = saturation_model(g, u_max)
+    c = torque_sensitivity(g, every=1)
+    limits = np.abs(sat.alpha_ref) * (sat.u_max - np.abs(sat.tau_ref))
+    return WalkingModel(
+        float(g.T),
+        initial_error_map(g),
+        impact_jacobian(g),
+        sat.t,
+        sat.alpha_ref,
+        sat.tau_ref,
+        c,
+        limits,
+        sat.u_max,
+        sat,
+    )
+
+
+# --- (1) one ellipsoid, in-step decay and the impact ------------------------------------------
+
+
+class _Gevp(NamedTuple):
+    problem: cp.Problem
+    par: dict
+    Qt: cp.Variable
+
+
+@functools.lru_cache(maxsize=8)
+def _gevp_sdp(m: int, impact: bool) -> _Gevp:
+    """Feasibility of Q̃ ⪰ I, Ã_iQ̃ + Q̃Ã_iᵀ + rate·Q̃ ⪯ −ε I (every vertex) and, with
+    ``impact``, [[γQ̃, Ξ̃Q̃], [Q̃Ξ̃ᵀ, Q̃]] ⪰ 0, in the scaled basis Q = DQ̃D (DPP)."""
+    par = {
+        "At": cp.Parameter((4 * m, 4), name="At"),
+        "rate": cp.Parameter(nonneg=True, name="rate"),
+        "eps": cp.Parameter(nonneg=True, name="eps"),
+    }
+    Qt = cp.Variable((4, 4), symmetric=True, name="Qt")
+    cons = [Qt >> np.eye(4)]
+    for i in range(m):
+        C = par["At"][4 * i : 4 * i + 4, :] @ Qt
+        cons.append(_neg(C + C.T + par["rate"] * Qt, par["eps"]))
+    if impact:
+        par["Xi"] = cp.Parameter((4, 4), name="Xi")
+        par["gamma"] = cp.Parameter(nonneg=True, name="gamma")
+        XQ = par["Xi"] @ Qt
+        cons.append(cp.bmat([[par["gamma"] * Qt, XQ], [XQ.T, Qt]]) >> 0)
+    return _Gevp(cp.Problem(cp.Minimize(cp.trace(Qt)), cons), par, Qt)
+
+
+def _gevp_feasible(Acl, d, rate, Xi=None, gamma=None, solver_opts=None):
+    """P of a feasible point of :func:`_gevp_sdp`, or None."""
+    Di, D = np.diag(1.0 / d), np.diag(d)
+    sdp = _gevp_sdp(Acl.shape[0], Xi is not None)
+    At = np.einsum("ij,njk,kl->nil", Di, Acl, D)
+    sdp.par["At"].value = At.reshape(-1, 4)
+    sdp.par["rate"].value = rate
+    sdp.par["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+    if Xi is not None:
+        sdp.par["Xi"].value = Di @ Xi @ D
+        sdp.par["gamma"].value = gamma
+    status, _ = _solve(sdp.problem, solver_opts)
+    if not status.ok or sdp.Qt.value is None:
+        return None
+    try:
+        P = Di @ np.linalg.inv(0.5 * (sdp.Qt.value + sdp.Qt.value.T)) @ Di
+    except np.linalg.LinAlgError:
+        return None
+    P = 0.5 * (P + P.T)
+    return P if np.all(np.isfinite(P)) else None
+
+
+def max_common_rate(K, vertices, iters: int = 10, solver_opts=None) -> float:
+    """The largest rate ρ (bisection, ``iters`` halvings) for which one P gives V̇ ≤ −ρV at every
+    vertex of the unsaturated loop, re-checked with numpy; 0 if none decays (ρ ≤ 0)."""
+    K, V = _gain(K), _vertices(vertices)
+    A_all = error_matrices(V)
+    Acl = A_all + B_ERR @ K[None]
+    hi = -2.0 * float(np.max(np.real(np.linalg.eigvals(Acl))))
+    if not hi > 0:
+        return 0.0
+    d = _start_scaling(A_all, K, 1.0, 0.0)
+    lo = 0.0
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        P = _gevp_feasible(Acl, d, mid, solver_opts=solver_opts)
+        if P is not None and np.min(_decay_rates(P, Acl)) > mid:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def min_impact_growth(K, vertices, Xi, rate: float, solver_opts=None):
+    """(γ*, P): the smallest impact growth λmax(ΞᵀPΞ, P) (:func:`impact_growth`) over the P
+    whose V decays at ``rate`` at every vertex of the unsaturated loop — a generalised
+    eigenvalue problem, by bisection on γ to GROWTH_RTOL; γ* and P are the best feasible
+    point found, re-checked with numpy (γ* = impact_growth(P)); (inf, None) if none below
+    GROWTH_MAX or no P decays at ``rate``."""
+    K, V = _gain(K), _vertices(vertices)
+    Xi = np.asarray(Xi, dtype=np.float64)
+    A_all = error_matrices(V)
+    Acl = A_all + B_ERR @ K[None]
+    d = _start_scaling(A_all, K, 1.0, rate)
+    lo = max(float(np.max(np.abs(np.linalg.eigvals(Xi)))) ** 2, 1e-12)  # γ ≥ ρ(Ξ)²
+    hi, best = GROWTH_MAX, None
+    P = _gevp_feasible(Acl, d, rate, Xi, hi, solver_opts)
+    if P is None or not np.min(_decay_rates(P, Acl)) > rate:
+        return np.inf, None
+    best = (impact_growth(P, Xi), P)
+    hi = min(hi, best[0])
+    while hi > lo * (1 + GROWTH_RTOL):
+        mid = np.sqrt(lo * hi)
+        P = _gevp_feasible(Acl, d, rate, Xi, mid, solver_opts)
+        if P is not None and np.min(_decay_rates(P, Acl)) > rate:
+            g_ = impact_growth(P, Xi)
+            if g_ < best[0]:
+                best = (g_, P)
+            hi = min(mid, g_)
+        else:
+            lo = mid
+    return best
+
+
+class AcrossImpact(NamedTuple):
+    """An ellipsoid certified across the impact (docs/saturation.md §10, (1)), or why none is.
+
+    Fields:
+      status: "certified" or "infeasible"; feasible: status == "certified".
+      kind: the in-step certificate ("sector" or "linear", :func:`certify_sector`).
+      P (4, 4) or None; rate [1/s]; radius (δ-box, 0 unless certified); P_delta (2, 2) or None.
+      impact_growth: λmax(ΞᵀPΞ, P) of the certified P (else of the best P found).
+      step_factor: impact_growth·exp(−rate·T), V's factor over one step and impact (< 1).
+      best_step_factor, best_rate: min over the rates tried of γ*(rate)·exp(−rate·T)
+        (:func:`min_impact_growth`, unsaturated loop: a lower bound for any in-step
+        certificate of that rate) and where it is attained.
+      max_rate: :func:`max_common_rate` (nan if not computed); rates: the rates tried.
+      certificate: the in-step :class:`EllipsoidCertificate` (with the impact constraint) or None.
+      message: why nothing is certified.
+    """
+
+    status: str
+    feasible: bool
+    kind: str
+    P: np.ndarray | None
+    rate: float
+    radius: float
+    P_delta: np.ndarray | None
+    impact_growth: float
+    step_factor: float
+    best_step_factor: float
+    best_rate: float
+    max_rate: float
+    rates: tuple
+    certificate: EllipsoidCertificate | None
+    message: str
+
+
+def certify_across_impact(
+    K,
+    vertices,
+    wm: WalkingModel,
+    kind: str = "sector",
+    rates=None,
+    samples=None,
+    solver_opts: dict | None = None,
+) -> AcrossImpact:
+    """One ellipsoid E = {eᵀPe ≤ 1} at the start of a step that the in-step certificate of
+    ``kind`` shrinks to {V ≤ exp(−rate·T)} by t = T and the impact maps back into E:
+
+        in-step LMIs of :func:`certify_sector` at ``rate``,   Ξ Q Ξᵀ ⪯ exp(rate·T) Q,
+
+    maximising the δ-box radius (docs/saturation.md §10, (1)). For each rate tried, first the
+    least impact growth γ*(rate) of the unsaturated loop (:func:`min_impact_growth`); only where
+    γ*(rate)·exp(−rate·T) < 1 is the radius SDP solved. Default rates: max_common_rate ×
+    (0, 0.25, 0.5, 0.75, 0.95).
+
+    Returns:
+      :class:`AcrossImpact` (status "certified" only after the numpy checks).
+    """
+    if kind not in KINDS:
+        raise InputError(f"kind must be one of {KINDS}, got {kind!r}")
+    K, V = _gain(K), _vertices(vertices)
+    r_max = float("nan")
+    if rates is None:
+        r_max = max_common_rate(K, V, solver_opts=solver_opts)
+        rates = tuple(r_max * f for f in (0.0, 0.25, 0.5, 0.75, 0.95))
+    rates = tuple(_rate(r) for r in rates)
+    best = (np.inf, float("nan"), None)  # (factor, rate, P)
+    feasible_rates = []
+    for r in rates:
+        gam, P = min_impact_growth(K, V, wm.Xi, r, solver_opts)
+        fac = gam * np.exp(-r * wm.T)
+        if fac < best[0]:
+            best = (fac, r, P)
+        if fac < 1:
+            feasible_rates.append(r)
+    cert = None
+    for r in feasible_rates:
+        c = _run(
+            kind, K, V, wm.J, wm.sat, r, samples, 3, solver_opts, impact=(wm.Xi, np.exp(r * wm.T))
+        )
+        if c.certified and (cert is None or c.radius > cert.radius):
+            cert = c
+    if cert is None:
+        growth = impact_growth(best[2], wm.Xi) if best[2] is not None else float("inf")
+        msg = (
+            f"no P makes V decay in the step and the impact map E into E: the least V factor per "
+            f"step is {best[0]:.4g} (rate {best[1]:.3g}/s, impact growth {growth:.4g})"
+            if not feasible_rates
+            else "the in-step certificate with the impact constraint was not certified"
+        )
+        return AcrossImpact(
+            "infeasible",
+            False,
+            kind,
+            None,
+            float(best[1]),
+            0.0,
+            None,
+            growth,
+            float(best[0]),
+            float(best[0]),
+            float(best[1]),
+            r_max,
+            rates,
+            None,
+            msg,
+        )
+    growth = impact_growth(cert.P, wm.Xi)
+    return AcrossImpact(
+        "certified",
+        True,
+        kind,
+        cert.P,
+        cert.rate,
+        cert.radius,
+        cert.P_delta,
+        growth,
+        growth * float(np.exp(-cert.rate * wm.T)),
+        float(best[0]),
+        float(best[1]),
+        r_max,
+        rates,
+        cert,
+        "",
+    )
+
+
+# --- (2) the step map, first order ----------------------------------------------------------
+
+
+class StepMapCheck(NamedTuple):
+    """The numpy re-check of a step-map certificate (no solver).
+
+    Fields: certified (all below hold); p_min: λmin of P in its unit-diagonal basis (> 0);
+    lam: √λmax(MᵀPM, P), the achieved contraction of √V per step (≤ the stated λ < 1);
+    torque: max over every node t_k of the step of max_E |v_k e| / ū(t_k) (≤ 1), v_k =
+    (K + α_ref c(t_k)) Φ(t_k, 0); corners: r² max_c (Jc)ᵀP(Jc) (≤ 1).
+    """
+
+    certified: bool
+    p_min: float
+    lam: float
+    torque: float
+    corners: float
+
+
+class StepMapCertificate(NamedTuple):
+    """A first-order certificate of the step map (docs/saturation.md §10, (2)).
+
+    Fields: status ("certified", "infeasible", "solver_error", "check_failed"); P (4, 4) or None;
+    lam: the stated contraction of √V per step; radius: the δ-box radius (0 unless certified);
+    M (4, 4) = Ξ Φ(T, 0); rho: its spectral radius; P_delta (2, 2) or None; check:
+    :class:`StepMapCheck` or None; n_rows: torque rows in the SDP; solve_s; message.
+    """
+
+    status: str
+    P: np.ndarray | None
+    lam: float
+    radius: float
+    M: np.ndarray
+    rho: float
+    P_delta: np.ndarray | None
+    check: StepMapCheck | None
+    n_rows: int
+    solve_s: float
+    message: str
+
+    @property
+    def certified(self) -> bool:
+        return self.status == "certified"
+
+
+def step_rows(K, Phis, wm: WalkingModel) -> np.ndarray:
+    """v_k = (K + α_ref(t_k) c(t_k)) Φ(t_k, 0) / ū(t_k), shape (n+1, 4): the torque stays
+    unsaturated at t_k, to first order, iff |v_k e(0)| ≤ 1."""
+    h = _gain(K)[None] + wm.alpha[:, None] * wm.c
+    return np.einsum("ki,kij->kj", h, Phis) / wm.limits[:, None]
+
+
+def check_step_map(P, M, rows, J, lam: float, radius: float) -> StepMapCheck:
+    """Re-check a step-map certificate with numpy: P ≻ 0, √λmax(MᵀPM, P) ≤ lam < 1,
+    rows_k P⁻¹ rows_kᵀ ≤ 1 at every node (rows from :func:`step_rows`), r²(Jc)ᵀP(Jc) ≤ 1."""
+    P = np.asarray(P, dtype=np.float64)
+    if P.shape != (4, 4) or not np.all(np.isfinite(P)):
+        return StepMapCheck(False, -np.inf, np.inf, np.inf, np.inf)
+    P = 0.5 * (P + P.T)
+    t, Pt = _unit_diag(P)
+    p_min = float(np.min(np.linalg.eigvalsh(Pt))) if np.all(np.diag(P) > 0) else -np.inf
+    if not p_min > 0:
+        return StepMapCheck(False, p_min, np.inf, np.inf, np.inf)
+    lam_a = float(np.sqrt(max(impact_growth(P, M), 0.0)))
+    Lp = np.linalg.cholesky(Pt)
+    tq = float(np.max(np.linalg.norm(np.linalg.solve(Lp, (np.asarray(rows) * t).T), axis=0)))
+    cor = float(radius) ** 2 * float(
+        np.max(np.einsum("ci,ij,cj->c", _CORNERS, J.T @ P @ J, _CORNERS))
+    )
+    ok = lam_a <= lam < 1 and tq <= 1.0 and cor <= 1.0 and radius >= 0
+    return StepMapCheck(bool(ok), p_min, lam_a, tq, cor)
+
+
+@functools.lru_cache(maxsize=8)
+def _step_sdp(nk: int) -> _SDP:
+    """max r s.t. Q̃ ⪰ εI, [[λ²Q̃, M̃Q̃], [Q̃M̃ᵀ, Q̃]] ⪰ 0, ṽ_kQ̃ṽ_kᵀ ≤ 1 − ε' (as L vec Q̃, L_k =
+    ṽ_k ⊗ ṽ_k), the corner LMIs; scaled basis Q = DQ̃D, M̃ = D⁻¹MD, ṽ_k = v_kD (DPP)."""
+    par = {
+        "Mt": cp.Parameter((4, 4), name="Mt"),
+        "lam2": cp.Parameter(nonneg=True, name="lam2"),
+        "L": cp.Parameter((nk, 16), name="L"),
+        "v": cp.Parameter((4, 2), name="v"),
+    }
+    Qt = cp.Variable((4, 4), symmetric=True, name="Qt")
+    r = cp.Variable(name="r")
+    MQ = par["Mt"] @ Qt
+    one = np.array([[1.0 - EPS_BOUND]])
+    cons = [
+        Qt >> EPS_LMI * np.eye(4),
+        cp.bmat([[par["lam2"] * Qt, MQ], [MQ.T, Qt]]) >> 0,
+        par["L"] @ cp.reshape(Qt, (16,), order="C") <= 1.0 - EPS_BOUND,
+    ]
+    for j in range(2):
+        v = cp.reshape(par["v"][:, j], (4, 1), order="C")
+        cons.append(cp.bmat([[one, r * v.T], [r * v, Qt]]) >> 0)
+    return _SDP(cp.Problem(cp.Maximize(r), cons), par, {"Qt": Qt, "r": r})
+
+
+def certify_step_map(
+    g: Gait,
+    K,
+    wm: WalkingModel,
+    lam: float = STEP_LAMBDA,
+    every: int = 1,
+    max_passes: int = 3,
+    solver_opts: dict | None = None,
+) -> StepMapCertificate:
+    """The largest δ-box whose errors converge to the gait, step by step, without saturating —
+    to first order in e (docs/saturation.md §10, (2)):
+
+        maximise r  s.t.  Q ≻ 0,  M Q Mᵀ ⪯ λ² Q  (M = Ξ Φ(T, 0)),
+                          v_k Q v_kᵀ ≤ 1 at every ``every``-th node t_k (:func:`step_rows`),
+                          [[1, r cᵀJᵀ], [r Jc, Q]] ⪰ 0 at the δ-box corners;   P = Q⁻¹.
+
+    Then e₀ ∈ E gives e_n = Mⁿe₀ ∈ λⁿE, and the torque stays below ±u_max at the nodes of every
+    step. :func:`check_step_map` re-checks at every node; if only the nodes left out of the SDP
+    fail, E is shrunk to pass (P scaled by the worst ratio²).
+
+    Args:
+      g: the gait; K: gain (4,); wm: :func:`walking_model`; lam: the stated λ, 0 < λ < 1
+        (infeasible if λ < ρ(M)); every: node stride of the torque rows in the SDP.
+    Returns:
+      :class:`StepMapCertificate`.
+    """
+    t0 = time.perf_counter()
+    K = _gain(K)
+    lam = float(lam)
+    if not (np.isfinite(lam) and 0 < lam < 1):
+        raise InputError(f"the step contraction λ must lie in (0, 1), got {lam}")
+    if not (isinstance(every, (int, np.integer)) and every >= 1):
+        raise InputError(f"every must be a positive integer, got {every!r}")
+    if not (isinstance(max_passes, int) and max_passes >= 1):
+        raise InputError(f"max_passes must be a positive integer, got {max_passes!r}")
+    Phis = step_transitions(g, K)
+    M = wm.Xi @ Phis[-1]
+    rho = float(np.max(np.abs(np.linalg.eigvals(M))))
+    rows = step_rows(K, Phis, wm)
+    sub = rows[::every]
+    if not rho < lam:  # an eigenvector w of Mᵀ gives |z|² w*Qw ≤ λ² w*Qw: no Q can exist
+        msg = f"λ = {lam:g} is not above ρ(M) = {rho:.6g}: no Q ≻ 0 has MQMᵀ ⪯ λ²Q"
+        elapsed = time.perf_counter() - t0
+        return StepMapCertificate(
+            "infeasible", None, lam, 0.0, M, rho, None, None, sub.shape[0], elapsed, msg
+        )
+    sdp = _step_sdp(sub.shape[0])
+    try:
+        Q0 = sla.solve_discrete_lyapunov(M / lam, np.eye(4))
+        if not (np.all(np.isfinite(Q0)) and np.min(np.linalg.eigvalsh(Q0)) > 0):
+            raise ValueError
+    except (ValueError, np.linalg.LinAlgError):
+        Q0 = np.eye(4)
+    s0 = float(np.max(np.einsum("ki,ij,kj->k", rows, Q0, rows)))
+    d = np.sqrt(np.diag(Q0) / s0)
+    best, status, msg, n = None, Status.SOLVER_ERROR, "", 0
+    for n in range(1, max_passes + 1):
+        Di, D = np.diag(1.0 / d), np.diag(d)
+        vt = sub * d[None]
+        p = sdp.par
+        p["Mt"].value = Di @ M @ D
+        p["lam2"].value = lam**2 * (1.0 - EPS_BOUND)
+        p["L"].value = np.einsum("ki,kj->kij", vt, vt).reshape(-1, 16)
+        p["v"].value = Di @ (wm.J @ _CORNERS.T)
+        status, msg = _solve(sdp.problem, solver_opts)
+        Qv = sdp.var["Qt"].value
+        if not status.ok or Qv is None:
+            break
+        Qs = 0.5 * (Qv + Qv.T)
+        try:
+            P = Di @ np.linalg.inv(Qs) @ Di
+        except np.linalg.LinAlgError:
+            status, msg = Status.SOLVER_ERROR, "singular Q"
+            break
+        P = 0.5 * (P + P.T)
+        if not np.all(np.isfinite(P)) or not np.all(np.diag(P) > 0):
+            status, msg = Status.SOLVER_ERROR, "non-finite or indefinite P"
+            break
+        chk = check_step_map(P, M, rows, wm.J, lam, 0.0)
+        if chk.lam <= lam and np.isfinite(chk.torque) and chk.torque > 1.0:
+            P = P * chk.torque**2  # the nodes between the SDP's rows: shrink E to pass
+        radius = (1.0 - RADIUS_SHRINK) * box_radius(P, wm.J)
+        chk = check_step_map(P, M, rows, wm.J, lam, radius)
+        if chk.certified and (best is None or radius > best[1]):
+            best = (P, radius, chk)
+        elif not chk.certified and best is None:
+            msg = (
+                f"numpy re-check failed (λ {chk.lam:.6g} vs {lam:g}, torque {chk.torque:.6f}, "
+                f"corners {chk.corners:.6f})"
+            )
+        if np.all(np.diag(Qs) > 0):
+            d = d * np.sqrt(np.diag(Qs))
+    elapsed = time.perf_counter() - t0
+    if best is None:
+        st = (
+            "infeasible"
+            if status is Status.INFEASIBLE
+            else ("check_failed" if status.ok else "solver_error")
+        )
+        if st == "infeasible":
+            msg = (
+                f"no Q has M Q Mᵀ ⪯ λ²Q with the torque rows (λ = {lam:g}, ρ(M) = {rho:.4g}) {msg}"
+            )
+        return StepMapCertificate(
+            st, None, lam, 0.0, M, rho, None, None, sub.shape[0], elapsed, msg
+        )
+    P, radius, chk = best
+    return StepMapCertificate(
+        "certified",
+        P,
+        lam,
+        float(radius),
+        M,
+        rho,
+        delta_section(P, wm.J),
+        chk,
+        sub.shape[0],
+        elapsed,
+        "",
+    )
+
+
+# --- the honesty check on the walker ----------------------------------------------------------
+
+
+class WalkCheck(NamedTuple):
+    """Walks of the saturated walker from errors inside a certified region (arrays (n,)).
+
+    Fields: n, success_rate (walks: every step completed, no flag, and ‖x⁺_N − x_ref(0)‖₂ ≤
+    WALK_TOL·‖x⁺_0 − x_ref(0)‖₂); steps; delta (n, 2); success; flagged (any walking flag);
+    steps_survived; error_ratio (‖x⁺_N − x_ref(0)‖₂ / ‖x⁺_0 − x_ref(0)‖₂); saturated (the torque
+    reached ±u_max on some step); v_max: max over the post-impact errors e_n of V(e_n) (≤ 1:
+    stayed in E); contraction: max_n (V(e_n)/V(e_0))^{1/2n}, the observed √V factor per step;
+    reasons: counts of why walks fail ("flag: NAME" or "slow").
+    """
+
+    n: int
+    success_rate: float
+    steps: int
+    delta: np.ndarray
+    success: np.ndarray
+    flagged: np.ndarray
+    steps_survived: np.ndarray
+    error_ratio: np.ndarray
+    saturated: np.ndarray
+    v_max: np.ndarray
+    contraction: np.ndarray
+    reasons: dict
+
+
+@jax.jit
+def _xi_errors(w, xs, x0):
+    return jax.vmap(lambda x: coords.to_xi(w, x))(xs) - coords.to_xi(w, x0)
+
+
+def walk_check(
+    g: Gait,
+    K,
+    P,
+    radius: float,
+    u_max: float,
+    n: int = 32,
+    seed: int = 0,
+    steps: int = 20,
+    n_per_step: int = 128,
+    boundary_fraction: float = 0.25,
+) -> WalkCheck:
+    """Walk the saturated walker (``walking.walk_batch``, ±u_max, RK4 with n_per_step steps per
+    T) for ``steps`` steps from x0 = (q_ref(0), dq_ref(0)·(1 + δ)): the four corners of the
+    certified δ-box, then n − 4 points of E's δ-section (:func:`sample_ellipse`, a quarter on
+    its boundary); docs/saturation.md §10.
+
+    Returns:
+      :class:`WalkCheck`.
+    """
+    if not (isinstance(n, (int, np.integer)) and n >= 4):
+        raise InputError(f"the walk check needs n ≥ 4 initial errors (the box corners), got {n}")
+    K = _gain(K)
+    P = np.asarray(P, dtype=np.float64)
+    J = initial_error_map(g)
+    corners = radius * np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
+    rest = sample_ellipse(delta_section(P, J), n - 4, seed, boundary_fraction) if n > 4 else []
+    delta = np.concatenate([corners, np.reshape(rest, (-1, 2))])
+    x0 = np.asarray(g.x0)
+    x0s = np.concatenate([np.broadcast_to(x0[:2], delta.shape), x0[2:] * (1 + delta)], axis=1)
+    cfg = wk.WalkConfig(n_per_step=int(n_per_step), max_steps=int(steps))
+    res = wk.walk_batch(g, jnp.asarray(K), jnp.asarray(x0s), float(u_max), cfg)
+    xp = np.asarray(res.x_plus)  # (n, N+1, 4)
+    err = np.linalg.norm(xp - x0, axis=-1)
+    flags = np.stack([np.asarray(f) for f in res.flags], axis=1)  # (n, 5)
+    flagged = np.any(flags >= 0, axis=1)
+    survived = np.asarray(res.steps_survived)
+    ratio = err[:, -1] / err[:, 0]
+    success = (survived == steps) & ~flagged & (ratio <= WALK_TOL)
+    e = np.asarray(_xi_errors(g.walker, jnp.asarray(xp.reshape(-1, 4)), g.x0)).reshape(xp.shape)
+    V = np.einsum("bni,ij,bnj->bn", e, P, e)
+    k = np.arange(1, steps + 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        contraction = np.max((V[:, 1:] / V[:, :1]) ** (0.5 / k), axis=1)
+    saturated = np.max(np.asarray(res.peak_tau), axis=1) >= u_max * (1 - 1e-12)
+    reasons: dict = {}
+    for i in np.flatnonzero(~success):
+        if flagged[i]:
+            name = wk.Flags._fields[int(np.argmax(np.where(flags[i] >= 0, -flags[i], -np.inf)))]
+            key = f"flag: {name}"
+        else:
+            key = "slow"
+        reasons[key] = reasons.get(key, 0) + 1
+    return WalkCheck(
+        int(delta.shape[0]),
+        float(np.mean(success)),
+        int(steps),
+        delta,
+        success,
+        flagged,
+        survived,
+        ratio,
+        saturated,
+        np.max(V, axis=1),
+        contraction,
+        reasons,
+    )
