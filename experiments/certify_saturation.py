@@ -29,6 +29,16 @@ Writes DIR/saturation_cert.json — ``J`` (4×2) and ``designs`` → name → {`
 ``montecarlo``: {…}}} — and
 DIR/saturation_cert.md with the tables and one δ-plane figure per design,
 DIR/saturation_cert_NAME.png.
+
+Walking (unless ``--no-walking``; docs/saturation.md §10): on the default walker's periodic gait,
+for each Table 1 design that exists there, at ±``--design-u-max`` Nm, the ellipsoid certified
+across the impact (in-step sector decay and Ξ Q Ξᵀ ⪯ exp(rate·T) Q; reported infeasible with the
+least achievable V factor per step when no such ellipsoid exists), the first-order step-map
+certificate (M Q Mᵀ ⪯ λ²Q, the torque unsaturated on Φ(t_k, 0)E), and walks of the saturated
+walker from inside the certified region: the JSON key ``walking`` → {``gait`` {a, T}, ``u_max``,
+``designs`` → name → {``K``, ``status``, ``impact_lambda``, ``across_impact`` {``P``, ``rate``,
+``radius``, ``feasible``, …}, ``step_map`` {``P``, ``lambda``, ``radius``, …}, ``plant_check``
+{``n``, ``success_rate``}}}, its table in the .md and DIR/saturation_cert_walking.png.
 """
 
 from __future__ import annotations
@@ -121,6 +131,11 @@ def main(argv: list[str] | None = None) -> dict:
         "--n-mc", type=cli.positive_int, default=None, help="Monte-Carlo points over ±20%%"
     )
     parser.add_argument("--seed", type=cli.nonnegative_int, default=0)
+    parser.add_argument(
+        "--no-walking",
+        action="store_true",
+        help="skip the walking certificates across the impact (docs/saturation.md §10)",
+    )
     cli.add_out_argument(parser)
     args = parser.parse_args(argv)
     kw = dict(SC.QUICK if args.quick else SC.FULL)
@@ -146,6 +161,7 @@ def main(argv: list[str] | None = None) -> dict:
         rate=args.rate,
         polytope=args.polytope,
         seed=args.seed,
+        walking=not args.no_walking,
         **kw,
     )
     print(f"wrote {out / 'saturation_cert.json'} ({record['wall_s']:.0f} s)")

@@ -1258,6 +1258,10 @@ class AcrossImpact(NamedTuple):
     certificate: EllipsoidCertificate | None
     message: str
 
+    @property
+    def certified(self) -> bool:
+        return self.feasible
+
 
 def certify_across_impact(
     K,

@@ -272,6 +272,7 @@ def test_experiment_contract(tmp_path, setup):
     from experiments import certify_saturation as CS
 
     argv = ["--designs", "h2-box", "--polytope", "prism", "--n-check", "4", "--n-mc", "4"]
+    argv += ["--no-walking"]  # the walking part: tests/test_walk_cert.py
     CS.main(argv + ["--cert-samples", "129", "--out", str(tmp_path)])
     rec = json.loads((tmp_path / "saturation_cert.json").read_text())
     J = np.array(rec["J"])

@@ -15,7 +15,9 @@ import numpy as np  # noqa: E402
 
 from experiments import cli  # noqa: E402
 from experiments import common as C  # noqa: E402
+from experiments.common import gait as GAIT  # noqa: E402
 from jaxacro import designs as designs_  # noqa: E402
+from jaxacro import gait as G  # noqa: E402
 from jaxacro import lmi, polytopes  # noqa: E402
 from jaxacro import montecarlo as mc  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
@@ -39,6 +41,29 @@ KINDS = (
     ("sector_first_order", True),
 )
 N_DENSE = 2049  # μ(t) samples at which every decay certificate is re-checked
+# Walking (docs/saturation.md §10): the default gait on the walk study's grid, its designs from
+# 100 μ samples; the across-impact certificate on the hull of ``hull_samples`` samples, at the
+# rates ``rates`` (None: max_common_rate × (0, .25, .5, .75, .95)); the walk check from
+# ``n_check`` starts over ``steps`` steps; scales of E tried for the plant-validated region
+WALK_FULL = dict(
+    gait_n=256,
+    hull_samples=100,
+    rates=None,
+    n_check=64,
+    steps=30,
+    n_per_step=128,
+    scales=(1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125),
+)
+WALK_QUICK = dict(
+    gait_n=256,
+    hull_samples=65,
+    rates=(0.0,),
+    n_check=16,
+    steps=20,
+    n_per_step=128,
+    scales=(1.0, 0.25, 0.0625, 0.015625),
+)
+WALK_LAMBDAS = (0.5, 0.7, 0.9, 0.99)  # the step-map radius against the stated λ (the table)
 
 
 def _log(msg: str) -> None:
@@ -386,10 +411,18 @@ def markdown(record: dict, fig_names: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write(out, params, **kw) -> tuple[dict, str]:
-    """Run :func:`study` and write DIR/saturation_cert.json, .md and one figure per design."""
+def write(out, params, walking: bool = True, **kw) -> tuple[dict, str]:
+    """Run :func:`study` and write DIR/saturation_cert.json, .md and one figure per design; with
+    ``walking`` also :func:`walking_study` (the ``walking`` key, its table and figure)."""
     out = cli.out_dir(out)
     record, figs = study(params, **kw)
+    wmd = ""
+    if walking:
+        rec_w, wrows = walking_study(kw.get("quick", False), kw.get("design_u_max", C.PAPER_UMAX))
+        record["walking"] = rec_w
+        with cli.atomic(out / "saturation_cert_walking.png") as tmp:
+            walking_figure(wrows, tmp)
+        wmd = "\n" + walking_markdown(rec_w, "saturation_cert_walking.png")
     names = {}
     for name, rows in figs.items():
         fn = f"saturation_cert_{name}.png"
@@ -397,6 +430,260 @@ def write(out, params, **kw) -> tuple[dict, str]:
             figure(name, rows, tmp)
         names[name] = fn
     cli.write_json(out / "saturation_cert.json", record)
-    md = markdown(record, names)
+    md = markdown(record, names) + wmd
     cli.write_text(out / "saturation_cert.md", md)
     return record, md
+
+
+# ----------------------------------------------------------------------------------------------
+# Walking: certified errors across the impact (docs/saturation.md §10)
+
+
+def _walk_pc(wc: S.WalkCheck) -> dict:
+    return {
+        "n": wc.n,
+        "success_rate": wc.success_rate,
+        "steps": wc.steps,
+        "reasons": wc.reasons,
+        "flagged": float(np.mean(wc.flagged)),
+        "saturated": float(np.mean(wc.saturated)),
+        "stayed_in_E": float(np.mean(wc.v_max <= 1 + 1e-6)),
+        "contraction_median": float(np.median(wc.contraction)),
+        "contraction_max": float(np.max(wc.contraction)),
+        "error_ratio_median": float(np.median(wc.error_ratio)),
+    }
+
+
+def _validated(g, K, P, radius, u_max, sz, seed):
+    """The largest of the scales s (descending) at which every walk from s·E converges."""
+    for s in sz["scales"]:
+        wc = S.walk_check(
+            g, K, P / s**2, s * radius, u_max, sz["n_check"], seed, sz["steps"], sz["n_per_step"]
+        )
+        if wc.success_rate == 1.0:
+            return {"scale": s, "radius": s * radius, "n": wc.n, "steps": wc.steps}
+    return {"scale": 0.0, "radius": 0.0, "n": sz["n_check"], "steps": sz["steps"]}
+
+
+def _across_entry(ai: S.AcrossImpact) -> dict:
+    return {
+        "feasible": ai.feasible,
+        "status": ai.status,
+        "kind": ai.kind,
+        "P": ai.P,
+        "rate": ai.rate,
+        "radius": ai.radius,
+        "P_delta": ai.P_delta,
+        "impact_growth": ai.impact_growth,
+        "step_factor": ai.step_factor,
+        "best_step_factor": ai.best_step_factor,
+        "best_rate": ai.best_rate,
+        "max_rate": ai.max_rate,
+        "rates": list(ai.rates),
+        "message": ai.message,
+    }
+
+
+def _step_entry(sm: S.StepMapCertificate) -> dict:
+    d = {
+        "status": sm.status,
+        "certified": sm.certified,
+        "P": sm.P,
+        "lambda": sm.lam,
+        "radius": sm.radius,
+        "rho": sm.rho,
+        "P_delta": sm.P_delta,
+        "n_rows": sm.n_rows,
+        "solve_s": sm.solve_s,
+    }
+    if sm.check is not None:
+        d["lambda_achieved"] = sm.check.lam
+        d["check"] = sm.check._asdict()
+    if sm.message:
+        d["message"] = sm.message
+    return d
+
+
+def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 0, progress=None):
+    """The walking certificates of every paper design on the default gait at ±u_max
+    (docs/saturation.md §10); returns (the ``walking`` record, figure rows)."""
+    progress = progress or _log
+    t0 = time.perf_counter()
+    sz = WALK_QUICK if quick else WALK_FULL
+    progress(f"walking: default gait (RK4 grid {sz['gait_n']}), designs, Ξ, ū(t) at ±{u_max:g}")
+    g = G.solve_gait(n_steps=sz["gait_n"])
+    _, mu = G.mu_samples(g, 100)
+    built = GAIT.build_designs(mu)
+    _, mu_h = G.mu_samples(g, sz["hull_samples"])
+    V = polytopes.hull(mu_h).vertices
+    wm = S.walking_model(g, u_max)
+    designs, figs = {}, []
+    for name, b in built.items():
+        if isinstance(b, str):
+            designs[name] = {"K": None, "status": "no_polytope", "message": b}
+            progress(f"  walking {name}: no_polytope")
+            continue
+        if not b.result.ok:
+            designs[name] = {"K": None, "status": str(b.result.status), "message": b.result.message}
+            continue
+        K = np.asarray(b.K, dtype=float)
+        sm = S.certify_step_map(g, K, wm)
+        lam_radii = {f"{lam:g}": S.certify_step_map(g, K, wm, lam).radius for lam in WALK_LAMBDAS}
+        ai = S.certify_across_impact(K, V, wm, rates=sz["rates"], samples=mu_h)
+        entry = {
+            "K": K,
+            "status": str(b.result.status),
+            "rho": sm.rho,
+            "M": sm.M,
+            "impact_lambda": ai.impact_growth,
+            "across_impact": _across_entry(ai),
+            "step_map": _step_entry(sm),
+        }
+        entry["step_map"]["radius_by_lambda"] = lam_radii
+        checks, wcs = [], {}
+        for key, c in (("step_map", sm), ("across_impact", ai)):
+            if not c.certified:
+                continue
+            wc = S.walk_check(
+                g, K, c.P, c.radius, u_max, sz["n_check"], seed, sz["steps"], sz["n_per_step"]
+            )
+            entry[key]["plant_check"] = _walk_pc(wc)
+            checks.append((key, wc))
+            wcs[key] = wc
+        if sm.certified:
+            entry["step_map"]["plant_validated"] = _validated(
+                g, K, sm.P, sm.radius, u_max, sz, seed
+            )
+        n_all = sum(w.n for _, w in checks)
+        ok_all = sum(int(np.sum(w.success)) for _, w in checks)
+        entry["plant_check"] = {
+            "n": n_all,
+            "success_rate": ok_all / n_all if n_all else None,
+            "of": [k for k, _ in checks],
+        }
+        designs[name] = entry
+        figs.append((name, sm, ai, wcs, entry["step_map"].get("plant_validated")))
+        pv = entry["step_map"].get("plant_validated", {})
+        progress(
+            f"  walking {name}: ρ(M) = {sm.rho:.4f}; step map {sm.status} r = {sm.radius:.4g}"
+            f" (plant {100 * (wcs['step_map'].success_rate if 'step_map' in wcs else 0):.0f}%"
+            f", all walk within r = {pv.get('radius', 0):.3g}); across impact {ai.status}, "
+            f"least V factor per step {ai.best_step_factor:.4g}"
+        )
+    record = {
+        "gait": {"a": g.a, "T": g.T, "n_steps": sz["gait_n"]},
+        "u_max": u_max,
+        "J": wm.J,
+        "Xi": wm.Xi,
+        "Xi_eigenvalues_abs": np.sort(np.abs(np.linalg.eigvals(wm.Xi)))[::-1],
+        "w_limit_range": [float(wm.limits.min()), float(wm.limits.max())],
+        "polytope": {"kind": "hull", "n_samples": sz["hull_samples"], "n_vertices": V.shape[0]},
+        "step_lambda": S.STEP_LAMBDA,
+        "lambdas": list(WALK_LAMBDAS),
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in sz.items()},
+        "criterion": (
+            f"all {sz['steps']} steps completed, no flag, and ||x_plus_N - x_ref(0)||_2 <= "
+            f"{S.WALK_TOL:g} * ||x_plus_0 - x_ref(0)||_2"
+        ),
+        "convention": (
+            "e = xi - xi_ref at the start of a step, V = e^T P e, E = {V <= 1}; e(0) = J delta; "
+            "e+ = Xi e(T); M = Xi Phi(T, 0); impact_lambda = impact_growth = "
+            "lambda_max(Xi^T P Xi, P) (V factor of the impact); step_map.lambda: the stated "
+            "contraction of sqrt(V) per step"
+        ),
+        "designs": designs,
+        "quick": bool(quick),
+    }
+    record["wall_s"] = time.perf_counter() - t0
+    return record, figs
+
+
+def walking_figure(rows, path) -> None:
+    """δ-plane per design: the walk-check starts (green: walks, red: not), the step-map ellipse
+    and box, and the plant-validated ellipse."""
+    fig, axes = plt.subplots(
+        1,
+        max(1, len(rows)),
+        figsize=(5 * max(1, len(rows)), 5),
+        squeeze=False,
+        constrained_layout=True,
+    )
+    for ax, (name, sm, ai, wcs, pv) in zip(axes[0], rows, strict=False):
+        wc = wcs.get("step_map")
+        if wc is not None:
+            ax.scatter(*wc.delta[wc.success].T, s=10, c="tab:green", label="walks")
+            ax.scatter(*wc.delta[~wc.success].T, s=14, c="tab:red", label="does not")
+        if sm.certified:
+            xy = _ellipse(sm.P_delta)
+            ax.plot(xy[0], xy[1], "k-", lw=1.4, label=f"E step map, r = {sm.radius:.3g}")
+            r = sm.radius
+            ax.plot([-r, r, r, -r, -r], [-r, -r, r, r, -r], color="tab:blue", lw=1.0)
+            if pv and pv["scale"] > 0:
+                xy = _ellipse(sm.P_delta / pv["scale"] ** 2)
+                ax.plot(xy[0], xy[1], "k--", lw=1.2, label=f"all walk, r = {pv['radius']:.3g}")
+        if ai.feasible:
+            xy = _ellipse(ai.P_delta)
+            ax.plot(xy[0], xy[1], "m-", lw=1.2, label=f"E across impact, r = {ai.radius:.3g}")
+        ax.set(xlabel="δ1", ylabel="δ2", title=f"{name}: walking, ±10 Nm (axes not to scale)")
+        ax.legend(fontsize=7, loc="upper right")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def walking_markdown(w: dict, fig: str | None) -> str:
+    """The walking section of saturation_cert.md."""
+    lines = [
+        f"## Walking: certified errors across the impact (±{w['u_max']:g} Nm)",
+        "",
+        f"Default gait (a = {w['gait']['a']:g}, T = {w['gait']['T']:g} s, RK4 grid "
+        f"{w['gait']['n_steps']}); ū(t) ∈ [{w['w_limit_range'][0]:.4g}, "
+        f"{w['w_limit_range'][1]:.4g}]; |eig Ξ| = "
+        + ", ".join(f"{v:.3g}" for v in np.asarray(w["Xi_eigenvalues_abs"]))
+        + f". Across-impact certificate: sector, on the hull of {w['polytope']['n_samples']} "
+        f"μ samples ({w['polytope']['n_vertices']} vertices). Step map: λ = {w['step_lambda']:g}, "
+        "torque rows at every node of the step. Walk check: the saturated walker from the box "
+        "corners and points of the certified δ-ellipse (a quarter on its boundary); success = "
+        f"{w['criterion']}. docs/saturation.md §10.",
+        "",
+        "| design | ρ(M) | across impact | least V factor per step (rate) | impact growth "
+        "| step map r (λ achieved) | r at λ = "
+        + ", ".join(f"{v:g}" for v in w["lambdas"])
+        + " | walks from the step-map E | failures | all walk within r |",
+        "|---|---:|---|---:|---:|---:|---|---:|---|---:|",
+    ]
+    for name, d in w["designs"].items():
+        if d["K"] is None:
+            lines.append(f"| {name} | — | {d['status']} | | | | | | | |")
+            continue
+        ai, sm = d["across_impact"], d["step_map"]
+        pc = sm.get("plant_check")
+        pv = sm.get("plant_validated", {})
+        lam_a = sm.get("lambda_achieved")
+        lines.append(
+            f"| {name} | {d['rho']:.4f} | {ai['status']} (r = {ai['radius']:.3g}) | "
+            f"{ai['best_step_factor']:.4g} ({ai['best_rate']:.3g}/s) | "
+            f"{ai['impact_growth']:.4g} | {sm['radius']:.4g} "
+            f"({'—' if lam_a is None else f'{lam_a:.3f}'}) | "
+            + ", ".join(f"{v:.3g}" for v in sm["radius_by_lambda"].values())
+            + " | "
+            + ("—" if pc is None else f"{100 * pc['success_rate']:.1f}% of {pc['n']}")
+            + " | "
+            + ("—" if pc is None else ", ".join(f"{k} {v}" for k, v in pc["reasons"].items()))
+            + f" | {pv.get('radius', 0):.3g} |"
+        )
+    lines += [
+        "",
+        "*across impact*: one ellipsoid on which V decays in the step at the stated rate "
+        "(sector condition) and that the impact maps into itself, Ξ Q Ξᵀ ⪯ exp(rate·T) Q; "
+        "*least V factor per step*: min over P (and the rates tried) of λmax(ΞᵀPΞ, P)·"
+        "exp(−rate·T) for the unsaturated in-step decay — above 1 means no such ellipsoid exists. "
+        "*step map*: Q ≻ 0 with M Q Mᵀ ⪯ λ²Q and the torque unsaturated (first order) on "
+        "Φ(t_k, 0)E at every node — first order in e. *all walk within r*: the largest scale "
+        "of the step-map E (of those tried, config.scales) from which every simulated start "
+        "walks: an empirical, not a certified, radius.",
+        "",
+    ]
+    if fig:
+        lines += [f"![walking]({fig})", ""]
+    lines.append(f"Walking wall time {w['wall_s']:.0f} s.")
+    return "\n".join(lines) + "\n"
