@@ -847,6 +847,13 @@ def sample_ellipse(P_delta, n: int, seed: int, boundary_fraction: float = 0.25) 
     return np.linalg.solve(L.T, u.T).T
 
 
+def _starts(P_delta, radius, n, seed, boundary_fraction) -> np.ndarray:
+    """The four δ-box corners radius·(±1, ±1), then n − 4 points of the ellipse (n, 2)."""
+    corners = radius * np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
+    rest = sample_ellipse(P_delta, n - 4, seed, boundary_fraction) if n > 4 else []
+    return np.concatenate([corners, np.reshape(rest, (-1, 2))])
+
+
 class PlantCheck(NamedTuple):
     """Simulations of the nonlinear saturated loop from inside a certified region.
 
@@ -923,9 +930,7 @@ def plant_check(
     if not (isinstance(n, (int, np.integer)) and n >= 4):
         raise InputError(f"the plant check needs n ≥ 4 initial errors (the box corners), got {n}")
     r = cert.radius
-    corners = r * np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
-    rest = sample_ellipse(cert.P_delta, n - 4, seed, boundary_fraction) if n > 4 else []
-    delta = np.concatenate([corners, np.reshape(rest, (-1, 2))])
+    delta = _starts(cert.P_delta, r, n, seed, boundary_fraction)
     x0 = np.asarray(ro.initial_state(ref, delta))
     x_ref = (np.asarray(reference_state(ref, 0.0)), np.asarray(reference_state(ref, ref.T)))
 
@@ -1632,9 +1637,7 @@ def walk_check(
     K = _gain(K)
     P = np.asarray(P, dtype=np.float64)
     J = initial_error_map(g)
-    corners = radius * np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
-    rest = sample_ellipse(delta_section(P, J), n - 4, seed, boundary_fraction) if n > 4 else []
-    delta = np.concatenate([corners, np.reshape(rest, (-1, 2))])
+    delta = _starts(delta_section(P, J), radius, n, seed, boundary_fraction)
     x0 = np.asarray(g.x0)
     x0s = np.concatenate([np.broadcast_to(x0[:2], delta.shape), x0[2:] * (1 + delta)], axis=1)
     cfg = wk.WalkConfig(n_per_step=int(n_per_step), max_steps=int(steps))
