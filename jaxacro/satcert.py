@@ -53,7 +53,7 @@ from . import walking as wk
 from .errordyn import B_ERR, error_matrices
 from .errordyn import mu as mu_of
 from .errors import InputError, LMIInfeasibleError, LMISolverError, Status
-from .gait import Gait, gait_state, reference_torque_of, step_index, w_ref
+from .gait import Gait, gait_state, mu_samples, reference_torque_of, step_index, w_ref
 from .lmi import _solve, lqr, whitened_max_eig
 from .model import Params
 from .reference import Reference, pseudo_passive_torque, reference_state
@@ -95,6 +95,9 @@ __all__ = [
     "certify_step_map",
     "WalkCheck",
     "walk_check",
+    "ScheduledCertificate",
+    "check_scheduled",
+    "certify_scheduled",
 ]
 
 # Default decay rate of V [1/s]. The common quadratic Lyapunov functions of the Table 1 gains
@@ -1676,4 +1679,170 @@ def walk_check(
         np.max(V, axis=1),
         contraction,
         reasons,
+    )
+
+
+# --- (1′) a clock-scheduled ellipsoid across the impact ---------------------------------------
+
+
+class ScheduledCertificate(NamedTuple):
+    """E(t) = {eᵀP(t)e ≤ 1}, P piecewise linear in the step's clock, certified across the impact
+    (docs/saturation.md §10, (1′)).
+
+    Fields: status ("certified", "infeasible", "solver_error", "check_failed"); P (N+1, 4, 4)
+    at the segment ends t_j = jT/N, or None; radius (δ-box in E(0)); P_delta (2, 2) of E(0) or
+    None; step_factor: λmax(MᵀP(0)M, P(0)), V(0)'s factor over one linearised step (< 1);
+    decay: max over segments, vertices and ends of the scaled decay LMI's largest eigenvalue
+    (< 0); inclusion: max_j max over the ends of K P⁻¹ Kᵀ / ū_j² (≤ 1); impact:
+    λmax(ΞᵀP(0)Ξ, P(T)) (≤ 1); segments; solve_s; message.
+    """
+
+    status: str
+    P: np.ndarray | None
+    radius: float
+    P_delta: np.ndarray | None
+    step_factor: float
+    decay: float
+    inclusion: float
+    impact: float
+    segments: int
+    solve_s: float
+    message: str
+
+    @property
+    def certified(self) -> bool:
+        return self.status == "certified"
+
+
+def _segment_data(g: Gait, K, wm: WalkingModel, segments: int, dense: int = 4):
+    """Per segment j of [jT/N, (j+1)T/N]: the closed-loop matrices at the 8 vertices of the box of
+    μ(t) over it (from ``dense``× the gait's nodes, both ends included), (N, 8, 4, 4), and the
+    least threshold ū over its nodes, (N,)."""
+    n = step_index(g)
+    if not (isinstance(segments, (int, np.integer)) and segments >= 1 and n % segments == 0):
+        raise InputError(f"segments must divide the gait's {n} steps, got {segments!r}")
+    _, mu = mu_samples(g, dense * n + 1)
+    per = dense * n // segments
+    Acl, ub = [], []
+    for j in range(segments):
+        seg = mu[j * per : (j + 1) * per + 1]
+        lo, hi = seg.min(axis=0), seg.max(axis=0)
+        V = np.array(
+            [[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])]
+        )
+        Acl.append(error_matrices(V) + B_ERR @ K[None])
+        k = n // segments
+        ub.append(float(np.min(wm.limits[j * k : (j + 1) * k + 1])))
+    return np.stack(Acl), np.array(ub)
+
+
+def check_scheduled(P, Acl, ub, K, M, Xi, J, T: float, radius: float, d) -> tuple:
+    """Numpy re-check of :class:`ScheduledCertificate` conditions, in the diagonal basis d
+    (P̃ = D P D, a congruence): (decay, inclusion, impact, step_factor, corners) — see its
+    fields; corners = r² max_c (Jc)ᵀP(0)(Jc)."""
+    N = P.shape[0] - 1
+    D = np.diag(d)
+    Pt = np.einsum("ij,njk,kl->nil", D, P, D)
+    decay = -np.inf
+    for j in range(N):
+        Pdot = (Pt[j + 1] - Pt[j]) / (T / N)
+        At = np.einsum("ij,njk,kl->nil", np.diag(1 / d), Acl[j], D)
+        for Pe in (Pt[j], Pt[j + 1]):
+            Mx = Pdot + np.swapaxes(At, -1, -2) @ Pe + Pe @ At
+            decay = max(
+                decay, float(np.max(np.linalg.eigvalsh(0.5 * (Mx + np.swapaxes(Mx, -1, -2)))))
+            )
+    kd = K * d
+    inc = max(
+        float(kd @ np.linalg.solve(Pt[j + e], kd)) / ub[j] ** 2 for j in range(N) for e in (0, 1)
+    )
+    Xt = np.diag(1 / d) @ Xi @ D
+    impact = float(whitened_max_eig(Xt.T @ Pt[0] @ Xt, Pt[N]))
+    step = impact_growth(P[0], M)
+    cor = float(radius) ** 2 * float(
+        np.max(np.einsum("ci,ij,cj->c", _CORNERS, J.T @ P[0] @ J, _CORNERS))
+    )
+    return decay, inc, impact, step, cor
+
+
+def certify_scheduled(
+    g: Gait, K, wm: WalkingModel, segments: int = 32, solver_opts: dict | None = None
+) -> ScheduledCertificate:
+    """The largest δ-box in E(0) of a clock-scheduled ellipsoid E(t) = {eᵀP(t)e ≤ 1} across the
+    impact, P linear on each of N segments of the step (docs/saturation.md §10, (1′)):
+
+        minimise s  s.t.  (P_{j+1} − P_j)/Δt + A_clᵀP + PA_cl ⪯ −εI for P ∈ {P_j, P_{j+1}} and
+                          the 8 vertices A_cl of the box of μ(t) over segment j,
+                          [[P, Kᵀ], [K, ū_j²]] ⪰ 0 at both ends (ū_j = min ū on the segment),
+                          Ξᵀ P_0 Ξ ⪯ P_N,   (Jc)ᵀ P_0 (Jc) ≤ s at the δ-box corners;   r = 1/√s.
+
+    The decay expression is affine in P(t) and in A(μ), so the vertex-end pairs cover the whole
+    segment; V(t, e(t)) is non-increasing, so E(t) holds the error, the torque stays unsaturated
+    (frozen α, β: first order without c(t)), and V(0, ·) does not grow across the impact.
+
+    Returns:
+      :class:`ScheduledCertificate` (status "certified" only after :func:`check_scheduled`).
+    """
+    t0 = time.perf_counter()
+    K = _gain(K)
+    Acl, ub = _segment_data(g, K, wm, segments)
+    N = segments
+    M = wm.Xi @ step_transitions(g, K)[-1]
+    try:
+        Q0 = sla.solve_discrete_lyapunov(M / STEP_LAMBDA, np.eye(4))
+        d = np.sqrt(np.diag(Q0))
+        if not np.all(np.isfinite(d) & (d > 0)):
+            raise ValueError
+    except (ValueError, np.linalg.LinAlgError):
+        d = np.ones(4)
+    D, Di = np.diag(d), np.diag(1 / d)
+    Ps = [cp.Variable((4, 4), symmetric=True) for _ in range(N + 1)]  # P̃_j = D P_j D
+    s = cp.Variable()
+    dt = wm.T / N
+    eps = EPS_LMI
+    cons = [P >> EPS_LMI * np.eye(4) for P in Ps]
+    kd = (K * d)[None]
+    for j in range(N):
+        At = np.einsum("ij,njk,kl->nil", Di, Acl[j], D)
+        Pdot = (Ps[j + 1] - Ps[j]) / dt
+        for Pe in (Ps[j], Ps[j + 1]):
+            for Ai in At:
+                cons.append(_neg(Pdot + Ai.T @ Pe + Pe @ Ai, eps))
+            cons.append(
+                cp.bmat([[Pe, kd.T], [kd, np.array([[ub[j] ** 2 * (1 - EPS_BOUND)]])]]) >> 0
+            )
+    Xt = Di @ wm.Xi @ D
+    cons.append(_neg(Xt.T @ Ps[0] @ Xt - Ps[N], 0.0))
+    for c in _CORNERS:
+        v = Di @ (wm.J @ c)
+        cons.append(v @ Ps[0] @ v <= s)
+    prob = cp.Problem(cp.Minimize(s), cons)
+    status, msg = _solve(prob, solver_opts)
+    bad = (None, 0.0, None, np.nan, np.nan, np.nan, np.nan, N)
+    if not status.ok or s.value is None:
+        st = "infeasible" if status is Status.INFEASIBLE else "solver_error"
+        return ScheduledCertificate(st, *bad, time.perf_counter() - t0, f"{st} {msg}")
+    P = np.stack([Di @ (0.5 * (p.value + p.value.T)) @ Di for p in Ps])
+    if not np.all(np.isfinite(P)) or not all(np.min(np.linalg.eigvalsh(D @ p @ D)) > 0 for p in P):
+        return ScheduledCertificate("solver_error", *bad, time.perf_counter() - t0, "P not ≻ 0")
+    radius = (1.0 - RADIUS_SHRINK) * box_radius(P[0], wm.J)
+    decay, inc, imp, step, cor = check_scheduled(P, Acl, ub, K, M, wm.Xi, wm.J, wm.T, radius, d)
+    ok = decay < 0 and inc <= 1 and imp <= 1 + 1e-9 and step < 1 and cor <= 1
+    msg = (
+        ""
+        if ok
+        else f"numpy re-check failed (decay {decay:.3g}, inclusion {inc:.6f}, impact {imp:.6f})"
+    )
+    return ScheduledCertificate(
+        "certified" if ok else "check_failed",
+        P if ok else None,
+        float(radius) if ok else 0.0,
+        delta_section(P[0], wm.J) if ok else None,
+        step,
+        decay,
+        inc,
+        imp,
+        N,
+        time.perf_counter() - t0,
+        msg,
     )

@@ -53,6 +53,8 @@ WALK_FULL = dict(
     steps=30,
     n_per_step=128,
     scales=(1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125),
+    lambdas=(0.5, 0.7, 0.9, 0.99),
+    segments=32,
 )
 WALK_QUICK = dict(
     gait_n=256,
@@ -61,9 +63,10 @@ WALK_QUICK = dict(
     n_check=16,
     steps=20,
     n_per_step=128,
-    scales=(1.0, 0.25, 0.0625, 0.015625),
+    scales=(),
+    lambdas=(),
+    segments=32,
 )
-WALK_LAMBDAS = (0.5, 0.7, 0.9, 0.99)  # the step-map radius against the stated λ (the table)
 
 
 def _log(msg: str) -> None:
@@ -465,6 +468,23 @@ def _validated(g, K, P, radius, u_max, sz, seed):
     return {"scale": 0.0, "radius": 0.0, "n": sz["n_check"], "steps": sz["steps"]}
 
 
+def _scheduled_entry(c: S.ScheduledCertificate) -> dict:
+    return {
+        "feasible": c.certified,
+        "status": c.status,
+        "P": c.P,
+        "radius": c.radius,
+        "P_delta": c.P_delta,
+        "step_factor": c.step_factor,
+        "decay_max_eig": c.decay,
+        "inclusion": c.inclusion,
+        "impact": c.impact,
+        "segments": c.segments,
+        "solve_s": c.solve_s,
+        "message": c.message,
+    }
+
+
 def _across_entry(ai: S.AcrossImpact) -> dict:
     return {
         "feasible": ai.feasible,
@@ -528,8 +548,9 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
             continue
         K = np.asarray(b.K, dtype=float)
         sm = S.certify_step_map(g, K, wm)
-        lam_radii = {f"{lam:g}": S.certify_step_map(g, K, wm, lam).radius for lam in WALK_LAMBDAS}
+        lam_radii = {f"{v:g}": S.certify_step_map(g, K, wm, v).radius for v in sz["lambdas"]}
         ai = S.certify_across_impact(K, V, wm, rates=sz["rates"], samples=mu_h)
+        sc = S.certify_scheduled(g, K, wm, sz["segments"])
         entry = {
             "K": K,
             "status": str(b.result.status),
@@ -537,20 +558,23 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
             "M": sm.M,
             "impact_lambda": ai.impact_growth,
             "across_impact": _across_entry(ai),
+            "across_impact_scheduled": _scheduled_entry(sc),
             "step_map": _step_entry(sm),
         }
         entry["step_map"]["radius_by_lambda"] = lam_radii
         checks, wcs = [], {}
-        for key, c in (("step_map", sm), ("across_impact", ai)):
+        certs = (("step_map", sm), ("across_impact", ai), ("across_impact_scheduled", sc))
+        for key, c in certs:
             if not c.certified:
                 continue
+            P0 = c.P[0] if key == "across_impact_scheduled" else c.P
             wc = S.walk_check(
-                g, K, c.P, c.radius, u_max, sz["n_check"], seed, sz["steps"], sz["n_per_step"]
+                g, K, P0, c.radius, u_max, sz["n_check"], seed, sz["steps"], sz["n_per_step"]
             )
             entry[key]["plant_check"] = _walk_pc(wc)
             checks.append((key, wc))
             wcs[key] = wc
-        if sm.certified:
+        if sm.certified and sz["scales"]:
             entry["step_map"]["plant_validated"] = _validated(
                 g, K, sm.P, sm.radius, u_max, sz, seed
             )
@@ -562,13 +586,14 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
             "of": [k for k, _ in checks],
         }
         designs[name] = entry
-        figs.append((name, sm, ai, wcs, entry["step_map"].get("plant_validated")))
+        figs.append((name, sm, ai, sc, wcs, entry["step_map"].get("plant_validated")))
         pv = entry["step_map"].get("plant_validated", {})
         progress(
             f"  walking {name}: ρ(M) = {sm.rho:.4f}; step map {sm.status} r = {sm.radius:.4g}"
             f" (plant {100 * (wcs['step_map'].success_rate if 'step_map' in wcs else 0):.0f}%"
-            f", all walk within r = {pv.get('radius', 0):.3g}); across impact {ai.status}, "
-            f"least V factor per step {ai.best_step_factor:.4g}"
+            f", all walk within r = {pv.get('radius', float('nan')):.3g}); across impact "
+            f"{ai.status}, least V factor per step {ai.best_step_factor:.4g}; scheduled "
+            f"{sc.status} r = {sc.radius:.4g}"
         )
     record = {
         "gait": {"a": g.a, "T": g.T, "n_steps": sz["gait_n"]},
@@ -579,7 +604,6 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
         "w_limit_range": [float(wm.limits.min()), float(wm.limits.max())],
         "polytope": {"kind": "hull", "n_samples": sz["hull_samples"], "n_vertices": V.shape[0]},
         "step_lambda": S.STEP_LAMBDA,
-        "lambdas": list(WALK_LAMBDAS),
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in sz.items()},
         "criterion": (
             f"all {sz['steps']} steps completed, no flag, and ||x_plus_N - x_ref(0)||_2 <= "
@@ -608,7 +632,7 @@ def walking_figure(rows, path) -> None:
         squeeze=False,
         constrained_layout=True,
     )
-    for ax, (name, sm, ai, wcs, pv) in zip(axes[0], rows, strict=False):
+    for ax, (name, sm, ai, sc, wcs, pv) in zip(axes[0], rows, strict=False):
         wc = wcs.get("step_map")
         if wc is not None:
             ax.scatter(*wc.delta[wc.success].T, s=10, c="tab:green", label="walks")
@@ -621,9 +645,10 @@ def walking_figure(rows, path) -> None:
             if pv and pv["scale"] > 0:
                 xy = _ellipse(sm.P_delta / pv["scale"] ** 2)
                 ax.plot(xy[0], xy[1], "k--", lw=1.2, label=f"all walk, r = {pv['radius']:.3g}")
-        if ai.feasible:
-            xy = _ellipse(ai.P_delta)
-            ax.plot(xy[0], xy[1], "m-", lw=1.2, label=f"E across impact, r = {ai.radius:.3g}")
+        for c, col, lab in ((ai, "m", "E across impact"), (sc, "tab:orange", "E(0) scheduled")):
+            if c.certified:
+                xy = _ellipse(c.P_delta)
+                ax.plot(xy[0], xy[1], "-", color=col, lw=1.2, label=f"{lab}, r = {c.radius:.3g}")
         ax.set(xlabel="δ1", ylabel="δ2", title=f"{name}: walking, ±10 Nm (axes not to scale)")
         ax.legend(fontsize=7, loc="upper right")
     fig.savefig(path, dpi=100)
@@ -646,30 +671,37 @@ def walking_markdown(w: dict, fig: str | None) -> str:
         f"{w['criterion']}. docs/saturation.md §10.",
         "",
         "| design | ρ(M) | across impact | least V factor per step (rate) | impact growth "
+        "| scheduled across impact: r (V factor per step) | walks from E(0) "
         "| step map r (λ achieved) | r at λ = "
-        + ", ".join(f"{v:g}" for v in w["lambdas"])
+        + ", ".join(f"{v:g}" for v in w["config"]["lambdas"])
         + " | walks from the step-map E | failures | all walk within r |",
-        "|---|---:|---|---:|---:|---:|---|---:|---|---:|",
+        "|---|---:|---|---:|---:|---:|---:|---:|---|---:|---|---:|",
     ]
     for name, d in w["designs"].items():
         if d["K"] is None:
-            lines.append(f"| {name} | — | {d['status']} | | | | | | | |")
+            lines.append(f"| {name} | — | {d['status']} | | | | | | | | | |")
             continue
-        ai, sm = d["across_impact"], d["step_map"]
+        ai, sm, sc = d["across_impact"], d["step_map"], d["across_impact_scheduled"]
         pc = sm.get("plant_check")
+        ps = sc.get("plant_check")
         pv = sm.get("plant_validated", {})
         lam_a = sm.get("lambda_achieved")
         lines.append(
             f"| {name} | {d['rho']:.4f} | {ai['status']} (r = {ai['radius']:.3g}) | "
             f"{ai['best_step_factor']:.4g} ({ai['best_rate']:.3g}/s) | "
-            f"{ai['impact_growth']:.4g} | {sm['radius']:.4g} "
+            f"{ai['impact_growth']:.4g} | {sc['status']} r = {sc['radius']:.4g} "
+            f"({sc['step_factor']:.3g}) | "
+            + ("—" if ps is None else f"{100 * ps['success_rate']:.1f}% of {ps['n']}")
+            + f" | {sm['radius']:.4g} "
             f"({'—' if lam_a is None else f'{lam_a:.3f}'}) | "
             + ", ".join(f"{v:.3g}" for v in sm["radius_by_lambda"].values())
             + " | "
             + ("—" if pc is None else f"{100 * pc['success_rate']:.1f}% of {pc['n']}")
             + " | "
             + ("—" if pc is None else ", ".join(f"{k} {v}" for k, v in pc["reasons"].items()))
-            + f" | {pv.get('radius', 0):.3g} |"
+            + " | "
+            + ("—" if not pv else f"{pv['radius']:.3g}")
+            + " |"
         )
     lines += [
         "",
@@ -677,6 +709,9 @@ def walking_markdown(w: dict, fig: str | None) -> str:
         "(sector condition) and that the impact maps into itself, Ξ Q Ξᵀ ⪯ exp(rate·T) Q; "
         "*least V factor per step*: min over P (and the rates tried) of λmax(ΞᵀPΞ, P)·"
         "exp(−rate·T) for the unsaturated in-step decay — above 1 means no such ellipsoid exists. "
+        "*scheduled across impact*: E(t) = {eᵀP(t)e ≤ 1} with P piecewise linear on the step's "
+        "clock (decay at the μ-box vertices of each segment, the torque unsaturated, "
+        "ΞᵀP(0)Ξ ⪯ P(T)); V factor per step = λmax(MᵀP(0)M, P(0)). "
         "*step map*: Q ≻ 0 with M Q Mᵀ ⪯ λ²Q and the torque unsaturated (first order) on "
         "Φ(t_k, 0)E at every node — first order in e. *all walk within r*: the largest scale "
         "of the step-map E (of those tried, config.scales) from which every simulated start "
