@@ -1765,6 +1765,40 @@ def check_scheduled(P, Acl, ub, K, M, Xi, J, T: float, radius: float, d) -> tupl
     return decay, inc, impact, step, cor
 
 
+@functools.lru_cache(maxsize=4)
+def _scheduled_sdp(N: int) -> _SDP:
+    """The SDP of :func:`certify_scheduled` for N segments in the scaled basis P̃ = DPD (DPP:
+    At (N·8·4, 4) the scaled closed-loop vertex matrices, inv_dt = N/T, ub2 (N,) = ū_j², kd = KD,
+    Xt = D⁻¹ΞD, L (2, 16) the corner rows ṽ ⊗ ṽ, eps the decay margin)."""
+    par = {
+        "At": cp.Parameter((N * 8 * 4, 4), name="At"),
+        "inv_dt": cp.Parameter(nonneg=True, name="inv_dt"),
+        "ub2": cp.Parameter(N, nonneg=True, name="ub2"),
+        "kd": cp.Parameter((1, 4), name="kd"),
+        "Xt": cp.Parameter((4, 4), name="Xt"),
+        "L": cp.Parameter((2, 16), name="L"),
+        "eps": cp.Parameter(nonneg=True, name="eps"),
+    }
+    Ps = [cp.Variable((4, 4), symmetric=True, name=f"P{j}") for j in range(N + 1)]
+    s = cp.Variable(name="s")
+    cons = [P >> EPS_LMI * np.eye(4) for P in Ps]
+    kd = par["kd"]
+    for j in range(N):
+        Pdot = par["inv_dt"] * (Ps[j + 1] - Ps[j])
+        for Pe in (Ps[j], Ps[j + 1]):
+            for i in range(8):
+                r0 = 4 * (8 * j + i)
+                Ai = par["At"][r0 : r0 + 4, :]
+                cons.append(_neg(Pdot + Ai.T @ Pe + Pe @ Ai, par["eps"]))
+            corner = cp.reshape(par["ub2"][j], (1, 1), order="C")
+            cons.append(cp.bmat([[Pe, kd.T], [kd, corner]]) >> 0)
+    XP = Ps[0] @ par["Xt"]
+    # ΞᵀP_0Ξ ⪯ (1 − ε')P_N (Schur, P_0 ≻ 0)
+    cons.append(cp.bmat([[(1.0 - EPS_BOUND) * Ps[N], XP.T], [XP, Ps[0]]]) >> 0)
+    cons.append(par["L"] @ cp.reshape(Ps[0], (16,), order="C") <= s)
+    return _SDP(cp.Problem(cp.Minimize(s), cons), par, {"P": Ps, "s": s})
+
+
 def certify_scheduled(
     g: Gait, K, wm: WalkingModel, segments: int = 32, solver_opts: dict | None = None
 ) -> ScheduledCertificate:
@@ -1796,27 +1830,18 @@ def certify_scheduled(
     except (ValueError, np.linalg.LinAlgError):
         d = np.ones(4)
     D, Di = np.diag(d), np.diag(1 / d)
-    Ps = [cp.Variable((4, 4), symmetric=True) for _ in range(N + 1)]  # P̃_j = D P_j D
-    s = cp.Variable()
-    dt = wm.T / N
-    eps = EPS_LMI
-    cons = [P >> EPS_LMI * np.eye(4) for P in Ps]
-    kd = (K * d)[None]
-    for j in range(N):
-        At = np.einsum("ij,njk,kl->nil", Di, Acl[j], D)
-        Pdot = (Ps[j + 1] - Ps[j]) / dt
-        for Pe in (Ps[j], Ps[j + 1]):
-            for Ai in At:
-                cons.append(_neg(Pdot + Ai.T @ Pe + Pe @ Ai, eps))
-            cons.append(
-                cp.bmat([[Pe, kd.T], [kd, np.array([[ub[j] ** 2 * (1 - EPS_BOUND)]])]]) >> 0
-            )
-    Xt = Di @ wm.Xi @ D
-    cons.append(_neg(Xt.T @ Ps[0] @ Xt - Ps[N], 0.0))
-    for c in _CORNERS:
-        v = Di @ (wm.J @ c)
-        cons.append(v @ Ps[0] @ v <= s)
-    prob = cp.Problem(cp.Minimize(s), cons)
+    sdp = _scheduled_sdp(N)
+    p = sdp.par
+    At = np.einsum("ij,nmjk,kl->nmil", Di, Acl, D)  # (N, 8, 4, 4)
+    p["At"].value = At.reshape(-1, 4)
+    p["inv_dt"].value = N / wm.T
+    p["ub2"].value = ub**2 * (1 - EPS_BOUND)
+    p["kd"].value = (K * d)[None]
+    p["Xt"].value = Di @ wm.Xi @ D
+    v = Di @ (wm.J @ _CORNERS[:2].T)  # (4, 2)
+    p["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
+    p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+    prob, Ps, s = sdp.problem, sdp.var["P"], sdp.var["s"]
     status, msg = _solve(prob, solver_opts)
     bad = (None, 0.0, None, np.nan, np.nan, np.nan, np.nan, N)
     if not status.ok or s.value is None:
@@ -1827,7 +1852,7 @@ def certify_scheduled(
         return ScheduledCertificate("solver_error", *bad, time.perf_counter() - t0, "P not ≻ 0")
     radius = (1.0 - RADIUS_SHRINK) * box_radius(P[0], wm.J)
     decay, inc, imp, step, cor = check_scheduled(P, Acl, ub, K, M, wm.Xi, wm.J, wm.T, radius, d)
-    ok = decay < 0 and inc <= 1 and imp <= 1 + 1e-9 and step < 1 and cor <= 1
+    ok = decay < 0 and inc <= 1 and imp <= 1 and step < 1 and cor <= 1
     msg = (
         ""
         if ok

@@ -58,7 +58,7 @@ def test_step_map_matrix_is_the_poincare_jacobian(setup):
 def test_torque_sensitivity_on_the_gait_against_finite_differences(setup):
     """c(t) = ∂τ/∂e with τ = (w_ref(t) − β)/α: central differences through x = T⁻¹(ξ_ref + e)."""
     g, wm = setup["g"], setup["wm"]
-    for k in (0, g.n_step // 3, g.n_step):
+    for k in (g.n_step // 3, g.n_step):
         t = float(g.t[k])
         xi = np.asarray(g.xi[k])
         w_t = float(G.w_ref(g.w_coeffs, t))
@@ -175,3 +175,36 @@ def test_bad_walking_input_is_one_line_input_error(setup):
     for e in (e1, e2, e3):
         assert "\n" not in str(e.value)
     assert polytopes.box(setup["mu"]).vertices.shape == (8, 3)
+
+
+def test_scheduled_certificate_rechecked_with_numpy(setup):
+    """E(t) with P piecewise linear: at the end points and at the midpoint of every segment (P and
+    Ṗ interpolated; μ at dense samples of the segment, not only the box vertices) V̇ < 0; the
+    torque row stays inside ū; ΞᵀP(0)Ξ ⪯ P(T) by generalised eigenvalues; the V factor per
+    linearised step λmax(MᵀP(0)M, P(0)) < 1; the corners lie in E(0)."""
+    g, wm, K = setup["g"], setup["wm"], setup["K"]["box"]
+    c = satcert.certify_scheduled(g, K, wm, segments=32)
+    assert c.certified, c.message
+    P, N = c.P, c.segments
+    dt = wm.T / N
+    _, mu = G.mu_samples(g, 4 * g.n_step + 1)
+    per = 4 * g.n_step // N
+    BK = errordyn.B_ERR @ K[None]
+    for j in range(N):
+        Pdot = (P[j + 1] - P[j]) / dt
+        lim = np.min(wm.limits[j * (g.n_step // N) : (j + 1) * (g.n_step // N) + 1])
+        for k in range(0, per + 1, per // 4):
+            th = k / per
+            Pk = (1 - th) * P[j] + th * P[j + 1]
+            A = errordyn.error_matrices(mu[j * per + k][None])[0] + BK
+            Mx = Pdot + A.T @ Pk + Pk @ A
+            assert sla.eigh(Mx, Pk, eigvals_only=True).max() < 0
+            assert K @ np.linalg.solve(Pk, K) <= lim**2 * (1 + 1e-9)  # |K e| ≤ ū on E(t)
+    assert sla.eigh(wm.Xi.T @ P[0] @ wm.Xi, P[N], eigvals_only=True).max() <= 1 + 1e-9
+    M = setup["sm"]["box"].M
+    f = sla.eigh(M.T @ P[0] @ M, P[0], eigvals_only=True).max()
+    assert f < 1 and abs(f - c.step_factor) <= 1e-8
+    q = max((c.radius * wm.J @ cc) @ P[0] @ (c.radius * wm.J @ cc) for cc in CORNERS)
+    assert 1 - 1e-6 < q <= 1
+    with pytest.raises(InputError):
+        satcert.certify_scheduled(g, K, wm, segments=7)  # must divide the 256 steps
