@@ -531,12 +531,15 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
     t0 = time.perf_counter()
     sz = WALK_QUICK if quick else WALK_FULL
     progress(f"walking: default gait (RK4 grid {sz['gait_n']}), designs, Ξ, ū(t) at ±{u_max:g}")
+    tm = {k: 0.0 for k in ("gait", "model", "step_map", "across_impact", "scheduled", "walks")}
     g = G.solve_gait(n_steps=sz["gait_n"])
+    tm["gait"] = time.perf_counter() - t0
     _, mu = G.mu_samples(g, 100)
     built = GAIT.build_designs(mu)
     _, mu_h = G.mu_samples(g, sz["hull_samples"])
     V = polytopes.hull(mu_h).vertices
     wm = S.walking_model(g, u_max)
+    tm["model"] = time.perf_counter() - t0 - tm["gait"]
     designs, figs = {}, []
     for name, b in built.items():
         if isinstance(b, str):
@@ -547,10 +550,17 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
             designs[name] = {"K": None, "status": str(b.result.status), "message": b.result.message}
             continue
         K = np.asarray(b.K, dtype=float)
+        t1 = time.perf_counter()
         sm = S.certify_step_map(g, K, wm)
         lam_radii = {f"{v:g}": S.certify_step_map(g, K, wm, v).radius for v in sz["lambdas"]}
+        t2 = time.perf_counter()
         ai = S.certify_across_impact(K, V, wm, rates=sz["rates"], samples=mu_h)
+        t3 = time.perf_counter()
         sc = S.certify_scheduled(g, K, wm, sz["segments"])
+        t4 = time.perf_counter()
+        tm["step_map"] += t2 - t1
+        tm["across_impact"] += t3 - t2
+        tm["scheduled"] += t4 - t3
         entry = {
             "K": K,
             "status": str(b.result.status),
@@ -578,6 +588,7 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
             entry["step_map"]["plant_validated"] = _validated(
                 g, K, sm.P, sm.radius, u_max, sz, seed
             )
+        tm["walks"] += time.perf_counter() - t4
         n_all = sum(w.n for _, w in checks)
         ok_all = sum(int(np.sum(w.success)) for _, w in checks)
         entry["plant_check"] = {
@@ -617,6 +628,7 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
         ),
         "designs": designs,
         "quick": bool(quick),
+        "timings_s": tm,
     }
     record["wall_s"] = time.perf_counter() - t0
     return record, figs
