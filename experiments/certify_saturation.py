@@ -38,7 +38,8 @@ certificate (M Q Mᵀ ⪯ λ²Q, the torque unsaturated on Φ(t_k, 0)E), and wal
 walker from inside the certified region: the JSON key ``walking`` → {``gait`` {a, T}, ``u_max``,
 ``designs`` → name → {``K``, ``status``, ``impact_lambda``, ``across_impact`` {``P``, ``rate``,
 ``radius``, ``feasible``, …}, ``step_map`` {``P``, ``lambda``, ``radius``, …}, ``plant_check``
-{``n``, ``success_rate``}}}, its table in the .md and DIR/saturation_cert_walking.png.
+{``n``, ``success_rate``}}} (and ``across_impact_scheduled``, the clock-scheduled ellipsoid
+E(t) across the impact), its table in the .md and DIR/saturation_cert_walking.png.
 """
 
 from __future__ import annotations

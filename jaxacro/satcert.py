@@ -31,6 +31,13 @@ radius is recomputed from P and shrunk by 1e-9 relative so the corners lie stric
 :func:`plant_check` simulates the nonlinear saturated Acrobot (``jaxacro.rollout``, located
 switches) from initial errors inside the certified δ-ellipse and reports what succeeds and why
 the rest fails.
+
+Walking (docs/saturation.md §10), on a periodic gait of ``jaxacro.gait`` with e⁺ = Ξ e(T) across
+the impact (:func:`impact_jacobian`): :func:`certify_across_impact` (one ellipsoid, in-step
+sector decay and Ξ Q Ξᵀ ⪯ exp(rate·T) Q, or the least V factor per step when none exists),
+:func:`certify_scheduled` (E(t) = {eᵀP(t)e ≤ 1}, P piecewise linear on the step's clock,
+ΞᵀP(0)Ξ ⪯ P(T)), :func:`certify_step_map` (first order: M Q Mᵀ ⪯ λ²Q, M = Ξ Φ(T, 0), the
+torque unsaturated on Φ(t_k, 0)E), and :func:`walk_check` (``walking.walk_batch`` from inside).
 """
 
 from __future__ import annotations
