@@ -512,6 +512,14 @@ class EllipsoidCertificate:
         return self
 
 
+def _outcome(status: Status) -> str:
+    """A certificate's status when nothing passed the numpy check: the solver said infeasible,
+    or it returned a point that failed the check, or it failed."""
+    if status is Status.INFEASIBLE:
+        return "infeasible"
+    return "check_failed" if status.ok else "solver_error"
+
+
 def _neg(M, eps):
     """M ⪯ −eps·I for a (symmetric) cvxpy block, symmetrised explicitly (eps a Parameter)."""
     return 0.5 * (M + M.T) << -eps * np.eye(M.shape[0])
@@ -722,11 +730,7 @@ def _run(
     elapsed = time.perf_counter() - t0
     Kout = np.zeros(4) if K is None and best is None else (best[2] if best else K)
     if best is None:
-        st = (
-            "infeasible"
-            if status is Status.INFEASIBLE
-            else ("check_failed" if status.ok else "solver_error")
-        )
+        st = _outcome(status)
         if st == "infeasible":
             msg = f"no ellipsoid satisfies the {kind} conditions at rate {rate:g}/s {msg}"
         elif not msg:
@@ -1561,11 +1565,7 @@ def certify_step_map(
             d = d * np.sqrt(np.diag(Qs))
     elapsed = time.perf_counter() - t0
     if best is None:
-        st = (
-            "infeasible"
-            if status is Status.INFEASIBLE
-            else ("check_failed" if status.ok else "solver_error")
-        )
+        st = _outcome(status)
         if st == "infeasible":
             msg = (
                 f"no Q has M Q Mᵀ ⪯ λ²Q with the torque rows (λ = {lam:g}, ρ(M) = {rho:.4g}) {msg}"
