@@ -126,41 +126,76 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
         t_small = 0.0
         for name in ("box", "prism", "h2-box", "h2-prism"):
             t_small += designs.solve(name, polys[designs.get(name).polytope].vertices).solve_s
-        totals["full"].append(t_small + lmi.h2(v).solve_s)
-        totals["active"].append(t_small + activeset.h2(v).wall_s)
+        f, w = lmi.h2(v), activeset.h2(v)
+        totals["full"].append(t_small + f.solve_s)
+        totals["active"].append(t_small + w.wall_s)
+        totals["dK"] = _rel(w.result.K, f.K)
 
-    # the projection: one full projector and one working-set projector, the same targets
+    # the projection: full projectors (CLARABEL's answer, and polished) and the working-set
+    # projector (polished), the same targets, interleaved
     t0 = time.perf_counter()
-    full_p = lmi.Projector(v, base.Q, base.Y, samples=mu)
+    full_p = lmi.Projector(v, base.Q, base.Y, samples=mu, polish=True)
     build_full = time.perf_counter() - t0
+    raw_p = lmi.Projector(v, base.Q, base.Y, samples=mu)
     t0 = time.perf_counter()
     act_p = activeset.ActiveSetProjector(v, base.Q, base.Y, samples=mu)
     build_act = time.perf_counter() - t0
     rows = []
     for K_t in [base.K * 1.2] + _targets(base.K, n_project, rng):
+        c = raw_p.project(K_t, force_sdp=True)
         a = full_p.project(K_t, force_sdp=True)
+        n_sub = len(act_p._cache)
         b = act_p.project(K_t, force_sdp=True)
         oa, ob = act_p.objective(K_t, a.K, a.Q), act_p.objective(K_t, b.K, b.Q)
-        rows.append((a.solve_s, b.solve_s, _rel(b.K, a.K), oa, ob, act_p.lmi_slack(b.K, b.Q)))
-    t_full = np.array([r[0] for r in rows[1:]])
-    t_act = np.array([r[1] for r in rows[1:]])
-    obj_gap = [(ob - oa) / max(oa, 1e-300) for _, _, _, oa, ob, _ in rows if oa > 1e-12]
+        rows.append(
+            dict(
+                full=a.solve_s,
+                raw=c.solve_s,
+                act=b.solve_s,
+                dK=_rel(b.K, a.K),
+                dK_raw=_rel(c.K, a.K),
+                moved=a.distance > lmi.POLISH_BELOW,
+                oa=oa,
+                ob=ob,
+                slack=act_p.lmi_slack(b.K, b.Q),
+                new_sub=len(act_p._cache) > n_sub,
+            )
+        )
+    later = rows[1:]  # the first solve canonicalises and caches (reported apart)
+
+    def med(key, sel=lambda r: True):
+        x = [r[key] for r in later if sel(r)]
+        return float(np.median(x)) if x else float("nan")
+
+    moved = [r for r in rows if r["moved"]]
+    obj_gap = [(r["ob"] - r["oa"]) / r["oa"] for r in moved if r["oa"] > 1e-300]
     proj_row = {
         "n_vertices": int(v.shape[0]),
         "build_full_s": build_full,
         "build_active_s": build_act,
-        "first_full_s": rows[0][0],
-        "first_active_s": rows[0][1],
-        "resolve_full_median_s": float(np.median(t_full)),
-        "resolve_active_median_s": float(np.median(t_act)),
-        "resolve_active_max_s": float(np.max(t_act)),
-        "speedup": float(np.median(t_full) / np.median(t_act)),
-        "K_rel_diff_max": max(r[2] for r in rows),
+        "first_full_s": rows[0]["full"],
+        "first_active_s": rows[0]["act"],
+        "resolve_full_median_s": med("full"),
+        "resolve_full_unpolished_median_s": med("raw"),
+        "resolve_active_median_s": med("act"),
+        "resolve_active_max_s": float(max(r["act"] for r in later)),
+        "resolve_active_median_moved_s": med("act", lambda r: r["moved"]),
+        "resolve_full_median_moved_s": med("full", lambda r: r["moved"]),
+        "resolve_active_max_no_new_set_s": float(
+            max((r["act"] for r in later if not r["new_sub"]), default=float("nan"))
+        ),
+        "speedup": med("full") / med("act"),
+        "speedup_vs_unpolished_full": med("raw") / med("act"),
+        "speedup_moved": med("full", lambda r: r["moved"]) / med("act", lambda r: r["moved"]),
+        "K_rel_diff": max(r["dK"] for r in rows),
+        "K_rel_diff_max": max(r["dK"] for r in rows),
+        "K_rel_diff_unpolished_max": max(r["dK_raw"] for r in rows),
         "objective_rel_diff_max": max(obj_gap, key=abs) if obj_gap else 0.0,
-        "objective_abs_diff_max": max(abs(ob - oa) for _, _, _, oa, ob, _ in rows),
+        "objective_abs_diff_max": max(abs(r["ob"] - r["oa"]) for r in rows),
         "solver_gap_abs_tol": lmi.CLARABEL_OPTS["tol_gap_abs"],
-        "n_targets_with_positive_objective": len(obj_gap),
-        "min_lmi_slack_active": min(r[5] for r in rows),
+        "n_targets_with_positive_objective": len(moved),
+        "n_targets_moved": len(moved),
+        "min_lmi_slack_active": min(r["slack"] for r in rows),
         "n_active": int(act_p.active.size),
         "n_subprojectors": len(act_p._cache),
         "n_resolves": len(rows),
@@ -171,6 +206,7 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
             "full_s": min(totals["full"]),
             "active_s": min(totals["active"]),
             "speedup": min(totals["full"]) / min(totals["active"]),
+            "K_rel_diff": totals["dK"],
         },
         "projection_hull": proj_row,
     }
@@ -215,22 +251,30 @@ def markdown(res: dict) -> str:
         "|---|---:|---:|---:|---:|---:|",
         f"| H2 on the hull (h2-sampling) | {h['full_s']:.3f} | {h['active_s']:.3f} | "
         f"{h['speedup']:.1f} | {h['K_rel_diff']:.1e} | {h['n_active']} / {h['n_vertices']} |",
-        f"| projection re-solve, hull (median) | {p['resolve_full_median_s']:.3f} | "
-        f"{p['resolve_active_median_s']:.3f} | {p['speedup']:.1f} | {p['K_rel_diff_max']:.1e} | "
+        f"| projection re-solve, hull (median; both polished) | {p['resolve_full_median_s']:.3f} | "
+        f"{p['resolve_active_median_s']:.3f} | {p['speedup']:.1f} | {p['K_rel_diff']:.1e} | "
         f"{p['n_active']} / {p['n_vertices']} |",
+        f"| projection re-solve, hull, targets moved (median) | "
+        f"{p['resolve_full_median_moved_s']:.3f} | {p['resolve_active_median_moved_s']:.3f} | "
+        f"{p['speedup_moved']:.1f} | {p['K_rel_diff']:.1e} | |",
+        f"| projection re-solve vs the unpolished full SDP (median) | "
+        f"{p['resolve_full_unpolished_median_s']:.3f} | {p['resolve_active_median_s']:.3f} | "
+        f"{p['speedup_vs_unpolished_full']:.1f} | {p['K_rel_diff_unpolished_max']:.1e} | |",
         f"| Table 1's five designs (modelling + solving) | {t['full_s']:.3f} | "
-        f"{t['active_s']:.3f} | {t['speedup']:.1f} | | |",
+        f"{t['active_s']:.3f} | {t['speedup']:.1f} | {t['K_rel_diff']:.1e} | |",
         "",
         f"- H2 working set: {h['rounds']} rounds, (size, violated) per round {h['history']}, "
         f"max residual {h['max_residual']:.1e}, certified {h['certified']}",
-        f"- projection: objective of the working-set answer relative to the full one: "
-        f"{p['objective_rel_diff_max']:+.1e} at worst over the "
-        f"{p['n_targets_with_positive_objective']} targets that needed a move (negative: the "
-        f"working set found a lower objective), at most {p['objective_abs_diff_max']:.1e} "
-        f"absolute (CLARABEL's absolute gap tolerance: {p['solver_gap_abs_tol']:.0e}; the "
-        f"objective is ≲ 1e-7, so K is fixed only to ~1e-3 by either solve); slowest "
-        f"working-set re-solve "
-        f"{p['resolve_active_max_s']:.3f} s; {p['n_subprojectors']} sub-projector(s) built",
+        f"- projection: {p['n_targets_moved']} of {p['n_resolves']} targets needed a move "
+        f"(the others are certified by some Q and map to themselves). Both the full and the "
+        f"working-set answers are polished (barrier path following from CLARABEL's answer, "
+        f"docs/method.md §9); CLARABEL's own answer differs from the polished one by up to "
+        f"{p['K_rel_diff_unpolished_max']:.1e} in K (last row: the K difference of the "
+        f"unpolished full SDP). Objective of the working-set answer relative to the full one: "
+        f"{p['objective_rel_diff_max']:+.1e} at worst; min LMI slack "
+        f"{p['min_lmi_slack_active']:.1e}; slowest working-set step "
+        f"{p['resolve_active_max_s']:.3f} s ({p['resolve_active_max_no_new_set_s']:.3f} s "
+        f"without building a new sub-projector); {p['n_subprojectors']} sub-projector(s) built",
         "",
     ]
     return "\n".join(lines)

@@ -32,6 +32,7 @@ relaxation's point differs from the full problem's (it is still certified by the
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -229,7 +230,10 @@ class ActiveSetProjector:
     refinement usually need the same W, so a step is one small re-solve plus the check.
 
     Args:
-      vertices, Q0, Y0, margin, q_min, samples, solver_opts, extra: as ``lmi.Projector``.
+      vertices, Q0, Y0: as ``lmi.Projector``; further keywords (margin, q_min, samples,
+        solver_opts, extra, polish) go to its sub-projectors, ``polish=True`` by default: the
+        SDP's answer refined to the exact optimum of the working set (docs/method.md §9), so
+        that the answer of the full projector is reproduced to far below the solver's accuracy.
       seed: initial indices (default: the ``n_seed`` vertices with the largest residual at the
         start (Q0, Y0), i.e. the ones closest to active).
       add, tol: as ``by_active_set``.
@@ -240,30 +244,28 @@ class ActiveSetProjector:
         vertices,
         Q0,
         Y0,
-        margin: float = 2e-3,
-        q_min: float = 1e-4,
-        samples=None,
-        solver_opts: dict | None = None,
-        extra=None,
         *,
         seed=None,
         n_seed: int = 12,
         add: int = 8,
         tol: float = DEFAULT_TOL,
+        **projector,
     ):
         t0 = time.perf_counter()
         self.vertices = _vertices(vertices)
         self.Q0 = np.asarray(Q0, dtype=np.float64)
         self.Y0 = np.asarray(Y0, dtype=np.float64).reshape(4)
-        self.margin, self.q_min, self.samples = float(margin), float(q_min), samples
-        self._opts, self._extra = solver_opts, extra
+        projector.setdefault("polish", projector.get("extra") is None)
+        self._kw = projector
+        default = inspect.signature(lmi.Projector).parameters["margin"].default
+        self.margin = float(projector.get("margin", default))
+        self.samples = projector.get("samples")
         self.add, self.tol = int(add), float(tol)
         if seed is None:
             r = vertex_residuals(self.Q0, self.Y0, self.vertices, None, self.margin)
             seed = np.argsort(r)[::-1][: max(1, n_seed)]
         self.active = np.unique(np.asarray(seed, dtype=int))
         self._cache: dict = {}
-        self._full = None
         self.n_solves = 0
         self._projector(self.active)
         self.build_s = time.perf_counter() - t0
@@ -271,16 +273,7 @@ class ActiveSetProjector:
     def _projector(self, W: np.ndarray) -> lmi.Projector:
         key = tuple(W.tolist())
         if key not in self._cache:
-            self._cache[key] = lmi.Projector(
-                self.vertices[W],
-                self.Q0,
-                self.Y0,
-                self.margin,
-                self.q_min,
-                self.samples,
-                self._opts,
-                self._extra,
-            )
+            self._cache[key] = lmi.Projector(self.vertices[W], self.Q0, self.Y0, **self._kw)
         return self._cache[key]
 
     def residuals(self, K, Q) -> np.ndarray:

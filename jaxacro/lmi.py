@@ -713,6 +713,131 @@ class Projection(NamedTuple):
     extra: dict | None = None
 
 
+def _trace_free_basis() -> np.ndarray:
+    """(9, 4, 4) a basis of the symmetric 4×4 matrices with zero trace: E_ij + E_ji (i < j) and
+    E_kk − E_33 (k < 3). Q̃ = I + Σ_k x_k S_k has trace 4 for every x."""
+    S = []
+    for i, j in zip(*np.triu_indices(4, 1), strict=True):
+        E = np.zeros((4, 4))
+        E[i, j] = E[j, i] = 1.0
+        S.append(E)
+    for k in range(3):
+        E = np.zeros((4, 4))
+        E[k, k], E[3, 3] = 1.0, -1.0
+        S.append(E)
+    return np.array(S)
+
+
+_S9 = _trace_free_basis()
+
+
+def _coords(Qt, Yh) -> np.ndarray:
+    """(Q̃, Ŷ) → x (13,) with Q̃ = I + Σ_k x_k S_k (the trace-4 part of Q̃) and Ŷ = x[9:]."""
+    Qt = np.asarray(Qt, dtype=np.float64)
+    off = Qt[np.triu_indices(4, 1)]
+    return np.concatenate([off, np.diag(Qt)[:3] - 1.0, np.asarray(Yh, dtype=np.float64).ravel()])
+
+
+def _polish_projection(
+    At, Bt, margin, q_min, kt, G, x_c, x_0, gap_rel: float = 1e-6, max_newton: int = 30
+):
+    """The projection's optimum to high accuracy: barrier path following, exact Newton steps.
+
+    In x (13,) of :func:`_coords` (the trace equality eliminated) the projection of
+    :class:`Projector` is: minimise f(x) = (Ŷ − k_t Q̃) G (Ŷ − k_t Q̃)ᵀ (G = N Nᵀ) subject to
+    F_i(x) = −(Ã_iQ̃ + rB̃Ŷ + (·)ᵀ + γQ̃) ≻ 0 for every vertex and Q̃ − q_min I ≻ 0, all affine in
+    x. For t increasing 100-fold, Newton steps minimise t·f/f_c − Σ log det F(x) from the
+    interior-point answer x_c moved towards the strictly feasible start x_0 (docs/method.md §9);
+    stops when the duality-gap bound ν/t (ν = 4·(m + 1)) is below ``gap_rel`` or at the
+    rounding floor. All in numpy: the gradient is −Σ tr(F⁻¹F_k), the Hessian
+    Σ tr(F⁻¹F_kF⁻¹F_l) (Cholesky-whitened).
+
+    Args: At (m, 4, 4) = Ã_i; Bt (4,) = r·B̃; margin γ; q_min; kt (4,) the scaled target;
+      G (4, 4); x_c, x_0 (13,). Returns: x (13,), or None if no strictly feasible start is
+      found (then the caller keeps x_c).
+    """
+    S = _S9
+    m = At.shape[0]
+    # F(x) = F0 + Σ_k x_k F_k for the m vertex LMIs and the bound on Q̃ (block m)
+    Fk = np.empty((m + 1, 13, 4, 4))
+    AS = At[:, None] @ S[None]  # (m, 9, 4, 4)
+    Fk[:m, :9] = -(AS + np.swapaxes(AS, -1, -2) + margin * S[None])
+    BE = Bt[None, :, None] * np.eye(4)[:, None, :]  # (4 [j], 4, 4): r B̃ e_jᵀ
+    Fk[:m, 9:] = -(BE + np.swapaxes(BE, -1, -2))[None]
+    Fk[m, :9], Fk[m, 9:] = S, 0.0
+    AI = At + np.swapaxes(At, -1, -2) + margin * np.eye(4)[None]
+    F0 = np.concatenate([-AI, ((1.0 - q_min) * np.eye(4))[None]])
+    # f(x) = (e0 + J x) G (e0 + J x)ᵀ, E = Ŷ − k_t Q̃
+    J = np.concatenate([-(kt @ S).T, np.eye(4)], axis=1)  # (4, 13)
+    e0 = -kt
+    H_f = 2.0 * J.T @ G @ J
+
+    def fval(x):
+        e = e0 + J @ x
+        return float(e @ G @ e)
+
+    def chol(x):
+        F = F0 + np.einsum("k,mkij->mij", x, Fk)
+        try:
+            return np.linalg.cholesky(F)
+        except np.linalg.LinAlgError:
+            return None
+
+    x = None
+    for lam in (0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 0.5):
+        xs = (1.0 - lam) * x_c + lam * x_0
+        if chol(xs) is not None:
+            x = xs
+            break
+    if x is None:
+        return None
+    fs = max(fval(x_c), 1e-300)
+    nu = 4.0 * (m + 1)
+
+    def newton(x, t):
+        """The Newton step of t·f/f_s + φ at x and its squared decrement (t None: the t of
+        the central point nearest x, least squares in the metric of φ's Hessian)."""
+        Li = np.linalg.inv(chol(x))
+        W = (Li[:, None] @ Fk @ np.swapaxes(Li, -1, -2)[:, None]).reshape(m + 1, 13, 16)
+        g_f, g_b = 2.0 * J.T @ G @ (e0 + J @ x) / fs, -np.einsum("mkii->k", W.reshape(-1, 13, 4, 4))
+        Wk = W.transpose(1, 0, 2).reshape(13, -1)
+        H_b = Wk @ Wk.T
+        if t is None:
+            u, w = np.linalg.solve(H_b, g_f), np.linalg.solve(H_b, g_b)
+            return max(-float(g_f @ w) / float(g_f @ u), nu)
+        g = t * g_f + g_b
+        dx = -np.linalg.solve(t * H_f / fs + H_b, g)
+        return dx, float(-g @ dx)
+
+    def path(x):
+        t = newton(x, None)
+        while True:
+            last = np.inf
+            for _ in range(max_newton):  # damped Newton: stays feasible (self-concordance)
+                dx, lam2 = newton(x, t)
+                if not np.isfinite(lam2):
+                    return x
+                if lam2 < 1e-8 or (lam2 < 1e-3 and lam2 >= last):  # centred, or rounding
+                    break
+                xn = x + dx / (1.0 + np.sqrt(lam2))
+                if chol(xn) is None:  # rounding at the boundary: keep the last iterate
+                    return x
+                x, last = xn, lam2
+            if nu / t < gap_rel:
+                return x
+            t *= 10.0
+
+    try:
+        x = path(x)
+    except np.linalg.LinAlgError:
+        return None
+    return x if fval(x) <= fs * (1.0 + 1e-6) else None
+
+
+POLISH_BELOW = 1e-6
+"""A projection that moves the target by less than this (‖(K − K_t) ⊘ K₀‖) is not polished: the
+target is then certified by some Q and is its own projection, which the SDP finds to ~1e-9."""
+
 ExtraConstraints = Callable[[cp.Variable, cp.Variable, Basis], Sequence[cp.Constraint]]
 
 
@@ -746,6 +871,10 @@ class Projector:
       solver_opts: CLARABEL settings (default :data:`CLARABEL_OPTS`).
       extra: a hook ``extra(Qt, Yh, basis) -> [constraints]`` adding convex constraints in the
         scaled variables (they must be DPP; they may hold their own cvxpy Parameters).
+      polish: refine CLARABEL's answer to the exact optimum by barrier path following
+        (:func:`_polish_projection`, docs/method.md §9): the objective is flat in K, so the
+        interior-point answer fixes K only to ~1e-4 relative, the polished one to ~1e-8.
+        Targets moved by less than :data:`POLISH_BELOW` are not polished. Not with ``extra``.
     """
 
     def __init__(
@@ -758,6 +887,7 @@ class Projector:
         samples=None,
         solver_opts: dict | None = None,
         extra: ExtraConstraints | None = None,
+        polish: bool = False,
     ):
         A_all = _vertex_matrices(vertices)
         self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
@@ -783,6 +913,9 @@ class Projector:
         cons = [Qt >> self.q_min * np.eye(4), cp.trace(Qt) == 4.0]
         cons += vertex_lmis(A_all, self.basis, Qt, Yh, decay=self.margin)
         self.has_extra = extra is not None
+        if polish and extra is not None:
+            raise InputError("polish is for the projection without extra constraints")
+        self.polish = bool(polish)
         if extra is not None:
             cons += list(extra(Qt, Yh, self.basis))
         # (Y − K_t Q) N with Y − K_t Q = r (Ŷ − k_t Q̃) T and N = Q0⁻¹ diag(1/|K0|)
@@ -790,6 +923,8 @@ class Projector:
         N = np.linalg.inv(Qt0) @ np.diag(1.0 / (d * np.abs(self.K0)))
         N *= r
         obj = cp.sum_squares((Yh - kt @ Qt) @ N)
+        self._G, self._x0 = N @ N.T, _coords(Qt0, Y0 / d / r)
+        self._At = self.basis.similar(A_all)
         self._Qt, self._Yh, self._kt = Qt, Yh, kt
         self._prob = cp.Problem(cp.Minimize(obj), cons)
         self._extra_vars = [v for v in self._prob.variables() if v.id not in (Qt.id, Yh.id)]
@@ -835,8 +970,25 @@ class Projector:
         Qn, Yn = self.basis.from_scaled(self._Qt.value, self._Yh.value)
         Kn = np.linalg.solve(Qn, Yn)
         dist = float(np.linalg.norm((Kn - K_t) / self.K0))
+        if self.polish and dist > POLISH_BELOW:
+            Qn, Yn = self.basis.from_scaled(*self._polished(K_t, self._Qt.value, self._Yh.value))
+            Kn = np.linalg.solve(Qn, Yn)
+            dist = float(np.linalg.norm((Kn - K_t) / self.K0))
+            solve_s = time.perf_counter() - t0
         extra = {v.name(): np.array(v.value, dtype=np.float64) for v in self._extra_vars}
         return Projection(Kn, Qn, True, solve_s, dist, status, extra)
+
+    def _polished(self, K_t, Qt, Yh):
+        """(Q̃, Ŷ) of the SDP refined by :func:`_polish_projection`; the SDP's own answer if
+        no strictly feasible start is found or the refinement does not lower the objective."""
+        d, r = self.basis
+        kt = K_t * d / r
+        Bt = r * B_ERR[:, 0] / d
+        x_c = _coords(Qt, Yh)
+        x = _polish_projection(self._At, Bt, self.margin, self.q_min, kt, self._G, x_c, self._x0)
+        if x is None:
+            return Qt, Yh
+        return np.eye(4) + np.tensordot(x[:9], _S9, 1), x[9:][None]
 
     def certify(self, K, Q) -> Certificate:
         """Independent certificate (numpy) of K with P = Q⁻¹: :func:`certify` on the vertices
