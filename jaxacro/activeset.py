@@ -1,6 +1,7 @@
 """Vertex LMIs by working set: solve with a few vertices, check all, add the violated ones.
 
-The designs and the projector are those of docs/method.md §6 and §9 (``jaxacro.lmi``).
+docs/method.md §6 ("Vertices by working set"); the designs and the projector are those of
+docs/method.md §6 and §9 (``jaxacro.lmi``).
 
 At the optimum of a polytopic design only a few of the vertex LMIs are active (for the H2 design
 on the hull of the 279 samples of μ(t), paper §4.3, a handful). Solving with a working set W of
@@ -222,18 +223,20 @@ class ActiveSetProjector:
 
     Same interface as ``lmi.Projector`` (``project``, ``certify``, ``lmi_slack``, ``margin``,
     ``build_s``, ``n_solves``), so it can stand in for it (e.g. in ``jaxacro.refine.refine``).
-    The projection (a strictly convex objective on a convex set) has one answer; the
-    sub-projectors use the same start (Q0, Y0), hence the same basis and metric, and differ
-    only in their vertices, so once the answer on W satisfies every vertex LMI (numpy check,
-    ``vertex_residuals``) it is the full projector's answer. Sub-projectors are built once per
-    working set (cvxpy Parameters) and cached; W only grows, and successive targets of a
-    refinement usually need the same W, so a step is one small re-solve plus the check.
+    The sub-projectors use the same start (Q0, Y0), hence the same basis and metric, and
+    differ only in their vertices, so once the answer on W satisfies every vertex LMI (numpy
+    check, ``vertex_residuals``) it is an optimum of the full projection (the same one: the
+    polished answers of the full and the working-set problems agree to ~1e-8 in K).
+    Sub-projectors are built once per working set (cvxpy Parameters) and cached; W only grows,
+    and successive targets of a refinement usually need the same W, so a step is one small
+    re-solve plus the check (and, for a target that must move, the polish on W).
 
     Args:
       vertices, Q0, Y0: as ``lmi.Projector``; further keywords (margin, q_min, samples,
-        solver_opts, extra, polish) go to its sub-projectors, ``polish=True`` by default: the
-        SDP's answer refined to the exact optimum of the working set (docs/method.md §9), so
-        that the answer of the full projector is reproduced to far below the solver's accuracy.
+        solver_opts, extra) go to its sub-projectors; ``polish`` (default True without
+        ``extra``): once W holds for CLARABEL's answer, it is refined to the exact optimum on W
+        (``lmi.Projector.refine``, docs/method.md §9) and checked again, so that the polished
+        full projector's answer is reproduced far below CLARABEL's accuracy in K.
       seed: initial indices (default: the ``n_seed`` vertices with the largest residual at the
         start (Q0, Y0), i.e. the ones closest to active).
       add, tol: as ``by_active_set``.
@@ -255,7 +258,9 @@ class ActiveSetProjector:
         self.vertices = _vertices(vertices)
         self.Q0 = np.asarray(Q0, dtype=np.float64)
         self.Y0 = np.asarray(Y0, dtype=np.float64).reshape(4)
-        projector.setdefault("polish", projector.get("extra") is None)
+        self.polish = bool(projector.pop("polish", projector.get("extra") is None))
+        if self.polish and projector.get("extra") is not None:
+            raise InputError("polish is for the projection without extra constraints")
         self._kw = projector
         default = inspect.signature(lmi.Projector).parameters["margin"].default
         self.margin = float(projector.get("margin", default))
@@ -317,12 +322,20 @@ class ActiveSetProjector:
             )
         t0 = time.perf_counter()
         while True:
-            res = self._projector(self.active).project(K_t, None, True)
+            sub = self._projector(self.active)
+            res = sub.project(K_t, None, True)  # CLARABEL's answer on W
             self.n_solves += 1
-            r = self.residuals(res.K, res.Q)
-            viol = np.flatnonzero(r > self.tol)
-            viol = viol[~np.isin(viol, self.active)]
+            viol = self._violated(res)
+            if viol.size == 0 and self.polish:  # W holds: polish on W and check once more
+                res = sub.refine(K_t, res)
+                viol = self._violated(res)
             if viol.size == 0:
                 return res._replace(solve_s=time.perf_counter() - t0)
-            worst = viol[np.argsort(r[viol])[::-1][: self.add]]
-            self.active = np.union1d(self.active, worst)
+            self.active = np.union1d(self.active, viol[: self.add])
+
+    def _violated(self, res: lmi.Projection) -> np.ndarray:
+        """The vertices outside W whose LMI the answer violates, the most violated first."""
+        r = self.residuals(res.K, res.Q)
+        viol = np.flatnonzero(r > self.tol)
+        viol = viol[~np.isin(viol, self.active)]
+        return viol[np.argsort(r[viol])[::-1]]

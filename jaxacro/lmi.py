@@ -738,27 +738,15 @@ def _coords(Qt, Yh) -> np.ndarray:
     return np.concatenate([off, np.diag(Qt)[:3] - 1.0, np.asarray(Yh, dtype=np.float64).ravel()])
 
 
-def _polish_projection(
-    At, Bt, margin, q_min, kt, G, x_c, x_0, gap_rel: float = 1e-6, max_newton: int = 30
-):
-    """The projection's optimum to high accuracy: barrier path following, exact Newton steps.
+def _projection_blocks(At, Bt, margin: float, q_min: float):
+    """The projection's LMIs as F(x) = F0 + Σ_k x_k F_k ⪰ 0 in x (13,) of :func:`_coords`.
 
-    In x (13,) of :func:`_coords` (the trace equality eliminated) the projection of
-    :class:`Projector` is: minimise f(x) = (Ŷ − k_t Q̃) G (Ŷ − k_t Q̃)ᵀ (G = N Nᵀ) subject to
-    F_i(x) = −(Ã_iQ̃ + rB̃Ŷ + (·)ᵀ + γQ̃) ≻ 0 for every vertex and Q̃ − q_min I ≻ 0, all affine in
-    x. For t increasing 100-fold, Newton steps minimise t·f/f_c − Σ log det F(x) from the
-    interior-point answer x_c moved towards the strictly feasible start x_0 (docs/method.md §9);
-    stops when the duality-gap bound ν/t (ν = 4·(m + 1)) is below ``gap_rel`` or at the
-    rounding floor. All in numpy: the gradient is −Σ tr(F⁻¹F_k), the Hessian
-    Σ tr(F⁻¹F_kF⁻¹F_l) (Cholesky-whitened).
-
-    Args: At (m, 4, 4) = Ã_i; Bt (4,) = r·B̃; margin γ; q_min; kt (4,) the scaled target;
-      G (4, 4); x_c, x_0 (13,). Returns: x (13,), or None if no strictly feasible start is
-      found (then the caller keeps x_c).
+    Blocks 0..m−1: F_i = −(Ã_iQ̃ + rB̃Ŷ + (·)ᵀ + γQ̃) for the vertices; block m: Q̃ − q_min I.
+    Args: At (m, 4, 4) = Ã_i; Bt (4,) = r·B̃; margin γ; q_min.
+    Returns: F0 (m + 1, 4, 4), Fk (m + 1, 13, 4, 4).
     """
     S = _S9
     m = At.shape[0]
-    # F(x) = F0 + Σ_k x_k F_k for the m vertex LMIs and the bound on Q̃ (block m)
     Fk = np.empty((m + 1, 13, 4, 4))
     AS = At[:, None] @ S[None]  # (m, 9, 4, 4)
     Fk[:m, :9] = -(AS + np.swapaxes(AS, -1, -2) + margin * S[None])
@@ -767,9 +755,33 @@ def _polish_projection(
     Fk[m, :9], Fk[m, 9:] = S, 0.0
     AI = At + np.swapaxes(At, -1, -2) + margin * np.eye(4)[None]
     F0 = np.concatenate([-AI, ((1.0 - q_min) * np.eye(4))[None]])
-    # f(x) = (e0 + J x) G (e0 + J x)ᵀ, E = Ŷ − k_t Q̃
-    J = np.concatenate([-(kt @ S).T, np.eye(4)], axis=1)  # (4, 13)
-    e0 = -kt
+    return F0, Fk
+
+
+def _projection_objective(kt):
+    """f(x) = (e0 + J x) G (e0 + J x)ᵀ with e0 + J x = Ŷ − k_t Q̃: (J (4, 13), e0 (4,))."""
+    kt = np.asarray(kt, dtype=np.float64).reshape(4)
+    return np.concatenate([-(kt @ _S9).T, np.eye(4)], axis=1), -kt
+
+
+def _polish_projection(F0, Fk, J, e0, G, x_c, x_0, gap_rel: float = 1e-6, max_newton: int = 30):
+    """The projection's optimum to high accuracy: barrier path following, exact Newton steps.
+
+    In x (13,) of :func:`_coords` (the trace equality eliminated) the projection of
+    :class:`Projector` is: minimise f(x) = (Ŷ − k_t Q̃) G (Ŷ − k_t Q̃)ᵀ (G = N Nᵀ) subject to
+    F_i(x) ≻ 0 (:func:`_projection_blocks`, all affine in x). For t increasing tenfold, damped
+    Newton steps minimise t·f/f_c − Σ log det F(x), from the interior-point answer x_c (moved
+    towards the strictly feasible start x_0 if it is not strictly feasible), docs/method.md §9;
+    stops when the duality-gap bound ν/t (ν = 4 per block) is below ``gap_rel`` or at the
+    rounding floor. All in numpy: the gradient is −Σ tr(F⁻¹F_k), the Hessian
+    Σ tr(F⁻¹F_kF⁻¹F_l) (Cholesky-whitened).
+
+    Args: F0, Fk of :func:`_projection_blocks` (any subset of the blocks); J, e0 of
+      :func:`_projection_objective`; G (4, 4); x_c, x_0 (13,). Returns: x (13,), or None if
+      no strictly feasible start is found or the objective does not decrease (then the caller
+      keeps x_c).
+    """
+    m = F0.shape[0] - 1
     H_f = 2.0 * J.T @ G @ J
 
     def fval(x):
@@ -924,7 +936,8 @@ class Projector:
         N *= r
         obj = cp.sum_squares((Yh - kt @ Qt) @ N)
         self._G, self._x0 = N @ N.T, _coords(Qt0, Y0 / d / r)
-        self._At = self.basis.similar(A_all)
+        Bt = r * B_ERR[:, 0] / d
+        self._F0, self._Fk = _projection_blocks(self.basis.similar(A_all), Bt, margin, q_min)
         self._Qt, self._Yh, self._kt = Qt, Yh, kt
         self._prob = cp.Problem(cp.Minimize(obj), cons)
         self._extra_vars = [v for v in self._prob.variables() if v.id not in (Qt.id, Yh.id)]
@@ -970,25 +983,35 @@ class Projector:
         Qn, Yn = self.basis.from_scaled(self._Qt.value, self._Yh.value)
         Kn = np.linalg.solve(Qn, Yn)
         dist = float(np.linalg.norm((Kn - K_t) / self.K0))
-        if self.polish and dist > POLISH_BELOW:
-            Qn, Yn = self.basis.from_scaled(*self._polished(K_t, self._Qt.value, self._Yh.value))
-            Kn = np.linalg.solve(Qn, Yn)
-            dist = float(np.linalg.norm((Kn - K_t) / self.K0))
-            solve_s = time.perf_counter() - t0
         extra = {v.name(): np.array(v.value, dtype=np.float64) for v in self._extra_vars}
-        return Projection(Kn, Qn, True, solve_s, dist, status, extra)
+        res = Projection(Kn, Qn, True, solve_s, dist, status, extra)
+        if self.polish:
+            res = self.refine(K_t, res)
+            res = res._replace(solve_s=time.perf_counter() - t0)
+        return res
 
-    def _polished(self, K_t, Qt, Yh):
-        """(Q̃, Ŷ) of the SDP refined by :func:`_polish_projection`; the SDP's own answer if
-        no strictly feasible start is found or the refinement does not lower the objective."""
+    def refine(self, K_t, p: Projection) -> Projection:
+        """``p`` (an answer of this projector's SDP for the target K_t) refined to the exact
+        optimum by :func:`_polish_projection`; ``p`` itself if it moved the target by less
+        than :data:`POLISH_BELOW`, if no strictly feasible start is found or if the refinement
+        does not lower the objective. Not with extra constraints."""
+        if self.has_extra:
+            raise InputError("refine is for the projection without extra constraints")
+        K_t = np.asarray(K_t, dtype=np.float64).reshape(4)
+        if p.distance <= POLISH_BELOW:
+            return p
         d, r = self.basis
-        kt = K_t * d / r
-        Bt = r * B_ERR[:, 0] / d
-        x_c = _coords(Qt, Yh)
-        x = _polish_projection(self._At, Bt, self.margin, self.q_min, kt, self._G, x_c, self._x0)
-        if x is None:
-            return Qt, Yh
-        return np.eye(4) + np.tensordot(x[:9], _S9, 1), x[9:][None]
+        J, e0 = _projection_objective(K_t * d / r)
+        x_c = _coords(*self.basis.to_scaled(p.Q, p.K @ p.Q))
+        x = _polish_projection(self._F0, self._Fk, J, e0, self._G, x_c, self._x0)
+        return p if x is None else self._answer(K_t, x, p.status, p.extra, p.solve_s)
+
+    def _answer(self, K_t, x, status: Status, extra=None, solve_s: float = 0.0) -> Projection:
+        """The :class:`Projection` of the point x (13,) of :func:`_coords`."""
+        Q, Y = self.basis.from_scaled(np.eye(4) + np.tensordot(x[:9], _S9, 1), x[9:])
+        K = np.linalg.solve(Q, Y)
+        dist = float(np.linalg.norm((K - K_t) / self.K0))
+        return Projection(K, Q, True, solve_s, dist, status, extra)
 
     def certify(self, K, Q) -> Certificate:
         """Independent certificate (numpy) of K with P = Q⁻¹: :func:`certify` on the vertices

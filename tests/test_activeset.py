@@ -65,7 +65,11 @@ def test_min_norm_by_working_set_is_the_full_design(hull):
 def test_projector_by_working_set(full_h2, hull):
     poly, mu = hull
     v = poly.vertices
-    full = lmi.Projector(v, full_h2.Q, full_h2.Y, samples=mu)
+    full = lmi.Projector(v, full_h2.Q, full_h2.Y, samples=mu, polish=True)
+    raw = lmi.Projector(v, full_h2.Q, full_h2.Y, samples=mu)
+    # a third, independent solve: CLARABEL at tighter tolerances, then polished
+    tight = dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, max_iter=400)
+    third = lmi.Projector(v, full_h2.Q, full_h2.Y, solver_opts=tight, polish=True)
     act = AS.ActiveSetProjector(v, full_h2.Q, full_h2.Y, samples=mu)
     rng = np.random.default_rng(3)
     scales = (1.25 * (1 + rng.normal(scale=0.03, size=4)), np.array([1.0, 1.0, 0.3, 0.3]))
@@ -73,20 +77,28 @@ def test_projector_by_working_set(full_h2, hull):
         K_t = full_h2.K * scale
         a = full.project(K_t, force_sdp=True)
         b = act.project(K_t, force_sdp=True)
-        assert act.lmi_slack(b.K, b.Q) > -1e-7  # every vertex LMI holds (to solver accuracy)
-        assert act.certify(b.K, b.Q).certified
-        # the same optimum, to the accuracy the full projector itself has: its objective is
-        # ≲ 1e-7 in magnitude (the metric N), near CLARABEL's absolute gap tolerance 1e-9, so K
-        # is only determined to ~1e-3 by either solve (both answers satisfy every vertex LMI)
+        c = third.project(K_t, force_sdp=True)
+        r = raw.project(K_t, force_sdp=True)
         assert a.distance > 1e-3 and b.distance > 1e-3  # the targets needed a move
-        np.testing.assert_allclose(b.distance, a.distance, rtol=1e-2)
-        np.testing.assert_allclose(b.K, a.K, rtol=1e-2, atol=0)
-        oa, ob = act.objective(K_t, a.K, a.Q), act.objective(K_t, b.K, b.Q)
-        np.testing.assert_allclose(ob, oa, rtol=0, atol=2 * lmi.CLARABEL_OPTS["tol_gap_abs"])
+        assert act.lmi_slack(b.K, b.Q) > -1e-9  # every vertex LMI holds
+        assert act.certify(b.K, b.Q).certified
+        # the same K as the full problem, and as the independent solve: the polished answers
+        # agree far below CLARABEL's own accuracy in K (the objective is flat in K)
+        np.testing.assert_allclose(b.K, a.K, rtol=1e-6, atol=0)
+        np.testing.assert_allclose(c.K, a.K, rtol=1e-6, atol=0)
+        np.testing.assert_allclose(r.K, a.K, rtol=1e-2, atol=0)
+        oa, ob, orw = (act.objective(K_t, x.K, x.Q) for x in (a, b, r))
+        np.testing.assert_allclose(ob, oa, rtol=1e-6, atol=0)  # the polish's gap bound
+        assert oa <= orw * (1 + 1e-9)  # polishing does not lose against CLARABEL's answer
     assert act.active.size < v.shape[0]
     # a target already certified by the current Q comes back unchanged, without an SDP
     same = act.project(b.K, b.Q)
     assert not same.sdp and np.array_equal(same.K, b.K)
+
+
+def test_polish_is_not_for_extra_constraints(full_h2, hull):
+    with pytest.raises(InputError, match="polish"):
+        lmi.Projector(hull[0].vertices, full_h2.Q, full_h2.Y, extra=lambda q, y, b: [], polish=True)
 
 
 def test_bad_input(hull):
