@@ -227,9 +227,10 @@ class ActiveSetProjector:
     differ only in their vertices, so once the answer on W satisfies every vertex LMI (numpy
     check, ``vertex_residuals``) it is an optimum of the full projection (the same one: the
     polished answers of the full and the working-set problems agree to ~1e-8 in K).
-    Sub-projectors are built once per working set (cvxpy Parameters) and cached; W only grows,
-    and successive targets of a refinement usually need the same W, so a step is one small
-    re-solve plus the check (and, for a target that must move, the polish on W).
+    Sub-projectors are built once per capacity (32, 64, 128, … vertex slots, the vertex matrices
+    cvxpy Parameters) and given the current W; W only grows, and successive targets of a
+    refinement usually need the same W, so a step is one small re-solve plus the check (and,
+    for a target that must move, the polish on W).
 
     Args:
       vertices, Q0, Y0: as ``lmi.Projector``; further keywords (margin, q_min, samples,
@@ -276,10 +277,17 @@ class ActiveSetProjector:
         self.build_s = time.perf_counter() - t0
 
     def _projector(self, W: np.ndarray) -> lmi.Projector:
-        key = tuple(W.tolist())
-        if key not in self._cache:
-            self._cache[key] = lmi.Projector(self.vertices[W], self.Q0, self.Y0, **self._kw)
-        return self._cache[key]
+        """The sub-projector for W: one per capacity (32, 64, 128, … slots, at most all
+        vertices), built once and given W's vertices (no recompiling while W fits)."""
+        m = self.vertices.shape[0]
+        cap = min(max(32, 1 << int(np.ceil(np.log2(W.size)))), m)
+        if cap not in self._cache:
+            self._cache[cap] = lmi.Projector(
+                self.vertices[W], self.Q0, self.Y0, capacity=cap, **self._kw
+            )
+        else:
+            self._cache[cap].set_vertices(self.vertices[W])
+        return self._cache[cap]
 
     def residuals(self, K, Q) -> np.ndarray:
         """``vertex_residuals`` of the projector's LMI at (Q, KQ), every vertex."""
