@@ -8,12 +8,15 @@ passes; minimum over R repeats. For the projector (``jaxacro.lmi.Projector``, bu
 cvxpy Parameters, DPP): the build time, the first solve (which canonicalises and caches) and the
 re-solve time for new targets K_t = K_H2·(1 + 5% noise) without recompiling.
 
-Active vertices (``jaxacro.activeset``): the H2 design on the hull of the samples and the
-hull projector solved on a working set of vertices (checked at every vertex with numpy, the
-violated ones added), against the full problems — time ratios measured in this process,
-interleaved (full, working set, full, …), best of R; the gains compared (relative difference)
-and, for the projection, the objective values. Table 1's five designs are timed with the
-working set for the one on the hull (the others have 6–8 vertices and are solved as they are).
+Active vertices (``jaxacro.activeset``, docs/method.md §6): the H2 design on the hull of the
+samples and the hull projector solved on a working set of vertices (checked at every vertex
+with numpy, the violated ones added), against the full problems — time ratios measured in this
+process, interleaved (full, working set, full, …), best of R for the designs, medians over the
+targets for the projection; the gains compared (relative difference beside each ratio) and, for
+the projection, the objective values. The projections are compared polished (docs/method.md §9:
+CLARABEL's answer fixes K only to ~1e-4 on this flat objective), and the unpolished full SDP is
+shown as well. Table 1's five designs are timed with the working set for the one on the hull
+(the others have 6–8 vertices and are solved as they are).
 
 Writes DIR/bench_lmi.json and DIR/bench_lmi.md.
 """
@@ -144,7 +147,7 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
     for K_t in [base.K * 1.2] + _targets(base.K, n_project, rng):
         c = raw_p.project(K_t, force_sdp=True)
         a = full_p.project(K_t, force_sdp=True)
-        n_sub = len(act_p._cache)
+        n_sub = act_p.n_subprojectors
         b = act_p.project(K_t, force_sdp=True)
         oa, ob = act_p.objective(K_t, a.K, a.Q), act_p.objective(K_t, b.K, b.Q)
         rows.append(
@@ -158,7 +161,7 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
                 oa=oa,
                 ob=ob,
                 slack=act_p.lmi_slack(b.K, b.Q),
-                new_sub=len(act_p._cache) > n_sub,
+                new_sub=act_p.n_subprojectors > n_sub,
             )
         )
     later = rows[1:]  # the first solve canonicalises and caches (reported apart)
@@ -197,7 +200,7 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
         "n_targets_moved": len(moved),
         "min_lmi_slack_active": min(r["slack"] for r in rows),
         "n_active": int(act_p.active.size),
-        "n_subprojectors": len(act_p._cache),
+        "n_subprojectors": act_p.n_subprojectors,
         "n_resolves": len(rows),
     }
     return {

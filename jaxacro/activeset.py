@@ -227,10 +227,11 @@ class ActiveSetProjector:
     differ only in their vertices, so once the answer on W satisfies every vertex LMI (numpy
     check, ``vertex_residuals``) it is an optimum of the full projection (the same one: the
     polished answers of the full and the working-set problems agree to ~1e-8 in K).
-    Sub-projectors are built once per capacity (32, 64, 128, … vertex slots, the vertex matrices
-    cvxpy Parameters) and given the current W; W only grows, and successive targets of a
-    refinement usually need the same W, so a step is one small re-solve plus the check (and,
-    for a target that must move, the polish on W).
+    While W grows, sub-projectors with vertex slots (one per capacity 32, 64, 128, …, the vertex
+    matrices cvxpy Parameters) take the current W without recompiling; once W has settled, one
+    built for W itself (cached). W only grows, and successive targets of a refinement usually
+    need the same W, so a step is one small re-solve plus the check (and, for a target that
+    must move, the polish on W).
 
     Args:
       vertices, Q0, Y0: as ``lmi.Projector``; further keywords (margin, q_min, samples,
@@ -272,13 +273,22 @@ class ActiveSetProjector:
             seed = np.argsort(r)[::-1][: max(1, n_seed)]
         self.active = np.unique(np.asarray(seed, dtype=int))
         self._cache: dict = {}
+        self._fixed: dict = {}
+        self._settled = False
         self.n_solves = 0
-        self._projector(self.active)
+        self._projector(self.active, fixed=False)
         self.build_s = time.perf_counter() - t0
 
-    def _projector(self, W: np.ndarray) -> lmi.Projector:
-        """The sub-projector for W: one per capacity (32, 64, 128, … slots, at most all
-        vertices), built once and given W's vertices (no recompiling while W fits)."""
+    def _projector(self, W: np.ndarray, fixed: bool) -> lmi.Projector:
+        """The sub-projector for W. While W grows: one per capacity (32, 64, 128, … vertex
+        slots, at most all vertices), built once and given W's vertices (no recompiling).
+        Once W has settled (the last step needed no new vertex): one built for W itself
+        (``fixed``; its re-solves are cheaper than through the slots), cached."""
+        if fixed:
+            key = tuple(W.tolist())
+            if key not in self._fixed:
+                self._fixed[key] = lmi.Projector(self.vertices[W], self.Q0, self.Y0, **self._kw)
+            return self._fixed[key]
         m = self.vertices.shape[0]
         cap = min(max(32, 1 << int(np.ceil(np.log2(W.size)))), m)
         if cap not in self._cache:
@@ -288,6 +298,11 @@ class ActiveSetProjector:
         else:
             self._cache[cap].set_vertices(self.vertices[W])
         return self._cache[cap]
+
+    @property
+    def n_subprojectors(self) -> int:
+        """Sub-projectors built so far (by capacity and for settled working sets)."""
+        return len(self._cache) + len(self._fixed)
 
     def residuals(self, K, Q) -> np.ndarray:
         """``vertex_residuals`` of the projector's LMI at (Q, KQ), every vertex."""
@@ -329,8 +344,9 @@ class ActiveSetProjector:
                 lmi.Status.OPTIMAL,
             )
         t0 = time.perf_counter()
+        grew = False
         while True:
-            sub = self._projector(self.active)
+            sub = self._projector(self.active, fixed=self._settled and not grew)
             res = sub.project(K_t, None, True)  # CLARABEL's answer on W
             self.n_solves += 1
             viol = self._violated(res)
@@ -338,8 +354,10 @@ class ActiveSetProjector:
                 res = sub.refine(K_t, res)
                 viol = self._violated(res)
             if viol.size == 0:
+                self._settled = not grew
                 return res._replace(solve_s=time.perf_counter() - t0)
             self.active = np.union1d(self.active, viol[: self.add])
+            grew = True
 
     def _violated(self, res: lmi.Projection) -> np.ndarray:
         """The vertices outside W whose LMI the answer violates, the most violated first."""
