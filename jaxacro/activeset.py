@@ -1,6 +1,7 @@
 """Vertex LMIs by working set: solve with a few vertices, check all, add the violated ones.
 
-The designs and the projector are those of docs/method.md §6 and §9 (``jaxacro.lmi``).
+docs/method.md §6 ("Vertices by working set"); the designs and the projector are those of
+docs/method.md §6 and §9 (``jaxacro.lmi``).
 
 At the optimum of a polytopic design only a few of the vertex LMIs are active (for the H2 design
 on the hull of the 279 samples of μ(t), paper §4.3, a handful). Solving with a working set W of
@@ -32,6 +33,7 @@ relaxation's point differs from the full problem's (it is still certified by the
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -221,15 +223,22 @@ class ActiveSetProjector:
 
     Same interface as ``lmi.Projector`` (``project``, ``certify``, ``lmi_slack``, ``margin``,
     ``build_s``, ``n_solves``), so it can stand in for it (e.g. in ``jaxacro.refine.refine``).
-    The projection (a strictly convex objective on a convex set) has one answer; the
-    sub-projectors use the same start (Q0, Y0), hence the same basis and metric, and differ
-    only in their vertices, so once the answer on W satisfies every vertex LMI (numpy check,
-    ``vertex_residuals``) it is the full projector's answer. Sub-projectors are built once per
-    working set (cvxpy Parameters) and cached; W only grows, and successive targets of a
-    refinement usually need the same W, so a step is one small re-solve plus the check.
+    The sub-projectors use the same start (Q0, Y0), hence the same basis and metric, and
+    differ only in their vertices, so once the answer on W satisfies every vertex LMI (numpy
+    check, ``vertex_residuals``) it is an optimum of the full projection (the same one: the
+    polished answers of the full and the working-set problems agree to ~1e-8 in K).
+    While W grows, sub-projectors with vertex slots (one per capacity 32, 64, 128, …, the vertex
+    matrices cvxpy Parameters) take the current W without recompiling; once W has settled, one
+    built for W itself (cached). W only grows, and successive targets of a refinement usually
+    need the same W, so a step is one small re-solve plus the check (and, for a target that
+    must move, the polish on W).
 
     Args:
-      vertices, Q0, Y0, margin, q_min, samples, solver_opts, extra: as ``lmi.Projector``.
+      vertices, Q0, Y0: as ``lmi.Projector``; further keywords (margin, q_min, samples,
+        solver_opts, extra) go to its sub-projectors; ``polish`` (default True without
+        ``extra``): once W holds for CLARABEL's answer, it is refined to the exact optimum on W
+        (``lmi.Projector.refine``, docs/method.md §9) and checked again, so that the polished
+        full projector's answer is reproduced far below CLARABEL's accuracy in K.
       seed: initial indices (default: the ``n_seed`` vertices with the largest residual at the
         start (Q0, Y0), i.e. the ones closest to active).
       add, tol: as ``by_active_set``.
@@ -240,48 +249,60 @@ class ActiveSetProjector:
         vertices,
         Q0,
         Y0,
-        margin: float = 2e-3,
-        q_min: float = 1e-4,
-        samples=None,
-        solver_opts: dict | None = None,
-        extra=None,
         *,
         seed=None,
         n_seed: int = 12,
         add: int = 8,
         tol: float = DEFAULT_TOL,
+        **projector,
     ):
         t0 = time.perf_counter()
         self.vertices = _vertices(vertices)
         self.Q0 = np.asarray(Q0, dtype=np.float64)
         self.Y0 = np.asarray(Y0, dtype=np.float64).reshape(4)
-        self.margin, self.q_min, self.samples = float(margin), float(q_min), samples
-        self._opts, self._extra = solver_opts, extra
+        self.polish = bool(projector.pop("polish", projector.get("extra") is None))
+        if self.polish and projector.get("extra") is not None:
+            raise InputError("polish is for the projection without extra constraints")
+        self._kw = projector
+        default = inspect.signature(lmi.Projector).parameters["margin"].default
+        self.margin = float(projector.get("margin", default))
+        self.samples = projector.get("samples")
         self.add, self.tol = int(add), float(tol)
         if seed is None:
             r = vertex_residuals(self.Q0, self.Y0, self.vertices, None, self.margin)
             seed = np.argsort(r)[::-1][: max(1, n_seed)]
         self.active = np.unique(np.asarray(seed, dtype=int))
         self._cache: dict = {}
-        self._full = None
+        self._fixed: dict = {}
+        self._settled = False
         self.n_solves = 0
-        self._projector(self.active)
+        self._projector(self.active, fixed=False)
         self.build_s = time.perf_counter() - t0
 
-    def _projector(self, W: np.ndarray) -> lmi.Projector:
-        key = tuple(W.tolist())
-        if key not in self._cache:
-            self._cache[key] = lmi.Projector(
-                self.vertices[W],
-                self.Q0,
-                self.Y0,
-                self.margin,
-                self.q_min,
-                self.samples,
-                self._opts,
-                self._extra,
+    def _projector(self, W: np.ndarray, fixed: bool) -> lmi.Projector:
+        """The sub-projector for W. While W grows: one per capacity (32, 64, 128, … vertex
+        slots, at most all vertices), built once and given W's vertices (no recompiling).
+        Once W has settled (the last step needed no new vertex): one built for W itself
+        (``fixed``; its re-solves are cheaper than through the slots), cached."""
+        if fixed:
+            key = tuple(W.tolist())
+            if key not in self._fixed:
+                self._fixed[key] = lmi.Projector(self.vertices[W], self.Q0, self.Y0, **self._kw)
+            return self._fixed[key]
+        m = self.vertices.shape[0]
+        cap = min(max(32, 1 << int(np.ceil(np.log2(W.size)))), m)
+        if cap not in self._cache:
+            self._cache[cap] = lmi.Projector(
+                self.vertices[W], self.Q0, self.Y0, capacity=cap, **self._kw
             )
-        return self._cache[key]
+        else:
+            self._cache[cap].set_vertices(self.vertices[W])
+        return self._cache[cap]
+
+    @property
+    def n_subprojectors(self) -> int:
+        """Sub-projectors built so far (by capacity and for settled working sets)."""
+        return len(self._cache) + len(self._fixed)
 
     def residuals(self, K, Q) -> np.ndarray:
         """``vertex_residuals`` of the projector's LMI at (Q, KQ), every vertex."""
@@ -323,13 +344,24 @@ class ActiveSetProjector:
                 lmi.Status.OPTIMAL,
             )
         t0 = time.perf_counter()
+        grew = False
         while True:
-            res = self._projector(self.active).project(K_t, None, True)
+            sub = self._projector(self.active, fixed=self._settled and not grew)
+            res = sub.project(K_t, None, True)  # CLARABEL's answer on W
             self.n_solves += 1
-            r = self.residuals(res.K, res.Q)
-            viol = np.flatnonzero(r > self.tol)
-            viol = viol[~np.isin(viol, self.active)]
+            viol = self._violated(res)
+            if viol.size == 0 and self.polish:  # W holds: polish on W and check once more
+                res = sub.refine(K_t, res)
+                viol = self._violated(res)
             if viol.size == 0:
+                self._settled = not grew
                 return res._replace(solve_s=time.perf_counter() - t0)
-            worst = viol[np.argsort(r[viol])[::-1][: self.add]]
-            self.active = np.union1d(self.active, worst)
+            self.active = np.union1d(self.active, viol[: self.add])
+            grew = True
+
+    def _violated(self, res: lmi.Projection) -> np.ndarray:
+        """The vertices outside W whose LMI the answer violates, the most violated first."""
+        r = self.residuals(res.K, res.Q)
+        viol = np.flatnonzero(r > self.tol)
+        viol = viol[~np.isin(viol, self.active)]
+        return viol[np.argsort(r[viol])[::-1]]
