@@ -58,12 +58,7 @@ def _positive(name):
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.certify_saturation",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    cli.add_params_argument(parser)
+    parser = cli.parser("experiments.certify_saturation", __doc__, params=True)
     parser.add_argument(
         "--u-max",
         nargs="+",

@@ -153,6 +153,24 @@ def check_delta(delta, option: str = "--delta") -> tuple[float, float]:
     return d
 
 
+def parser(
+    command: str, doc: str | None, quick: str | None = None, params: bool = False
+) -> argparse.ArgumentParser:
+    """The parser of ``python -m COMMAND``: the module docstring ``doc`` as its description
+    (verbatim), then the flags the scripts share, in this order: ``--quick`` (with ``quick`` as
+    its help) where ``quick`` is given, ``--params FILE`` where ``params``."""
+    ap = argparse.ArgumentParser(
+        prog=f"python -m {command}",
+        description=doc,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    if quick is not None:
+        ap.add_argument("--quick", action="store_true", help=quick)
+    if params:
+        add_params_argument(ap)
+    return ap
+
+
 def add_delta_argument(parser: argparse.ArgumentParser, default=(0.2, 0.2)) -> None:
     """--delta D1 D2 (finite floats; check the pair with :func:`check_delta` after parsing)."""
     parser.add_argument(

@@ -10,7 +10,6 @@ Method: docs/walking.md.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -37,12 +36,7 @@ def _walker(path: str | None) -> Walker:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.gait",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--quick", action="store_true", help="coarser grid, fewer μ samples")
+    parser = cli.parser("experiments.gait", __doc__, quick="coarser grid, fewer μ samples")
     parser.add_argument("--walker", metavar="FILE", default=None, help="JSON {m, l, b, I_c, m_H}")
     parser.add_argument(
         "--a", type=cli.finite_float, default=G.DEFAULT_GAIT_A, help="half inter-leg angle"

@@ -22,7 +22,6 @@ DIR/montecarlo_success_map.png (success over the (δ1, δ2) plane).
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -41,12 +40,7 @@ ALL_DESIGNS = D.names()  # any row of the registry
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.montecarlo",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    cli.add_params_argument(parser)
+    parser = cli.parser("experiments.montecarlo", __doc__, params=True)
     parser.add_argument(
         "--designs",
         nargs="+",
@@ -68,38 +62,17 @@ def main(argv: list[str] | None = None) -> dict:
         metavar="U",
         help="saturation levels [Nm] or 'none' (default: none 10)",
     )
-    parser.add_argument(
-        "--mismatch",
-        type=cli.nonnegative_float,
-        default=0.0,
-        metavar="PCT",
-        help="plant parameters off by up to ±PCT%% (default 0)",
-    )
-    parser.add_argument(
-        "--dq-span",
-        type=cli.nonnegative_float,
-        default=0.2,
-        help="relative velocity errors in ±F (default 0.2)",
-    )
-    parser.add_argument(
-        "--q-span",
-        type=cli.nonnegative_float,
-        default=0.0,
-        help="position errors in ±RAD (default 0)",
-    )
-    parser.add_argument("--seed", type=cli.nonnegative_int, default=0)
-    parser.add_argument(
-        "--rho",
-        type=cli.positive_float,
-        default=ro.RHO,
-        help=f"success: ‖x(T) − x_ref(T)‖∞ ≤ RHO ‖x(0) − x_ref(0)‖∞ + TOL (default {ro.RHO:g})",
-    )
-    parser.add_argument(
-        "--tol",
-        type=cli.nonnegative_float,
-        default=mc.DEFAULT_TOL,
-        help=f"absolute floor of the success test (default {mc.DEFAULT_TOL:g})",
-    )
+    nonneg, success = cli.nonnegative_float, "success: ‖x(T) − x_ref(T)‖∞ ≤ RHO ‖x(0) − x_ref(0)‖∞"
+    for flag, kind, default, metavar, what in (
+        ("--mismatch", nonneg, 0.0, "PCT", "plant parameters off by up to ±PCT%%"),
+        ("--dq-span", nonneg, 0.2, None, "relative velocity errors in ±F"),
+        ("--q-span", nonneg, 0.0, None, "position errors in ±RAD"),
+        ("--seed", cli.nonnegative_int, 0, None, None),
+        ("--rho", cli.positive_float, ro.RHO, None, f"{success} + TOL"),
+        ("--tol", nonneg, mc.DEFAULT_TOL, None, "absolute floor of the success test"),
+    ):
+        text = None if what is None else f"{what} (default {default:g})"
+        parser.add_argument(flag, type=kind, default=default, metavar=metavar, help=text)
     parser.add_argument(
         "--n-steps",
         "--steps",

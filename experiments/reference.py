@@ -7,8 +7,6 @@ writes DIR/reference.json and DIR/reference.png (μ(t), q_ref, dq_ref and τ_ref
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 
 from experiments import cli
@@ -17,12 +15,7 @@ from jaxacro import reference as R
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.reference",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    cli.add_params_argument(parser)
+    parser = cli.parser("experiments.reference", __doc__, params=True)
     parser.add_argument(
         "--a", type=cli.finite_float, default=R.DEFAULT_A, help="half inter-leg angle [rad]"
     )

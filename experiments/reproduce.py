@@ -20,7 +20,6 @@ the gait and the walk.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -215,13 +214,9 @@ def write_readme(
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.reproduce",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    parser = cli.parser(
+        "experiments.reproduce", __doc__, quick="CI mode, about a minute", params=True
     )
-    parser.add_argument("--quick", action="store_true", help="CI mode, about a minute")
-    cli.add_params_argument(parser)
     cli.add_out_argument(parser)
     args = parser.parse_args(argv)
     params = cli.load_params(args.params)  # fail early on a bad file
