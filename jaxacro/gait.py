@@ -30,11 +30,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import coords, errordyn, impact, integrators
+from . import coords, impact, integrators
 from .errors import ReferenceStepError, SolverError
 from .model import dynamics
-from .reference import pseudo_passive_step
+from .reference import mu_along, node_fields, pseudo_passive_step
 from .walker import DEFAULT_WALKER, Walker
+
+DEFAULT_GAIT_A = 0.2  # half inter-leg angle [rad], docs/walking.md §5
+DEFAULT_GAIT_T = 0.5  # step duration [s], docs/walking.md §5
 
 __all__ = [
     "DEFAULT_GAIT_A",
@@ -51,9 +54,6 @@ __all__ = [
     "step_index",
     "diagnostics",
 ]
-
-DEFAULT_GAIT_A = 0.2  # half inter-leg angle [rad], docs/walking.md §5
-DEFAULT_GAIT_T = 0.5  # step duration [s], docs/walking.md §5
 
 
 @functools.partial(
@@ -72,10 +72,10 @@ class Gait:
       w_coeffs: (c_0, …, c_d), w_ref(t) = Σ c_k t^k (ascending powers), shape (d+1,).
       t: node times 0, h, 2h, … with h = T/n (node n is t = T; nodes past it continue the
         reference ODE), shape (N+1,).
+      n_step: the index n of the node t = T (static).
       x, dx: states and dx/dt at the nodes, shape (N+1, 4).
       xi, dxi: ξ = T(x) and dξ/dt = (ξ2/d11, ξ3, ξ4, w_ref), shape (N+1, 4).
       tau: τ_ref at the nodes, shape (N+1,).
-      n_step: the index n of the node t = T (static).
     """
 
     walker: Walker
@@ -84,12 +84,12 @@ class Gait:
     x0: jax.Array
     w_coeffs: jax.Array
     t: jax.Array
+    n_step: int
     x: jax.Array
     dx: jax.Array
     xi: jax.Array
     dxi: jax.Array
     tau: jax.Array
-    n_step: int
 
 
 def w_ref(w_coeffs, t):
@@ -182,20 +182,23 @@ def solve_gait(
     degree: int = 1,
     n_steps: int = 1024,
     ext: float = 0.5,
+    *,
     tol: float = 1e-12,
     max_iter: int = 40,
 ) -> Gait:
     """Solves the periodic gait of docs/walking.md §4 by Newton (Gauss–Newton SQP for degree > 1).
 
+    The step's ends are those of ``jaxacro.reference.pseudo_passive_step``; the unknowns z and
+    the equations F(z) = 0 are those of the module docstring.
+
     Args:
       walker: the walker.
-      a: half inter-leg angle [rad]: q(0) = (−a, π + 2a), q(T) = (a, π − 2a).
-      T: step duration [s].
+      a, T: half inter-leg angle [rad] and duration [s] of the step.
       degree: degree d of w_ref (d ≥ 1; the impact's loss needs w_ref ≠ 0).
-      n_steps: RK4 steps over [0, T] (node spacing h = T/n_steps).
-      ext: the grid continues the reference ODE to (1 + ext) T.
-      tol: tolerance on max |F(z)| (and on the SQP step for d > 1).
-      max_iter: iterations before giving up.
+      n_steps: RK4 steps over [0, T] (node spacing h = T/n_steps); ext: the grid continues the
+        reference ODE to (1 + ext) T.
+      tol: tolerance on max |F(z)| (and on the SQP step for d > 1); max_iter: iterations before
+        giving up.
     Returns:
       The ``Gait``.
     Raises:
@@ -246,9 +249,7 @@ def _sample(w: Walker, a: float, T: float, z, n: int, ext: float) -> Gait:
     ts = h * jnp.arange(n_total + 1)
     wts = w_ref(c, ts)
     taus = jax.vmap(lambda x, wt: reference_torque_of(w, x, wt))(xs, wts)
-    dxs = jax.vmap(lambda x, u: dynamics(w, x, u))(xs, taus)
-    xis = jax.vmap(lambda x: coords.to_xi(w, x))(xs)
-    dxis = jnp.stack([xis[:, 1] / coords.d11(w, xs[:, 1]), xis[:, 2], xis[:, 3], wts], axis=1)
+    dxs, xis, dxis = node_fields(w, xs, taus, wts)
     return Gait(
         walker=w,
         a=a,
@@ -291,14 +292,9 @@ def mu_samples(g: Gait, n: int = 279):
     The formulas of the error dynamics hold along any reference (u = w − w_ref).
 
     Returns:
-      (t, mu): numpy arrays of shape (n,) and (n, 3).
+      (t, mu): numpy arrays of shape (n,) and (n, 3) (``jaxacro.reference.mu_along``).
     """
-    if n < 2:
-        raise ValueError(f"need at least 2 samples of μ(t), got {n}")
-    ts = jnp.linspace(0.0, g.T, n)
-    xs = jax.vmap(lambda t: gait_state(g, t))(ts)
-    mus = jax.vmap(lambda x: errordyn.mu(g.walker, x))(xs)
-    return np.asarray(ts), np.asarray(mus)
+    return mu_along(g.walker, lambda t: gait_state(g, t), g.T, n)
 
 
 def step_index(g: Gait) -> int:

@@ -30,6 +30,7 @@ __all__ = [
     "gravity",
     "dynamics",
     "energy",
+    "numbers_from_dict",
 ]
 
 _FIELDS = ("m1", "m2", "l1", "l2", "I1", "I2", "g")
@@ -88,25 +89,7 @@ class Params:
 
         Strict: booleans, None, strings, lists and unknown or missing keys raise InputError.
         """
-        if not isinstance(d, dict):
-            raise InputError(f"parameters must be a JSON object / dict, got {type(d).__name__}")
-        unknown = set(d) - set(_FIELDS)
-        if unknown:
-            raise InputError(
-                f"unknown parameter(s) {sorted(map(str, unknown))}; expected {list(_FIELDS)}"
-            )
-        missing = [f for f in _FIELDS[:-1] if f not in d]
-        if missing:
-            raise InputError(f"missing parameter(s) {missing}")
-        vals = {}
-        for k, v in d.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise InputError(f"parameter {k} must be a number, got {_describe(v)}")
-            try:
-                vals[k] = float(v)
-            except OverflowError:
-                raise InputError(f"parameter {k} is too large: {_describe(v)}") from None
-        return cls(**vals)
+        return cls(**numbers_from_dict(d, _FIELDS))
 
     @classmethod
     def from_json(cls, path: str | Path) -> Params:
@@ -142,6 +125,32 @@ jax.tree_util.register_pytree_with_keys(
     _params_unflatten,
     flatten_func=lambda p: (tuple(getattr(p, f) for f in _FIELDS), None),
 )
+
+
+def numbers_from_dict(d, fields: tuple[str, ...], what: str = "parameter") -> dict[str, float]:
+    """The real numbers of a mapping whose keys are ``fields`` (the last, g, optional).
+
+    Strict: a non-dict, unknown or missing keys, booleans, None, strings, lists and integers too
+    large for a float raise InputError, naming the key (``what`` words the message: "parameter",
+    "walker parameter").
+    """
+    if not isinstance(d, dict):
+        raise InputError(f"{what}s must be a JSON object / dict, got {type(d).__name__}")
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise InputError(f"unknown {what}(s) {sorted(map(str, unknown))}; expected {list(fields)}")
+    missing = [f for f in fields[:-1] if f not in d]
+    if missing:
+        raise InputError(f"missing {what}(s) {missing}")
+    vals = {}
+    for k, v in d.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise InputError(f"{what} {k} must be a number, got {_describe(v)}")
+        try:
+            vals[k] = float(v)
+        except OverflowError:
+            raise InputError(f"{what} {k} is too large: {_describe(v)}") from None
+    return vals
 
 
 def _describe(v) -> str:

@@ -180,11 +180,7 @@ def pseudo_passive_step(
     if not bool(jnp.all(jnp.isfinite(xs))):
         raise ReferenceStepError(f"the reference step left the regular region (a = {a}, T = {T})")
     taus = jax.vmap(lambda x: pseudo_passive_torque(p, x))(xs)
-    dxs = jax.vmap(lambda x, u: dynamics(p, x, u))(xs, taus)
-    xis = jax.vmap(lambda x: coords.to_xi(p, x))(xs)
-    dxis = jnp.stack(
-        [xis[:, 1] / coords.d11(p, xs[:, 1]), xis[:, 2], xis[:, 3], jnp.zeros(n_steps + 1)], axis=1
-    )
+    dxs, xis, dxis = node_fields(p, xs, taus, jnp.zeros(n_steps + 1))
     return Reference(
         params=p,
         a=a,
@@ -197,6 +193,36 @@ def pseudo_passive_step(
         dxi=dxis,
         tau=taus,
     )
+
+
+def node_fields(p, xs, taus, w):
+    """dx/dt, ξ = T(x) and dξ/dt = (ξ2/d11, ξ3, ξ4, w) at the nodes of a reference path.
+
+    Args:
+      p: model (``Params`` or ``Walker``).
+      xs: states, shape (n+1, 4); taus: torques, shape (n+1,); w: dξ4/dt, shape (n+1,).
+    Returns:
+      (dx, xi, dxi), each of shape (n+1, 4).
+    """
+    dxs = jax.vmap(lambda x, u: dynamics(p, x, u))(xs, taus)
+    xis = jax.vmap(lambda x: coords.to_xi(p, x))(xs)
+    dxis = jnp.stack([xis[:, 1] / coords.d11(p, xs[:, 1]), xis[:, 2], xis[:, 3], w], axis=1)
+    return dxs, xis, dxis
+
+
+def mu_along(p, state, T: float, n: int = 279):
+    """μ(t) of ``jaxacro.errordyn`` along a reference x_ref(t) = ``state(t)`` at n equidistant
+    times over [0, T] (both ends included).
+
+    Returns:
+      (t, mu): numpy arrays of shape (n,) and (n, 3).
+    """
+    if n < 2:
+        raise ValueError(f"need at least 2 samples of μ(t), got {n}")
+    ts = jnp.linspace(0.0, T, n)
+    xs = jax.vmap(state)(ts)
+    mus = jax.vmap(lambda x: errordyn.mu(p, x))(xs)
+    return np.asarray(ts), np.asarray(mus)
 
 
 def _hermite(ref: Reference, t, y, dy):
@@ -223,11 +249,6 @@ def mu_samples(ref: Reference, n: int = 279):
     """μ(t) at n equidistant times over [0, T] (both ends included).
 
     Returns:
-      (t, mu): numpy arrays of shape (n,) and (n, 3).
+      (t, mu): numpy arrays of shape (n,) and (n, 3) (:func:`mu_along`).
     """
-    if n < 2:
-        raise ValueError(f"need at least 2 samples of μ(t), got {n}")
-    ts = jnp.linspace(0.0, ref.T, n)
-    xs = jax.vmap(lambda t: reference_state(ref, t))(ts)
-    mus = jax.vmap(lambda x: errordyn.mu(ref.params, x))(xs)
-    return np.asarray(ts), np.asarray(mus)
+    return mu_along(ref.params, lambda t: reference_state(ref, t), ref.T, n)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InputError
-from .model import Theta
+from .model import Theta, numbers_from_dict
 
 __all__ = [
     "Walker",
@@ -103,20 +103,7 @@ class Walker:
     @classmethod
     def from_dict(cls, d: dict) -> Walker:
         """A walker from {m, l, b, I_c, m_H[, g]}; extra keys are an error."""
-        if not isinstance(d, dict):
-            raise InputError("walker parameters must be a JSON object")
-        unknown = set(d) - set(_FIELDS)
-        if unknown:
-            raise InputError(f"unknown walker parameter(s) {sorted(unknown)}; expected {_FIELDS}")
-        missing = [f for f in _FIELDS[:-1] if f not in d]
-        if missing:
-            raise InputError(f"missing walker parameter(s) {missing}")
-        vals = {}
-        for k, v in d.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise InputError(f"walker parameter {k} must be a number, got {v!r}")
-            vals[k] = float(v)
-        return cls(**vals)
+        return cls(**numbers_from_dict(d, _FIELDS, "walker parameter"))
 
     def replace(self, **changes) -> Walker:
         return dataclasses.replace(self, **changes)
