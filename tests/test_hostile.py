@@ -98,6 +98,17 @@ def _params_cases() -> dict:
     }
 
 
+def _bad_options(*cases) -> list:
+    """Bad options → [(argv, the word the message must hold)]: a case is "ARGV" (the message
+    names its last option) or (ARGV, word); ARGV is a string of words or a list."""
+    out = []
+    for case in cases:
+        argv, word = (case, None) if isinstance(case, str) else case
+        argv = argv.split() if isinstance(argv, str) else argv
+        out.append((argv, word or [a for a in argv if a.startswith("--")][-1]))
+    return out
+
+
 def _cases(tmp: Path) -> dict:
     """case id → (module, argv, exit status, words the one line must hold)."""
     c = {}
@@ -142,68 +153,45 @@ def _cases(tmp: Path) -> dict:
     c["reference_empty_out"] = ("reference", ["--out", ""], 2, ["--out"])
     c["reference_empty_params"] = ("reference", ["--params", "", "--out", "out"], 2, ["--params"])
     # options checked up front, named in the message
+    box = "--design box"
     bad_opts = {
-        "simulate": [
-            (["--design", "nope"], "unknown design"),
-            (["--design", "box", "--delta", "nan", "0.2"], "--delta"),
-            (["--design", "box", "--delta", "0", "0"], "--delta"),
-            (["--design", "box", "--delta", "-1", "0.2"], "--delta"),
-            (["--design", "box", "--umax", "-3"], "--umax"),
-            (["--design", "box", "--umax", "inf"], "--umax"),
-            (["--design", "box", "--n-steps", "2.5"], "--n-steps"),
-            (["--design", "box", "--n-steps", "0"], "--n-steps"),
-        ],
-        "saturation": [
-            (["--delta", "nan", "0.2"], "--delta"),
-            (["--delta", "0", "0"], "--delta"),
-            (["--n-grid", "0"], "--n-grid"),
-            (["--designs", "nope"], "nope"),
-        ],
-        "figures": [
-            (["--frames", "1"], "--frames"),
-            (["--umax", "lots"], "--umax"),
-            (["--delta", "inf", "0"], "--delta"),
-            (["--design", "nope"], "unknown design"),
-        ],
-        "montecarlo": [
-            (["--n", "0"], "--n"),
-            (["--chunk", "0"], "--chunk"),
-            (["--steps", "-4"], "--steps"),
-            (["--mismatch", "nan"], "--mismatch"),
-            (["--dq-span", "-0.1"], "--dq-span"),
-            (["--umax", "-1"], "--umax"),
-            (["--designs", "nope"], "nope"),
-            (["--mismatch", "150"], "--mismatch"),
-            (["--dq-span", "1.5"], "--dq-span"),
-            (["--n", "1e3"], "--n"),
-        ],
-        "refine": [
-            (["--train", "0"], "--train"),
-            (["--heldout", "0"], "--heldout"),
-            (["--heldout", "2"], "--heldout"),
-            (["--steps", "-1"], "--steps"),
-            (["--lr", "nan"], "--lr"),
-            (["--u-max", "0"], "--u-max"),
-        ],
-        "table1": [
-            (["--n-samples", "3"], "--n-samples"),
-            (["--n-samples", "x"], "--n-samples"),
-            (["--n-samples", "9" * 30], "--n-samples"),
-        ],
-        "reference": [(["--T", "nan"], "--T"), (["--n-samples", "0"], "--n-samples")],
-        "bench_lmi": [(["--repeat", "0"], "--repeat"), (["--n-project", "-2"], "--n-project")],
-        "benchmark": [(["--seed", "x"], "--seed")],
-        "gait": [
-            (["--walker", str(tmp / "params")], "--walker"),
-            (["--degree", "0"], "--degree"),
-            (["--T", "-1"], "--T"),
-        ],
-        "certify_saturation": [
-            (["--u-max", "0"], "--u-max"),
-            (["--n-check", "2"], "--n-check"),
-            (["--rate", "nan"], "--rate"),
-            (["--designs", "nope"], "nope"),
-        ],
+        "simulate": _bad_options(
+            ("--design nope", "unknown design"),
+            *(f"{box} {bad}" for bad in ("--delta nan 0.2", "--delta 0 0", "--delta -1 0.2")),
+            *(f"{box} {bad}" for bad in ("--umax -3", "--umax inf")),
+            *(f"{box} {bad}" for bad in ("--n-steps 2.5", "--n-steps 0")),
+        ),
+        "saturation": _bad_options(
+            "--delta nan 0.2", "--delta 0 0", "--n-grid 0", ("--designs nope", "nope")
+        ),
+        "figures": _bad_options(
+            "--frames 1", "--umax lots", "--delta inf 0", ("--design nope", "unknown design")
+        ),
+        "montecarlo": _bad_options(
+            "--n 0",
+            "--chunk 0",
+            "--steps -4",
+            "--mismatch nan",
+            "--dq-span -0.1",
+            "--umax -1",
+            ("--designs nope", "nope"),
+            "--mismatch 150",
+            "--dq-span 1.5",
+            "--n 1e3",
+        ),
+        "refine": _bad_options(
+            "--train 0", "--heldout 0", "--heldout 2", "--steps -1", "--lr nan", "--u-max 0"
+        ),
+        "table1": _bad_options("--n-samples 3", "--n-samples x", "--n-samples " + "9" * 30),
+        "reference": _bad_options("--T nan", "--n-samples 0"),
+        "bench_lmi": _bad_options("--repeat 0", "--n-project -2"),
+        "benchmark": _bad_options("--seed x"),
+        "gait": _bad_options(
+            (["--walker", str(tmp / "params")], "--walker"), "--degree 0", "--T -1"
+        ),
+        "certify_saturation": _bad_options(
+            "--u-max 0", "--n-check 2", "--rate nan", ("--designs nope", "nope")
+        ),
     }
     for cmd, cases in bad_opts.items():
         for i, (argv, word) in enumerate(cases):

@@ -170,20 +170,18 @@ def test_step_does_not_recompile(setup):
     assert step._cache_size() == 1
 
 
+def _refine(setup, n_train: int, seed: int, steps: int):
+    """``RF.refine`` from the setup's start (Q, Y) over n_train drawn δ's, lr 0.05, quiet."""
+    ref, _, _, res, cset = setup
+    x0s = rollout.initial_state(ref, RF.sample_deltas(n_train, seed))
+    cfg = RF.RefineConfig(steps=steps, lr=0.05, print_every=0)
+    loss = RF.LossConfig(n_steps=N_STEPS)
+    return RF.refine(ref.params, ref, res.Q, res.Y, x0s, cset, cfg, loss, log=None)
+
+
 def test_every_iterate_is_certified(setup):
-    ref, mus, hull, res, cset = setup
-    x0s = rollout.initial_state(ref, RF.sample_deltas(4, 3))
-    out = RF.refine(
-        ref.params,
-        ref,
-        res.Q,
-        res.Y,
-        x0s,
-        cset,
-        RF.RefineConfig(steps=4, lr=0.05, print_every=0),
-        RF.LossConfig(n_steps=N_STEPS),
-        log=None,
-    )
+    _, mus, hull, _, cset = setup
+    out = _refine(setup, 4, 3, steps=4)
     assert len(out.history) == 5
     assert any(h.sdp for h in out.history[:-1])  # the map back was exercised
     for h in out.history:
@@ -198,7 +196,7 @@ def test_every_iterate_is_certified(setup):
 def test_rejected_projection_keeps_the_last_certified_iterate(setup, monkeypatch):
     """If the certificate rejects a mapped point, the loop keeps the previous (certified)
     iterate and records the step as rejected: here every mapped point is rejected."""
-    ref, _, _, res, cset = setup
+    cset = setup[4]
     real = cset.certify
     calls = []
 
@@ -208,18 +206,7 @@ def test_rejected_projection_keeps_the_last_certified_iterate(setup, monkeypatch
         return c if len(calls) == 1 else c._replace(certified=False)
 
     monkeypatch.setattr(cset, "certify", reject_after_start)
-    x0s = rollout.initial_state(ref, RF.sample_deltas(2, 5))
-    out = RF.refine(
-        ref.params,
-        ref,
-        res.Q,
-        res.Y,
-        x0s,
-        cset,
-        RF.RefineConfig(steps=2, lr=0.05, print_every=0),
-        RF.LossConfig(n_steps=N_STEPS),
-        log=None,
-    )
+    out = _refine(setup, 2, 5, steps=2)
     assert len(calls) == 3  # the start and two mapped points
     assert [h.accepted for h in out.history[:-1]] == [False, False]
     for h in out.history:
