@@ -36,12 +36,7 @@ def test_gait_json_contract_and_periodicity_from_the_json(tmp_path):
     # from the JSON alone: integrate x0 for T and apply an independent impact map
     w = Walker.from_dict({k: d["walker"][k] for k in ("m", "l", "b", "I_c", "m_H", "g")})
     g = d["gait"]
-    c = g["w_coeffs"]
-
-    def f(t, x):
-        wt = sum(ck * t**k for k, ck in enumerate(c))
-        return np.concatenate([x[2:], wp.ddq(w, x, wp.tau_for_w(w, x, wt))])
-
+    f = wp.gait_field(w, g["w_coeffs"])
     sol = solve_ivp(f, (0, g["T"]), g["x0"], method="DOP853", rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(wp.impact_conservation(w, sol.y[:, -1]), g["x0"], atol=1e-6, rtol=0)
     for name in ("gait.md", "gait_step.png", "gait_mu_hull.png", "gait_eigenvalues.png"):

@@ -78,16 +78,7 @@ def _independent_walk(d, K, delta, u_max, n_steps):
     x_ref0 = np.asarray(d["gait"]["x0"])
     c = np.asarray(d["gait"]["w_coeffs"])
     T = d["gait"]["T"]
-    to_xi = jax.jit(lambda x: coords.to_xi(w, x))
-    u = np.inf if u_max is None else u_max
-
-    def f(t, z):
-        x, xr = z[:4], z[4:]
-        wt = sum(ck * t**k for k, ck in enumerate(c))
-        e = np.asarray(to_xi(x)) - np.asarray(to_xi(xr))
-        tau = float(np.clip(wp.tau_for_w(w, x, wt + K @ e), -u, u))
-        tau_r = wp.tau_for_w(w, xr, wt)
-        return np.concatenate([x[2:], wp.ddq(w, x, tau), xr[2:], wp.ddq(w, xr, tau_r)])
+    f = wp.tracking_field(w, c, K, jax.jit(lambda x: coords.to_xi(w, x)), u_max)
 
     def ahead(t, z):
         return np.sin(z[0]) + np.sin(z[0] + z[1])

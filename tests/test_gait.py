@@ -29,18 +29,10 @@ def gain(gait):
     return res.K
 
 
-def _w_ref(c, t):
-    return sum(ck * t**k for k, ck in enumerate(c))
-
-
 def test_gait_is_periodic_on_an_independent_integrator(gait):
     w, c = gait.walker, np.asarray(gait.w_coeffs)
-
-    def f(t, x):
-        return np.concatenate([x[2:], wp.ddq(w, x, wp.tau_for_w(w, x, _w_ref(c, t)))])
-
     x0 = np.asarray(gait.x0)
-    sol = solve_ivp(f, (0.0, gait.T), x0, method="DOP853", rtol=1e-12, atol=1e-12)
+    sol = solve_ivp(wp.gait_field(w, c), (0.0, gait.T), x0, method="DOP853", rtol=1e-12, atol=1e-12)
     xT = sol.y[:, -1]
     # the gait was solved on RK4 with T/256 steps: its global error is about 2e-8 here
     np.testing.assert_allclose(xT[:2], [gait.a, np.pi - 2 * gait.a], rtol=0, atol=1e-7)
@@ -104,15 +96,7 @@ def test_return_map_against_scipy_with_event_location(gait, gain):
     """The hybrid step re-integrated by solve_ivp (reference alongside, touchdown as an event)
     and mapped by the independent impact map."""
     w, c = gait.walker, np.asarray(gait.w_coeffs)
-    to_xi = jax.jit(lambda x: coords.to_xi(w, x))
-
-    def f(t, z):
-        x, xr = z[:4], z[4:]
-        e = np.asarray(to_xi(x)) - np.asarray(to_xi(xr))
-        wt = _w_ref(c, t)
-        ax = wp.ddq(w, x, wp.tau_for_w(w, x, wt + gain @ e))
-        ar = wp.ddq(w, xr, wp.tau_for_w(w, xr, wt))
-        return np.concatenate([x[2:], ax, xr[2:], ar])
+    f = wp.tracking_field(w, c, gain, jax.jit(lambda x: coords.to_xi(w, x)))
 
     def height(t, z):
         return w.l * (np.cos(z[0]) + np.cos(z[0] + z[1]))

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from table1_gains import GAINS
 
 from experiments import cli
 from jaxacro.errors import InputError
@@ -459,7 +460,7 @@ def test_library_entry_points_name_the_problem():
     from jaxacro import lmi, polytopes, rollout
     from jaxacro.reference import pseudo_passive_step
 
-    K, Q = np.array([-3345.0, -2006.0, -296.5, -24.4]), np.eye(4)
+    K, Q = np.asarray(GAINS["h2-sampling"]), np.eye(4)
     v = np.array([[0.0, 1.4, 0.0]])
     for kw, word in (
         (dict(K=K[:3], vertices=v, Q=Q), "K must have shape"),

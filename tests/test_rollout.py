@@ -5,11 +5,11 @@ criterion, the integrator steps with evaluation reuse, gradients."""
 
 from typing import NamedTuple
 
+import closed_loop
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 from table1_gains import GAINS
 
 from jaxacro import coords, integrators
@@ -27,34 +27,9 @@ def ref():
     return R.pseudo_passive_step()
 
 
-def _reference_rhs(ref, K, u_max, w_ref=lambda t: 0.0):
-    """The closed loop written with the core functions only (independent of the fused kernel)."""
-    p = ref.params
-    K = jnp.asarray(K)
-
-    @jax.jit
-    def rhs(t, x):
-        e = coords.to_xi(p, x) - R.reference_xi(ref, t)
-        a, b = coords.alpha_beta(p, x)
-        tau = (w_ref(t) + K @ e - b) / a
-        if u_max is not None:
-            tau = jnp.clip(tau, -u_max, u_max)
-        return dynamics(p, x, tau)
-
-    return lambda t, x: np.asarray(rhs(t, x))
-
-
-def _solve_ivp(ref, K, x0, u_max, w_ref=lambda t: 0.0):
-    sol = solve_ivp(
-        _reference_rhs(ref, K, u_max, w_ref),
-        (0.0, ref.T),
-        np.asarray(x0),
-        method="DOP853",
-        rtol=1e-10,
-        atol=1e-12,
-    )
-    assert sol.success
-    return sol.y[:, -1]
+def _solve_ivp(ref, K, x0, u_max, w_ref=None):
+    """x(T) of the core-function closed loop (tests/closed_loop.py), DOP853 at rtol 1e-10."""
+    return closed_loop.final_state(closed_loop.rhs(ref, K, u_max, w_ref), ref.T, x0)
 
 
 def test_kernel_matches_core_functions(ref):

@@ -5,20 +5,17 @@ import json
 import subprocess
 import sys
 
-import jax
-import jax.numpy as jnp
+import closed_loop
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 from table1_gains import GAINS
 
 from experiments import common as C
 from experiments import simulate
 from experiments.benchmark import NumpyClosedLoop
 from experiments.common import tracking
-from jaxacro import coords
 from jaxacro import reference as R
-from jaxacro.model import DEFAULT_PARAMS, Params, dynamics
+from jaxacro.model import DEFAULT_PARAMS, Params
 
 
 @pytest.fixture(scope="module")
@@ -36,24 +33,13 @@ def _reintegrate(rec):
     p = Params.from_dict(rec["params"])
     assert (rec["a"], rec["T"]) == (R.DEFAULT_A, R.DEFAULT_T)
     ref = C.reference(p)  # pseudo_passive_step(p) (cached)
-    K = jnp.asarray(rec["K"])
-    u_max = rec["umax"]
-
-    @jax.jit
-    def rhs(t, x):
-        e = coords.to_xi(p, x) - R.reference_xi(ref, t)
-        a, b = coords.alpha_beta(p, x)
-        tau = (K @ e - b) / a
-        if u_max is not None:
-            tau = jnp.clip(tau, -u_max, u_max)
-        return dynamics(p, x, tau)
-
-    x0, span = np.asarray(rec["x"][0]), (0.0, rec["T"])
-    opts = dict(method="DOP853", rtol=1e-10, atol=1e-12)
-    sol = solve_ivp(lambda t, x: np.asarray(rhs(t, x)), span, x0, **opts)
-    # and a second, scalar-Python implementation of the same closed loop (experiments.benchmark)
-    sol2 = solve_ivp(NumpyClosedLoop(p, ref, rec["K"], u_max), span, x0, **opts)
-    return sol.y[:, -1], sol2.y[:, -1]
+    x0, T, u_max = rec["x"][0], rec["T"], rec["umax"]
+    # the core-function closed loop (tests/closed_loop.py) and a second, scalar-Python
+    # implementation of the same closed loop (experiments.benchmark)
+    return tuple(
+        closed_loop.final_state(f, T, x0)
+        for f in (closed_loop.rhs(ref, rec["K"], u_max), NumpyClosedLoop(p, ref, rec["K"], u_max))
+    )
 
 
 @pytest.mark.parametrize("umax", ["10", "none"])

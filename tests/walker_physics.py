@@ -121,3 +121,32 @@ def tau_for_w(w, x, w_value):
     alpha = r @ (ddq(w, x, 1.0) - a0)
     beta = dr @ dq + r @ a0
     return (w_value - beta) / alpha
+
+
+def w_ref(c, t):
+    """w_ref(t) = Σ c_k t^k (ascending powers)."""
+    return sum(ck * t**k for k, ck in enumerate(c))
+
+
+def gait_field(w, c):
+    """dx/dt(t, x) of the gait's own loop: the hip torque that makes dξ4/dt = w_ref(t)."""
+
+    def f(t, x):
+        return np.concatenate([x[2:], ddq(w, x, tau_for_w(w, x, w_ref(c, t)))])
+
+    return f
+
+
+def tracking_field(w, c, K, to_xi, u_max=None):
+    """dz/dt(t, z) of the tracking loop with its reference alongside, z = (x, x_ref) (8,):
+    τ = clip(τ_for_w(x, w_ref(t) + K e), ±u_max), e = T(x) − T(x_ref) (``to_xi``: x ↦ ξ)."""
+    u = np.inf if u_max is None else u_max
+
+    def f(t, z):
+        x, xr = z[:4], z[4:]
+        wt = w_ref(c, t)
+        e = np.asarray(to_xi(x)) - np.asarray(to_xi(xr))
+        tau = float(np.clip(tau_for_w(w, x, wt + K @ e), -u, u))
+        return np.concatenate([x[2:], ddq(w, x, tau), xr[2:], ddq(w, xr, tau_for_w(w, xr, wt))])
+
+    return f
