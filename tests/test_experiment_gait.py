@@ -1,20 +1,16 @@
 """experiments.gait: the gait.json contract, re-checked from the JSON alone; clean CLI errors."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import walker_physics as wp
+from run_cli import run_command
 from scipy.integrate import solve_ivp
 
 from experiments import gait as exp
 from experiments.common import gait as GS
 from jaxacro.walker import Walker
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
@@ -46,12 +42,6 @@ def test_gait_json_contract_and_periodicity_from_the_json(tmp_path):
 def test_bad_walker_file_is_one_line_and_status_2(tmp_path):
     bad = tmp_path / "w.json"
     bad.write_text(json.dumps({"m": 1.0, "l": 0.25, "b": 0.5, "I_c": 0.0, "m_H": 3.0}))
-    r = subprocess.run(
-        [sys.executable, "-m", "experiments.gait", "--walker", str(bad), "--out", str(tmp_path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 2
-    assert r.stderr.strip().count("\n") == 0 and "must not exceed" in r.stderr
+    code, stderr = run_command("gait", ["--walker", str(bad), "--out", str(tmp_path)])
+    assert code == 2
+    assert stderr.strip().count("\n") == 0 and "must not exceed" in stderr

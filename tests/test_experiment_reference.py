@@ -1,16 +1,12 @@
 """The reference experiment's output contract (reference.json keys, clean CLI errors)."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from run_cli import run_command
 
 from experiments import reference as exp
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_reference_json_contract(tmp_path):
@@ -39,21 +35,8 @@ def test_invalid_params_exit_nonzero_with_one_line(tmp_path):
     bad.write_text(
         json.dumps({"m1": 4.0, "m2": 1.0, "l1": 0.25, "l2": 0.25, "I1": -0.3, "I2": 0.01})
     )
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "experiments.reference",
-            "--params",
-            str(bad),
-            "--out",
-            str(tmp_path),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode != 0
-    lines = proc.stderr.strip().splitlines()
+    code, stderr = run_command("reference", ["--params", str(bad), "--out", str(tmp_path)])
+    assert code != 0
+    lines = stderr.strip().splitlines()
     assert len(lines) == 1 and "I1 must be positive" in lines[0]
-    assert "Traceback" not in proc.stderr
+    assert "Traceback" not in stderr

@@ -4,14 +4,12 @@ conservation-law impact map, the reference ODE integrated alongside); Monte-Carl
 reproducible for a seed; bad input → one line, exit status 2."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 import walker_physics as wp
+from run_cli import run_command
 from scipy.integrate import solve_ivp
 
 from experiments import walk as exp
@@ -20,7 +18,6 @@ from jaxacro import coords
 from jaxacro import gait as G
 from jaxacro.walker import Walker
 
-ROOT = Path(__file__).resolve().parents[1]
 N_STEPS = 5
 MC_N = 16
 SEED = 3
@@ -156,12 +153,6 @@ def test_montecarlo_statistics_reproducible_for_a_seed(run):
     [(["--mismatch", "50"], "--mismatch"), (["--design", "nope"], "unknown design")],
 )
 def test_bad_input_is_one_line_and_status_2(tmp_path, args, what):
-    r = subprocess.run(
-        [sys.executable, "-m", "experiments.walk", *args, "--out", str(tmp_path / "o")],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 2, r.stderr
-    assert r.stderr.strip().count("\n") == 0 and what in r.stderr
+    code, stderr = run_command("walk", [*args, "--out", str(tmp_path / "o")])
+    assert code == 2, stderr
+    assert stderr.strip().count("\n") == 0 and what in stderr

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from run_cli import run_command
 from table1_gains import GAINS
 
 from experiments import cli
@@ -300,31 +301,25 @@ def test_a_run_records_itself_and_stale_folders_are_refused_or_replaced(tmp_path
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**GOOD, "g": 9.7}))
     # another command's results, and the same command with other parameters: refused, untouched
-    for argv, why in (
-        (["-m", "experiments.table1", "--out", "res"], "(experiments.reference,"),
-        (["-m", "experiments.reference", "--params", str(other), "--out", "res"], "parameters"),
-        (["-m", "experiments.reference", "--out", "res"], "options: --n-samples 8"),
+    # (in this process: tests/run_cli.py)
+    res = str(tmp_path / "res")
+    for cmd, argv, why in (
+        ("table1", ["--out", res], "(experiments.reference,"),
+        ("reference", ["--params", str(other), "--out", res], "parameters"),
+        ("reference", ["--out", res], "options: --n-samples 8"),
     ):
-        r = subprocess.run(
-            [sys.executable, *argv], cwd=tmp_path, env=ENV, capture_output=True, text=True
-        )
-        lines = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(lines) == 1, r.stderr
+        code, stderr = run_command(cmd, argv)
+        lines = stderr.strip().splitlines()
+        assert code == 2 and len(lines) == 1, stderr
         assert "holds results of another run" in lines[0] and "--overwrite" in lines[0]
         assert why in lines[0], lines[0]
         for n, t in old.items():
             assert (tmp_path / "res" / n).read_bytes() == t
     # --overwrite: the old run's files go first; this run fails (bad --a) after claiming the
     # folder, so nothing of either run is left, and the user's file is kept
-    r = subprocess.run(
-        [sys.executable, "-m", "experiments.reference", "--a", "3", "--out", "res", "--overwrite"],
-        cwd=tmp_path,
-        env=ENV,
-        capture_output=True,
-        text=True,
-    )
-    lines = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    code, stderr = run_command("reference", ["--a", "3", "--out", res, "--overwrite"])
+    lines = stderr.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in stderr, stderr
     left = sorted(p.name for p in (tmp_path / "res").iterdir())
     assert left == ["mine.txt"], left
 

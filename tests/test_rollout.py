@@ -67,10 +67,20 @@ def _final_error(ref, design, u_max, locate=True, n=RO.DEFAULT.n_steps, method="
     return np.max(np.abs(np.asarray(tr.x[-1]) - _solve_ivp(ref, K, x0, u_max)))
 
 
-@pytest.mark.parametrize("design", ["box", "h2-sampling"])
-@pytest.mark.parametrize("u_max", [None, 10.0])
+_FAST = {("box", None), ("box", 10.0), ("h2-sampling", None), ("h2-sampling", 10.0)}
+
+
+@pytest.mark.parametrize(
+    "design, u_max",
+    [
+        pytest.param(d, u, marks=() if (d, u) in _FAST else pytest.mark.slow)
+        for u in (None, 10.0, 25.0)
+        for d in GAINS
+    ],
+)
 def test_accuracy_against_solve_ivp(ref, design, u_max):
-    """Fixed-step RK4 (default step) vs DOP853 (rtol 1e-10) on the same closed loop, δ = 0.2.
+    """Fixed-step RK4 (default step) vs DOP853 (rtol 1e-10) on the same closed loop, δ = 0.2,
+    every design at three levels (the highest and lowest gain unsaturated and at 10 Nm fast).
 
     Measured: < 1e-9 unsaturated, < 7e-7 saturated with located switches (every design).
     """
@@ -81,14 +91,6 @@ def test_accuracy_against_solve_ivp(ref, design, u_max):
 def test_accuracy_without_switch_location(ref):
     """Plain RK4 through the clip's kinks: low order, still < 1e-4 at the default step."""
     assert _final_error(ref, "box", 10.0, locate=False) < 1e-4
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("design", list(GAINS))
-@pytest.mark.parametrize("u_max", [None, 10.0, 25.0])
-def test_accuracy_against_solve_ivp_all_designs(ref, design, u_max):
-    err = _final_error(ref, design, u_max)
-    assert err < (1e-8 if u_max is None else 1e-6), err
 
 
 @pytest.mark.parametrize("u_max", [None, 10.0])

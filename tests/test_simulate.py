@@ -2,12 +2,11 @@
 lowest-level search, Fig. 2 / Fig. 15 and the quick main job (slow)."""
 
 import json
-import subprocess
-import sys
 
 import closed_loop
 import numpy as np
 import pytest
+from run_cli import run_command
 from table1_gains import GAINS
 
 from experiments import common as C
@@ -88,15 +87,10 @@ def test_simulate_json_reintegrates(out, umax):
     ],
 )
 def test_cli_errors(tmp_path, args, message):
-    r = subprocess.run(
-        [sys.executable, "-m", "experiments.simulate", *args, "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], r.stderr
+    code, stderr = run_command("simulate", [*args, "--out", str(tmp_path)])
+    assert code == 2
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], stderr
 
 
 def test_lowest_level_search():
