@@ -72,10 +72,10 @@ class Gait:
       w_coeffs: (c_0, …, c_d), w_ref(t) = Σ c_k t^k (ascending powers), shape (d+1,).
       t: node times 0, h, 2h, … with h = T/n (node n is t = T; nodes past it continue the
         reference ODE), shape (N+1,).
-      n_step: the index n of the node t = T (static).
       x, dx: states and dx/dt at the nodes, shape (N+1, 4).
       xi, dxi: ξ = T(x) and dξ/dt = (ξ2/d11, ξ3, ξ4, w_ref), shape (N+1, 4).
       tau: τ_ref at the nodes, shape (N+1,).
+      n_step: the index n of the node t = T (static).
     """
 
     walker: Walker
@@ -84,12 +84,12 @@ class Gait:
     x0: jax.Array
     w_coeffs: jax.Array
     t: jax.Array
-    n_step: int
     x: jax.Array
     dx: jax.Array
     xi: jax.Array
     dxi: jax.Array
     tau: jax.Array
+    n_step: int
 
 
 def w_ref(w_coeffs, t):
