@@ -672,8 +672,12 @@ def main(argv: list[str] | None = None) -> dict:
     designs.get(args.design)  # an unknown name stops here, before any work
     out = cli.out_dir(args.out, model.DEFAULT_PARAMS, overwrite=args.overwrite)
     res = run_benchmark(args.quick, args.design, args.seed, with_peers=not args.no_peers)
+    from experiments.common import walk as WALK  # the multi-step rollout's throughput
+
+    res["walking"] = WALK.throughput(args.design, args.quick, args.seed, log=print)
     cli.write_json(out / "benchmark.json", res)
     write_markdown(res, out / "benchmark.md")
+    WALK.append_throughput_markdown(res["walking"], out / "benchmark.md")
     print(
         f"speedup vs scipy: {res['speedup_vs_scipy']:.0f}×; gradient/forward "
         f"{res['gradient']['ratio']:.2f}; wrote {out / 'benchmark.json'}"

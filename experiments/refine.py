@@ -2,7 +2,8 @@
 
     python -m experiments.refine [--start h2-sampling|h2-prism|h2-box|all] [--polytope hull]
                                  [--iterations N] [--quick] [--params FILE]
-                                 [--certify-saturation U [--region R]] --out DIR
+                                 [--certify-saturation U [--region R]]
+                                 [--objective step|walking] [--walk-steps K] --out DIR
 
 docs/method.md §9. For each start, :func:`jaxacro.refine.refine` reduces a smooth peak torque
 (plus a tracking term) over a training batch of initial errors by projected Adam through the
@@ -26,6 +27,16 @@ largest box certifiable with the start gain), the refinement is tuned at that ra
 the saturation-aware synthesis's radius (the largest for any linear gain) is reported too.
 New keys: ``saturation_certificate`` (main start) and ``starts → name → saturation_certificate``.
 
+With ``--objective walking`` (default ``step``: the outputs above, unchanged), the study above
+runs and then the walking objective (docs/walking.md §10): gains designed on the walker's gait
+are refined by projected Adam through the multi-step hybrid rollout (peak torque over the first
+``--walk-steps`` steps, default 4, plus the error after them), every iterate certified on the
+gait's ``--polytope``; start and tuned gain are compared on held-out walking starts (δ ~ U[±20%]²,
+seed + 1), unsaturated and at ±u_max: steps survived, walk rate, peak torque per step, error
+after k steps, Poincaré ρ. New key ``walking`` in refine.json (every other key kept) and a section
+of refine.md. Sizes: ``jaxacro.refine.WALK_STUDY`` (``WALK_STUDY_QUICK`` with ``--quick``);
+``--iterations``, ``--train``, ``--heldout`` and ``--start`` apply to both objectives when given.
+
 Success criterion (docs/method.md §7): no failure flag (singular, non-finite, fell) and
 ‖x(T) − x_ref(T)‖∞ ≤ ρ‖x(0) − x_ref(0)‖∞, ρ = 1 (``--rho``). The peak torque of a case is
 max_t |τ2(t)| up to a failure (after it the rollout holds a frozen state).
@@ -40,6 +51,7 @@ import argparse
 
 from experiments import cli
 from experiments.common import refine as RFS
+from experiments.common import refine_walking as RFW
 from jaxacro import refine as RF
 
 STARTS = RF.STUDY.starts
@@ -124,9 +136,42 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar="R",
         help=f"δ-box radius to certify (default {_ST.delta_bound}; needs --certify-saturation)",
     )
+    ap.add_argument(
+        "--objective",
+        choices=["step", "walking"],
+        default="step",
+        help="step: the single-step study (refine.json as before); walking: that study, then "
+        "the walking objective over the first --walk-steps steps (refine.json key 'walking', "
+        "docs/walking.md §10)",
+    )
+    ap.add_argument(
+        "--walk-steps",
+        type=cli.positive_int,
+        default=RFW.WALK_STEPS,
+        dest="walk_steps",
+        help=f"steps in the walking loss (default {RFW.WALK_STEPS})",
+    )
+    ap.add_argument(
+        "--walk-w-track",
+        type=cli.nonnegative_float,
+        default=RF.WalkLossConfig().loss.w_track,
+        dest="w_track_walk",
+        help="weight of the error after the walking loss's steps",
+    )
     cli.add_out_argument(ap)
     cli.add_params_argument(ap)
     args = ap.parse_args(argv)
+    wbase = RF.WALK_STUDY_QUICK if args.quick else RF.WALK_STUDY
+    args.walk = wbase._replace(
+        starts=(
+            wbase.starts
+            if args.start is None
+            else (STARTS if args.start == "all" else (args.start,))
+        ),
+        n_train=wbase.n_train if args.train is None else args.train,
+        n_heldout=wbase.n_heldout if args.heldout is None else args.heldout,
+        steps=wbase.steps if args.iterations is None else args.iterations,
+    )
     if args.region is not None and args.certify_saturation is None:
         ap.error("--region needs --certify-saturation U")
     if args.certify_saturation is not None and args.region is None:
@@ -167,7 +212,20 @@ def main(argv=None):
     params = cli.load_params(args.params)
     out = cli.out_dir(args.out, params, overwrite=args.overwrite)
     sat = None if args.certify_saturation is None else (args.certify_saturation, args.region)
-    return RFS.study(out, params, st, cfg, loss_cfg, args.quick, saturation=sat)
+    doc = RFS.study(out, params, st, cfg, loss_cfg, args.quick, saturation=sat)
+    if args.objective == "step":
+        return doc
+    wst = args.walk._replace(
+        polytope=args.polytope, margin=args.margin, seed=args.seed, u_max=args.u_max
+    )
+    wdoc, lines = RFW.study(
+        out,
+        wst,
+        cfg._replace(steps=wst.steps),
+        RFW.loss_config(args.walk_steps, args.w_track_walk, args.temp),
+        args.quick,
+    )
+    return RFW.add_to(out, doc, wdoc, lines)
 
 
 if __name__ == "__main__":

@@ -9,13 +9,15 @@ saturation (experiments.simulate), the lowest workable saturation levels
 (experiments.saturation), Fig. 2 and the Fig. 15 animation (experiments.figures), the
 Monte-Carlo sweep (experiments.montecarlo), certified vs tuned gains (experiments.refine), the
 certificates under the torque limit (experiments.certify_saturation), the walker's periodic
-gait with its Poincaré stability (experiments.gait) and walking over many steps
-(experiments.walk); then writes DIR/README.md summarising every table with links to every
-figure. Without --quick every study runs at its published size. --quick (for CI) uses 2048 RK4
-steps (instead of 4096) for the simulations and the saturation study, a coarser saturation grid,
-a shorter animation, a 64-case Monte-Carlo sweep (QUICK_MC), a short refinement of the
-H2-sampling gain only (QUICK_REFINE), and the quick presets of the torque-limit certificates,
-the gait and the walk.
+gait with its Poincaré stability (experiments.gait), walking over many steps
+(experiments.walk) and the refinement with the walking objective (experiments.refine
+--objective walking, refine.json key ``walking``); then writes DIR/README.md summarising every
+table with links to every figure. Without --quick every study runs at its published size.
+--quick (for CI) uses 2048 RK4 steps (instead of 4096) for the simulations and the saturation
+study, a coarser saturation grid, a shorter animation, a 64-case Monte-Carlo sweep (QUICK_MC), a
+short refinement of the H2-sampling gain only (QUICK_REFINE; walking:
+``refine.WALK_STUDY_QUICK``), and the quick presets of the torque-limit certificates, the gait
+and the walk.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from experiments.common import gait as GAIT
 from experiments.common import montecarlo as MC
 from experiments.common import reference_step as REF
 from experiments.common import refine as RFS
+from experiments.common import refine_walking as RFW
 from experiments.common import saturation as SAT
 from experiments.common import saturation_cert as SC
 from experiments.common import table1 as T1
@@ -227,7 +230,7 @@ def main(argv: list[str] | None = None) -> dict:
     params = cli.load_params(args.params)  # fail early on a bad file
     out = cli.out_dir(args.out, params, overwrite=args.overwrite)
     timings: dict[str, float] = {}
-    n = 11
+    n = 12
 
     t0 = _step("reference step", 1, n)
     REF.write(out, params)
@@ -309,7 +312,19 @@ def main(argv: list[str] | None = None) -> dict:
     walk = WALK.write(out, quick=args.quick)
     _done(t0, timings, "walk")
 
-    t0 = _step("README.md", 11, n)
+    t0 = _step("certified vs tuned with the walking objective (docs/walking.md §10)", 11, n)
+    wst = RF.WALK_STUDY_QUICK if args.quick else RF.WALK_STUDY
+    wdoc, wlines = RFW.study(
+        out,
+        wst,
+        RF.RefineConfig(steps=wst.steps),
+        quick=args.quick,
+        log=lambda m: print("    " + m, flush=True),
+    )
+    refined = RFW.add_to(out, refined, wdoc, wlines)
+    _done(t0, timings, "refine_walking")
+
+    t0 = _step("README.md", 12, n)
     readme = write_readme(
         out, sims, sat_md, sat_swing_md, res_swing, timings, args.quick, mc, refined
     )

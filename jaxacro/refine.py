@@ -29,6 +29,11 @@ sector-certified ellipsoid E = {eᵀQ⁻¹e ≤ 1} (:func:`jaxacro.satcert.regio
 iterate is accepted only if :func:`jaxacro.satcert.check` (numpy) also re-checks that
 certificate for the box of radius R.
 
+The walking objective (docs/walking.md §10, :func:`walk_loss`): the smooth peak torque over
+the first k steps of the multi-step rollout (:func:`jaxacro.walking.walk_batch`) plus the error
+after them, differentiated in forward mode; the same loop and projection (``loss_fn``,
+``forward_mode`` of :func:`refine`), the start designed on the gait's μ(t).
+
 The defaults of :class:`LossConfig`, :class:`RefineConfig` and :data:`STUDY` are the settings of
 the published comparison (README, "Certified vs tuned"); ``experiments.refine`` takes its
 command-line defaults from them.
@@ -46,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import lmi, montecarlo, rollout, satcert
+from . import lmi, montecarlo, rollout, satcert, walking
 from .errors import InputError, LMIError
 from .model import Params, theta
 from .reference import Reference, reference_state
@@ -58,11 +63,15 @@ __all__ = [
     "StudyConfig",
     "STUDY",
     "STUDY_QUICK",
+    "WALK_STUDY",
+    "WALK_STUDY_QUICK",
     "StepInfo",
     "RefineResult",
     "smooth_max",
     "alive_mask",
     "loss",
+    "WalkLossConfig",
+    "walk_loss",
     "make_optimizer",
     "make_step",
     "refine",
@@ -195,6 +204,64 @@ def loss(K, plant: Params, ref: Reference, x0s, cfg: LossConfig):
 
 
 # ----------------------------------------------------------------------------------------------
+# The walking loss
+
+
+class WalkLossConfig(NamedTuple):
+    """Settings of :func:`walk_loss` (hashable: closed over by the jitted step).
+
+    loss: the weights shared with the single-step loss (temp, tau_scale, w_track, fail_penalty,
+      tau_cap, eps; the barrier and n_steps are not used).
+    walk: the multi-step rollout; ``walk.max_steps`` is k, the steps in the loss;
+      ``record_nodes`` must be True.
+    u_max: the torque limit of the training rollouts [Nm] (None: unsaturated).
+    """
+
+    loss: LossConfig = LossConfig(w_track=1.0)
+    walk: walking.WalkConfig = walking.WalkConfig(n_per_step=128, max_steps=4, record_nodes=True)
+    u_max: float | None = None
+
+
+def walk_loss(K, plant, g, x0s, cfg: WalkLossConfig):
+    """Smooth peak torque over the first k steps plus the error after them (docs/walking.md §10).
+
+        L = smax_{b, n<k, j}(c·tanh(|τ_bnj|/c); temp) / tau_scale + w_track · mean_b r_b,
+
+    j the RK4 nodes of step n of trajectory b, r_b = p·tanh(ρ_b/p) with
+    ρ_b = (‖x⁺_k − x_ref(0)‖ / ‖x⁺_0 − x_ref(0)‖)² for a trajectory that completes the k steps
+    (≈ ρ_b when small, never worse than a fall), and the constant p = fail_penalty for one that
+    does not. The smooth max runs over the nodes of the completed steps only: the torques of a step
+    that ends in a failure carry no meaning for walking (and spike near s(q) = 0).
+
+    Args:
+      K: gain (4,); plant: the simulated :class:`jaxacro.walker.Walker` (the controller uses
+        ``g.walker``); g: the :class:`jaxacro.gait.Gait`; x0s: post-impact initial states (B, 4).
+      cfg: :class:`WalkLossConfig`.
+    Returns:
+      (L, :class:`LossAux`); min_s: the smallest |s(q)| on the completed steps' nodes.
+    """
+    lc, k = cfg.loss, cfg.walk.max_steps
+    if not cfg.walk.record_nodes:
+        raise InputError("walk_loss needs WalkConfig(record_nodes=True)")
+    r = walking.walk_batch(g, K, x0s, cfg.u_max, cfg.walk, plant)
+    on = r.nodes.active & r.completed[..., None]  # (B, k, M+1)
+    a = jnp.sqrt(r.nodes.tau**2 + lc.eps**2)
+    a = lc.tau_cap * jnp.tanh(a / lc.tau_cap)
+    peak_s = smooth_max(a, lc.temp, where=on)
+    walked = r.completed[:, -1]
+    e0 = jnp.sum((r.x_plus[:, 0] - g.x0[None]) ** 2, axis=-1)
+    ek = jnp.sum((r.x_plus[:, k] - g.x0[None]) ** 2, axis=-1)
+    ratio = ek / jnp.maximum(e0, 1e-12)
+    rho = jnp.where(walked, lc.fail_penalty * jnp.tanh(ratio / lc.fail_penalty), lc.fail_penalty)
+    track = jnp.mean(rho)
+    value = peak_s / lc.tau_scale + lc.w_track * track
+    peaks = jnp.max(jnp.abs(r.nodes.tau) * on, axis=(1, 2))
+    min_s = jnp.min(jnp.where(on, r.nodes.abs_s, jnp.inf))
+    failed = jnp.mean((~walked).astype(jnp.float64))
+    return value, LossAux(peak_s, jnp.max(peaks), jnp.mean(peaks), track, failed, min_s)
+
+
+# ----------------------------------------------------------------------------------------------
 # Optimiser step
 
 
@@ -203,18 +270,35 @@ def make_optimizer(lr: float = 0.02, clip: float = 1.0) -> optax.GradientTransfo
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
 
 
-def make_step(optimizer: optax.GradientTransformation, cfg: LossConfig):
+def make_step(
+    optimizer: optax.GradientTransformation, cfg, loss_fn=loss, forward_mode: bool = False
+):
     """A jitted pure step (θ, opt_state, K0, plant, ref, x0s) → (θ', opt_state', L, aux, |g|).
 
     K = K0 ⊙ (1 + θ); θ' is the unprojected iterate (the caller projects K0 ⊙ (1 + θ')). The
     optimiser and the loss configuration are closed over, everything else is a traced argument,
     so the function compiles once per batch shape (``step._cache_size() == 1`` after two calls).
+    ``loss_fn(K, plant, ref, x0s, cfg) -> (L, LossAux)``: :func:`loss` (reverse mode) or
+    :func:`walk_loss` with ``forward_mode`` (``jax.jacfwd``, 4 tangents): a failure masked by
+    ``jnp.where`` inside the hybrid rollout sends 0·∞ = NaN into a reverse-mode gradient, while a
+    forward-mode tangent of the masked branch is discarded with it (docs/walking.md §10).
     """
 
     def f(th, K0, plant, ref, x0s):
-        return loss(K0 * (1.0 + th), plant, ref, x0s, cfg)
+        return loss_fn(K0 * (1.0 + th), plant, ref, x0s, cfg)
 
-    vg = jax.value_and_grad(f, has_aux=True)
+    if forward_mode:
+
+        def vg(th, *rest):
+            def h(th):
+                value, aux = f(th, *rest)
+                return value, (value, aux)
+
+            g, out = jax.jacfwd(h, has_aux=True)(th)
+            return out, g
+
+    else:
+        vg = jax.value_and_grad(f, has_aux=True)
 
     @jax.jit
     def step(th, opt_state, K0, plant, ref, x0s):
@@ -269,6 +353,13 @@ STUDY = StudyConfig()
 
 STUDY_QUICK = StudyConfig(starts=("h2-sampling",), n_train=32, n_heldout=128, steps=30)
 """The small version (``--quick``)."""
+
+WALK_STUDY = StudyConfig(starts=("h2-sampling", "h2-box"), n_train=32, steps=30)
+"""The walking objective's comparison (docs/walking.md §10): starts designed on the gait's μ(t),
+training and held-out initial errors at the start of a step (δ on the gait's velocities)."""
+
+WALK_STUDY_QUICK = StudyConfig(starts=("h2-sampling",), n_train=8, n_heldout=64, steps=3)
+"""The small version of :data:`WALK_STUDY` (``--quick``, the main job's quick run)."""
 
 
 class StepInfo(NamedTuple):
@@ -405,9 +496,11 @@ def refine(
     x0s,
     cset: lmi.Projector,
     cfg: RefineConfig = RefineConfig(),
-    loss_cfg: LossConfig = LossConfig(),
+    loss_cfg: LossConfig | WalkLossConfig = LossConfig(),
     log: Callable[[str], None] | None = print,
     keep: SectorRegion | None = None,
+    loss_fn: Callable = loss,
+    forward_mode: bool = False,
 ) -> RefineResult:
     """Projected Adam from the certified start K0 = Y0 Q0⁻¹; every iterate certified.
 
@@ -423,6 +516,9 @@ def refine(
       every iterate must also carry (``cset`` built with ``extra=keep.constraints()`` from
       Q0 = P⁻¹ of the start's sector certificate); each iterate's :func:`satcert.check` is
       recorded in ``StepInfo.region``.
+      loss_fn, forward_mode: the objective and its differentiation (:func:`make_step`); with
+      :func:`walk_loss`, plant is the simulated walker, ref the gait and loss_cfg a
+      :class:`WalkLossConfig` (docs/walking.md §10).
     Raises:
       InputError: if the start is not certified or does not satisfy the projector's LMIs.
     """
@@ -447,7 +543,7 @@ def refine(
                 f"{reg.inclusion:.6f}, rate {reg.rate_vertices:.3g})"
             )
     opt = make_optimizer(cfg.lr, cfg.clip)
-    step = make_step(opt, loss_cfg)
+    step = make_step(opt, loss_cfg, loss_fn, forward_mode)
     K0j = jnp.asarray(K0)
     th = jnp.zeros(4)
     opt_state = opt.init(th)

@@ -39,6 +39,7 @@ __all__ = [
     "WalkConfig",
     "Flags",
     "WalkResult",
+    "StepNodes",
     "walk",
     "walk_batch",
     "controller_torque",
@@ -69,13 +70,16 @@ class WalkConfig:
     """Static settings of the multi-step rollout (hashable; jit treats it as static).
 
     n_per_step: RK4 steps per step duration T; max_steps: steps N simulated; t_max: touchdown
-    must come before t_max · T; s_min: |s(q)| below it is 'singular'.
+    must come before t_max · T; s_min: |s(q)| below it is 'singular'; record_nodes: also return
+    the torque and |s(q)| at every RK4 node (:class:`StepNodes`, for the walking loss of
+    docs/walking.md §10).
     """
 
     n_per_step: int = 256
     max_steps: int = 10
     t_max: float = 1.5
     s_min: float = 1e-3
+    record_nodes: bool = False
 
 
 class Flags(NamedTuple):
@@ -86,6 +90,21 @@ class Flags(NamedTuple):
     nonfinite: jax.Array
     no_touchdown: jax.Array
     bad_impact: jax.Array
+
+
+class StepNodes(NamedTuple):
+    """The RK4 nodes of every step (``WalkConfig.record_nodes``), node 0 the post-impact state.
+
+    Fields, shape (N, M + 1) with M = round(t_max · n_per_step):
+      tau: the torque τ at the node [Nm] (0 where not active).
+      active: the node belongs to the step (before its touchdown, finite, the trajectory alive);
+        max(|tau| · active) over a step is ``WalkResult.peak_tau``.
+      abs_s: |s(q)| (paper (24)) at the node, controller's model (0 where not active).
+    """
+
+    tau: jax.Array
+    active: jax.Array
+    abs_s: jax.Array
 
 
 class WalkResult(NamedTuple):
@@ -100,6 +119,7 @@ class WalkResult(NamedTuple):
       completed: whether step n ended in a valid impact, shape (N,) bool.
       steps_survived: number of completed steps (int).
       flags: :class:`Flags`.
+      nodes: :class:`StepNodes` with ``WalkConfig.record_nodes``, else None.
     Entries of steps after a failure repeat the frozen state (x_plus) or are 0.
     """
 
@@ -111,6 +131,7 @@ class WalkResult(NamedTuple):
     completed: jax.Array
     steps_survived: jax.Array
     flags: Flags
+    nodes: StepNodes | None = None
 
 
 def controller_torque(g: Gait, K, x, t, u_max):
@@ -141,13 +162,8 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
         ahead = impact.swing_ahead(w, x1[:2]) > 0
         finite = jnp.all(jnp.isfinite(x1)) & jnp.all(jnp.isfinite(f1))
         x1s = jnp.where(finite, x1, x)
-        new_bad = jnp.stack(
-            [
-                jnp.abs(x1s[0]) >= jnp.pi / 2,
-                jnp.abs(coords.singularity(g.walker, x1s[:2])) < cfg.s_min,
-                ~finite,
-            ]
-        )
+        s1 = coords.singularity(g.walker, x1s[:2])
+        new_bad = jnp.stack([jnp.abs(x1s[0]) >= jnp.pi / 2, jnp.abs(s1) < cfg.s_min, ~finite])
         touch = (y0 > 0) & (y1 <= 0) & ahead & finite
         landed_now = active & touch
         seg = jax.tree_util.tree_map(
@@ -159,16 +175,25 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
         scuff = jnp.where(active & ~ahead & finite, jnp.maximum(scuff, -y1), scuff)
         x_new = jnp.where(keep, x1s, x)
         f_new = jnp.where(keep, jnp.where(finite, f1, f0), f0)
-        return (x_new, f_new, landed | landed_now, bad, seg, peak, scuff), None
+        rec = None
+        if cfg.record_nodes:
+            on = active & finite
+            rec = (jnp.where(on, tau1, 0.0), on, jnp.where(on, jnp.abs(s1), 0.0))
+        return (x_new, f_new, landed | landed_now, bad, seg, peak, scuff), rec
 
     f0 = field(x_plus, 0.0)
     z = jnp.zeros_like(x_plus)
     seg0 = (z, z, z, z, jnp.zeros((), x_plus.dtype))
-    tau0 = jnp.abs(controller_torque(g, K, x_plus, 0.0, u_max))
-    c0 = (x_plus, f0, jnp.array(False), jnp.zeros(3, bool), seg0, tau0, jnp.zeros(()))
-    (x_end, _, landed, bad, seg, peak, scuff), _ = jax.lax.scan(
+    tau0 = controller_torque(g, K, x_plus, 0.0, u_max)
+    c0 = (x_plus, f0, jnp.array(False), jnp.zeros(3, bool), seg0, jnp.abs(tau0), jnp.zeros(()))
+    (x_end, _, landed, bad, seg, peak, scuff), rec = jax.lax.scan(
         body, c0, jnp.arange(n_total, dtype=x_plus.dtype)
     )
+    if cfg.record_nodes:
+        s0 = jnp.abs(coords.singularity(g.walker, x_plus[:2]))
+        rec = StepNodes(
+            *(jnp.concatenate([jnp.atleast_1d(v0), v]) for v0, v in zip((tau0, True, s0), rec))
+        )
     xa, fa, xb, fb, t0 = seg
     t_c, x_minus = impact.locate_touchdown(w, xa, fa, xb, fb, t0, h)
     r = impact.impact_full(w, x_minus)
@@ -179,7 +204,7 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
     status = jnp.concatenate([bad, jnp.stack([~landed & ~jnp.any(bad), bad_impact])])
     t_c = jnp.where(ok, t_c, 0.0)
     F = jnp.where(ok, r.impulse, 0.0)
-    return x_next, t_c, peak, scuff, F, ok, status
+    return x_next, t_c, peak, scuff, F, ok, status, rec
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -204,7 +229,7 @@ def walk(
 
     def step(c, i):
         x, alive, first = c
-        x_next, t_c, peak, scuff, F, ok, status = _one_step(g, K, u, x, cfg, plant)
+        x_next, t_c, peak, scuff, F, ok, status, rec = _one_step(g, K, u, x, cfg, plant)
         ok = ok & alive
         first = jnp.where((first < 0) & status & alive, i, first)
         x_next = jnp.where(ok, x_next, x)
@@ -216,11 +241,12 @@ def walk(
             jnp.where(alive, scuff, zero),
             jnp.where(ok, F, 0.0),
             ok,
+            None if rec is None else rec._replace(active=rec.active & alive),
         )
         return (x_next, ok, first), out
 
     c0 = (x0, jnp.array(True), jnp.full(5, -1, dtype=jnp.int32))
-    (_, _, first), (xs, tcs, peaks, scuffs, Fs, oks) = jax.lax.scan(
+    (_, _, first), (xs, tcs, peaks, scuffs, Fs, oks, nodes) = jax.lax.scan(
         step, c0, jnp.arange(cfg.max_steps, dtype=jnp.int32)
     )
     return WalkResult(
@@ -232,6 +258,7 @@ def walk(
         completed=oks,
         steps_survived=jnp.sum(oks.astype(jnp.int32)),
         flags=Flags(*first),
+        nodes=nodes,
     )
 
 
@@ -240,7 +267,10 @@ def walk_batch(
     g: Gait, K, x0s, u_max=None, cfg: WalkConfig = WalkConfig(), plants: Walker | None = None
 ) -> WalkResult:
     """``walk`` vmapped over initial states x0s (B, 4) and, if given, over plants (a Walker
-    whose leaves have shape (B,): one perturbed plant per trajectory)."""
+    whose leaves have shape (B,): one perturbed plant per trajectory; scalar leaves: one plant
+    for all)."""
     if plants is None:
         return jax.vmap(lambda x: walk(g, K, x, u_max, cfg))(x0s)
+    if all(jnp.ndim(v) == 0 for v in jax.tree_util.tree_leaves(plants)):
+        return jax.vmap(lambda x: walk(g, K, x, u_max, cfg, plants))(x0s)
     return jax.vmap(lambda x, p: walk(g, K, x, u_max, cfg, p))(x0s, plants)

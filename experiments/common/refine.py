@@ -247,22 +247,7 @@ def run_start(
     )
     t0 = time.perf_counter()
     out = RF.refine(plant, ref, Q0, Y0, x_train, cset, cfg, loss_cfg, log=log, keep=keep)
-    refine_s = time.perf_counter() - t0
-    hist = out.history
-    steps = hist[:-1]
-    sdp_times = [h.sdp_s for h in steps if h.sdp]
-    rec = {
-        "design": name,
-        "refine_s": refine_s,
-        "compile_s": out.compile_s,
-        "projector_build_s": out.projector_build_s,
-        "best_it": out.best_it,
-        "step_s_mean": float(np.mean([h.step_s for h in steps[1:]])) if len(steps) > 1 else None,
-        "project_s_mean": float(np.mean([h.project_s for h in steps])) if steps else None,
-        "sdp_fraction": float(np.mean([h.sdp for h in steps])) if steps else None,
-        "sdp_s_mean": float(np.mean(sdp_times)) if sdp_times else None,
-        "rejected": int(sum(not h.accepted for h in steps)),
-    }
+    rec = run_record(name, out, time.perf_counter() - t0)
     if keep is not None:
         rec["saturation_certificate"] = _saturation_record(
             sec, keep, out, saturation, poly, mus, log
@@ -291,26 +276,49 @@ def run_start(
             f"{h['success_rate']:.2f} (±{st.u_max:g} Nm: {h['saturated']['success_rate']:.2f})"
             f", lowest saturation {low}"
         )
-    rec["history"] = {
-        f: [getattr(h, f) for h in hist]
-        for f in (
-            "it",
-            "loss",
-            "peak_smooth",
-            "peak_max",
-            "peak_mean",
-            "track",
-            "failed",
-            "K",
-            "margin",
-            "step_s",
-            "project_s",
-            "sdp",
-            "sdp_s",
-            "accepted",
-        )
-    }
+    rec["history"] = history_record(out.history)
     return rec, plot
+
+
+HISTORY_FIELDS = (
+    "it",
+    "loss",
+    "peak_smooth",
+    "peak_max",
+    "peak_mean",
+    "track",
+    "failed",
+    "K",
+    "margin",
+    "step_s",
+    "project_s",
+    "sdp",
+    "sdp_s",
+    "accepted",
+)
+
+
+def history_record(hist) -> dict:
+    """The ``history`` of refine.json: field → one value per iterate (``StepInfo``)."""
+    return {f: [getattr(h, f) for h in hist] for f in HISTORY_FIELDS}
+
+
+def run_record(name: str, out: RF.RefineResult, refine_s: float) -> dict:
+    """The timing and acceptance record of one :func:`jaxacro.refine.refine` run."""
+    steps = out.history[:-1]
+    sdp_times = [h.sdp_s for h in steps if h.sdp]
+    return {
+        "design": name,
+        "refine_s": refine_s,
+        "compile_s": out.compile_s,
+        "projector_build_s": out.projector_build_s,
+        "best_it": out.best_it,
+        "step_s_mean": float(np.mean([h.step_s for h in steps[1:]])) if len(steps) > 1 else None,
+        "project_s_mean": float(np.mean([h.project_s for h in steps])) if steps else None,
+        "sdp_fraction": float(np.mean([h.sdp for h in steps])) if steps else None,
+        "sdp_s_mean": float(np.mean(sdp_times)) if sdp_times else None,
+        "rejected": int(sum(not h.accepted for h in steps)),
+    }
 
 
 def _plot_history(rec, path):

@@ -19,9 +19,11 @@ Conventions (written into walk.md):
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -38,7 +40,7 @@ from jaxacro import gait as G
 from jaxacro import montecarlo as MC
 from jaxacro import poincare as P
 from jaxacro import walking as Wk
-from jaxacro.errors import InputError, PolytopeError
+from jaxacro.errors import InputError, PolytopeError, SolverError
 from jaxacro.integrators import rk4
 from jaxacro.model import dynamics
 from jaxacro.walker import DEFAULT_WALKER, Walker, positions
@@ -72,8 +74,18 @@ def check_mismatch(pct: float) -> float:
     return float(pct)
 
 
-def gait_designs(g: G.Gait, names, n_mu: int = 100) -> dict:
-    """name → gain K (4,) for the designs of ``names`` that have one on this gait's μ(t).
+GAIT_N_MU = 100  # μ(t) samples of the gait the designs are built on
+
+
+@functools.lru_cache(maxsize=4)
+def default_gait(n_steps: int) -> G.Gait:
+    """The default walker's gait on an RK4 grid of n_steps (solved once per process)."""
+    return G.solve_gait(DEFAULT_WALKER, n_steps=n_steps)
+
+
+def gait_builds(g: G.Gait, names, n_mu: int = GAIT_N_MU) -> dict:
+    """name → :class:`jaxacro.designs.Built` for the designs of ``names`` that have a gain on
+    this gait's μ(t) (n_mu samples).
 
     A design whose polytope cannot be built around the samples (the prisms on a step that is not
     time-symmetric, docs/walking.md §7) or whose LMI finds no gain is left out.
@@ -86,8 +98,13 @@ def gait_designs(g: G.Gait, names, n_mu: int = 100) -> dict:
         except PolytopeError:
             continue
         if b.result.ok:
-            out[name] = np.asarray(b.K, dtype=float)
+            out[name] = b
     return out
+
+
+def gait_designs(g: G.Gait, names, n_mu: int = GAIT_N_MU) -> dict:
+    """name → gain K (4,) of :func:`gait_builds`."""
+    return {n: np.asarray(b.K, dtype=float) for n, b in gait_builds(g, names, n_mu).items()}
 
 
 def rho(g: G.Gait, K) -> float:
@@ -205,7 +222,7 @@ def run(
     timings = {}
     t0 = time.perf_counter()
     progress(f"[1/4] gait (RK4 grid {sz['gait_n']}) and the designs {', '.join(names)}")
-    g = G.solve_gait(DEFAULT_WALKER, n_steps=sz["gait_n"])
+    g = default_gait(sz["gait_n"])
     gains = gait_designs(g, names)
     if not gains:
         raise InputError(f"no gain for {', '.join(names)} on the default gait")
@@ -556,3 +573,109 @@ def write(
     cli.write_text(out / "walk.md", markdown(rec))
     _progress(f"wrote {out / 'walk.json'}, walk.md, 3 figures and walk.gif")
     return rec
+
+
+# --------------------------------------------------------------------------------------------
+# throughput of the multi-step rollout (experiments.benchmark)
+
+BENCH = {"n_steps": 10, "batches": (256, 1024), "n_single": 32, "repeats": 3}
+BENCH_QUICK = {"n_steps": 4, "batches": (64, 256), "n_single": 8, "repeats": 2}
+
+
+def _best_time(fn, repeats: int) -> float:
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def throughput(
+    design: str = "h2-sampling", quick: bool = False, seed: int = 0, log=_progress
+) -> dict:
+    """Trajectory-steps per second of ``walking.walk_batch`` (batched) against ``walking.walk``
+    (compiled once, called one start at a time from Python) on the same starts.
+
+    Starts: δ uniform in ±20% (the Monte-Carlo's), unsaturated, N steps, T/128 RK4 steps; the
+    design (or H2-box where it has no gain on the gait). Both are compiled first and timed best
+    of ``repeats``; the single-trajectory results must equal the batched ones (post-impact
+    states to 1e-9, steps survived exactly) or an error is raised.
+
+    Returns {n_steps, batch (the fastest batch), batched_traj_steps_per_s (its rate),
+    single_traj_steps_per_s, batched_over_single, rows: [{batch, traj_steps_per_s}], design,
+    n_single}.
+    """
+    sz = BENCH_QUICK if quick else BENCH
+    N, nps = sz["n_steps"], FULL["n_per_step"]
+    g = default_gait(FULL["gait_n"])
+    gains = gait_designs(g, (design, "h2-box"))
+    design = design if design in gains else "h2-box"
+    K = jnp.asarray(gains[design])
+    cfg = Wk.WalkConfig(n_per_step=nps, max_steps=N)
+    x0_all = jnp.asarray(
+        initial_states(g, MC.draw(max(sz["batches"]), seed, dq_span=MC_SPAN).delta_dq)
+    )
+    rows, ref = [], None
+    for B in sz["batches"]:
+        x0s = x0_all[:B]
+        ref = Wk.walk_batch(g, K, x0s, None, cfg)  # compile (and the results to check)
+        dt = _best_time(lambda x0s=x0s: Wk.walk_batch(g, K, x0s, None, cfg).x_plus, sz["repeats"])
+        rows.append({"batch": B, "traj_steps_per_s": B * N / dt})
+    n1 = sz["n_single"]
+    one = [Wk.walk(g, K, x0_all[i], None, cfg) for i in range(n1)]  # compile once, then check
+    got_x = np.stack([np.asarray(r.x_plus) for r in one])
+    got_s = np.array([int(r.steps_survived) for r in one])
+    if not (
+        np.allclose(got_x, np.asarray(ref.x_plus[:n1]), rtol=0, atol=1e-9)
+        and np.array_equal(got_s, np.asarray(ref.steps_survived[:n1]))
+    ):
+        raise SolverError("walk and walk_batch disagree on the benchmark's starts")
+
+    def singles():
+        return [Wk.walk(g, K, x0_all[i], None, cfg).x_plus for i in range(n1)]
+
+    single = n1 * N / _best_time(singles, sz["repeats"])
+    best = max(rows, key=lambda r: r["traj_steps_per_s"])
+    log(f"walking throughput ({design}, N = {N} steps, T/{nps} RK4 steps, trajectory-steps/s):")
+    log("| batch | trajectory-steps/s | × one at a time |")
+    log("|---:|---:|---:|")
+    for r in rows:
+        log(
+            f"| {r['batch']} | {r['traj_steps_per_s']:.0f} | {r['traj_steps_per_s'] / single:.0f} |"
+        )
+    log(f"| 1 (walk, Python loop over {n1}) | {single:.0f} | 1 |")
+    return {
+        "n_steps": N,
+        "batch": best["batch"],
+        "batched_traj_steps_per_s": best["traj_steps_per_s"],
+        "single_traj_steps_per_s": single,
+        "batched_over_single": best["traj_steps_per_s"] / single,
+        "rows": rows,
+        "design": design,
+        "n_single": n1,
+        "n_per_step": nps,
+    }
+
+
+def append_throughput_markdown(rec: dict, path) -> None:
+    """Appends the table of :func:`throughput` to a markdown report."""
+    single = rec["single_traj_steps_per_s"]
+    lines = [
+        "",
+        "## Many steps: the hybrid walking rollout",
+        "",
+        f"`walking.walk_batch` against `walking.walk` compiled once and called one start at a "
+        f"time ({rec['n_single']} starts), design {rec['design']}, {rec['n_steps']} steps, "
+        f"T/{rec['n_per_step']} RK4 steps, δ uniform in ±20%, unsaturated; same results checked.",
+        "",
+        "| batch | trajectory-steps/s | × one at a time |",
+        "|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {r['batch']} | {r['traj_steps_per_s']:.0f} | {r['traj_steps_per_s'] / single:.1f} |"
+        for r in rec["rows"]
+    ]
+    lines.append(f"| 1 (one at a time) | {single:.0f} | 1 |")
+    text = Path(path).read_text().rstrip("\n") + "\n" + "\n".join(lines) + "\n"
+    cli.write_text(path, text)
