@@ -358,7 +358,7 @@ WALK_STUDY = StudyConfig(starts=("h2-sampling", "h2-box"), n_train=32, steps=30)
 """The walking objective's comparison (docs/walking.md §10): starts designed on the gait's μ(t),
 training and held-out initial errors at the start of a step (δ on the gait's velocities)."""
 
-WALK_STUDY_QUICK = StudyConfig(starts=("h2-sampling",), n_train=8, n_heldout=64, steps=3)
+WALK_STUDY_QUICK = StudyConfig(starts=("h2-sampling",), n_train=16, n_heldout=64, steps=10)
 """The small version of :data:`WALK_STUDY` (``--quick``, the main job's quick run)."""
 
 

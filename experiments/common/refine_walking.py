@@ -241,6 +241,13 @@ def markdown(doc: dict) -> list:
                     f"{_g(p95[0])} / {_g(p95[k - 1])} | {_g(h['err_ratio_k_median'])} / "
                     f"{_g(h['err_ratio_k_p95'])} |"
                 )
+    same = [n for n, r in doc["starts"].items() if r["best_it"] == 0]
+    if same:
+        lines += [
+            "",
+            f"No iterate lowered the training loss below the start's for {', '.join(same)}: "
+            "the tuned gain is the start.",
+        ]
     if doc["skipped"]:
         lines += ["", f"No gain on the gait (not refined): {', '.join(doc['skipped'])}."]
     lines += ["", f"(±{u:g} Nm rows: u_max = {u:g}; walking refinement {doc['wall_s']:.0f} s.)"]

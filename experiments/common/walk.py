@@ -579,7 +579,7 @@ def write(
 # throughput of the multi-step rollout (experiments.benchmark)
 
 BENCH = {"n_steps": 10, "batches": (256, 1024), "n_single": 32, "repeats": 3}
-BENCH_QUICK = {"n_steps": 4, "batches": (64, 256), "n_single": 8, "repeats": 2}
+BENCH_QUICK = {"n_steps": 4, "batches": (256,), "n_single": 8, "repeats": 2}
 
 
 def _best_time(fn, repeats: int) -> float:
@@ -599,8 +599,9 @@ def throughput(
 
     Starts: δ uniform in ±20% (the Monte-Carlo's), unsaturated, N steps, T/128 RK4 steps; the
     design (or H2-box where it has no gain on the gait). Both are compiled first and timed best
-    of ``repeats``; the single-trajectory results must equal the batched ones (post-impact
-    states to 1e-9, steps survived exactly) or an error is raised.
+    of ``repeats``; one at a time waits for each result before the next call. The single results
+    must equal the batched ones (post-impact states to 1e-9, steps survived exactly) or an error
+    is raised.
 
     Returns {n_steps, batch (the fastest batch), batched_traj_steps_per_s (its rate),
     single_traj_steps_per_s, batched_over_single, rows: [{batch, traj_steps_per_s}], design,
@@ -632,8 +633,10 @@ def throughput(
     ):
         raise SolverError("walk and walk_batch disagree on the benchmark's starts")
 
-    def singles():
-        return [Wk.walk(g, K, x0_all[i], None, cfg).x_plus for i in range(n1)]
+    def singles():  # one at a time: each call waits for the previous one's result
+        return [
+            jax.block_until_ready(Wk.walk(g, K, x0_all[i], None, cfg).x_plus) for i in range(n1)
+        ]
 
     single = n1 * N / _best_time(singles, sz["repeats"])
     best = max(rows, key=lambda r: r["traj_steps_per_s"])
