@@ -54,7 +54,7 @@ CHUNK_STEPS = 10  # steps per compiled multi-step rollout; longer runs chain the
 PLANT_FIELDS = ("m", "l", "b", "I_c", "m_H")  # perturbed by --mismatch (g is not)
 MAX_MISMATCH = 30.0  # percent; keeps b ≤ l for every draw
 
-FULL = {"steps": 30, "mc_n": 1024, "mc_chunk": 256, "n_per_step": 128, "gait_n": 256}
+FULL = {"steps": 30, "mc_n": 2048, "mc_chunk": 256, "n_per_step": 128, "gait_n": 256}
 QUICK = {"steps": 10, "mc_n": 64, "mc_chunk": 64, "n_per_step": 128, "gait_n": 256}
 
 
