@@ -161,6 +161,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     cli.add_out_argument(ap)
     cli.add_params_argument(ap)
     args = ap.parse_args(argv)
+    if args.walk_steps > RFW.EVAL_STEPS[args.quick]:
+        ap.error(
+            f"--walk-steps {args.walk_steps} exceeds the {RFW.EVAL_STEPS[args.quick]} held-out "
+            "steps"
+        )
     wbase = RF.WALK_STUDY_QUICK if args.quick else RF.WALK_STUDY
     args.walk = wbase._replace(
         starts=(

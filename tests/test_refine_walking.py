@@ -140,5 +140,6 @@ def test_experiment_flags():
     assert args.objective == "step" and args.walk_steps == 4
     w = E.parse_args(["--objective", "walking", "--walk-steps", "3", "--quick", "--out", "x"])
     assert w.walk_steps == 3 and w.walk == RF.WALK_STUDY_QUICK
-    with pytest.raises(SystemExit):
-        E.parse_args(["--objective", "run", "--out", "x"])
+    for bad in (["--objective", "run"], ["--walk-steps", "0"], ["--quick", "--walk-steps", "11"]):
+        with pytest.raises(SystemExit):
+            E.parse_args([*bad, "--out", "x"])
