@@ -274,10 +274,9 @@ def _plot(rec: dict, k: int, path) -> None:
     ax[1].axvline(k, color="0.5", lw=0.8, ls=":")
     ax[1].set(xlabel="step n", ylabel="median peak |τ| [Nm]", title="held-out peak torque")
     ax[1].legend(fontsize=7)
-    for key, c in (("start", "C0"), ("tuned", "C3")):
-        ev = rec[key]["heldout"]["none"]
-        hist = np.asarray(ev["steps_hist"])
-        ax[2].step(np.arange(hist.size), hist, where="mid", color=c, label=key)
+    for off, (key, c) in zip((-0.2, 0.2), (("start", "C0"), ("tuned", "C3")), strict=True):
+        hist = np.asarray(rec[key]["heldout"]["none"]["steps_hist"])
+        ax[2].bar(np.arange(hist.size) + off, hist, width=0.4, color=c, label=key)
     ax[2].set(xlabel="steps survived (unsaturated)", ylabel="held-out starts", title="survival")
     ax[2].legend(fontsize=8)
     fig.suptitle(f"walking objective from {rec['design']}")
