@@ -217,7 +217,7 @@ class WalkLossConfig(NamedTuple):
     u_max: the torque limit of the training rollouts [Nm] (None: unsaturated).
     """
 
-    loss: LossConfig = LossConfig(w_track=1.0)
+    loss: LossConfig = LossConfig(w_track=1.0, fail_penalty=10.0)
     walk: walking.WalkConfig = walking.WalkConfig(n_per_step=128, max_steps=4, record_nodes=True)
     u_max: float | None = None
 
