@@ -42,6 +42,7 @@ command-line defaults from them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -270,6 +271,7 @@ def make_optimizer(lr: float = 0.02, clip: float = 1.0) -> optax.GradientTransfo
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
 
 
+@functools.lru_cache(maxsize=8)
 def make_step(
     optimizer: optax.GradientTransformation, cfg, loss_fn=loss, forward_mode: bool = False
 ):
@@ -277,7 +279,8 @@ def make_step(
 
     K = K0 ⊙ (1 + θ); θ' is the unprojected iterate (the caller projects K0 ⊙ (1 + θ')). The
     optimiser and the loss configuration are closed over, everything else is a traced argument,
-    so the function compiles once per batch shape (``step._cache_size() == 1`` after two calls).
+    so the function compiles once per batch shape (``step._cache_size() == 1`` after two calls);
+    the same arguments (the same optimizer object) return the same compiled step.
     ``loss_fn(K, plant, ref, x0s, cfg) -> (L, LossAux)``: :func:`loss` (reverse mode) or
     :func:`walk_loss` with ``forward_mode`` (``jax.jacfwd``, 4 tangents): a failure masked by
     ``jnp.where`` inside the hybrid rollout sends 0·∞ = NaN into a reverse-mode gradient, while a
@@ -501,6 +504,7 @@ def refine(
     keep: SectorRegion | None = None,
     loss_fn: Callable = loss,
     forward_mode: bool = False,
+    optimizer: optax.GradientTransformation | None = None,
 ) -> RefineResult:
     """Projected Adam from the certified start K0 = Y0 Q0⁻¹; every iterate certified.
 
@@ -519,6 +523,7 @@ def refine(
       loss_fn, forward_mode: the objective and its differentiation (:func:`make_step`); with
       :func:`walk_loss`, plant is the simulated walker, ref the gait and loss_cfg a
       :class:`WalkLossConfig` (docs/walking.md §10).
+      optimizer: None: :func:`make_optimizer` (cfg.lr, cfg.clip).
     Raises:
       InputError: if the start is not certified or does not satisfy the projector's LMIs.
     """
@@ -542,7 +547,7 @@ def refine(
                 f"{keep.region:g} with P = Q0⁻¹ (corners {reg.corners:.6f}, inclusion "
                 f"{reg.inclusion:.6f}, rate {reg.rate_vertices:.3g})"
             )
-    opt = make_optimizer(cfg.lr, cfg.clip)
+    opt = make_optimizer(cfg.lr, cfg.clip) if optimizer is None else optimizer
     step = make_step(opt, loss_cfg, loss_fn, forward_mode)
     K0j = jnp.asarray(K0)
     th = jnp.zeros(4)

@@ -31,16 +31,21 @@ def setup():
     b = W.gait_builds(g, ("h2-sampling",))["h2-sampling"]
     _, mu = G.mu_samples(g, W.GAIT_N_MU)
     x0s = jnp.asarray(W.initial_states(g, DELTAS))
-    # plain gradient descent with unit rate: θ' = θ − ∇L, so the step returns the gradient
-    step = RF.make_step(optax.sgd(1.0), CFG, RF.walk_loss, forward_mode=True)
+    # plain gradient descent: θ' = θ − LR ∇L, so the step returns the gradient; the refinement
+    # test passes the same optimizer to refine, which then runs this same compiled step
+    step = RF.make_step(SGD, CFG, RF.walk_loss, forward_mode=True)
     return g, b, mu, x0s, step
+
+
+LR = 0.005
+SGD = optax.sgd(LR)
 
 
 def _loss_and_grad(setup, th):
     g, b, _, x0s, step = setup
     th = jnp.asarray(th)
-    th1, _, value, aux, _ = step(th, optax.sgd(1.0).init(th), jnp.asarray(b.K), g.walker, g, x0s)
-    return float(value), aux, np.asarray(th - th1)
+    th1, _, value, aux, _ = step(th, SGD.init(th), jnp.asarray(b.K), g.walker, g, x0s)
+    return float(value), aux, np.asarray(th - th1) / LR
 
 
 def test_loss_equals_its_terms_computed_by_hand(setup):
@@ -94,12 +99,15 @@ def test_every_walking_iterate_is_certified_on_the_gait(setup):
         b.result.Y,
         x0s,
         cset,
-        RF.RefineConfig(steps=2, lr=0.2, print_every=0),
+        RF.RefineConfig(steps=2, print_every=0),
         CFG,
         log=None,
         loss_fn=RF.walk_loss,
         forward_mode=True,
+        optimizer=SGD,
     )
+    step = RF.make_step(SGD, CFG, RF.walk_loss, forward_mode=True)
+    assert step is setup[4] and step._cache_size() == 1  # one compiled loss and gradient
     assert len(out.history) == 3
     assert any(not np.array_equal(h.K, out.K0) for h in out.history)  # it moved
     for h in out.history:
