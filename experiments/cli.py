@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 import jaxacro
+from jaxacro import distributed as dist
 from jaxacro.errors import InputError, JaxacroError
 from jaxacro.model import DEFAULT_PARAMS, Params
 
@@ -472,6 +473,8 @@ def out_dir(
     claimed by this process (a job running its sub-experiments into one folder) is joined.
     """
     out = check_out(path, option)
+    if os.environ.get(dist.ENV_PROCESS_ID, "0") != "0":
+        return out  # a sweep over several processes: process 0 claims and writes the folder
     key = out.resolve()
     if key in _FOLDERS:
         return out

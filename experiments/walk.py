@@ -1,20 +1,25 @@
 """Walking, part 2: many steps from perturbed starts, per design; the walking animation.
 
     python -m experiments.walk [--design NAME] [--steps N] [--quick] [--mismatch PCT]
-                               [--seed S] [--mc-n M] --out DIR
+                               [--seed S] [--mc-n M] [--processes N] --out DIR
 
 Writes DIR/walk.json, DIR/walk.md and the figures DIR/walk_decay.png (error at each impact,
 log scale, with ρⁿ), DIR/walk_hist.png (steps survived), DIR/walk_map.png (success over
 (δ1, δ2)) and DIR/walk.gif (the walker over ten steps). Study: experiments/common/walk.py;
-method: docs/walking.md §9.
+method: docs/walking.md §9. With --processes N the Monte-Carlo starts are split over N local
+processes (jax.distributed; docs/distributed.md for a cluster) and merged: the same walk.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 
 from experiments import cli
 from experiments.common import walk as W
+from jaxacro import distributed as dist
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -31,11 +36,23 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--seed", type=cli.nonnegative_int, default=0, help="MC seed")
     parser.add_argument("--mc-n", type=cli.positive_int, default=None, help="MC starts")
+    parser.add_argument(
+        "--processes",
+        type=cli.positive_int,
+        default=1,
+        help="local launch: split the Monte-Carlo starts over N processes (jax.distributed)",
+    )
     cli.add_out_argument(parser)
     args = parser.parse_args(argv)
     W.check_mismatch(args.mismatch)
     if args.design is not None:
         W.D.get(args.design)
+    if args.processes > 1 and not dist.is_worker():
+        dist.launch_local(
+            args.processes, "experiments.walk", sys.argv[1:] if argv is None else argv
+        )
+        return json.loads((Path(args.out) / "walk.json").read_text())
+    dist.initialize()
     out = cli.out_dir(args.out, overwrite=args.overwrite)
     return W.write(out, args.design, args.steps, args.quick, args.mismatch, args.seed, args.mc_n)
 

@@ -4,6 +4,10 @@ conservation-law impact map, the reference ODE integrated alongside); Monte-Carl
 reproducible for a seed; bad input → one line, exit status 2."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -15,6 +19,7 @@ from scipy.integrate import solve_ivp
 from experiments import walk as exp
 from experiments.common import walk as W
 from jaxacro import coords
+from jaxacro import distributed as dist
 from jaxacro import gait as G
 from jaxacro.walker import Walker
 
@@ -156,3 +161,23 @@ def test_bad_input_is_one_line_and_status_2(tmp_path, args, what):
     code, stderr = run_command("walk", [*args, "--out", str(tmp_path / "o")])
     assert code == 2, stderr
     assert stderr.strip().count("\n") == 0 and what in stderr
+
+
+def test_two_processes_walk_the_starts_of_one(run, tmp_path):
+    """--processes 2 (jax.distributed, two local CPU processes, each walking its block of the
+    Monte-Carlo starts) writes the walk.json of the one-process run: every statistic equal."""
+    _, one = run
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root), JAX_PLATFORMS="cpu")
+    for k in (dist.ENV_COORDINATOR, dist.ENV_NUM_PROCESSES, dist.ENV_PROCESS_ID):
+        env.pop(k, None)
+    argv = ["--quick", "--design", "h2-box", "--steps", str(N_STEPS), "--mc-n", str(MC_N)]
+    argv += ["--seed", str(SEED), "--processes", "2", "--out", str(tmp_path / "two")]
+    cmd = [sys.executable, "-m", "experiments.walk", *argv]
+    proc = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    two = json.loads((tmp_path / "two" / "walk.json").read_text())
+    assert one["processes"] == 1 and two["processes"] == 2
+    assert two["designs"] == one["designs"] and two["nominal"] == one["nominal"]
+    hist = one["designs"]["h2-box"]["montecarlo"]["by_u_max"]["none"]["steps_hist"]
+    assert sum(hist) == MC_N

@@ -36,6 +36,7 @@ from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
 from experiments import cli  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
+from jaxacro import distributed as dist
 from jaxacro import gait as G
 from jaxacro import montecarlo as MC
 from jaxacro import poincare as P
@@ -59,7 +60,8 @@ QUICK = {"steps": 10, "mc_n": 64, "mc_chunk": 64, "n_per_step": 128, "gait_n": 2
 
 
 def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
+    if dist.is_main_process():  # one progress stream for a sweep over several processes
+        print(msg, file=sys.stderr, flush=True)
 
 
 def umax_key(u_max: float | None) -> str:
@@ -224,6 +226,7 @@ def run(
     progress(f"[1/4] gait (RK4 grid {sz['gait_n']}) and the designs {', '.join(names)}")
     g = default_gait(sz["gait_n"])
     gains = gait_designs(g, names)
+    gains = dist.from_main(lambda: gains, gains)  # process 0's gains on every process
     if not gains:
         raise InputError(f"no gain for {', '.join(names)} on the default gait")
     timings["gait_designs"] = time.perf_counter() - t0
@@ -300,15 +303,26 @@ def run(
 
 
 def _mc(g, K, sample, rel, mismatch, u, N, nps, chunk) -> dict:
-    """The sweep in fixed-size chunks (the last one padded): one compiled shape."""
+    """The sweep in fixed-size chunks (the last one padded): one compiled shape.
+
+    The rows are split over all processes (``jaxacro.distributed.map_sharded``, docs/
+    distributed.md §1): each process walks its block in the same chunks, and the merged
+    per-start outcomes are those of one process, on every process.
+    """
     x0s = initial_states(g, sample.delta_dq)
-    n = x0s.shape[0]
-    parts = []
-    for s0 in range(0, n, chunk):
-        idx = np.arange(s0, s0 + chunk) % n
-        plants = perturbed_plants(g.walker, rel[idx]) if mismatch > 0 else None
-        parts.append(walk_many(g, K, x0s[idx], u, N, nps, plants))
-    return {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
+    keys = []
+
+    def block(rows):
+        parts = []
+        for s0 in range(0, rows.size, chunk):
+            idx = rows[np.arange(s0, s0 + chunk) % rows.size]
+            plants = perturbed_plants(g.walker, rel[idx]) if mismatch > 0 else None
+            parts.append(walk_many(g, K, x0s[idx], u, N, nps, plants))
+        keys[:] = sorted(parts[0])
+        return tuple(np.concatenate([p[k] for p in parts])[: rows.size] for k in keys)
+
+    merged = dist.map_sharded(block, x0s.shape[0])
+    return dict(zip(keys, merged))
 
 
 # --------------------------------------------------------------------------------------------
@@ -363,10 +377,6 @@ def walking_path(g, K, res: dict, i: int, u_max, n_steps: int) -> dict:
 # figures, report and the writer
 
 GIF_STEPS = 10
-
-
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def decay_figure(rec: dict, path) -> None:
@@ -550,6 +560,9 @@ def write(
 ) -> dict:
     """Runs the study and writes DIR/walk.json, walk.md, the three figures and walk.gif."""
     rec, internals = run(design, steps, quick, mismatch, seed, mc_n)
+    if not dist.is_main_process():  # the Monte-Carlo outcomes are merged everywhere; 0 writes
+        return rec
+    rec["processes"] = dist.process_count()
     N = rec["config"]["steps"]
     cli.write_json(out / "walk.json", rec)
     decay_figure(rec, out / "walk_decay.png")
