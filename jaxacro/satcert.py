@@ -1619,7 +1619,7 @@ class WalkCheck(NamedTuple):
 
 @jax.jit
 def _xi_errors(w, xs, x0):
-    return jax.vmap(lambda x: coords.to_xi(w, x))(xs) - coords.to_xi(w, x0)
+    return jax.vmap(lambda x: coords.to_xi(w, x))(xs) - coords.to_xi(w, x0)[None, :]
 
 
 def walk_check(
