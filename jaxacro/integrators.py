@@ -31,6 +31,8 @@ __all__ = [
     "rk4_split",
     "Tableau",
     "RK4",
+    "DOPRI5",
+    "TSIT5",
     "DOP853",
     "TABLEAUX",
     "erk_step",
@@ -257,7 +259,52 @@ DOP853 = Tableau(
     ),
 )
 
-TABLEAUX = {t.name: t for t in (RK4, DOP853)}
+# Dormand & Prince's 5th-order method (the solution weights of DOPRI5 / scipy's RK45, Hairer,
+# Nørsett & Wanner, Solving ODEs I, §II.5): 6 stages, its 7th stage is the end evaluation.
+DOPRI5 = Tableau(
+    "dopri5",
+    5,
+    (
+        (1 / 5,),
+        (3 / 40, 9 / 40),
+        (44 / 45, -56 / 15, 32 / 9),
+        (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
+        (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
+    ),
+    (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
+    (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0),
+)
+
+# Tsitouras' 5th-order method (Ch. Tsitouras, Comput. Math. Appl. 62 (2011) 770–775; the
+# solution weights of Tsit5): 6 stages, the 7th is the end evaluation.
+TSIT5 = Tableau(
+    "tsit5",
+    5,
+    (
+        (0.161,),
+        (-0.008480655492356989, 0.335480655492357),
+        (2.8971530571054935, -6.359448489975075, 4.3622954328695815),
+        (5.325864828439257, -11.748883564062828, 7.4955393428898365, -0.09249506636175525),
+        (
+            5.86145544294642,
+            -12.92096931784711,
+            8.159367898576159,
+            -0.071584973281401,
+            -0.028269050394068383,
+        ),
+    ),
+    (
+        0.09646076681806523,
+        0.01,
+        0.4798896504144996,
+        1.379008574103742,
+        -3.290069515436081,
+        2.324710524099774,
+    ),
+    (0.0, 0.161, 0.327, 0.9, 0.9800255409045097, 1.0),
+)
+
+TABLEAUX = {t.name: t for t in (RK4, DOPRI5, TSIT5, DOP853)}
 
 
 def _combine(x, dt, coeffs, ks):

@@ -97,6 +97,7 @@ __all__ = [
     "control",
     "initial_state",
     "stage_times",
+    "node_times",
 ]
 
 
@@ -108,7 +109,7 @@ __all__ = [
 class RolloutConfig:
     """Static settings of a rollout (hashable: a jit static argument; a new value recompiles).
 
-    n_steps: fixed steps over [0, T] (h = T / n_steps).
+    n_steps: fixed steps over [0, T] (h = T / n_steps on the uniform grid).
     locate_switches: with saturation, redo each step in which the clip switches as two RK4
       steps split at the located switching instant (restores RK4's order; under ``vmap`` the
       conditional becomes a select, about 3× the cost); ignored without saturation.
@@ -118,13 +119,20 @@ class RolloutConfig:
     method: the fixed-step integrator, a key of ``integrators.TABLEAUX``: ``"rk4"`` (classical
       RK4, 4 field evaluations a step) or ``"dop853"`` (Dormand–Prince's 8th-order formula, 12
       a step; for smooth, unsaturated runs it reaches RK4's accuracy at 192 steps with 12 steps,
-      5× fewer evaluations: see ``experiments.benchmark``).
+      5× fewer evaluations: see ``experiments.benchmark``); ``"dopri5"`` and ``"tsit5"``
+      (5th order, 6 a step).
+    grading: h_first / h_last ≥ 1 of a grid whose steps shrink geometrically towards t = T
+      (``node_times``; 1: uniform). On the pseudo-passive step the closed loop gets fast at the
+      end of the step (|τ2| grows from ~30 to ~170 Nm over the last 4% of T with the H2 gain)
+      and nearly all of a uniform grid's error is made in its last few steps: a graded grid
+      of the same cost is far more accurate there (``experiments.benchmark``).
     """
 
     n_steps: int = 2048
     locate_switches: bool = False
     s_min: float = 0.1
     method: str = "rk4"
+    grading: float = 1.0
 
     def __post_init__(self):
         if isinstance(self.n_steps, bool) or not isinstance(self.n_steps, int):
@@ -137,6 +145,10 @@ class RolloutConfig:
             raise InputError(f"s_min must be positive (it guards α ≠ 0), got {self.s_min}")
         if self.method not in TABLEAUX:
             raise InputError(f"method must be one of {', '.join(TABLEAUX)}; got {self.method!r}")
+        if isinstance(self.grading, bool) or not (float(self.grading) >= 1.0):
+            raise InputError(f"grading must be a number ≥ 1 (1: uniform), got {self.grading!r}")
+        if not np.isfinite(float(self.grading)):
+            raise InputError(f"grading must be finite, got {self.grading!r}")
 
     def replace(self, **changes) -> RolloutConfig:
         """A copy with some fields changed."""
@@ -195,7 +207,7 @@ class Flags(NamedTuple):
 class Trajectory(NamedTuple):
     """One closed-loop rollout on the grid (leading batch axis under ``rollout_batch``).
 
-    t:     node times t_k = k T / n_steps, shape (N+1,).
+    t:     node times t_k (``node_times``; k T / n_steps on the uniform grid), shape (N+1,).
     x:     states (q1, q2, dq1, dq2) at the nodes, shape (N+1, 4); frozen after a flag trips.
     tau:   applied (saturated) hip torque τ2 at the nodes [Nm], shape (N+1,).
     e:     tracking error ξ(x_k) − ξ_ref(t_k) at the nodes, shape (N+1, 4).
@@ -460,6 +472,25 @@ def stage_times(ref, n_steps: int):
     return jnp.linspace(0.0, ref.T, 2 * n_steps + 1)
 
 
+def node_times(T, cfg: RolloutConfig):
+    """The grid t_0 = 0 < t_1 < … < t_N = T of a rollout, shape (N+1,).
+
+    Uniform for ``cfg.grading`` = 1; otherwise the steps are proportional to the distance to
+    t* = T (1 + ε), the point beyond T towards which they shrink (a step size proportional to
+    the distance to a nearby singularity keeps every step's error alike):
+
+        t_k = t* (1 − (ε / (1 + ε))^(k/N)),   ε = 1 / (ρ − 1),   ρ = h_0 / h_{N−1} = cfg.grading.
+    """
+    n = cfg.n_steps
+    if cfg.grading == 1.0:
+        return jnp.linspace(0.0, T, n + 1)
+    eps = 1.0 / (cfg.grading ** (n / (n - 1)) - 1.0) if n > 1 else 1.0
+    # ρ = ((1 + ε)/ε)^((N−1)/N) between the first and the last step
+    u = jnp.arange(n + 1, dtype=jnp.float64) / n
+    t = T * (1.0 + eps) * (1.0 - (eps / (1.0 + eps)) ** u)
+    return t.at[-1].set(T)
+
+
 def _mode(tau_u, u_max):
     """Saturation mode of the unsaturated torque: −1, 0 or +1."""
     return (tau_u > u_max).astype(jnp.int32) - (tau_u < -u_max).astype(jnp.int32)
@@ -488,17 +519,23 @@ def _scan(field, signal: ReferenceSignal, x0, u_max, cfg: RolloutConfig, store: 
     select and both branches are computed: about 3× the cost).
     """
     n_steps, s_min = cfg.n_steps, cfg.s_min
-    h = signal.T / n_steps
-    t_nodes = jnp.linspace(0.0, signal.T, n_steps + 1)
+    t_nodes = node_times(signal.T, cfg)
+    uniform = cfg.grading == 1.0
+    hs = jnp.full((n_steps,), signal.T / n_steps) if uniform else t_nodes[1:] - t_nodes[:-1]
     if cfg.method == "rk4":
-        drives = jax.vmap(signal.drive)(stage_times(signal, n_steps))
+        times = stage_times(signal, n_steps) if uniform else None
+        if times is None:
+            mid = t_nodes[:-1] + 0.5 * hs
+            times = jnp.stack([t_nodes[:-1], mid], axis=1).reshape(-1)
+            times = jnp.concatenate([times, t_nodes[-1:]])
+        drives = jax.vmap(signal.drive)(times)
         at_nodes = jax.tree_util.tree_map(lambda v: v[0::2], drives)
         at_inner = jax.tree_util.tree_map(lambda v: v[1::2], drives)
 
-        def advance(x, ev1, r_inner, r_end):
+        def advance(x, ev1, r_inner, r_end, h):
             return rk4_fsal(field, x, ev1, h, r_inner, r_end)
 
-        def redo_split(x, ev1, t0, frac):
+        def redo_split(x, ev1, t0, frac, h):
             return rk4_split(field, signal.drive, x, ev1, t0, h, frac)
 
     else:
@@ -513,21 +550,21 @@ def _scan(field, signal: ReferenceSignal, x0, u_max, cfg: RolloutConfig, store: 
             return ev._replace(dx=tuple(materialise(v) for v in ev.dx))
 
         at_nodes = jax.vmap(signal.drive)(t_nodes)
-        at_inner = jax.vmap(jax.vmap(signal.drive))(t_nodes[:-1, None] + nodes[None] * h)
+        at_inner = jax.vmap(jax.vmap(signal.drive))(t_nodes[:-1, None] + nodes[None] * hs[:, None])
 
-        def advance(x, ev1, r_inner, r_end):
+        def advance(x, ev1, r_inner, r_end, h):
             rs = [jax.tree_util.tree_map(lambda v, i=i: v[i], r_inner) for i in range(len(nodes))]
             return erk_step(tab, field, x, ev1, h, rs, r_end)
 
-        def redo_split(x, ev1, t0, frac):
+        def redo_split(x, ev1, t0, frac, h):
             return erk_split(tab, field, signal.drive, x, ev1, t0, h, frac)
 
     locate = cfg.locate_switches and u_max is not None
 
     def step(carry, inputs):
         x, ev1, flags, peak, min_s = carry
-        t0, r_inner, r1 = inputs
-        x_new, stages = advance(x, ev1, r_inner, r1)
+        t0, h, r_inner, r1 = inputs
+        x_new, stages = advance(x, ev1, r_inner, r1, h)
         ev_new, abs_s = stages[-1], _min_abs_s(stages)
         if locate:
             m0 = _mode(ev1.tau_u, u_max)
@@ -537,7 +574,7 @@ def _scan(field, signal: ReferenceSignal, x0, u_max, cfg: RolloutConfig, store: 
 
             def split():
                 frac = _switch_fraction(ev1, ev_new, u_max)
-                xs, st = redo_split(x, ev1, t0, frac)
+                xs, st = redo_split(x, ev1, t0, frac, h)
                 return xs, st[-1], _min_abs_s(st)
 
             x_new, ev_new, abs_s = jax.lax.cond(switch, split, lambda: (x_new, ev_new, abs_s))
@@ -570,7 +607,7 @@ def _scan(field, signal: ReferenceSignal, x0, u_max, cfg: RolloutConfig, store: 
         jnp.zeros((), dtype=jnp.float64),
         jnp.abs(ev0.s),
     )
-    inputs = (t_nodes[:-1], at_inner, jax.tree_util.tree_map(lambda v: v[1:], at_nodes))
+    inputs = (t_nodes[:-1], hs, at_inner, jax.tree_util.tree_map(lambda v: v[1:], at_nodes))
     # Reverse mode recomputes each step from its carry (jax.checkpoint) instead of storing every
     # stage's intermediates: same values, half the cost of a gradient on CPU (the stored
     # residuals were memory traffic), O(n_steps · carry) memory.
@@ -591,7 +628,7 @@ def _rollout(plant, ctrl, signal, K, x0, u_max, cfg: RolloutConfig, save: str):
     if store:
         xs, taus, es = ys
         return Trajectory(
-            t=jnp.linspace(0.0, signal.T, cfg.n_steps + 1),
+            t=node_times(signal.T, cfg),
             x=jnp.concatenate([xs, x_f[None]]),
             tau=jnp.concatenate([taus, tau_f[None]]),
             e=jnp.concatenate([es, e_f[None]]),
