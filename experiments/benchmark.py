@@ -10,10 +10,12 @@ the same cubic Hermite interpolation of the same reference grid, so they integra
 
 Matched accuracy: both final states are compared with a tight solution of the same ODE
 (``solve_ivp`` DOP853, rtol = atol = 1e-12). For each fixed-step integrator of the rollout
-(``RolloutConfig.method``: classical RK4, and Dormand–Prince's 8th-order formula, which needs
-far fewer field evaluations for the same accuracy) the step count is the smallest on a ladder
-whose worst final-state error ‖x(T) − x_tight(T)‖∞ over the accuracy set is not larger than the
-scipy baseline's; all errors are reported.
+(``INTEGRATORS``: classical RK4 and Dormand–Prince's 8th-order formula on the uniform grid, and
+the 8th-order formula on the graded grid ``RolloutConfig(grading=5)``, whose steps shrink
+towards the end of the step, where the closed loop gets fast and a uniform grid makes nearly all
+of its error; docs/performance.md) the step count is the smallest on a ladder whose worst
+final-state error ‖x(T) − x_tight(T)‖∞ over the accuracy set is not larger than the scipy
+baseline's; all errors are reported. Rows are named ``jax_<integrator>_batched``.
 
 Test case (a decision: the paper gives none): the paper's, velocity errors δ uniform in ±20%,
 the H2-sampling design, no saturation (the saturated closed loop has a kink in its vector field,
@@ -79,8 +81,19 @@ from jaxacro.fastmath import arctan, sincos  # noqa: E402
 from jaxacro.integrators import TABLEAUX  # noqa: E402
 
 STEP_LADDER = (64, 96, 128, 160, 192, 256, 384, 512, 1024, 2048)
-# the fixed-step integrators timed (``RolloutConfig.method``) and their step ladders
-LADDERS = {"rk4": STEP_LADDER, "dop853": (10, 11, 12, 14, 16, 20, 24, 32, 48, 64)}
+# the fixed-step integrators timed: name → (``RolloutConfig.method``, ``grading``) and ladders
+INTEGRATORS = {"rk4": ("rk4", 1.0), "dop853": ("dop853", 1.0), "dop853_graded": ("dop853", 5.0)}
+LADDERS = {
+    "rk4": STEP_LADDER,
+    "dop853": (10, 11, 12, 14, 16, 20, 24, 32, 48, 64, 80, 96, 128),
+    "dop853_graded": (16, 20, 24, 28, 32, 36, 40, 44, 48, 56, 64, 80),
+}
+
+
+def integrator_config(name: str, n_steps: int) -> ro.RolloutConfig:
+    """The ``RolloutConfig`` of a benchmark integrator (a key of ``INTEGRATORS``)."""
+    method, grading = INTEGRATORS[name]
+    return ro.RolloutConfig(n_steps=n_steps, method=method, grading=grading)
 
 
 # --------------------------------------------------------------------------------------------
@@ -347,7 +360,7 @@ def matched_steps(P, ref, Kj, x0_acc, x_tight, err_target: float, method: str):
     worst final-state error against the tight solutions is at most err_target (else the last)."""
     ladder = []
     for n in LADDERS[method]:
-        cfg = ro.RolloutConfig(n_steps=n, method=method)
+        cfg = integrator_config(method, n)
         xf = ro.rollout_batch(P, ref, Kj, jnp.asarray(x0_acc), cfg=cfg, save="summary").x_final
         err = float(np.max(np.abs(np.asarray(xf) - x_tight)))
         ladder.append({"steps": n, "final_error": err})
@@ -436,7 +449,7 @@ def run_benchmark(
         x0s = jnp.asarray(x0_all[:B])
         x0sh = _shard(x0s) if B >= 1024 else None
         for m, (n, err, _) in matched.items():
-            cfg = ro.RolloutConfig(n_steps=n, method=m)
+            cfg = integrator_config(m, n)
             for name, xs in ((f"jax_{m}_batched", x0s), (f"jax_{m}_batched_devices", x0sh)):
                 if xs is None:
                     continue  # the same batch split over the CPU devices (one thread each)
@@ -450,13 +463,15 @@ def run_benchmark(
                 rows.append(
                     {
                         "name": name,
-                        "method": m,
+                        "method": INTEGRATORS[m][0],
+                        "integrator": m,
+                        "grading": INTEGRATORS[m][1],
                         "batch": B,
                         "steps": n,
                         "rollouts_per_s": B / t,
                         "final_error": err,
                         "seconds": t,
-                        "ns_per_stage": t / (B * n * TABLEAUX[m].stages) * 1e9,
+                        "ns_per_stage": t / (B * n * TABLEAUX[INTEGRATORS[m][0]].stages) * 1e9,
                     }
                 )
                 log(
@@ -472,7 +487,7 @@ def run_benchmark(
     x0g = jnp.asarray(x0_all[:Bg])
     gradients = {}
     for m, (n, _, _) in matched.items():
-        cfg = ro.RolloutConfig(n_steps=n, method=m)
+        cfg = integrator_config(m, n)
 
         def loss(K_, cfg=cfg):
             s = ro.rollout_batch(P, ref, K_, x0g, cfg=cfg, save="summary")
@@ -508,10 +523,10 @@ def run_benchmark(
     if with_peers:
         log("peers on one pinned core (diffrax, numba) ...")
 
-        m_top, n_top = top["method"], top["steps"]
+        m_top, n_top = top["integrator"], top["steps"]
 
         def ours(x0s):
-            cfg = ro.RolloutConfig(n_steps=n_top, method=m_top)
+            cfg = integrator_config(m_top, n_top)
             s = ro.rollout_batch(P, ref, Kj, jnp.asarray(x0s), cfg=cfg, save="summary")
             return np.asarray(s.x_final)
 
@@ -524,7 +539,7 @@ def run_benchmark(
             x_tight=x_tight,
             target_error=err_scipy,
             ours=ours,
-            ours_evals=TABLEAUX[m_top].stages * n_top,
+            ours_evals=TABLEAUX[INTEGRATORS[m_top][0]].stages * n_top,
             rk4_ladder=STEP_LADDER,
             batches=(1024,) if quick else (1024, 8192),
             repeats=3 if quick else 7,
@@ -569,9 +584,12 @@ def run_benchmark(
         },
         "rows": rows,
         "speedup_vs_scipy": top["rollouts_per_s"] / rate_scipy,
-        "best": {k: top[k] for k in ("name", "method", "batch", "steps", "rollouts_per_s")},
+        "best": {
+            k: top[k]
+            for k in ("name", "method", "integrator", "grading", "batch", "steps", "rollouts_per_s")
+        },
         "speedup_vs_scipy_all_devices": best_all / rate_scipy,
-        "gradient": gradients[top["method"]],
+        "gradient": gradients[top["integrator"]],
         "gradients": gradients,
         "breakdown": bd,
         "notes": notes,
