@@ -55,12 +55,20 @@ def _materialised_one(x):
     return 1.0 + 0.0 * x
 
 
+@jax.custom_jvp
 def materialise(x):
     """x itself (exactly, for finite x), computed once: XLA keeps the result of the division by
     an exact runtime 1 in memory instead of re-deriving x inside every consumer fusion (see
     the module docstring). Used on the field's outputs of each Runge–Kutta stage, which the
     later stages combine many times. Non-finite x gives NaN."""
     return x / _materialised_one(x)
+
+
+@materialise.defjvp
+def _materialise_jvp(primals, tangents):
+    # the identity's derivative (the division by an exact 1 is not differentiated)
+    (x,), (dx,) = primals, tangents
+    return materialise(x), dx
 
 
 def _sincos(x):

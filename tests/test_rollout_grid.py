@@ -1,5 +1,6 @@
 """The graded rollout grid and the 5th-order tableaux (docs/performance.md)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -70,3 +71,22 @@ def test_fifth_order_tableaux_converge_at_order_five(tab):
 
     e1, e2 = solve(8), solve(16)
     assert 2**4.5 < e1 / e2 < 2**5.8
+
+
+def test_dop853_graded_gradient_matches_finite_differences(ref):
+    """d x(T) / dK through the graded DOP853 rollout (reverse mode, with the materialised stage
+    derivatives) against central differences of the same rollout."""
+    P = model.DEFAULT_PARAMS
+    K = jnp.asarray(bm.design_gain("h2-sampling", ref))
+    x0 = ro.initial_state(ref, jnp.array([0.05, -0.05]))
+    cfg = ro.RolloutConfig(n_steps=16, method="dop853", grading=5.0)
+
+    def f(k):
+        return ro.rollout(P, ref, k, x0, cfg=cfg, save="summary").x_final[0]
+
+    g = np.asarray(jax.grad(f)(K))
+    for i in range(4):
+        step = 1e-6 * abs(float(K[i]))
+        e = jnp.zeros(4).at[i].set(step)
+        fd = (float(f(K + e)) - float(f(K - e))) / (2 * step)
+        np.testing.assert_allclose(g[i], fd, rtol=1e-5, atol=1e-12)
