@@ -606,13 +606,16 @@ def run_benchmark(
 
 
 def write_markdown(res: dict, path) -> None:
-    b = res["baseline"]
+    """DIR/benchmark.md: the summary, the rows, the step ladder, the breakdown, the peers."""
+    b, machine = res["baseline"], res["machine"]
+    case = (
+        f"Design {res['design']}, no saturation, velocity errors δ uniform in ±20% (flag-free "
+        f"draws), default parameters; {machine['cpus']} CPU core(s), {machine['platform']}."
+    )
     lines = [
         "# Rollout throughput: batched JAX rollout against one-at-a-time scipy RK45",
         "",
-        f"Design {res['design']}, no saturation, velocity errors δ uniform in ±20% "
-        f"(flag-free draws), default parameters; {res['machine']['cpus']} CPU core(s), "
-        f"{res['machine']['platform']}.",
+        case,
         "",
         f"- scipy baseline: `solve_ivp` RK45, rtol {b['rtol']:g}, atol {b['atol']:g}: "
         f"{1 / b['seconds_per_trajectory']:.1f} rollouts/s (mean {b['mean_nfev']:.0f} RHS "
