@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 import jaxacro
+from jaxacro import distributed as dist
 from jaxacro.errors import InputError, JaxacroError
 from jaxacro.model import DEFAULT_PARAMS, Params
 
@@ -151,6 +152,24 @@ def check_delta(delta, option: str = "--delta") -> tuple[float, float]:
     if d == (0.0, 0.0):
         raise InputError(f"{option} 0 0 gives no initial error (the error ratio is undefined)")
     return d
+
+
+def parser(
+    command: str, doc: str | None, quick: str | None = None, params: bool = False
+) -> argparse.ArgumentParser:
+    """The parser of ``python -m COMMAND``: the module docstring ``doc`` as its description
+    (verbatim), then the flags the scripts share, in this order: ``--quick`` (with ``quick`` as
+    its help) where ``quick`` is given, ``--params FILE`` where ``params``."""
+    ap = argparse.ArgumentParser(
+        prog=f"python -m {command}",
+        description=doc,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    if quick is not None:
+        ap.add_argument("--quick", action="store_true", help=quick)
+    if params:
+        add_params_argument(ap)
+    return ap
 
 
 def add_delta_argument(parser: argparse.ArgumentParser, default=(0.2, 0.2)) -> None:
@@ -454,6 +473,8 @@ def out_dir(
     claimed by this process (a job running its sub-experiments into one folder) is joined.
     """
     out = check_out(path, option)
+    if os.environ.get(dist.ENV_PROCESS_ID, "0") != "0":
+        return out  # a sweep over several processes: process 0 claims and writes the folder
     key = out.resolve()
     if key in _FOLDERS:
         return out

@@ -713,6 +713,143 @@ class Projection(NamedTuple):
     extra: dict | None = None
 
 
+def _trace_free_basis() -> np.ndarray:
+    """(9, 4, 4) a basis of the symmetric 4×4 matrices with zero trace: E_ij + E_ji (i < j) and
+    E_kk − E_33 (k < 3). Q̃ = I + Σ_k x_k S_k has trace 4 for every x."""
+    S = []
+    for i, j in zip(*np.triu_indices(4, 1), strict=True):
+        E = np.zeros((4, 4))
+        E[i, j] = E[j, i] = 1.0
+        S.append(E)
+    for k in range(3):
+        E = np.zeros((4, 4))
+        E[k, k], E[3, 3] = 1.0, -1.0
+        S.append(E)
+    return np.array(S)
+
+
+_S9 = _trace_free_basis()
+
+
+def _coords(Qt, Yh) -> np.ndarray:
+    """(Q̃, Ŷ) → x (13,) with Q̃ = I + Σ_k x_k S_k (the trace-4 part of Q̃) and Ŷ = x[9:]."""
+    Qt = np.asarray(Qt, dtype=np.float64)
+    off = Qt[np.triu_indices(4, 1)]
+    return np.concatenate([off, np.diag(Qt)[:3] - 1.0, np.asarray(Yh, dtype=np.float64).ravel()])
+
+
+def _projection_blocks(At, Bt, margin: float, q_min: float):
+    """The projection's LMIs as F(x) = F0 + Σ_k x_k F_k ⪰ 0 in x (13,) of :func:`_coords`.
+
+    Blocks 0..m−1: F_i = −(Ã_iQ̃ + rB̃Ŷ + (·)ᵀ + γQ̃) for the vertices; block m: Q̃ − q_min I.
+    Args: At (m, 4, 4) = Ã_i; Bt (4,) = r·B̃; margin γ; q_min.
+    Returns: F0 (m + 1, 4, 4), Fk (m + 1, 13, 4, 4).
+    """
+    S = _S9
+    m = At.shape[0]
+    Fk = np.empty((m + 1, 13, 4, 4))
+    AS = At[:, None] @ S[None]  # (m, 9, 4, 4)
+    Fk[:m, :9] = -(AS + np.swapaxes(AS, -1, -2) + margin * S[None])
+    BE = Bt[None, :, None] * np.eye(4)[:, None, :]  # (4 [j], 4, 4): r B̃ e_jᵀ
+    Fk[:m, 9:] = -(BE + np.swapaxes(BE, -1, -2))[None]
+    Fk[m, :9], Fk[m, 9:] = S, 0.0
+    AI = At + np.swapaxes(At, -1, -2) + margin * np.eye(4)[None]
+    F0 = np.concatenate([-AI, ((1.0 - q_min) * np.eye(4))[None]])
+    return F0, Fk
+
+
+def _projection_objective(kt):
+    """f(x) = (e0 + J x) G (e0 + J x)ᵀ with e0 + J x = Ŷ − k_t Q̃: (J (4, 13), e0 (4,))."""
+    kt = np.asarray(kt, dtype=np.float64).reshape(4)
+    return np.concatenate([-(kt @ _S9).T, np.eye(4)], axis=1), -kt
+
+
+def _polish_projection(F0, Fk, J, e0, G, x_c, x_0, gap_rel: float = 1e-6, max_newton: int = 30):
+    """The projection's optimum to high accuracy: barrier path following, exact Newton steps.
+
+    In x (13,) of :func:`_coords` (the trace equality eliminated) the projection of
+    :class:`Projector` is: minimise f(x) = (Ŷ − k_t Q̃) G (Ŷ − k_t Q̃)ᵀ (G = N Nᵀ) subject to
+    F_i(x) ≻ 0 (:func:`_projection_blocks`, all affine in x). For t increasing tenfold, damped
+    Newton steps minimise t·f/f_c − Σ log det F(x), from the interior-point answer x_c (moved
+    towards the strictly feasible start x_0 if it is not strictly feasible), docs/method.md §9;
+    stops when the duality-gap bound ν/t (ν = 4 per block) is below ``gap_rel`` or at the
+    rounding floor. All in numpy: the gradient is −Σ tr(F⁻¹F_k), the Hessian
+    Σ tr(F⁻¹F_kF⁻¹F_l) (Cholesky-whitened).
+
+    Args: F0, Fk of :func:`_projection_blocks` (any subset of the blocks); J, e0 of
+      :func:`_projection_objective`; G (4, 4); x_c, x_0 (13,). Returns: x (13,), or None if
+      no strictly feasible start is found or the objective does not decrease (then the caller
+      keeps x_c).
+    """
+    m = F0.shape[0] - 1
+    H_f = 2.0 * J.T @ G @ J
+
+    def fval(x):
+        e = e0 + J @ x
+        return float(e @ G @ e)
+
+    def chol(x):
+        F = F0 + np.einsum("k,mkij->mij", x, Fk)
+        try:
+            return np.linalg.cholesky(F)
+        except np.linalg.LinAlgError:
+            return None
+
+    x = None
+    for lam in (0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 0.5):
+        xs = (1.0 - lam) * x_c + lam * x_0
+        if chol(xs) is not None:
+            x = xs
+            break
+    if x is None:
+        return None
+    fs = max(fval(x_c), 1e-300)
+    nu = 4.0 * (m + 1)
+
+    def newton(x, t):
+        """The Newton step of t·f/f_s + φ at x and its squared decrement (t None: the t of
+        the central point nearest x, least squares in the metric of φ's Hessian)."""
+        Li = np.linalg.inv(chol(x))
+        W = (Li[:, None] @ Fk @ np.swapaxes(Li, -1, -2)[:, None]).reshape(m + 1, 13, 16)
+        g_f, g_b = 2.0 * J.T @ G @ (e0 + J @ x) / fs, -np.einsum("mkii->k", W.reshape(-1, 13, 4, 4))
+        Wk = W.transpose(1, 0, 2).reshape(13, -1)
+        H_b = Wk @ Wk.T
+        if t is None:
+            u, w = np.linalg.solve(H_b, g_f), np.linalg.solve(H_b, g_b)
+            return max(-float(g_f @ w) / float(g_f @ u), nu)
+        g = t * g_f + g_b
+        dx = -np.linalg.solve(t * H_f / fs + H_b, g)
+        return dx, float(-g @ dx)
+
+    def path(x):
+        t = newton(x, None)
+        while True:
+            last = np.inf
+            for _ in range(max_newton):  # damped Newton: stays feasible (self-concordance)
+                dx, lam2 = newton(x, t)
+                if not np.isfinite(lam2):
+                    return x
+                if lam2 < 1e-8 or (lam2 < 1e-3 and lam2 >= last):  # centred, or rounding
+                    break
+                xn = x + dx / (1.0 + np.sqrt(lam2))
+                if chol(xn) is None:  # rounding at the boundary: keep the last iterate
+                    return x
+                x, last = xn, lam2
+            if nu / t < gap_rel:
+                return x
+            t *= 10.0
+
+    try:
+        x = path(x)
+    except np.linalg.LinAlgError:
+        return None
+    return x if fval(x) <= fs * (1.0 + 1e-6) else None
+
+
+POLISH_BELOW = 1e-6
+"""A projection that moves the target by less than this (‖(K − K_t) ⊘ K₀‖) is not polished: the
+target is then certified by some Q and is its own projection, which the SDP finds to ~1e-9."""
+
 ExtraConstraints = Callable[[cp.Variable, cp.Variable, Basis], Sequence[cp.Constraint]]
 
 
@@ -746,6 +883,13 @@ class Projector:
       solver_opts: CLARABEL settings (default :data:`CLARABEL_OPTS`).
       extra: a hook ``extra(Qt, Yh, basis) -> [constraints]`` adding convex constraints in the
         scaled variables (they must be DPP; they may hold their own cvxpy Parameters).
+      polish: refine CLARABEL's answer to the exact optimum by barrier path following
+        (:func:`_polish_projection`, docs/method.md §9): the objective is flat in K, so the
+        interior-point answer fixes K only to ~1e-4 relative, the polished one to ~1e-8.
+        Targets moved by less than :data:`POLISH_BELOW` are not polished. Not with ``extra``.
+      capacity: None, or the number of vertex slots (≥ m): the vertex matrices become cvxpy
+        Parameters, so :meth:`set_vertices` swaps the vertices without recompiling (unused
+        slots repeat vertices); the working-set projector of ``jaxacro.activeset`` uses it.
     """
 
     def __init__(
@@ -758,9 +902,14 @@ class Projector:
         samples=None,
         solver_opts: dict | None = None,
         extra: ExtraConstraints | None = None,
+        polish: bool = False,
+        capacity: int | None = None,
     ):
         A_all = _vertex_matrices(vertices)
         self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+        if capacity is not None and not A_all.shape[0] <= capacity:
+            raise InputError(f"capacity {capacity} is below the {A_all.shape[0]} vertices")
+        self.capacity = capacity
         if not margin > 0:
             raise InputError(f"margin must be positive, got {margin}")
         if not q_min > 0:
@@ -781,8 +930,18 @@ class Projector:
         Yh = cp.Variable((1, 4), name="Yh")
         kt = cp.Parameter((1, 4), name="kt")  # K_t T / r
         cons = [Qt >> self.q_min * np.eye(4), cp.trace(Qt) == 4.0]
-        cons += vertex_lmis(A_all, self.basis, Qt, Yh, decay=self.margin)
+        if capacity is None:
+            cons += vertex_lmis(A_all, self.basis, Qt, Yh, decay=self.margin)
+        else:  # the vertex matrices Ã_i as Parameters: new vertices without recompiling
+            self._slots = [cp.Parameter((4, 4)) for _ in range(capacity)]
+            Bt = (B_ERR / d[:, None]) * r  # r T⁻¹B
+            for At in self._slots:
+                L = At @ Qt + Bt @ Yh
+                cons.append(L + L.T + self.margin * Qt << 0)
         self.has_extra = extra is not None
+        if polish and extra is not None:
+            raise InputError("polish is for the projection without extra constraints")
+        self.polish = bool(polish)
         if extra is not None:
             cons += list(extra(Qt, Yh, self.basis))
         # (Y − K_t Q) N with Y − K_t Q = r (Ŷ − k_t Q̃) T and N = Q0⁻¹ diag(1/|K0|)
@@ -790,6 +949,8 @@ class Projector:
         N = np.linalg.inv(Qt0) @ np.diag(1.0 / (d * np.abs(self.K0)))
         N *= r
         obj = cp.sum_squares((Yh - kt @ Qt) @ N)
+        self._G, self._x0 = N @ N.T, _coords(Qt0, Y0 / d / r)
+        self._set_blocks(A_all)
         self._Qt, self._Yh, self._kt = Qt, Yh, kt
         self._prob = cp.Problem(cp.Minimize(obj), cons)
         self._extra_vars = [v for v in self._prob.variables() if v.id not in (Qt.id, Yh.id)]
@@ -797,6 +958,26 @@ class Projector:
             raise InputError("the projection SDP is not DPP (check the extra constraints)")
         self.build_s = time.perf_counter() - t0
         self.n_solves = 0
+
+    def _set_blocks(self, A_all) -> None:
+        d, r = self.basis
+        At = self.basis.similar(A_all)
+        self._A = A_all
+        self._F0, self._Fk = _projection_blocks(At, r * B_ERR[:, 0] / d, self.margin, self.q_min)
+        if self.capacity is not None:  # unused slots repeat the vertices (the same LMIs)
+            for i, slot in enumerate(self._slots):
+                slot.value = At[i % At.shape[0]]
+
+    def set_vertices(self, vertices) -> None:
+        """New vertices (m ≤ capacity, 3) for a projector built with ``capacity``: the next
+        :meth:`project` re-solves without recompiling."""
+        if self.capacity is None:
+            raise InputError("set_vertices needs a projector built with a capacity")
+        A_all = _vertex_matrices(vertices)
+        if A_all.shape[0] > self.capacity:
+            raise InputError(f"{A_all.shape[0]} vertices exceed the capacity {self.capacity}")
+        self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+        self._set_blocks(A_all)
 
     def lmi_slack(self, K, Q) -> float:
         """−max_i λ_max(P^{-½}(A_clᵀP + PA_cl + γP)P^{-½}) with P = Q⁻¹ and A_cl = A_i + BK,
@@ -836,7 +1017,34 @@ class Projector:
         Kn = np.linalg.solve(Qn, Yn)
         dist = float(np.linalg.norm((Kn - K_t) / self.K0))
         extra = {v.name(): np.array(v.value, dtype=np.float64) for v in self._extra_vars}
-        return Projection(Kn, Qn, True, solve_s, dist, status, extra)
+        res = Projection(Kn, Qn, True, solve_s, dist, status, extra)
+        if self.polish:
+            res = self.refine(K_t, res)
+            res = res._replace(solve_s=time.perf_counter() - t0)
+        return res
+
+    def refine(self, K_t, p: Projection) -> Projection:
+        """``p`` (an answer of this projector's SDP for the target K_t) refined to the exact
+        optimum by :func:`_polish_projection`; ``p`` itself if it moved the target by less
+        than :data:`POLISH_BELOW`, if no strictly feasible start is found or if the refinement
+        does not lower the objective. Not with extra constraints."""
+        if self.has_extra:
+            raise InputError("refine is for the projection without extra constraints")
+        K_t = np.asarray(K_t, dtype=np.float64).reshape(4)
+        if p.distance <= POLISH_BELOW:
+            return p
+        d, r = self.basis
+        J, e0 = _projection_objective(K_t * d / r)
+        x_c = _coords(*self.basis.to_scaled(p.Q, p.K @ p.Q))
+        x = _polish_projection(self._F0, self._Fk, J, e0, self._G, x_c, self._x0)
+        return p if x is None else self._answer(K_t, x, p.status, p.extra, p.solve_s)
+
+    def _answer(self, K_t, x, status: Status, extra=None, solve_s: float = 0.0) -> Projection:
+        """The :class:`Projection` of the point x (13,) of :func:`_coords`."""
+        Q, Y = self.basis.from_scaled(np.eye(4) + np.tensordot(x[:9], _S9, 1), x[9:])
+        K = np.linalg.solve(Q, Y)
+        dist = float(np.linalg.norm((K - K_t) / self.K0))
+        return Projection(K, Q, True, solve_s, dist, status, extra)
 
     def certify(self, K, Q) -> Certificate:
         """Independent certificate (numpy) of K with P = Q⁻¹: :func:`certify` on the vertices

@@ -4,6 +4,7 @@ conservation-law impact map, the reference ODE integrated alongside); Monte-Carl
 reproducible for a seed; bad input → one line, exit status 2."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,15 +13,16 @@ import jax
 import numpy as np
 import pytest
 import walker_physics as wp
+from run_cli import run_command
 from scipy.integrate import solve_ivp
 
 from experiments import walk as exp
 from experiments.common import walk as W
 from jaxacro import coords
+from jaxacro import distributed as dist
 from jaxacro import gait as G
 from jaxacro.walker import Walker
 
-ROOT = Path(__file__).resolve().parents[1]
 N_STEPS = 5
 MC_N = 16
 SEED = 3
@@ -78,16 +80,7 @@ def _independent_walk(d, K, delta, u_max, n_steps):
     x_ref0 = np.asarray(d["gait"]["x0"])
     c = np.asarray(d["gait"]["w_coeffs"])
     T = d["gait"]["T"]
-    to_xi = jax.jit(lambda x: coords.to_xi(w, x))
-    u = np.inf if u_max is None else u_max
-
-    def f(t, z):
-        x, xr = z[:4], z[4:]
-        wt = sum(ck * t**k for k, ck in enumerate(c))
-        e = np.asarray(to_xi(x)) - np.asarray(to_xi(xr))
-        tau = float(np.clip(wp.tau_for_w(w, x, wt + K @ e), -u, u))
-        tau_r = wp.tau_for_w(w, xr, wt)
-        return np.concatenate([x[2:], wp.ddq(w, x, tau), xr[2:], wp.ddq(w, xr, tau_r)])
+    f = wp.tracking_field(w, c, K, jax.jit(lambda x: coords.to_xi(w, x)), u_max)
 
     def ahead(t, z):
         return np.sin(z[0]) + np.sin(z[0] + z[1])
@@ -165,12 +158,26 @@ def test_montecarlo_statistics_reproducible_for_a_seed(run):
     [(["--mismatch", "50"], "--mismatch"), (["--design", "nope"], "unknown design")],
 )
 def test_bad_input_is_one_line_and_status_2(tmp_path, args, what):
-    r = subprocess.run(
-        [sys.executable, "-m", "experiments.walk", *args, "--out", str(tmp_path / "o")],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 2, r.stderr
-    assert r.stderr.strip().count("\n") == 0 and what in r.stderr
+    code, stderr = run_command("walk", [*args, "--out", str(tmp_path / "o")])
+    assert code == 2, stderr
+    assert stderr.strip().count("\n") == 0 and what in stderr
+
+
+def test_two_processes_walk_the_starts_of_one(run, tmp_path):
+    """--processes 2 (jax.distributed, two local CPU processes, each walking its block of the
+    Monte-Carlo starts) writes the walk.json of the one-process run: every statistic equal."""
+    _, one = run
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root), JAX_PLATFORMS="cpu")
+    for k in (dist.ENV_COORDINATOR, dist.ENV_NUM_PROCESSES, dist.ENV_PROCESS_ID):
+        env.pop(k, None)
+    argv = ["--quick", "--design", "h2-box", "--steps", str(N_STEPS), "--mc-n", str(MC_N)]
+    argv += ["--seed", str(SEED), "--processes", "2", "--out", str(tmp_path / "two")]
+    cmd = [sys.executable, "-m", "experiments.walk", *argv]
+    proc = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    two = json.loads((tmp_path / "two" / "walk.json").read_text())
+    assert one["processes"] == 1 and two["processes"] == 2
+    assert two["designs"] == one["designs"] and two["nominal"] == one["nominal"]
+    hist = one["designs"]["h2-box"]["montecarlo"]["by_u_max"]["none"]["steps_hist"]
+    assert sum(hist) == MC_N
