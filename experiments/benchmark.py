@@ -60,7 +60,6 @@ if __name__ == "__main__" and "host_platform_device_count" not in os.environ.get
         f"device_count={os.cpu_count() or 1}"
     ).strip()
 
-import argparse  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
@@ -675,12 +674,7 @@ def write_markdown(res: dict, path) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.benchmark",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--quick", action="store_true", help="smoke run (under about a minute)")
+    parser = cli.parser("experiments.benchmark", __doc__, quick="smoke run (under about a minute)")
     parser.add_argument("--design", default="h2-sampling", help="design whose gain is used")
     parser.add_argument(
         "--seed", type=cli.nonnegative_int, default=0, help="seed of the initial errors"

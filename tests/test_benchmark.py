@@ -8,8 +8,9 @@ from experiments import benchmark as bm
 from jaxacro import reference as R
 from jaxacro import rollout as ro
 from jaxacro.model import DEFAULT_PARAMS
+from tests.table1_gains import GAINS
 
-K_TEST = np.array([-3345.15468392, -2005.93546863, -296.54269549, -24.37386805])
+K_TEST = np.asarray(GAINS["h2-sampling"])
 
 
 @pytest.fixture(scope="module")
