@@ -10,6 +10,10 @@ Why this exists (measured with ``experiments.benchmark``, see its breakdown):
   *expensive*, so XLA materialises it once instead (``lax.optimization_barrier`` does not help:
   the CPU pipeline removes barriers before fusion). This halves the cost of a stage.
 
+Per backend: the polynomials are used where JAX's default backend is the CPU; on a GPU or TPU
+the backend's own sin, cos and arctan (``use_polynomials``, chosen at trace time; the
+environment variable JAXACRO_FASTMATH=poly|native forces one).
+
 Accuracy (``tests/test_fastmath.py``): under ``jit``, sincos within 4e-16 of ``numpy`` for
 |x| ≤ 1e3 and arctan within 2 ulp; a non-finite argument gives NaN (1 + 0·x is NaN there).
 The two-part π of the reduction has a full-precision high part, so k·π_hi is exact only for
@@ -27,11 +31,14 @@ Methods:
 from __future__ import annotations
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
 
-__all__ = ["sincos", "arctan", "materialise"]
+from .errors import InputError
+
+__all__ = ["sincos", "arctan", "materialise", "use_polynomials", "ENV_CHOICE"]
 
 _PI_HI = 3.141592653589793
 _PI_LO = 1.2246467991473532e-16  # π − _PI_HI
@@ -41,6 +48,22 @@ _ATAN_C = tuple((-1.0) ** j / (2 * j + 1) for j in range(1, 20))  # t³ … t³�
 _TAN_PI_8 = 0.41421356237309503
 _TAN_3PI_8 = 2.414213562373095
 _PIO4 = math.pi / 4
+
+
+# Chosen per backend, at trace time: the polynomials on XLA:CPU (where they are faster, see
+# above); elsewhere (GPU, TPU) the backend's own sin, cos and arctan, and ``materialise`` is the
+# identity. JAXACRO_FASTMATH=poly or native forces one choice (tests, measurements); a function
+# already compiled keeps the choice it was traced with.
+ENV_CHOICE = "JAXACRO_FASTMATH"
+
+
+def use_polynomials() -> bool:
+    """Whether the polynomials are used: JAXACRO_FASTMATH (auto | poly | native; default auto,
+    i.e. the polynomials exactly when JAX's default backend is the CPU)."""
+    choice = os.environ.get(ENV_CHOICE, "auto")
+    if choice not in ("auto", "poly", "native"):
+        raise InputError(f"{ENV_CHOICE} must be auto, poly or native, got {choice!r}")
+    return jax.default_backend() == "cpu" if choice == "auto" else choice == "poly"
 
 
 def _horner(z, coeffs):
@@ -61,7 +84,7 @@ def materialise(x):
     an exact runtime 1 in memory instead of re-deriving x inside every consumer fusion (see
     the module docstring). Used on the field's outputs of each Runge–Kutta stage, which the
     later stages combine many times. Non-finite x gives NaN."""
-    return x / _materialised_one(x)
+    return x / _materialised_one(x) if use_polynomials() else x
 
 
 @materialise.defjvp
@@ -72,6 +95,8 @@ def _materialise_jvp(primals, tangents):
 
 
 def _sincos(x):
+    if not use_polynomials():
+        return jnp.sin(x), jnp.cos(x)
     k = jnp.floor(x * (1 / math.pi) + 0.5)
     r = (x - k * _PI_HI) - k * _PI_LO  # r ∈ [−π/2, π/2], x = r + kπ
     r2 = r * r
@@ -105,6 +130,8 @@ def _sincos_jvp(primals, tangents):
 
 
 def _arctan(z):
+    if not use_polynomials():
+        return jnp.arctan(z)
     a = jnp.abs(z)
     mid = a > _TAN_PI_8
     big = a > _TAN_3PI_8

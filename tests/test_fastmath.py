@@ -3,8 +3,10 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxacro import fastmath
+from jaxacro.errors import InputError
 
 
 def test_sincos_matches_numpy():
@@ -36,3 +38,28 @@ def test_fastmath_derivatives_are_exact():
     np.testing.assert_allclose(ds, np.cos(x), rtol=0, atol=1e-15)
     np.testing.assert_allclose(dc, -np.sin(x), rtol=0, atol=1e-15)
     np.testing.assert_allclose(da, 1 / (1 + np.asarray(x) ** 2), rtol=1e-15)
+
+
+def test_chosen_per_backend(monkeypatch):
+    """Off the CPU (forced here with JAXACRO_FASTMATH=native) sincos and arctan are the
+    backend's own functions and materialise is the identity; on the CPU the polynomials. Fresh
+    lambdas: each choice is traced anew, and the caches are cleared after."""
+    x = jnp.linspace(-20.0, 20.0, 1001)
+    assert fastmath.use_polynomials() == (jax.default_backend() == "cpu")
+    try:
+        for choice in ("native", "poly"):
+            monkeypatch.setenv(fastmath.ENV_CHOICE, choice)
+            hlo = jax.jit(lambda v: fastmath.sincos(v)).lower(x).as_text()
+            assert ("sine" in hlo) == (choice == "native")
+            s, c = jax.jit(lambda v: fastmath.sincos(v))(x)
+            a = jax.jit(lambda v: fastmath.arctan(v))(x)
+            m = jax.jit(lambda v: fastmath.materialise(v))(x)
+            np.testing.assert_allclose(s, np.sin(x), rtol=0, atol=4e-16)
+            np.testing.assert_allclose(c, np.cos(x), rtol=0, atol=4e-16)
+            np.testing.assert_allclose(a, np.arctan(x), rtol=5e-16, atol=0)
+            np.testing.assert_array_equal(m, x)
+        monkeypatch.setenv(fastmath.ENV_CHOICE, "fast")
+        with pytest.raises(InputError, match="JAXACRO_FASTMATH"):
+            fastmath.use_polynomials()
+    finally:
+        jax.clear_caches()
