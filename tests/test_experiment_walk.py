@@ -4,10 +4,6 @@ conservation-law impact map, the reference ODE integrated alongside); Monte-Carl
 reproducible for a seed; bad input → one line, exit status 2."""
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -19,7 +15,6 @@ from scipy.integrate import solve_ivp
 from experiments import walk as exp
 from experiments.common import walk as W
 from jaxacro import coords
-from jaxacro import distributed as dist
 from jaxacro import gait as G
 from jaxacro.walker import Walker
 
@@ -163,21 +158,35 @@ def test_bad_input_is_one_line_and_status_2(tmp_path, args, what):
     assert stderr.strip().count("\n") == 0 and what in stderr
 
 
-def test_two_processes_walk_the_starts_of_one(run, tmp_path):
-    """--processes 2 (jax.distributed, two local CPU processes, each walking its block of the
-    Monte-Carlo starts) writes the walk.json of the one-process run: every statistic equal."""
-    _, one = run
-    root = Path(__file__).resolve().parents[1]
-    env = dict(os.environ, PYTHONPATH=str(root), JAX_PLATFORMS="cpu")
-    for k in (dist.ENV_COORDINATOR, dist.ENV_NUM_PROCESSES, dist.ENV_PROCESS_ID):
-        env.pop(k, None)
-    argv = ["--quick", "--design", "h2-box", "--steps", str(N_STEPS), "--mc-n", str(MC_N)]
-    argv += ["--seed", str(SEED), "--processes", "2", "--out", str(tmp_path / "two")]
-    cmd = [sys.executable, "-m", "experiments.walk", *argv]
-    proc = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=400)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    two = json.loads((tmp_path / "two" / "walk.json").read_text())
-    assert one["processes"] == 1 and two["processes"] == 2
-    assert two["designs"] == one["designs"] and two["nominal"] == one["nominal"]
-    hist = one["designs"]["h2-box"]["montecarlo"]["by_u_max"]["none"]["steps_hist"]
-    assert sum(hist) == MC_N
+def _as_two_processes(fn, n):
+    """``distributed.map_sharded`` as two processes would run it: two blocks of the padded
+    batch (the padding rows repeat row n − 1, as ``shard_rows`` pads), each walked alone."""
+    half = -(-n // 2)
+    blocks = [np.minimum(np.arange(lo, lo + half), n - 1) for lo in (0, half)]
+    outs = [fn(b) for b in blocks]
+    return tuple(np.concatenate([o[i] for o in outs])[:n] for i in range(len(outs[0])))
+
+
+def test_walking_sweep_split_over_processes_is_that_of_one(run, monkeypatch):
+    """The walking Monte-Carlo (``--processes N``) split by rows into two blocks, each walked
+    in its own padded chunks, merges into the one-process outcomes: the same steps survived
+    and flags, the states and times to rounding. (The launch and the cross-process gather are
+    those of tests/test_distributed.py.)"""
+    _, d = run
+    g = W.default_gait(d["config"]["gait_n"])
+    K = np.asarray(d["designs"]["h2-box"]["K"])
+    n, chunk = 13, 16  # odd n: the second block is padded; chunk 16 as in the fixture's sweep
+    sample = W.MC.draw(n, SEED, dq_span=W.MC_SPAN, mismatch=0.0)
+    rel = sample.plant_rel[:, : len(W.PLANT_FIELDS)]
+    args = (g, K, sample, rel, 0.0, 10.0, N_STEPS, d["config"]["n_per_step"], chunk)
+    one = W._mc(*args)
+    monkeypatch.setattr(W.dist, "map_sharded", _as_two_processes)
+    two = W._mc(*args)
+    assert sorted(two) == sorted(one)
+    for k in ("steps_survived", "completed", "flags"):
+        np.testing.assert_array_equal(two[k], one[k], err_msg=k)
+    # a row's last bits depend on its place in the compiled batch (XLA's vectorised loops):
+    # the located touchdown times differ by a few ulp, so the floats agree to rounding
+    for k in ("x_plus", "peak_tau", "t_touchdown"):
+        np.testing.assert_allclose(two[k], one[k], rtol=1e-12, atol=1e-14, err_msg=k)
+    assert len(set(one["steps_survived"].tolist())) > 1  # some fall, some walk: not degenerate

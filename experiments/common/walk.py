@@ -306,8 +306,8 @@ def _mc(g, K, sample, rel, mismatch, u, N, nps, chunk) -> dict:
     """The sweep in fixed-size chunks (the last one padded): one compiled shape.
 
     The rows are split over all processes (``jaxacro.distributed.map_sharded``, docs/
-    distributed.md §1): each process walks its block in the same chunks, and the merged
-    per-start outcomes are those of one process, on every process.
+    distributed.md §1): each process walks its block in the same chunks; the merged per-start
+    outcomes, on every process, are those of one process (floats to rounding).
     """
     x0s = initial_states(g, sample.delta_dq)
     keys = []
