@@ -29,30 +29,24 @@ def _scipy_walk(g, K, x0, u_max, n_steps):
     the touchdown event; the controller on a clock restarted at every impact."""
     w, c = g.walker, np.asarray(g.w_coeffs)
     to_xi = jax.jit(lambda x: coords.to_xi(w, x))
-    xi_ref = jax.jit(lambda t: G.gait_xi(g, t))
-    u = np.inf if u_max is None else u_max
+    f = wp.tracking_field(w, c, K, to_xi, u_max)  # z = (x, x_ref): the reference alongside
 
-    def f(t, x):
-        e = np.asarray(to_xi(x)) - np.asarray(xi_ref(t))
-        wt = sum(ck * t**k for k, ck in enumerate(c)) + K @ e
-        tau = float(np.clip(wp.tau_for_w(w, x, wt), -u, u))
-        return np.concatenate([x[2:], wp.ddq(w, x, tau)])
+    def ahead(t, z):
+        return np.sin(z[0]) + np.sin(z[0] + z[1])
 
-    def ahead(t, x):
-        return np.sin(x[0]) + np.sin(x[0] + x[1])
-
-    def height(t, x):
-        return np.cos(x[0]) + np.cos(x[0] + x[1])
+    def height(t, z):
+        return np.cos(z[0]) + np.cos(z[0] + z[1])
 
     ahead.terminal, ahead.direction = True, 1
     height.terminal, height.direction = True, -1
     tol = dict(method="DOP853", rtol=1e-11, atol=1e-11)
     xs, tcs = [np.asarray(x0, dtype=float)], []
     for _ in range(n_steps):
-        a = solve_ivp(f, (0.0, 1.5 * g.T), xs[-1], events=ahead, **tol)
+        z0 = np.concatenate([xs[-1], np.asarray(g.x0)])  # the clock and x_ref restart
+        a = solve_ivp(f, (0.0, 1.5 * g.T), z0, events=ahead, **tol)
         b = solve_ivp(f, (a.t[-1], 1.5 * g.T), a.y[:, -1], events=height, **tol)
         tcs.append(b.t_events[0][0])
-        xs.append(wp.impact_conservation(w, b.y_events[0][0]))
+        xs.append(wp.impact_conservation(w, b.y_events[0][0][:4]))
     return np.array(xs), np.array(tcs)
 
 
@@ -101,13 +95,7 @@ def test_single_step_rollout_tracks_the_gait_signal(setup):
         x0 = np.asarray(g.x0) * np.array([1, 1, 1 + d, 1 - d])
         tr = ro.rollout(g.walker, sig, K, jnp.asarray(x0), cfg=cfg)
         w, c = g.walker, np.asarray(g.w_coeffs)
-        to_xi = jax.jit(lambda x: coords.to_xi(w, x))
-        xi_ref = jax.jit(lambda t: G.gait_xi(g, t))
-
-        def f(t, x):
-            e = np.asarray(to_xi(x)) - np.asarray(xi_ref(t))
-            wt = sum(ck * t**k for k, ck in enumerate(c)) + K @ e
-            return np.concatenate([x[2:], wp.ddq(w, x, wp.tau_for_w(w, x, wt))])
-
-        sol = solve_ivp(f, (0.0, g.T), x0, method="DOP853", rtol=1e-11, atol=1e-11)
-        np.testing.assert_allclose(np.asarray(tr.x[-1]), sol.y[:, -1], rtol=0, atol=1e-7)
+        f = wp.tracking_field(w, c, K, jax.jit(lambda x: coords.to_xi(w, x)))
+        z0 = np.concatenate([x0, np.asarray(g.x0)])
+        sol = solve_ivp(f, (0.0, g.T), z0, method="DOP853", rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(np.asarray(tr.x[-1]), sol.y[:4, -1], rtol=0, atol=1e-7)
