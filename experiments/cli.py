@@ -473,7 +473,7 @@ def out_dir(
     claimed by this process (a job running its sub-experiments into one folder) is joined.
     """
     out = check_out(path, option)
-    if os.environ.get(dist.ENV_PROCESS_ID, "0") != "0":
+    if dist.is_secondary():
         return out  # a sweep over several processes: process 0 claims and writes the folder
     key = out.resolve()
     if key in _FOLDERS:

@@ -101,12 +101,10 @@ def main(argv: list[str] | None = None) -> dict:
     # --- several processes (jaxacro.distributed): launch them here, or join the cluster
     if args.processes < 1:
         raise ValueError(f"--processes must be positive, got {args.processes}")
-    if args.processes > 1 and not dist.is_worker():
-        dist.launch_local(
-            args.processes, "experiments.montecarlo", sys.argv[1:] if argv is None else argv
-        )
+    if dist.launch_or_join(
+        args.processes, "experiments.montecarlo", sys.argv[1:] if argv is None else argv
+    ):
         return json.loads((Path(args.out) / "montecarlo.json").read_text())
-    dist.initialize()
     # ---
     if args.n < 1:
         raise ValueError(f"--n must be positive, got {args.n}")

@@ -47,12 +47,10 @@ def main(argv: list[str] | None = None) -> dict:
     W.check_mismatch(args.mismatch)
     if args.design is not None:
         W.D.get(args.design)
-    if args.processes > 1 and not dist.is_worker():
-        dist.launch_local(
-            args.processes, "experiments.walk", sys.argv[1:] if argv is None else argv
-        )
+    if dist.launch_or_join(
+        args.processes, "experiments.walk", sys.argv[1:] if argv is None else argv
+    ):
         return json.loads((Path(args.out) / "walk.json").read_text())
-    dist.initialize()
     out = cli.out_dir(args.out, overwrite=args.overwrite)
     return W.write(out, args.design, args.steps, args.quick, args.mismatch, args.seed, args.mc_n)
 

@@ -40,6 +40,8 @@ __all__ = [
     "ENV_NUM_PROCESSES",
     "ENV_PROCESS_ID",
     "is_worker",
+    "is_secondary",
+    "launch_or_join",
     "initialize",
     "process_index",
     "process_count",
@@ -61,6 +63,24 @@ ENV_PROCESS_ID = "JAXACRO_PROCESS_ID"
 def is_worker() -> bool:
     """Whether this process was started as one of several (the environment names a cluster)."""
     return ENV_COORDINATOR in os.environ
+
+
+def is_secondary() -> bool:
+    """Whether this is one of several processes but not process 0, from the environment alone
+    (no JAX call): such a process computes its share and leaves the outputs to process 0."""
+    return is_worker() and os.environ.get(ENV_PROCESS_ID, "0") != "0"
+
+
+def launch_or_join(n: int, module: str, argv: list[str]) -> bool:
+    """The start of a command with ``--processes n``: in a plain process with n > 1, runs n
+    copies of ``python -m module argv`` (``launch_local``) and returns True (the caller then
+    reads what process 0 wrote); otherwise joins the cluster the environment names, if any
+    (``initialize``), and returns False (the caller does the work)."""
+    if n > 1 and not is_worker():
+        launch_local(n, module, argv)
+        return True
+    initialize()
+    return False
 
 
 def initialize(
@@ -189,13 +209,15 @@ def map_sharded(fn: Callable, n: int):
     row axis) on this process's block and merges the blocks of all processes.
 
     Args:
-      fn: rows (k,) → NamedTuple (or tuple) of numpy arrays of leading size k.
+      fn: rows (k,) → NamedTuple, tuple or dict of numpy arrays of leading size k.
       n: total number of rows.
     Returns:
       The merged result: the same type with leading size n, identical on every process.
     """
     rows = shard_rows(n)
     out = fn(rows)
+    if isinstance(out, dict):
+        return {k: gather_rows(np.asarray(v), n) for k, v in out.items()}
     merged = [gather_rows(np.asarray(v), n) for v in out]
     return type(out)(*merged) if hasattr(out, "_fields") else type(out)(merged)
 

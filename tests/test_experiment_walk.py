@@ -164,7 +164,7 @@ def _as_two_processes(fn, n):
     half = -(-n // 2)
     blocks = [np.minimum(np.arange(lo, lo + half), n - 1) for lo in (0, half)]
     outs = [fn(b) for b in blocks]
-    return tuple(np.concatenate([o[i] for o in outs])[:n] for i in range(len(outs[0])))
+    return {k: np.concatenate([o[k] for o in outs])[:n] for k in outs[0]}
 
 
 def test_walking_sweep_split_over_processes_is_that_of_one(run, monkeypatch):

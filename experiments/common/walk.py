@@ -310,7 +310,6 @@ def _mc(g, K, sample, rel, mismatch, u, N, nps, chunk) -> dict:
     outcomes, on every process, are those of one process (floats to rounding).
     """
     x0s = initial_states(g, sample.delta_dq)
-    keys = []
 
     def block(rows):
         parts = []
@@ -318,11 +317,9 @@ def _mc(g, K, sample, rel, mismatch, u, N, nps, chunk) -> dict:
             idx = rows[np.arange(s0, s0 + chunk) % rows.size]
             plants = perturbed_plants(g.walker, rel[idx]) if mismatch > 0 else None
             parts.append(walk_many(g, K, x0s[idx], u, N, nps, plants))
-        keys[:] = sorted(parts[0])
-        return tuple(np.concatenate([p[k] for p in parts])[: rows.size] for k in keys)
+        return {k: np.concatenate([p[k] for p in parts])[: rows.size] for k in parts[0]}
 
-    merged = dist.map_sharded(block, x0s.shape[0])
-    return dict(zip(keys, merged))
+    return dist.map_sharded(block, x0s.shape[0])
 
 
 # --------------------------------------------------------------------------------------------
