@@ -57,8 +57,21 @@ def _f(p: Params, q2):
     Acrobot walks) and coincides with the paper's expression for q2 ∈ (−π, π).
     """
     c, k = _c_k(p)
-    branch = 0.5 * q2 + jnp.arctan((k - 1) * jnp.sin(q2) / ((1 + k) + (1 - k) * jnp.cos(q2)))
+    branch = 0.5 * q2 + _arctan((k - 1) * jnp.sin(q2) / ((1 + k) + (1 - k) * jnp.cos(q2)))
     return 0.5 * q2 + c * branch
+
+
+def _arctan(z):
+    """arctan z = atan2(z, 1 + 0·z) elementwise (1 + 0·z is an exact 1 for finite z).
+
+    The runtime 1 keeps XLA:CPU from rewriting the atan2 into its vectorised ``atan`` kernel,
+    whose 512-bit build (``XLA_FLAGS=--xla_cpu_prefer_vector_width=512``) returns wrong lanes
+    (its 8-wide argument is passed in memory but the caller passes a register); atan2 is
+    libm's in every vector width. Same values as ``jnp.arctan`` to 1 ulp (where jnp.arctan is
+    libm's atan: bitwise on the reference step's nodes), the derivative dz / (1 + z²) to 1 ulp;
+    ``tests/test_vector_width.py``.
+    """
+    return jnp.arctan2(z, 1.0 + 0.0 * z)
 
 
 def p_of_q(p: Params, q):
