@@ -9,22 +9,33 @@ vertices gives a relaxation of the full problem; if its solution satisfies every
 (checked here with numpy, not by the solver), it is feasible for the full problem and hence
 optimal for it too. Otherwise the most violated vertices join W and the design is solved again:
 
-    W ← seed;  repeat: (Q, Y) = design(vertices[W]);  r_i = λmax(L̃_i(Q, Y)) rel. Q̃, all i;
-               stop if max_i r_i ≤ tol;  W ← W ∪ {the ``add`` most violated i}
+    W ← seed;  repeat: (Q, Y) = one scaled pass on vertices[W] in the basis of the last answer;
+               r_i = λmax(L̃_i(Q, Y)) rel. Q̃, all i;
+               stop if max_i r_i ≤ tol and K moved by ≤ ktol since the last pass on the same W;
+               W ← W ∪ {the ``add`` most violated i}
 
 with L_i = A_iQ + BY + (A_iQ + BY)ᵀ + R (+ γQ) the vertex LMI (R = I for H2, margin·I for
 quadratic stabilisation; γQ with R = 0 for the projector) and L̃_i = T⁻¹L_iT⁻¹ in the scaled
 basis of the LMI layer (``lmi.Basis``), the eigenvalue taken relative to Q̃ (the numpy check of
-``lmi.certify``; a residual relative to the scale of Q). The returned gain is that of the full
-problem to the solver's accuracy; the residual check is the certificate that it is feasible.
+``lmi.certify``; a residual relative to the scale of Q). Each pass is the scaled pass of
+``lmi.h2`` / ``lmi.quadratic_stabilisation``, so the passes of the loop are at once the rescaling
+iterations of the full designs (docs/method.md §6), which stop when K changes by less than ktol.
+
+The sub-problems are handed to CLARABEL directly (``conic_solve``: each LMI an affine matrix
+F0 + Σ_k x_k F_k ⪰ 0 assembled in numpy, with CLARABEL's default tolerances of the LMI layer,
+``lmi.CLARABEL_OPTS``): a new working set costs no modelling (cvxpy's canonicalisation of a
+design grows with the vertices and costs more than the solve itself). The full designs of
+``jaxacro.lmi`` are the references; ``h2(..., seed=all)`` and ``ActiveSetProjector(...,
+every_vertex=True)`` solve the full problems through this same path (for a fair comparison).
 
 Public API:
   ``vertex_residuals``   r_i for all vertices (numpy)
+  ``conic_solve``        minimise ½xᵀPx + cᵀx s.t. affine LMIs (and second-order cones), CLARABEL
   ``ActiveSetResult``    the design, its working set and the rounds
-  ``by_active_set``      the loop around any design function of the LMI layer
+  ``by_active_set``      the loop around a one-pass design
   ``h2``                 ``lmi.h2`` by working set
   ``quadratic_min_norm`` ``lmi.quadratic_stabilisation(objective="min_norm")`` by working set
-  ``ActiveSetProjector`` ``lmi.Projector`` by working set (sub-projectors cached per set)
+  ``ActiveSetProjector`` ``lmi.Projector`` by working set (one per target, warm started)
 
 Not for ``objective="feasibility"``: a pure feasibility design has no unique answer, so the
 relaxation's point differs from the full problem's (it is still certified by the check).
@@ -32,21 +43,23 @@ relaxation's point differs from the full problem's (it is still certified by the
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
 import time
 from collections.abc import Callable
 from typing import NamedTuple
 
+import clarabel
 import numpy as np
+import scipy.sparse as sp
 
 from . import lmi
 from .errordyn import B_ERR, error_matrices
-from .errors import InputError, LMISolverError
+from .errors import InputError, LMISolverError, Status
 
 __all__ = [
     "DEFAULT_TOL",
     "vertex_residuals",
+    "conic_solve",
     "ActiveSetResult",
     "by_active_set",
     "seed_vertices",
@@ -67,6 +80,21 @@ def _vertices(vertices) -> np.ndarray:
     return v
 
 
+def _residuals(Q, Y, A, rhs, decay) -> np.ndarray:
+    """``vertex_residuals`` for the vertex matrices A (m, 4, 4)."""
+    Q = np.asarray(Q, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64).reshape(4)
+    basis = lmi.Basis.of(Q, Y)
+    L = A @ Q + (B_ERR @ Y[None])[None]
+    L = L + np.swapaxes(L, -1, -2)
+    if rhs is not None:
+        L = L + rhs * np.eye(4)[None]
+    if decay is not None:
+        L = L + decay * Q[None]
+    Qt, _ = basis.to_scaled(Q, Y)
+    return lmi.whitened_max_eig(basis.congruent(L), Qt)
+
+
 def vertex_residuals(Q, Y, vertices, rhs: float | None = 1.0, decay: float | None = None):
     """r_i = λmax(L̃_i) relative to Q̃: the whitened largest eigenvalue (``lmi.whitened_max_eig``)
     of the vertex LMI L_i = A_iQ + BY + (A_iQ + BY)ᵀ + rhs·I + decay·Q in the basis of (Q, Y)
@@ -80,18 +108,7 @@ def vertex_residuals(Q, Y, vertices, rhs: float | None = 1.0, decay: float | Non
     Returns:
       (m,) residuals; the vertex LMI L_i ⪯ 0 holds iff r_i ≤ 0.
     """
-    Q = np.asarray(Q, dtype=np.float64)
-    Y = np.asarray(Y, dtype=np.float64).reshape(4)
-    basis = lmi.Basis.of(Q, Y)
-    A = error_matrices(_vertices(vertices))  # (m, 4, 4)
-    L = A @ Q + (B_ERR @ Y[None])[None]
-    L = L + np.swapaxes(L, -1, -2)
-    if rhs is not None:
-        L = L + rhs * np.eye(4)[None]
-    if decay is not None:
-        L = L + decay * Q[None]
-    Qt, _ = basis.to_scaled(Q, Y)
-    return lmi.whitened_max_eig(basis.congruent(L), Qt)
+    return _residuals(Q, Y, error_matrices(_vertices(vertices)), rhs, decay)
 
 
 def seed_vertices(vertices, n: int = 16) -> np.ndarray:
@@ -102,17 +119,163 @@ def seed_vertices(vertices, n: int = 16) -> np.ndarray:
     return np.unique(np.concatenate([every, np.argmin(v, axis=0), np.argmax(v, axis=0)]))
 
 
+# ----------------------------------------------------------------------------------------------
+# The direct conic path: affine LMIs in numpy, CLARABEL without a modelling layer
+
+
+def _svec(n: int):
+    """CLARABEL's PSD-triangle order (upper triangle by columns) and weights (√2 off the
+    diagonal): rows, cols, weights, each (n(n+1)/2,)."""
+    rows, cols = np.array([(i, j) for j in range(n) for i in range(j + 1)]).T
+    return rows, cols, np.where(rows == cols, 1.0, np.sqrt(2.0))
+
+
+def _sym_basis() -> np.ndarray:
+    """(10, 4, 4): E_ii and E_ij + E_ji (i < j) in CLARABEL's triangle order; Q̃ = Σ q_k E_k."""
+    rows, cols, _ = _svec(4)
+    E = np.zeros((10, 4, 4))
+    E[np.arange(10), rows, cols] = 1.0
+    E[np.arange(10), cols, rows] = 1.0
+    return E
+
+
+_E10 = _sym_basis()
+_STATUS = {
+    "Solved": Status.OPTIMAL,
+    "AlmostSolved": Status.OPTIMAL_INACCURATE,
+    "PrimalInfeasible": Status.INFEASIBLE,
+    "AlmostPrimalInfeasible": Status.INFEASIBLE,
+    "DualInfeasible": Status.INFEASIBLE,
+    "AlmostDualInfeasible": Status.INFEASIBLE,
+}
+
+
+class ConicSolution(NamedTuple):
+    """What ``conic_solve`` returns: status (``Status``), x (n,) or None unless it is ok,
+    iterations, setup_s (assembly of the data) and solve_s (CLARABEL) [s], the solver's status."""
+
+    status: Status
+    x: np.ndarray | None
+    iterations: int
+    setup_s: float
+    solve_s: float
+    detail: str
+
+
+def conic_solve(
+    c, blocks, P=None, soc=None, eq=None, solver_opts: dict | None = None
+) -> ConicSolution:
+    """minimise ½xᵀPx + cᵀx  s.t.  F0_j + Σ_k x_k F_jk ⪰ 0 for every LMI block j,
+    (s0, s) = b − A x in the second-order cone s0 ≥ ‖s‖ and A_eq x = b_eq (both optional);
+    CLARABEL, directly.
+
+    Args:
+      c: (n,); blocks: a list of (F0 (m, p, p), Fk (m, n' ≤ n, p, p)) groups of m LMIs of
+        size p (symmetric; in the first n' entries of x); P: (n, n) positive semidefinite or
+        None; soc: (A (q, n), b (q,)) or None; eq: (A_eq (e, n), b_eq (e,)) or None;
+      solver_opts: CLARABEL settings (default ``lmi.CLARABEL_OPTS``).
+    Returns: ``ConicSolution``.
+    """
+    t0 = time.perf_counter()
+    c = np.asarray(c, dtype=np.float64)
+    n = c.shape[0]
+    rows_A, rows_b, cones = [], [], []
+    if eq is not None:
+        rows_A.append(np.asarray(eq[0], dtype=np.float64))
+        rows_b.append(np.asarray(eq[1], dtype=np.float64))
+        cones.append(clarabel.ZeroConeT(rows_b[-1].shape[0]))
+    for F0, Fk in blocks:
+        m, k, p = F0.shape[0], Fk.shape[1], F0.shape[-1]
+        i, j, w = _svec(p)
+        rows_b.append((F0[:, i, j] * w).ravel())
+        Ak = -(Fk[:, :, i, j] * w).transpose(0, 2, 1).reshape(-1, k)
+        rows_A.append(np.pad(Ak, ((0, 0), (0, n - k))))
+        cones += [clarabel.PSDTriangleConeT(p)] * m
+    if soc is not None:
+        rows_A.append(np.asarray(soc[0], dtype=np.float64))
+        rows_b.append(np.asarray(soc[1], dtype=np.float64))
+        cones.append(clarabel.SecondOrderConeT(rows_b[-1].shape[0]))
+    A = sp.csc_matrix(np.concatenate(rows_A))
+    Pm = sp.csc_matrix((n, n)) if P is None else sp.csc_matrix(np.triu(P))
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    for key, val in (lmi.CLARABEL_OPTS if solver_opts is None else solver_opts).items():
+        setattr(settings, key, val)
+    t1 = time.perf_counter()
+    sol = clarabel.DefaultSolver(Pm, c, A, np.concatenate(rows_b), cones, settings).solve()
+    t2 = time.perf_counter()
+    status = _STATUS.get(str(sol.status), Status.SOLVER_ERROR)
+    x = np.asarray(sol.x, dtype=np.float64) if status.ok else None
+    return ConicSolution(status, x, int(sol.iterations), t1 - t0, t2 - t1, str(sol.status))
+
+
+def _vertex_blocks(A_all, basis: lmi.Basis, rhs: float, n: int):
+    """−(Ã_iQ̃ + rB̃Ŷ + (·)ᵀ + rhs·T⁻²) ⪰ 0 in x = (q (10), ŷ (4), …) of size n ≥ 14: the
+    vertex LMIs of ``lmi.vertex_lmis`` as (F0 (m, 4, 4), Fk (m, n, 4, 4))."""
+    d, r = basis
+    At = basis.similar(A_all)
+    m = At.shape[0]
+    Fk = np.zeros((m, n, 4, 4))
+    AE = At[:, None] @ _E10[None]
+    Fk[:, :10] = -(AE + np.swapaxes(AE, -1, -2))
+    BE = (r * B_ERR[:, 0] / d)[None, :, None] * np.eye(4)[:, None, :]  # r B̃ e_jᵀ
+    Fk[:, 10:14] = -(BE + np.swapaxes(BE, -1, -2))[None]
+    F0 = np.broadcast_to(-rhs * basis.congruent(np.eye(4)), (m, 4, 4))
+    return F0, Fk
+
+
+def _unpack(x, basis: lmi.Basis):
+    """(Q, Y, K) of x = (q, ŷ, …): Q = T Q̃ T and Y = r Ŷ T as in ``lmi.h2``'s passes."""
+    Tm = np.diag(basis.d)
+    Q = Tm @ np.tensordot(x[:10], _E10, 1) @ Tm
+    Q = 0.5 * (Q + Q.T)
+    Y = basis.r * (x[10:14] * basis.d)
+    return Q, Y, np.linalg.solve(Q, Y)
+
+
+def _h2_pass(A_all, basis, s, wx, wu, opts):
+    """One scaled pass of ``lmi.h2`` in x = (q, ŷ, z): minimise (trace(TW_xT Q̃) + W_u r² z)/s
+    s.t. [[z, Ŷ], [Ŷᵀ, Q̃]] ⪰ 0 and the vertex LMIs with R = I."""
+    d, r = basis
+    W = np.diag(d) @ wx @ np.diag(d)
+    scale = s if s is not None else float(np.trace(W) + wu * r**2)
+    c = np.concatenate([np.einsum("ij,kji->k", W, _E10), np.zeros(4), [wu * r**2]]) / scale
+    Fk = np.zeros((1, 15, 5, 5))
+    Fk[0, :10, 1:, 1:] = _E10
+    Fk[0, 10:14, 0, 1:] = Fk[0, 10:14, 1:, 0] = np.eye(4)
+    Fk[0, 14, 0, 0] = 1.0
+    blocks = [(np.zeros((1, 5, 5)), Fk), _vertex_blocks(A_all, basis, 1.0, 15)]
+    return conic_solve(c, blocks, solver_opts=opts)
+
+
+def _min_norm_pass(A_all, basis, s, scale, margin, opts):
+    """One scaled pass of ``lmi.quadratic_stabilisation(objective="min_norm")`` in
+    x = (q, ŷ, t): minimise t s.t. t ≥ r‖Ŷ T‖₂/s, Q̃ ⪰ scale·T⁻², the vertex LMIs (R = margin·I)."""
+    d, r = basis
+    sc = s if s is not None else r * float(np.linalg.norm(d))
+    Fk = np.zeros((1, 15, 4, 4))
+    Fk[0, :10] = _E10
+    q_block = (-scale * basis.congruent(np.eye(4))[None], Fk)
+    soc_A = np.zeros((5, 15))
+    soc_A[0, 14] = -1.0
+    soc_A[1:, 10:14] = -np.diag(r * d / sc)
+    c = np.zeros(15)
+    c[14] = 1.0
+    blocks = [q_block, _vertex_blocks(A_all, basis, margin, 15)]
+    return conic_solve(c, blocks, soc=(soc_A, np.zeros(5)), solver_opts=opts)
+
+
 class ActiveSetResult(NamedTuple):
     """A design solved by working set.
 
     Fields:
-      result: the ``lmi.LMIResult`` (n_vertices = all vertices; setup_s and solve_s summed over
-        the rounds' designs).
+      result: the ``lmi.LMIResult`` (n_vertices = all vertices; setup_s: assembly of the conic
+        data, solve_s: the whole loop, n_passes: the scaled solves of the loop).
       active: indices of the final working set (sorted).
-      rounds: number of designs solved.
+      rounds: number of scaled solves (passes) of the loop.
       history: (working-set size, number of violated vertices) per round.
       max_residual: max_i r_i over all vertices at the answer (≤ tol).
-      wall_s: wall time of the whole loop [s] (designs plus checks).
+      wall_s: wall time of the whole loop [s] (solves plus checks).
     """
 
     result: lmi.LMIResult
@@ -124,36 +287,38 @@ class ActiveSetResult(NamedTuple):
 
 
 def by_active_set(
-    design: Callable,
+    step: Callable,
     vertices,
-    rhs: float = 1.0,
+    rhs: float,
+    objective: Callable,
+    name: str,
+    ref: Callable,
     *,
-    coarse: Callable | None = None,
     seed=None,
     add: int = 8,
     tol: float = DEFAULT_TOL,
-    prune: float | None = None,
+    ktol: float = 1e-6,
     max_rounds: int = 30,
 ) -> ActiveSetResult:
-    """Runs ``design(vertices[W])`` on a growing working set W until no vertex LMI is violated.
+    """Runs one scaled pass ``step(A[W], basis, s)`` per round on a growing working set W until
+    no vertex LMI is violated and K has settled (module docstring).
 
     Args:
-      design: vertices (k, 3) → ``lmi.LMIResult`` (e.g. ``lmi.h2`` with its weights bound).
+      step: (A (k, 4, 4), ``lmi.Basis``, s: objective scale or None) → ``ConicSolution`` in
+        x = (q (10), ŷ (4), …) (``_h2_pass``, ``_min_norm_pass``).
       vertices: (m, 3) all μ-vertices.
       rhs: the constant term of the design's vertex LMI (see ``vertex_residuals``).
-      coarse: a cheaper design used while W grows (e.g. one scaling pass instead of several);
-        once its answer violates no vertex, ``design`` is solved on W and checked in turn (and
-        W grows further if needed). None: ``design`` throughout.
-      seed: initial indices (default ``seed_vertices``).
+      objective: (Q, Y) → the design's objective in the original variables.
+      name: the design's name; ref: A_all → (Q, Y) of the first basis (as ``lmi``).
+      seed: initial indices (default ``seed_vertices``; all of them: the full problem).
       add: most violated vertices added per round.
-      tol: violation threshold on the scaled residual.
-      prune: when the cheap design has settled, the exact one starts from the vertices of W
-        with r_i > −prune only (the nearly active ones; the check puts back any that are
-        needed); None keeps W.
-      max_rounds: bound on the designs solved (then ``LMISolverError``).
+      tol: violation threshold on the scaled residual; ktol: relative change of K between two
+        passes on the same W that stops the loop (``lmi.h2``'s default).
+      max_rounds: bound on the passes (then ``LMISolverError``).
     Returns:
-      ``ActiveSetResult``. A design that finds no gain on a subset (infeasible, solver error)
-      is returned as is: infeasible on a subset implies infeasible on all vertices.
+      ``ActiveSetResult``. A pass that finds no gain on a subset (infeasible, solver error) is
+      returned as is (status and message, no gain): infeasible on a subset implies infeasible
+      on all vertices.
     """
     t0 = time.perf_counter()
     v = _vertices(vertices)
@@ -162,86 +327,110 @@ def by_active_set(
     W = seed_vertices(v) if seed is None else np.unique(np.asarray(seed, dtype=int))
     if W.size == 0 or W.min() < 0 or W.max() >= v.shape[0]:
         raise InputError("the seed must be non-empty indices into the vertices")
-    setup = solve = 0.0
+    A = error_matrices(v)
+    basis, s, prev_K, prev_W = lmi.Basis.of(*ref(A)), None, None, None
+    setup = 0.0
     history = []
-    current = design if coarse is None else coarse
     for rounds in range(1, max_rounds + 1):
-        res = current(v[W])
-        setup += res.setup_s
-        solve += res.solve_s
-        if not res.ok:
-            if current is not design:  # the cheap design failed: go on with the exact one
-                current = design
-                history.append((int(W.size), -1))
-                continue
+        sol = step(A[W], basis, s)
+        setup += sol.setup_s
+        if not sol.status.ok:
             history.append((int(W.size), -1))
-            break
-        r = vertex_residuals(res.Q, res.Y, v, rhs)
+            st = Status.INFEASIBLE if sol.status is Status.INFEASIBLE else Status.SOLVER_ERROR
+            msg = f"no gain on {W.size} of the vertices (CLARABEL: {sol.detail}). {st.message}"
+            nv, wall = v.shape[0], time.perf_counter() - t0
+            res = lmi.LMIResult(name, st, None, None, None, None, nv, setup, wall, rounds, 0, msg)
+            return ActiveSetResult(res, W, rounds, tuple(history), float("nan"), wall)
+        Q, Y, K = _unpack(sol.x, basis)
+        r = _residuals(Q, Y, A, rhs, None)
         viol = np.flatnonzero(r > tol)
         viol = viol[~np.isin(viol, W)]
         history.append((int(W.size), int(viol.size)))
-        if viol.size == 0:
-            if current is design:
-                break
-            current = design  # W is settled for the cheap design: solve the exact one on it
-            if prune is not None:
-                near = W[r[W] > -prune]
-                W = near if near.size else W
-            continue
-        worst = viol[np.argsort(r[viol])[::-1][:add]]
-        W = np.union1d(W, worst)
+        same = prev_W is not None and np.array_equal(prev_W, W)
+        if viol.size == 0 and same and np.linalg.norm(K - prev_K) <= ktol * np.linalg.norm(K):
+            break
+        obj = objective(Q, Y)
+        basis, s, prev_K, prev_W = lmi.Basis.of(Q, Y), obj if obj > 0 else None, K, W
+        if viol.size:
+            W = np.union1d(W, viol[np.argsort(r[viol])[::-1][:add]])
     else:
         raise LMISolverError(f"working set did not settle in {max_rounds} rounds ({history})")
-    out = dataclasses.replace(res, n_vertices=int(v.shape[0]), setup_s=setup, solve_s=solve)
-    max_r = float(np.max(r)) if res.ok else float("nan")
-    return ActiveSetResult(out, W, rounds, tuple(history), max_r, time.perf_counter() - t0)
+    wall = time.perf_counter() - t0
+    res = lmi.LMIResult(
+        name, sol.status, K, Q, Y, objective(Q, Y), v.shape[0], setup, wall, rounds,
+        sol.iterations,
+    )  # fmt: skip
+    return ActiveSetResult(res, W, rounds, tuple(history), float(np.max(r)), wall)
 
 
-def h2(vertices, wx=None, wu: float = 1.0, **kw) -> ActiveSetResult:
+def h2(vertices, wx=None, wu: float = 1.0, solver_opts: dict | None = None, **kw):
     """``lmi.h2`` (minimise trace(W_xQ) + W_u z, A_iQ + BY + (·)ᵀ + I ⪯ 0) by working set.
 
-    While the working set grows, one scaling pass per design (``max_passes=1``); on the
-    settled set the full design. Keyword arguments go to ``by_active_set``.
+    Keyword arguments go to ``by_active_set`` (``seed=np.arange(m)``: the full problem on the
+    same path). Returns ``ActiveSetResult``.
     """
-    kw.setdefault("coarse", lambda vs: lmi.h2(vs, wx=wx, wu=wu, max_passes=1))
-    return by_active_set(lambda vs: lmi.h2(vs, wx=wx, wu=wu), vertices, 1.0, **kw)
+    wx = np.eye(4) if wx is None else np.asarray(wx, dtype=np.float64)
+    if wx.shape != (4, 4) or not np.allclose(wx, wx.T) or np.min(np.linalg.eigvalsh(wx)) < 0:
+        raise InputError("wx must be a symmetric positive semidefinite 4×4 matrix")
+    if not wu > 0:
+        raise InputError("wu must be positive")
+    wu = float(wu)
+
+    def step(A, basis, s):
+        return _h2_pass(A, basis, s, wx, wu, solver_opts)
+
+    def ref(A):
+        return lmi._initial_scaling(A, wx, wu)
+
+    objective = lmi._h2_objective(wx, wu)
+    return by_active_set(step, vertices, 1.0, objective, "h2", ref, **kw)
 
 
-def quadratic_min_norm(vertices, scale: float = 1.0, margin: float = 1.0, **kw) -> ActiveSetResult:
+def quadratic_min_norm(
+    vertices, scale: float = 1.0, margin: float = 1.0, solver_opts: dict | None = None, **kw
+) -> ActiveSetResult:
     """``lmi.quadratic_stabilisation(objective="min_norm")`` (paper (51), minimise ‖Y‖₂) by
     working set. Keyword arguments go to ``by_active_set``."""
+    if not (scale > 0 and margin > 0):
+        raise InputError("scale and margin must be positive")
 
-    def design(vs, passes=4):
-        return lmi.quadratic_stabilisation(vs, "min_norm", scale, margin, max_passes=passes)
+    def step(A, basis, s):
+        return _min_norm_pass(A, basis, s, scale, margin, solver_opts)
 
-    kw.setdefault("coarse", lambda vs: design(vs, 1))
-    return by_active_set(design, vertices, margin, **kw)
+    def ref(A):
+        return lmi._initial_scaling(A, None, 1.0)
+
+    name = "quadratic-min_norm"
+    return by_active_set(step, vertices, margin, lmi._ynorm, name, ref, **kw)
 
 
 class ActiveSetProjector:
-    """``lmi.Projector`` on a working set of vertices, grown until every vertex LMI holds.
+    """``lmi.Projector`` on a working set of vertices per target, grown until every vertex LMI
+    holds.
 
     Same interface as ``lmi.Projector`` (``project``, ``certify``, ``lmi_slack``, ``margin``,
     ``build_s``, ``n_solves``), so it can stand in for it (e.g. in ``jaxacro.refine.refine``).
-    The sub-projectors use the same start (Q0, Y0), hence the same basis and metric, and
-    differ only in their vertices, so once the answer on W satisfies every vertex LMI (numpy
-    check, ``vertex_residuals``) it is an optimum of the full projection (the same one: the
-    polished answers of the full and the working-set problems agree to ~1e-8 in K).
-    While W grows, sub-projectors with vertex slots (one per capacity 32, 64, 128, …, the vertex
-    matrices cvxpy Parameters) take the current W without recompiling; once W has settled, one
-    built for W itself (cached). W only grows, and successive targets of a refinement usually
-    need the same W, so a step is one small re-solve plus the check (and, for a target that
-    must move, the polish on W).
+    The problem is the projector's (same start (Q0, Y0), hence the same basis and metric),
+    in the coordinates x (13,) of its polish (``lmi._projection_blocks``: the trace of Q̃ fixed,
+    one 4×4 LMI block per vertex and Q̃ ⪰ q_min·I) and handed to CLARABEL directly
+    (``conic_solve``), with the blocks of the working set only. Each target starts from its own
+    working set: the ``n_seed`` vertices with the largest residual at (K_t, Q) for the last
+    answer's Q (the LMIs the target comes closest to breaking), and the last answer's nearly
+    active vertices (r_i > −``near``); violated vertices join it (the ``add`` worst per round)
+    until the answer satisfies every vertex LMI (numpy check, ``vertex_residuals``): then it is
+    an optimum of the full projection (the same one: the polished answers of the full and the
+    working-set problems agree to ~1e-8 in K).
 
     Args:
-      vertices, Q0, Y0: as ``lmi.Projector``; further keywords (margin, q_min, samples,
-        solver_opts, extra) go to its sub-projectors; ``polish`` (default True without
-        ``extra``): once W holds for CLARABEL's answer, it is refined to the exact optimum on W
-        (``lmi.Projector.refine``, docs/method.md §9) and checked again, so that the polished
-        full projector's answer is reproduced far below CLARABEL's accuracy in K.
-      seed: initial indices (default: the ``n_seed`` vertices with the largest residual at the
-        start (Q0, Y0), i.e. the ones closest to active).
+      vertices, Q0, Y0: as ``lmi.Projector``; keywords margin, q_min, samples, solver_opts as
+        there; ``polish`` (default True): once W holds for CLARABEL's answer, it is refined to
+        the exact optimum on W (``lmi._polish_projection``, docs/method.md §9) and checked again,
+        so that the polished full projector's answer is reproduced far below CLARABEL's
+        accuracy in K. Targets moved by less than ``lmi.POLISH_BELOW`` are not polished.
+      seed: the first target's extra indices (default none); n_seed, near: see above.
       add, tol: as ``by_active_set``.
+      every_vertex: solve on all vertices every time (the full projection on this same path,
+        the fair reference for the working set).
     """
 
     def __init__(
@@ -250,78 +439,79 @@ class ActiveSetProjector:
         Q0,
         Y0,
         *,
+        margin: float | None = None,
+        q_min: float | None = None,
+        samples=None,
+        solver_opts: dict | None = None,
+        polish: bool = True,
         seed=None,
         n_seed: int = 12,
+        near: float = 1e-3,
         add: int = 8,
         tol: float = DEFAULT_TOL,
-        **projector,
+        every_vertex: bool = False,
     ):
         t0 = time.perf_counter()
+        defaults = inspect.signature(lmi.Projector).parameters
+        self.margin = float(defaults["margin"].default if margin is None else margin)
+        self.q_min = float(defaults["q_min"].default if q_min is None else q_min)
+        if not (self.margin > 0 and self.q_min > 0):
+            raise InputError(f"margin and q_min must be positive, got {self.margin}, {self.q_min}")
         self.vertices = _vertices(vertices)
         self.Q0 = np.asarray(Q0, dtype=np.float64)
         self.Y0 = np.asarray(Y0, dtype=np.float64).reshape(4)
-        self.polish = bool(projector.pop("polish", projector.get("extra") is None))
-        if self.polish and projector.get("extra") is not None:
-            raise InputError("polish is for the projection without extra constraints")
-        self._kw = projector
-        default = inspect.signature(lmi.Projector).parameters["margin"].default
-        self.margin = float(projector.get("margin", default))
-        self.samples = projector.get("samples")
-        self.add, self.tol = int(add), float(tol)
-        if seed is None:
-            r = vertex_residuals(self.Q0, self.Y0, self.vertices, None, self.margin)
-            seed = np.argsort(r)[::-1][: max(1, n_seed)]
-        self.active = np.unique(np.asarray(seed, dtype=int))
-        self._cache: dict = {}
-        self._fixed: dict = {}
-        self._settled = False
-        self.n_solves = 0
-        self._projector(self.active, fixed=False)
-        self.build_s = time.perf_counter() - t0
-
-    def _projector(self, W: np.ndarray, fixed: bool) -> lmi.Projector:
-        """The sub-projector for W. While W grows: one per capacity (32, 64, 128, … vertex
-        slots, at most all vertices), built once and given W's vertices (no recompiling).
-        Once W has settled (the last step needed no new vertex): one built for W itself
-        (``fixed``; its re-solves are cheaper than through the slots), cached."""
-        if fixed:
-            key = tuple(W.tolist())
-            if key not in self._fixed:
-                self._fixed[key] = lmi.Projector(self.vertices[W], self.Q0, self.Y0, **self._kw)
-            return self._fixed[key]
+        if self.Q0.shape != (4, 4) or not (
+            np.all(np.isfinite(self.Q0)) and np.all(np.isfinite(self.Y0))
+        ):
+            raise InputError("Q0 must be a finite 4×4 matrix and Y0 a finite 4-vector")
+        self.samples, self._opts, self.polish = samples, solver_opts, bool(polish)
+        self.n_seed, self.near, self.add, self.tol = int(n_seed), float(near), int(add), float(tol)
+        if self.n_seed < 1 or self.add < 1 or not self.tol >= 0:
+            raise InputError("n_seed and add must be positive and tol ≥ 0")
+        self.every_vertex = bool(every_vertex)
+        self.basis = lmi.Basis.of(self.Q0, self.Y0)
+        d, r = self.basis
+        self.K0 = np.linalg.solve(self.Q0, self.Y0)
+        self._A = error_matrices(self.vertices)
+        self._F0, self._Fk = lmi._projection_blocks(
+            self.basis.similar(self._A), r * B_ERR[:, 0] / d, self.margin, self.q_min
+        )
+        Qt0, _ = self.basis.to_scaled(self.Q0, self.Y0)
+        N = np.linalg.inv(Qt0) @ np.diag(1.0 / (d * np.abs(self.K0))) * r
+        self._N, self._G, self._x0 = N, N @ N.T, lmi._coords(Qt0, self.Y0 / d / r)
         m = self.vertices.shape[0]
-        cap = min(max(32, 1 << int(np.ceil(np.log2(W.size)))), m)
-        if cap not in self._cache:
-            self._cache[cap] = lmi.Projector(
-                self.vertices[W], self.Q0, self.Y0, capacity=cap, **self._kw
-            )
+        if seed is None:
+            self.active = np.arange(m) if self.every_vertex else np.zeros(0, dtype=int)
         else:
-            self._cache[cap].set_vertices(self.vertices[W])
-        return self._cache[cap]
+            self.active = np.unique(np.asarray(seed, dtype=int))
+            if self.active.size == 0 or self.active.min() < 0 or self.active.max() >= m:
+                raise InputError("the seed must be non-empty indices into the vertices")
+        self._r_last = np.zeros(m)  # the seed counts as nearly active for the first target
+        self._Q_last = self.Q0
+        self.history: list = []
+        self.n_solves = 0
+        self.build_s = time.perf_counter() - t0
 
     @property
     def n_subprojectors(self) -> int:
-        """Sub-projectors built so far (by capacity and for settled working sets)."""
-        return len(self._cache) + len(self._fixed)
+        """Compiled sub-problems: none (the blocks of each working set are assembled in numpy)."""
+        return 0
 
     def residuals(self, K, Q) -> np.ndarray:
         """``vertex_residuals`` of the projector's LMI at (Q, KQ), every vertex."""
         K = np.asarray(K, dtype=np.float64).reshape(4)
         Q = np.asarray(Q, dtype=np.float64)
-        return vertex_residuals(Q, K @ Q, self.vertices, None, self.margin)
+        return _residuals(Q, K @ Q, self._A, None, self.margin)
 
     def objective(self, K_t, K, Q) -> float:
         """The projection's objective ‖(Y − K_t Q) N‖²_F at (K, Q), Y = KQ, in the metric N of
         ``lmi.Projector`` (N = Q̃₀⁻¹ diag(1/(d|K₀|)) r in its scaled basis): the quantity both
         the full and the working-set projections minimise."""
-        b = lmi.Basis.of(self.Q0, self.Y0)
-        K0 = np.linalg.solve(self.Q0, self.Y0)
-        Qt0, _ = b.to_scaled(self.Q0, self.Y0)
-        N = np.linalg.inv(Qt0) @ np.diag(1.0 / (b.d * np.abs(K0))) * b.r
-        Q = np.asarray(Q, dtype=np.float64)
-        Qt, Yh = b.to_scaled(Q, np.asarray(K, dtype=np.float64).reshape(4) @ Q)
+        b = self.basis
+        Qt, Yh = b.to_scaled(np.asarray(Q), np.asarray(K, dtype=np.float64).reshape(4) @ Q)
         kt = np.asarray(K_t, dtype=np.float64).reshape(4) * b.d / b.r
-        return float(np.sum(((Yh - kt @ Qt)[None] @ N) ** 2))
+        e = Yh - kt @ Qt
+        return float(e @ self._G @ e)
 
     def lmi_slack(self, K, Q) -> float:
         """As ``lmi.Projector.lmi_slack`` over every vertex: ≥ 0 iff all vertex LMIs hold."""
@@ -331,37 +521,65 @@ class ActiveSetProjector:
         """``lmi.certify`` of K with P = Q⁻¹ on every vertex and the samples."""
         return lmi.certify(K, self.vertices, self.samples, Q=Q)
 
+    def _answer(self, K_t, x, status, solve_s: float = 0.0) -> lmi.Projection:
+        Q, Y = self.basis.from_scaled(np.eye(4) + np.tensordot(x[:9], lmi._S9, 1), x[9:])
+        K = np.linalg.solve(Q, Y)
+        dist = float(np.linalg.norm((K - K_t) / self.K0))
+        return lmi.Projection(K, Q, True, solve_s, dist, status, {})
+
+    def _seed(self, K_t) -> np.ndarray:
+        """The target's first working set (class docstring)."""
+        if self.every_vertex:
+            return np.arange(self.vertices.shape[0])
+        r = self.residuals(K_t, self._Q_last)
+        near = self.active[self._r_last[self.active] > -self.near]
+        return np.union1d(np.argsort(r)[::-1][: self.n_seed], near).astype(int)
+
     def project(self, K_t, Q=None, force_sdp: bool = False) -> lmi.Projection:
         """``lmi.Projector.project`` for all vertices, solved on the working set; solve_s is
-        the wall time of the SDP rounds, checks and any new sub-projector."""
+        the wall time of the rounds (assembly, CLARABEL, checks, polish)."""
+        K_t = np.asarray(K_t, dtype=np.float64).reshape(4)
+        if not np.all(np.isfinite(K_t)):
+            raise InputError("the target gain K_t must be finite")
         if Q is not None and not force_sdp and self.lmi_slack(K_t, Q) > 0:
             return lmi.Projection(
-                np.asarray(K_t, dtype=np.float64).reshape(4),
-                np.asarray(Q, dtype=np.float64),
-                False,
-                0.0,
-                0.0,
-                lmi.Status.OPTIMAL,
+                K_t, np.asarray(Q, dtype=np.float64), False, 0.0, 0.0, Status.OPTIMAL
             )
         t0 = time.perf_counter()
-        grew = False
+        d, r = self.basis
+        J, e0 = lmi._projection_objective(K_t * d / r)
+        # f = uᵀu with u = Nᵀ(e0 + Jx) as 4 more variables (not expanded: its constant term
+        # dwarfs the optimum, and the solver's relative gap would be that of the constant)
+        P = np.diag(np.r_[np.zeros(13), 2.0 * np.ones(4)])
+        c, eq = np.zeros(17), (np.c_[-self._N.T @ J, np.eye(4)], self._N.T @ e0)
+        W = self._seed(K_t)
+        sizes = []
         while True:
-            sub = self._projector(self.active, fixed=self._settled and not grew)
-            res = sub.project(K_t, None, True)  # CLARABEL's answer on W
+            blocks = np.append(W, self._F0.shape[0] - 1)  # and the block Q̃ ⪰ q_min I
+            F0, Fk = self._F0[blocks], self._Fk[blocks]
+            sol = conic_solve(c, [(F0, Fk)], P=P, eq=eq, solver_opts=self._opts)
             self.n_solves += 1
-            viol = self._violated(res)
-            if viol.size == 0 and self.polish:  # W holds: polish on W and check once more
-                res = sub.refine(K_t, res)
-                viol = self._violated(res)
+            sizes.append(int(W.size))
+            if not sol.status.ok:
+                sol.status.raise_for("projection SDP", f"(CLARABEL: {sol.detail})")
+            res = self._answer(K_t, sol.x[:13], sol.status)
+            viol, rr = self._violated(res, W)
+            if viol.size == 0 and self.polish and res.distance > lmi.POLISH_BELOW:
+                x = lmi._polish_projection(F0, Fk, J, e0, self._G, sol.x[:13], self._x0)
+                if x is not None:
+                    res = self._answer(K_t, x, sol.status)
+                    viol, rr = self._violated(res, W)
             if viol.size == 0:
-                self._settled = not grew
-                return res._replace(solve_s=time.perf_counter() - t0)
-            self.active = np.union1d(self.active, viol[: self.add])
-            grew = True
+                break
+            W = np.union1d(W, viol[: self.add])
+        self.active, self._r_last, self._Q_last = W, rr, res.Q
+        self.history.append(tuple(sizes))
+        return res._replace(solve_s=time.perf_counter() - t0)
 
-    def _violated(self, res: lmi.Projection) -> np.ndarray:
-        """The vertices outside W whose LMI the answer violates, the most violated first."""
+    def _violated(self, res: lmi.Projection, W) -> tuple[np.ndarray, np.ndarray]:
+        """The vertices outside W whose LMI the answer violates, the most violated first, and
+        the residuals of all vertices."""
         r = self.residuals(res.K, res.Q)
         viol = np.flatnonzero(r > self.tol)
-        viol = viol[~np.isin(viol, self.active)]
-        return viol[np.argsort(r[viol])[::-1]]
+        viol = viol[~np.isin(viol, W)]
+        return viol[np.argsort(r[viol])[::-1]], r
