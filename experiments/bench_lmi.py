@@ -15,8 +15,10 @@ process, interleaved (full, working set, full, …), best of R for the designs, 
 targets for the projection; the gains compared (relative difference beside each ratio) and, for
 the projection, the objective values. The projections are compared polished (docs/method.md §9:
 CLARABEL's answer fixes K only to ~1e-4 on this flat objective), and the unpolished full SDP is
-shown as well. Table 1's five designs are timed with the working set for the one on the hull
-(the others have 6–8 vertices and are solved as they are).
+shown as well. The working set hands its sub-problems to CLARABEL directly; the same full
+problems solved on that path (every vertex in the working set) give the algorithm's share of the
+speedup (keys ``*same_path*``). Table 1's five designs are timed with the working set for the
+one on the hull (the others have 6–8 vertices and are solved as they are).
 
 Writes DIR/bench_lmi.json and DIR/bench_lmi.md.
 """
@@ -104,18 +106,25 @@ def bench(repeat: int = 3, n_project: int = 20, seed: int = 0) -> dict:
 def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int, rng) -> dict:
     """Full problems against working sets, interleaved, in this process (see module doc)."""
     v = polys["hull"].vertices
-    full_t, act_t = [], []
+    full_t, act_t, same_t = [], [], []
+    every = np.arange(v.shape[0])
     for _ in range(repeat):
         full = lmi.h2(v)
         full_t.append(full.solve_s)
         act = activeset.h2(v)
         act_t.append(act.wall_s)
+        same = activeset.h2(v, seed=every)  # the full problem through the working set's path
+        same_t.append(same.wall_s)
     h2_row = {
         "n_vertices": int(v.shape[0]),
         "full_s": min(full_t),
         "active_s": min(act_t),
         "speedup": min(full_t) / min(act_t),
         "K_rel_diff": _rel(act.result.K, full.K),
+        "full_same_path_s": min(same_t),
+        "speedup_same_path": min(same_t) / min(act_t),
+        "K_rel_diff_same_path": _rel(same.result.K, full.K),
+        "modelling_full_s": full.setup_s,
         "n_active": int(act.active.size),
         "rounds": act.rounds,
         "history": [list(h) for h in act.history],
@@ -143,11 +152,13 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
     t0 = time.perf_counter()
     act_p = activeset.ActiveSetProjector(v, base.Q, base.Y, samples=mu)
     build_act = time.perf_counter() - t0
+    same_p = activeset.ActiveSetProjector(v, base.Q, base.Y, samples=mu, every_vertex=True)
     rows = []
     for K_t in [base.K * 1.2] + _targets(base.K, n_project, rng):
         c = raw_p.project(K_t, force_sdp=True)
         a = full_p.project(K_t, force_sdp=True)
         n_sub = act_p.n_subprojectors
+        e = same_p.project(K_t, force_sdp=True)
         b = act_p.project(K_t, force_sdp=True)
         oa, ob = act_p.objective(K_t, a.K, a.Q), act_p.objective(K_t, b.K, b.Q)
         rows.append(
@@ -155,6 +166,9 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
                 full=a.solve_s,
                 raw=c.solve_s,
                 act=b.solve_s,
+                same=e.solve_s,
+                dK_same=_rel(e.K, a.K),
+                sizes=act_p.history[-1],
                 dK=_rel(b.K, a.K),
                 dK_raw=_rel(c.K, a.K),
                 moved=a.distance > lmi.POLISH_BELOW,
@@ -190,6 +204,17 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
         "speedup": med("full") / med("act"),
         "speedup_vs_unpolished_full": med("raw") / med("act"),
         "speedup_moved": med("full", lambda r: r["moved"]) / med("act", lambda r: r["moved"]),
+        "resolve_full_same_path_median_s": med("same"),
+        "resolve_full_same_path_median_moved_s": med("same", lambda r: r["moved"]),
+        "speedup_same_path": med("same") / med("act"),
+        "speedup_moved_same_path": (
+            med("same", lambda r: r["moved"]) / med("act", lambda r: r["moved"])
+        ),
+        "K_rel_diff_same_path_max": max(r["dK_same"] for r in rows),
+        "working_set_median": float(np.median([r["sizes"][-1] for r in later])),
+        "working_set_max": int(max(r["sizes"][-1] for r in rows)),
+        "rounds_median": float(np.median([len(r["sizes"]) for r in later])),
+        "rounds_max": int(max(len(r["sizes"]) for r in rows)),
         "K_rel_diff": max(r["dK"] for r in rows),
         "K_rel_diff_max": max(r["dK"] for r in rows),
         "K_rel_diff_unpolished_max": max(r["dK_raw"] for r in rows),
@@ -263,6 +288,15 @@ def markdown(res: dict) -> str:
         f"| projection re-solve vs the unpolished full SDP (median) | "
         f"{p['resolve_full_unpolished_median_s']:.3f} | {p['resolve_active_median_s']:.3f} | "
         f"{p['speedup_vs_unpolished_full']:.1f} | {p['K_rel_diff_unpolished_max']:.1e} | |",
+        f"| H2 on the hull, full problem on the working set's path | "
+        f"{h['full_same_path_s']:.3f} | {h['active_s']:.3f} | {h['speedup_same_path']:.1f} | "
+        f"{h['K_rel_diff_same_path']:.1e} | |",
+        f"| projection re-solve, full problem on the working set's path (median; moved) | "
+        f"{p['resolve_full_same_path_median_s']:.3f}; "
+        f"{p['resolve_full_same_path_median_moved_s']:.3f} | "
+        f"{p['resolve_active_median_s']:.3f}; {p['resolve_active_median_moved_s']:.3f} | "
+        f"{p['speedup_same_path']:.1f}; {p['speedup_moved_same_path']:.1f} | "
+        f"{p['K_rel_diff_same_path_max']:.1e} | |",
         f"| Table 1's five designs (modelling + solving) | {t['full_s']:.3f} | "
         f"{t['active_s']:.3f} | {t['speedup']:.1f} | {t['K_rel_diff']:.1e} | |",
         "",
@@ -277,7 +311,14 @@ def markdown(res: dict) -> str:
         f"{p['objective_rel_diff_max']:+.1e} at worst; min LMI slack "
         f"{p['min_lmi_slack_active']:.1e}; slowest working-set step "
         f"{p['resolve_active_max_s']:.3f} s ({p['resolve_active_max_no_new_set_s']:.3f} s "
-        f"without building a new sub-projector); {p['n_subprojectors']} sub-projector(s) built",
+        f"without building a new sub-projector); working set per target: median "
+        f"{p['working_set_median']:.0f}, max {p['working_set_max']} vertices, "
+        f"{p['rounds_median']:.0f} (max {p['rounds_max']}) rounds",
+        f"- the full designs of jaxacro.lmi go through cvxpy (H2 modelling "
+        f"{h['modelling_full_s']:.2f} s of {h['full_s']:.2f} s); the working set hands its "
+        f"blocks to CLARABEL directly (activeset.conic_solve), and the rows 'on the working "
+        f"set's path' solve the full problems that way too (the algorithm's share of the "
+        f"speedup; same CLARABEL tolerances)",
         "",
     ]
     return "\n".join(lines)
