@@ -415,11 +415,12 @@ class ActiveSetProjector:
     one 4×4 LMI block per vertex and Q̃ ⪰ q_min·I) and handed to CLARABEL directly
     (``conic_solve``), with the blocks of the working set only. Each target starts from its own
     working set: the ``n_seed`` vertices with the largest residual at (K_t, Q) for the last
-    answer's Q (the LMIs the target comes closest to breaking), and the last answer's nearly
-    active vertices (r_i > −``near``); violated vertices join it (the ``add`` worst per round)
-    until the answer satisfies every vertex LMI (numpy check, ``vertex_residuals``): then it is
-    an optimum of the full projection (the same one: the polished answers of the full and the
-    working-set problems agree to ~1e-8 in K).
+    answer's Q (the LMIs the target comes closest to breaking), the last answer's nearly
+    active vertices (r_i > −``near``) and those of the last answer that moved its target (on
+    the boundary of the feasible set, where the next moved target usually lands). Violated
+    vertices join it (the ``add`` worst per round) until the answer satisfies every vertex LMI
+    (numpy check, ``vertex_residuals``): then it is an optimum of the full projection (the same
+    one: the polished answers of the full and the working-set problems agree to ~1e-8 in K).
 
     Args:
       vertices, Q0, Y0: as ``lmi.Projector``; keywords margin, q_min, samples, solver_opts as
@@ -488,6 +489,7 @@ class ActiveSetProjector:
                 raise InputError("the seed must be non-empty indices into the vertices")
         self._r_last = np.zeros(m)  # the seed counts as nearly active for the first target
         self._Q_last = self.Q0
+        self._boundary = np.zeros(0, dtype=int)  # nearly active at the last moved answer
         self.history: list = []
         self.n_solves = 0
         self.build_s = time.perf_counter() - t0
@@ -533,7 +535,8 @@ class ActiveSetProjector:
             return np.arange(self.vertices.shape[0])
         r = self.residuals(K_t, self._Q_last)
         near = self.active[self._r_last[self.active] > -self.near]
-        return np.union1d(np.argsort(r)[::-1][: self.n_seed], near).astype(int)
+        seed = np.union1d(np.argsort(r)[::-1][: self.n_seed], near)
+        return np.union1d(seed, self._boundary).astype(int)
 
     def project(self, K_t, Q=None, force_sdp: bool = False) -> lmi.Projection:
         """``lmi.Projector.project`` for all vertices, solved on the working set; solve_s is
@@ -573,6 +576,8 @@ class ActiveSetProjector:
                 break
             W = np.union1d(W, viol[: self.add])
         self.active, self._r_last, self._Q_last = W, rr, res.Q
+        if res.distance > lmi.POLISH_BELOW:
+            self._boundary = W[rr[W] > -self.near]
         self.history.append(tuple(sizes))
         return res._replace(solve_s=time.perf_counter() - t0)
 
