@@ -310,12 +310,14 @@ def markdown(res: dict) -> str:
         f"unpolished full SDP). Objective of the working-set answer relative to the full one: "
         f"{p['objective_rel_diff_max']:+.1e} at worst; min LMI slack "
         f"{p['min_lmi_slack_active']:.1e}; slowest working-set step "
-        f"{p['resolve_active_max_s']:.3f} s ({p['resolve_active_max_no_new_set_s']:.3f} s "
-        f"without building a new sub-projector); working set per target: median "
+        f"{p['resolve_active_max_s']:.3f} s (nothing is compiled per working set); working "
+        f"set per target: median "
         f"{p['working_set_median']:.0f}, max {p['working_set_max']} vertices, "
         f"{p['rounds_median']:.0f} (max {p['rounds_max']}) rounds",
-        f"- the full designs of jaxacro.lmi go through cvxpy (H2 modelling "
-        f"{h['modelling_full_s']:.2f} s of {h['full_s']:.2f} s); the working set hands its "
+        f"- the full designs of jaxacro.lmi go through cvxpy (H2: {h['full_s']:.2f} s, of which "
+        f"{h['modelling_full_s']:.2f} s building the problem, the rest mostly cvxpy's "
+        f"canonicalisation: the same problem on the direct path takes "
+        f"{h['full_same_path_s']:.2f} s); the working set hands its "
         f"blocks to CLARABEL directly (activeset.conic_solve), and the rows 'on the working "
         f"set's path' solve the full problems that way too (the algorithm's share of the "
         f"speedup; same CLARABEL tolerances)",

@@ -31,6 +31,7 @@ every_vertex=True)`` solve the full problems through this same path (for a fair 
 Public API:
   ``vertex_residuals``   r_i for all vertices (numpy)
   ``conic_solve``        minimise ½xᵀPx + cᵀx s.t. affine LMIs (and second-order cones), CLARABEL
+  ``ConicSolution``      its answer
   ``ActiveSetResult``    the design, its working set and the rounds
   ``by_active_set``      the loop around a one-pass design
   ``h2``                 ``lmi.h2`` by working set
@@ -60,6 +61,7 @@ __all__ = [
     "DEFAULT_TOL",
     "vertex_residuals",
     "conic_solve",
+    "ConicSolution",
     "ActiveSetResult",
     "by_active_set",
     "seed_vertices",
