@@ -44,8 +44,24 @@ _PI_HI = 3.141592653589793
 _PI_LO = 1.2246467991473532e-16  # π − _PI_HI
 _SIN_C = tuple((-1.0) ** j / math.factorial(2 * j + 1) for j in range(1, 11))  # r³ … r²¹
 _COS_C = tuple((-1.0) ** j / math.factorial(2 * j) for j in range(1, 12))  # r² … r²²
-_ATAN_C = tuple((-1.0) ** j / (2 * j + 1) for j in range(1, 20))  # t³ … t³⁹
-_TAN_PI_8 = 0.41421356237309503
+# Cephes atan: arctan t = t + t³ P(t²)/Q(t²) for |t| ≤ 0.66 (peak relative error ~1e-16)
+_ATAN_P = (
+    -6.485021904942025371773e1,
+    -1.228866684490136173410e2,
+    -7.500855792314704667340e1,
+    -1.615753718733365076637e1,
+    -8.750608600031904122785e-1,
+)
+_ATAN_Q = (
+    1.945506571482613964425e2,
+    4.853903996359136964868e2,
+    4.328810604912902668951e2,
+    1.650270098316988542046e2,
+    2.485846490142306297962e1,
+    1.0,
+)
+_ATAN_MID = 0.66
+_PIO2_LO = 6.123233995736765886130e-17  # π/2 − fl(π/2)
 _TAN_3PI_8 = 2.414213562373095
 _PIO4 = math.pi / 4
 
@@ -133,15 +149,16 @@ def _arctan(z):
     if not use_polynomials():
         return jnp.arctan(z)
     a = jnp.abs(z)
-    mid = a > _TAN_PI_8
+    mid = a > _ATAN_MID
     big = a > _TAN_3PI_8
     num = jnp.where(big, -1.0, jnp.where(mid, a - 1.0, a))
     den = jnp.where(big, a, jnp.where(mid, a + 1.0, 1.0))
     t = num / den
     off = jnp.where(big, 2 * _PIO4, jnp.where(mid, _PIO4, 0.0))
+    lo = jnp.where(big, _PIO2_LO, jnp.where(mid, 0.5 * _PIO2_LO, 0.0))
     t2 = t * t
-    r = off + (t + t * t2 * _horner(t2, _ATAN_C))
-    return jnp.where(z < 0, -r, r) / _materialised_one(z)
+    r = off + (t + (t * t2 * _horner(t2, _ATAN_P) / _horner(t2, _ATAN_Q) + lo))
+    return jnp.where(z < 0, -r, r)
 
 
 @jax.custom_jvp

@@ -353,7 +353,7 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, r: Drive, K, u_max, s_min) -> Fi
     d11 = cc.t1 + cc.t2 + 2 * cc.t3 * c2
     d12 = cc.t2 + cc.t3 * c2
     d22 = cc.t2
-    inv_det_d = 1.0 / (d11 * d22 - d12 * d12)  # det D > 0 for θ1, θ2 > θ3
+    det_d = d11 * d22 - d12 * d12  # det D > 0 for θ1, θ2 > θ3
     r1 = cc.g4 * c1 + cc.g5 * c12
     r2 = cc.g5 * c12
     # continuous branch of q2/2 + c arctan(k tan(q2/2)) (see coords._f)
@@ -366,37 +366,40 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, r: Drive, K, u_max, s_min) -> Fi
     )
     xi3 = e[2] + xi_ref[2]
 
-    s = (d11 * r2 - d12 * r1) / d11  # det Φ2 / d11, paper (24)
-    # α = det Φ2 / det D, kept away from 0 (|s| ≥ s_min) so that the kernel never divides by 0;
-    # states with |s| < s_min are flagged singular by the caller.
-    s_safe = jnp.where(jnp.abs(s) >= s_min, s, jnp.where(s >= 0, s_min, -s_min))
-    alpha = s_safe * d11 * inv_det_d
+    det_phi = d11 * r2 - d12 * r1  # det Φ2
+    s = det_phi / d11  # paper (24)
+    # α = det Φ2 / det D, kept away from 0 (|s| ≥ s_min, d11 > 0) so that the kernel never
+    # divides by 0; states with |s| < s_min are flagged singular by the caller.
+    lim = s_min * d11
+    det_phi_safe = jnp.where(jnp.abs(det_phi) >= lim, det_phi, jnp.where(det_phi >= 0, lim, -lim))
     h = cc.t3 * s2
     f1 = h * (2 * dq1 * dq2 + dq2 * dq2) + xi3
     f2 = -h * dq1 * dq1 + cc.g5 * s12
-    a1 = (d22 * f1 - d12 * f2) * inv_det_d  # drift accelerations D⁻¹(−C dq − G)
-    a2 = (d11 * f2 - d12 * f1) * inv_det_d
+    n1 = d22 * f1 - d12 * f2  # det D · (drift accelerations D⁻¹(−C dq − G))
+    n2 = d11 * f2 - d12 * f1
     w12 = dq1 + dq2
-    beta = -cc.g4 * s1 * dq1 * dq1 - cc.g5 * s12 * w12 * w12 + r1 * a1 + r2 * a2
+    beta0 = -cc.g4 * s1 * dq1 * dq1 - cc.g5 * s12 * w12 * w12  # β = beta0 + (r1 n1 + r2 n2)/det D
 
     w = r.w + (K[0] * e[0] + K[1] * e[1] + K[2] * e[2] + K[3] * e[3])  # w = w_ref + K e
-    tau_u = (w - beta) / alpha
+    # τ2 = (w − β)/α with α = det Φ2 / det D: one division (each division's result is kept in
+    # memory by XLA, the cheap products around it are recomputed where used)
+    tau_u = ((w - beta0) * det_d - (r1 * n1 + r2 * n2)) / det_phi_safe
     tau = tau_u if u_max is None else jnp.clip(tau_u, -u_max, u_max)
 
     # --- plant: D ddq + C dq + G = (0, τ2), paper (1)
     if cp is None:
-        ddq1 = a1 - d12 * inv_det_d * tau
-        ddq2 = a2 + d11 * inv_det_d * tau
+        ddq1 = (n1 - d12 * tau) / det_d
+        ddq2 = (n2 + d11 * tau) / det_d
     else:
         pd11 = cp.t1 + cp.t2 + 2 * cp.t3 * c2
         pd12 = cp.t2 + cp.t3 * c2
         pd22 = cp.t2
-        pinv = 1.0 / (pd11 * pd22 - pd12 * pd12)
+        pdet = pd11 * pd22 - pd12 * pd12
         ph = cp.t3 * s2
         pf1 = ph * (2 * dq1 * dq2 + dq2 * dq2) + cp.g4 * s1 + cp.g5 * s12
         pf2 = tau - ph * dq1 * dq1 + cp.g5 * s12
-        ddq1 = (pd22 * pf1 - pd12 * pf2) * pinv
-        ddq2 = (pd11 * pf2 - pd12 * pf1) * pinv
+        ddq1 = (pd22 * pf1 - pd12 * pf2) / pdet
+        ddq2 = (pd11 * pf2 - pd12 * pf1) / pdet
     return FieldEval((dq1, dq2, ddq1, ddq2), tau, tau_u, e, s)
 
 
@@ -546,8 +549,9 @@ def _scan(field, signal: ReferenceSignal, x0, u_max, cfg: RolloutConfig, store: 
         def field(x, r):
             # the later stages combine every k_j: keep each in memory instead of letting XLA
             # re-derive it inside every consumer (fastmath.materialise; 2.5× faster for DOP853)
+            x = tuple(materialise(v) for v in x)
             ev = plain_field(x, r)
-            return ev._replace(dx=tuple(materialise(v) for v in ev.dx))
+            return ev._replace(dx=(x[2], x[3]) + ev.dx[2:])
 
         at_nodes = jax.vmap(signal.drive)(t_nodes)
         at_inner = jax.vmap(jax.vmap(signal.drive))(t_nodes[:-1, None] + nodes[None] * hs[:, None])
