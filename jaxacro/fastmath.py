@@ -30,6 +30,7 @@ Methods:
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 
@@ -38,7 +39,16 @@ import jax.numpy as jnp
 
 from .errors import InputError
 
-__all__ = ["sincos", "arctan", "materialise", "use_polynomials", "ENV_CHOICE"]
+__all__ = [
+    "sincos",
+    "arctan",
+    "materialise",
+    "use_polynomials",
+    "compiler_options",
+    "kernel_jit",
+    "ENV_CHOICE",
+    "ENV_VECTOR_WIDTH",
+]
 
 _PI_HI = 3.141592653589793
 _PI_LO = 1.2246467991473532e-16  # π − _PI_HI
@@ -147,7 +157,7 @@ def _sincos_jvp(primals, tangents):
 
 def _arctan(z):
     if not use_polynomials():
-        return jnp.arctan(z)
+        return jnp.arctan2(z, _materialised_one(z))  # not XLA:CPU's atan kernel (coords._arctan)
     a = jnp.abs(z)
     mid = a > _ATAN_MID
     big = a > _TAN_3PI_8
@@ -177,3 +187,70 @@ def arctan(z):
 def _arctan_jvp(primals, tangents):
     (z,), (dz,) = primals, tangents
     return arctan(z), dz / (1.0 + z * z)
+
+
+# --------------------------------------------------------------------------------------------
+# Compile options of the batched kernels
+
+
+ENV_VECTOR_WIDTH = "JAXACRO_VECTOR_WIDTH"
+
+
+def compiler_options() -> dict:
+    """XLA compile options of the batched kernels (``kernel_jit``), chosen per backend.
+
+    On XLA:CPU the kernels prefer 512-bit vectors (``xla_cpu_prefer_vector_width``; XLA's
+    default is 256): LLVM uses them where the CPU has AVX-512 and falls back to the widest it
+    has elsewhere. The batched rollout is about 1.25× faster so, with the same results
+    (``tests/test_vector_width.py``; the kernels avoid XLA's vectorised atan, whose 512-bit
+    build is wrong, see ``coords._arctan``). None elsewhere. JAXACRO_VECTOR_WIDTH=256 or 512
+    forces a width on the CPU (auto: 512).
+    """
+    choice = os.environ.get(ENV_VECTOR_WIDTH, "auto")
+    if choice not in ("auto", "256", "512"):
+        raise InputError(f"{ENV_VECTOR_WIDTH} must be auto, 256 or 512, got {choice!r}")
+    if jax.default_backend() != "cpu":
+        return {}
+    return {"xla_cpu_prefer_vector_width": 256 if choice == "256" else 512}
+
+
+def _top_level() -> bool:
+    """Whether no JAX trace is active (JAX's own test; False, i.e. no options, if it is gone)."""
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:  # pragma: no cover - a JAX without it
+        return False
+    return trace_state_clean()
+
+
+def kernel_jit(fun=None, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` compiled with ``compiler_options()``, which are read at
+    each call (the backend is known by then; one compiled function per choice). Usable as a
+    decorator, also through ``functools.partial(kernel_jit, static_argnames=...)``. Under an
+    outer trace (``jax.jit``, ``jax.grad``, ``jax.vmap``) the call is inlined into the outer
+    computation, compiled with the outer options (JAX allows compile options only at the top
+    level).
+
+    The wrapper's ``jitted()`` returns the ``jax.jit`` object of the current choice (for
+    ``lower``, ``_cache_size``)."""
+    if fun is None:
+        return functools.partial(kernel_jit, **jit_kwargs)
+    by_choice = {}
+
+    def jitted():
+        options = compiler_options()
+        key = tuple(sorted(options.items()))
+        if key not in by_choice:
+            by_choice[key] = jax.jit(fun, compiler_options=options or None, **jit_kwargs)
+        return by_choice[key]
+
+    plain = jax.jit(fun, **jit_kwargs)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        # compile options are only allowed on a top-level jit: inside a trace (jit, grad, vmap)
+        # the call is inlined into the outer computation anyway
+        return (jitted() if _top_level() else plain)(*args, **kwargs)
+
+    call.jitted = jitted
+    return call

@@ -69,7 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InputError
-from .fastmath import arctan, materialise, sincos
+from .fastmath import arctan, kernel_jit, materialise, sincos
 from .integrators import TABLEAUX, erk_split, erk_step, linear_crossing, rk4_fsal, rk4_split
 from .model import Params, Theta, theta
 from .reference import Reference, reference_state, reference_xi
@@ -650,10 +650,10 @@ def _rollout(plant, ctrl, signal, K, x0, u_max, cfg: RolloutConfig, save: str):
     )
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("cfg", "save"))
+_rollout_jit = kernel_jit(_rollout, static_argnames=("cfg", "save"))
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "save", "batch_plant", "chunk"))
+@kernel_jit(static_argnames=("cfg", "save", "batch_plant", "chunk"))
 def _rollout_batch_jit(plant, ctrl, signal, K, x0s, u_max, cfg, save, batch_plant, chunk):
     def one(p, x):
         return _rollout(p, ctrl, signal, K, x, u_max, cfg, save)

@@ -23,13 +23,13 @@ trajectory; batch with ``jax.vmap`` or ``walk_batch``.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from . import coords, impact, integrators
+from .fastmath import kernel_jit
 from .gait import Gait, gait_state, gait_xi, reference_torque_of, w_ref
 from .model import dynamics
 from .walker import Walker
@@ -207,7 +207,7 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
     return x_next, t_c, peak, scuff, F, ok, status, rec
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
+@kernel_jit(static_argnames=("cfg",))
 def walk(
     g: Gait, K, x0, u_max=None, cfg: WalkConfig = WalkConfig(), plant: Walker | None = None
 ) -> WalkResult:
@@ -262,7 +262,7 @@ def walk(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
+@kernel_jit(static_argnames=("cfg",))
 def walk_batch(
     g: Gait, K, x0s, u_max=None, cfg: WalkConfig = WalkConfig(), plants: Walker | None = None
 ) -> WalkResult:

@@ -63,3 +63,34 @@ def test_chosen_per_backend(monkeypatch):
             fastmath.use_polynomials()
     finally:
         jax.clear_caches()
+
+
+def test_kernel_jit_vector_widths_give_the_same_rollout(monkeypatch):
+    """``kernel_jit`` compiles per choice of ``compiler_options``: on the CPU the 256- and 512-bit
+    builds of the batched rollout agree to rounding (graded DOP853 and RK4, 16 trajectories),
+    under an outer trace the options are left to the outer jit (no error), and a bad
+    JAXACRO_VECTOR_WIDTH is refused in one line."""
+    from jaxacro import designs, model
+    from jaxacro import reference as R
+    from jaxacro import rollout as ro
+
+    P = model.DEFAULT_PARAMS
+    ref = R.pseudo_passive_step(P, n_steps=512)
+    K = designs.gain("h2-sampling", ref)
+    x0 = ro.initial_state(ref, np.random.default_rng(1).uniform(-0.1, 0.1, (16, 2)))
+    cfgs = (ro.RolloutConfig(n_steps=8, method="dop853", grading=5.0), ro.RolloutConfig(n_steps=64))
+    out = {}
+    for width in ("256", "512"):
+        monkeypatch.setenv(fastmath.ENV_VECTOR_WIDTH, width)
+        want = {"xla_cpu_prefer_vector_width": int(width)} if jax.default_backend() == "cpu" else {}
+        assert fastmath.compiler_options() == want
+        out[width] = [ro.rollout_batch(P, ref, K, x0, cfg=c, save="trajectory").x for c in cfgs]
+    for a, b in zip(out["256"], out["512"]):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+    loss = jax.jit(
+        lambda k: ro.rollout_batch(P, ref, k, x0, cfg=cfgs[1], save="summary").x_err_final.sum()
+    )
+    assert np.isfinite(float(loss(K)))
+    monkeypatch.setenv(fastmath.ENV_VECTOR_WIDTH, "1024")
+    with pytest.raises(InputError, match="JAXACRO_VECTOR_WIDTH"):
+        fastmath.compiler_options()

@@ -148,13 +148,13 @@ def test_no_recompilation(ref):
     c64 = RO.RolloutConfig(n_steps=64)
     RO.rollout(p, ref, GAINS["box"], x0, cfg=c64, u_max=10.0)
     RO.rollout_batch(p, ref, GAINS["box"], jnp.stack([x0, x0]), cfg=c64, save="summary")
-    n1, n2 = RO._rollout_jit._cache_size(), RO._rollout_batch_jit._cache_size()
+    n1, n2 = RO._rollout_jit.jitted()._cache_size(), RO._rollout_batch_jit.jitted()._cache_size()
     ref2 = ref._replace(x=ref.x * 1.0, sigma0=ref.sigma0 + 1e-9)
     for K, x, u in ((GAINS["prism"], x0 * 1.01, 5.0), (np.array(GAINS["h2-box"]), x0, 20)):
         RO.rollout(p.replace(m1=p.m1 * 1.01), ref2, K, x, cfg=c64, u_max=u)
         RO.rollout_batch(p, ref2, K, jnp.stack([x, x]) * 0.99, cfg=c64, save="summary")
-    assert RO._rollout_jit._cache_size() == n1
-    assert RO._rollout_batch_jit._cache_size() == n2
+    assert RO._rollout_jit.jitted()._cache_size() == n1
+    assert RO._rollout_batch_jit.jitted()._cache_size() == n2
 
 
 def test_batch_matches_single_and_mismatch(ref):
