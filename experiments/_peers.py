@@ -117,11 +117,13 @@ def make_kernels(jit, floor=np.floor, inline=None):
     Returns a dict: sincos, arctan, field, rk4_step, stage_table, rk4_scalar, rk4_soa.
     """
     pi_hi, pi_lo, inv_pi = fastmath._PI_HI, fastmath._PI_LO, 1 / math.pi
-    t8, t38, pio4 = fastmath._TAN_PI_8, fastmath._TAN_3PI_8, fastmath._PIO4
+    t_mid, t38 = fastmath._ATAN_MID, fastmath._TAN_3PI_8
+    pio4, lo = fastmath._PIO4, fastmath._PIO2_LO
     inl = jit if inline is None else inline
     psin = inl(_polynomial(fastmath._SIN_C))
     pcos = inl(_polynomial(fastmath._COS_C))
-    patan = inl(_polynomial(fastmath._ATAN_C))
+    patan_p = inl(_polynomial(fastmath._ATAN_P))
+    patan_q = inl(_polynomial(fastmath._ATAN_Q))
 
     @inl
     def sincos(x):
@@ -135,13 +137,14 @@ def make_kernels(jit, floor=np.floor, inline=None):
     def arctan(z):
         a = abs(z)
         big = a > t38
-        mid = a > t8
+        mid = a > t_mid
         num = -1.0 if big else (a - 1.0 if mid else a)
         den = a if big else (a + 1.0 if mid else 1.0)
         off = 2.0 * pio4 if big else (pio4 if mid else 0.0)
+        off_lo = lo if big else (0.5 * lo if mid else 0.0)
         t = num / den
         t2 = t * t
-        r = off + (t + t * t2 * patan(t2))
+        r = off + (t + (t * t2 * patan_p(t2) / patan_q(t2) + off_lo))
         return -r if z < 0 else r
 
     @inl

@@ -76,7 +76,7 @@ from experiments import cli  # noqa: E402
 from jaxacro import designs, model  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro import rollout as ro  # noqa: E402
-from jaxacro.fastmath import arctan, sincos  # noqa: E402
+from jaxacro.fastmath import arctan, compiler_options, kernel_jit, sincos  # noqa: E402
 from jaxacro.integrators import TABLEAUX  # noqa: E402
 
 STEP_LADDER = (64, 96, 128, 160, 192, 256, 384, 512, 1024, 2048)
@@ -265,8 +265,8 @@ def _stripped_kernels(P, ref, K):
     def atan_fast(x, xr):  # the one arctan of ξ1 = p(q) per stage
         return jnp.stack([arctan(x[0]), x[1], x[2], x[3]]) * 1e-9
 
-    def atan_jnp(x, xr):
-        return jnp.stack([jnp.arctan(x[0]), x[1], x[2], x[3]]) * 1e-9
+    def atan_jnp(x, xr):  # XLA's own (libm's atan2: its atan kernel is wrong at 512 bits)
+        return jnp.stack([jnp.arctan2(x[0], 1.0 + 0.0 * x[0]), x[1], x[2], x[3]]) * 1e-9
 
     def closed_loop(x, xr):  # the rollout's fused controller + plant kernel
         return ro.closed_loop_field(P, x, xr, K)
@@ -303,7 +303,8 @@ def breakdown(P, ref, K, x0s, n_steps: int, repeats: int) -> list[dict]:
         }
     ]
     for name, field in _stripped_kernels(P, ref, jnp.asarray(K)).items():
-        fn = jax.jit(lambda x0s, f=field: _rk4_scan(f, x0s, n_steps, ref.T, inputs))
+        # compiled like the rollout (fastmath.kernel_jit: 512-bit vectors on the CPU)
+        fn = kernel_jit(lambda x0s, f=field: _rk4_scan(f, x0s, n_steps, ref.T, inputs))
         t = best_time(lambda fn=fn: fn(x0s), repeats)
         out.append(
             {
@@ -571,6 +572,7 @@ def run_benchmark(
         },
         "tight_reference": {"method": "solve_ivp DOP853", "rtol": 1e-12, "atol": 1e-12},
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "compiler_options": compiler_options(),
         "jax": {
             "integrator": "fixed-step RK4 (lax.scan, vmap)",
             "steps": n_match,

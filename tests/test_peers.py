@@ -51,7 +51,8 @@ def test_scalar_kernel_is_our_field(setup):
 
 def test_operation_counts():
     ops = pe.numba_stage_ops(pe.loop_constants(P, K))
-    assert ops["div"] == 4  # 1/det D, the arctan argument, its reduction, τ = (w − β)/α
+    # 1/det D, the arctan argument, its reduction, its rational P/Q, τ = (w − β)/α
+    assert ops["div"] == 5
     assert 200 < ops["flops"] < 320
     import jax
 
