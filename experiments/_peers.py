@@ -28,6 +28,7 @@ the JAX field, the arithmetic equations of its jaxpr (before XLA's simplificatio
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import math
@@ -62,6 +63,20 @@ def available(module: str) -> bool:
 
 # --------------------------------------------------------------------------------------------
 # Pinning
+
+
+@contextlib.contextmanager
+def pinned(cores):
+    """Every thread of this process pinned to ``cores`` inside the block (``pin_process``), the
+    previous affinity restored after; a no-op where the OS has no affinity call."""
+    if not hasattr(os, "sched_setaffinity"):
+        yield
+        return
+    prev = pin_process(cores)
+    try:
+        yield
+    finally:
+        pin_process(prev)
 
 
 def pin_process(cores) -> set:

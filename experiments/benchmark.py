@@ -26,7 +26,9 @@ replaced by fresh draws, so that both integrators run on trajectories that stay 
 Devices: run as a script, it asks XLA for one CPU device per core (unless XLA_FLAGS already sets
 a device count); batches of 1024 and more are then also timed split over
 the devices (rows ``jax_<method>_batched_<n>_devices``), next to the single-device rows
-``jax_<method>_batched``. For one-core numbers run it pinned (``taskset -c 0``).
+``jax_<method>_batched``. The scipy baseline, the single-device rows and the peers are timed with
+every thread of the process pinned to one core (``pinned_core``, the highest allowed), so that
+they are one-core numbers without ``taskset``; the multi-device rows use every allowed core.
 
 Timings: compile first, then the best of several repeats (``block_until_ready``) for batch sizes
 from 1 to 8192 (16384 in the full run); the scipy rate is measured in the same process on the
@@ -60,6 +62,7 @@ if __name__ == "__main__" and "host_platform_device_count" not in os.environ.get
         f"device_count={os.cpu_count() or 1}"
     ).strip()
 
+import contextlib  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
@@ -388,6 +391,8 @@ def run_benchmark(
     P = model.DEFAULT_PARAMS
     ref = R.pseudo_passive_step(P)
     K = np.asarray(design_gain(design, ref), dtype=float)
+    # the core of the one-core timings (scipy, the single-device rows, the peers)
+    core = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 0
     Kj = jnp.asarray(K)
     repeats = 2 if quick else 7
     # the accuracy set: large enough that its worst case speaks for the timed batches
@@ -410,11 +415,12 @@ def run_benchmark(
     log("scipy RK45 baseline ...")
     # per trajectory, the best of several repeats (robust to other load on the machine)
     times = np.full(n_acc, math.inf)
-    for _ in range(2 if quick else 5):
-        for i, x0 in enumerate(x0_acc):
-            t0 = time.perf_counter()
-            res_i = scipy_final_state(loop, x0)
-            times[i] = min(times[i], time.perf_counter() - t0)
+    with peers.pinned({core}):
+        for _ in range(2 if quick else 5):
+            for i, x0 in enumerate(x0_acc):
+                t0 = time.perf_counter()
+                res_i = scipy_final_state(loop, x0)
+                times[i] = min(times[i], time.perf_counter() - t0)
     res = [scipy_final_state(loop, x0) for x0 in x0_acc]
     t_scipy = float(np.mean(times))
     x_scipy = np.array([r[0] for r in res])
@@ -459,7 +465,11 @@ def run_benchmark(
                 def fn(xs=xs, cfg=cfg):
                     return ro.rollout_batch(P, ref, Kj, xs, cfg=cfg, save="summary").x_final
 
-                t = best_time(fn, repeats, number=max(1, 256 // B) if B < 256 else 1)
+                # one device on one core (every thread pinned: XLA's pool would spread a single
+                # device's loops over the cores), the devices rows on all of them
+                one = not name.endswith("_devices")
+                with peers.pinned({core}) if one else contextlib.nullcontext():
+                    t = best_time(fn, repeats, number=max(1, 256 // B) if B < 256 else 1)
                 rows.append(
                     {
                         "name": name,
@@ -573,6 +583,7 @@ def run_benchmark(
         "tight_reference": {"method": "solve_ivp DOP853", "rtol": 1e-12, "atol": 1e-12},
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "compiler_options": compiler_options(),
+        "pinned_core": core,
         "jax": {
             "integrator": "fixed-step RK4 (lax.scan, vmap)",
             "steps": n_match,
