@@ -80,18 +80,47 @@ from jaxacro.fastmath import arctan, sincos  # noqa: E402
 from jaxacro.integrators import TABLEAUX  # noqa: E402
 
 STEP_LADDER = (64, 96, 128, 160, 192, 256, 384, 512, 1024, 2048)
-# the fixed-step integrators timed: name → (``RolloutConfig.method``, ``grading``) and ladders
-INTEGRATORS = {"rk4": ("rk4", 1.0), "dop853": ("dop853", 1.0), "dop853_graded": ("dop853", 5.0)}
+# the fixed-step integrators timed: name → (``RolloutConfig.method``, ``grading``) and ladders;
+# grading "equidistributed": ``RolloutConfig(density=…)`` from ``design_grids``
+EQUI = "equidistributed"
+INTEGRATORS = {
+    "rk4": ("rk4", 1.0),
+    "dop853": ("dop853", 1.0),
+    "dop853_graded": ("dop853", 5.0),
+    "dop853_equi": ("dop853", EQUI),
+}
 LADDERS = {
     "rk4": STEP_LADDER,
     "dop853": (10, 11, 12, 14, 16, 20, 24, 32, 48, 64, 80, 96, 128),
     "dop853_graded": (16, 20, 24, 28, 32, 36, 40, 44, 48, 56, 64, 80),
+    "dop853_equi": (16, 18, 20, 22, 24, 26, 28, 32, 36, 40, 48, 64),
 }
+# the equidistributed grid is measured along the HARDEST of SCREEN draws of the same error range
+# (smallest min |s(q)|: the closed loop gets fast near s = 0) with the seed --seed + SCREEN_SEED
+SCREEN, HARDEST, SCREEN_SEED = 256, 4, 1000
 
 
-def integrator_config(name: str, n_steps: int) -> ro.RolloutConfig:
-    """The ``RolloutConfig`` of a benchmark integrator (a key of ``INTEGRATORS``)."""
+def design_grids(P, ref, K, seed: int) -> dict:
+    """name → ``RolloutConfig.density`` of the equidistributed integrators (``INTEGRATORS``):
+    ``rollout.equidistributing_density`` along the ``HARDEST`` of ``SCREEN`` draws (a seed
+    other than the accuracy set's), so that the grid is not fitted to the trajectories it is
+    tested on."""
+    screen = ro.initial_state(ref, sample_regular_errors(P, ref, K, SCREEN, seed + SCREEN_SEED))
+    s = ro.rollout_batch(P, ref, K, screen, cfg=ro.RolloutConfig(n_steps=512), save="summary")
+    hard = np.asarray(screen)[np.argsort(np.asarray(s.min_abs_s))[:HARDEST]]
+    return {
+        m: ro.equidistributing_density(P, ref, K, hard, method=method)
+        for m, (method, grading) in INTEGRATORS.items()
+        if grading == EQUI
+    }
+
+
+def integrator_config(name: str, n_steps: int, grids: dict | None = None) -> ro.RolloutConfig:
+    """The ``RolloutConfig`` of a benchmark integrator (a key of ``INTEGRATORS``; grids: from
+    ``design_grids``, needed by the equidistributed ones)."""
     method, grading = INTEGRATORS[name]
+    if grading == EQUI:
+        return ro.RolloutConfig(n_steps=n_steps, method=method, density=grids[name])
     return ro.RolloutConfig(n_steps=n_steps, method=method, grading=grading)
 
 
@@ -354,12 +383,12 @@ def where_time_goes(bd: list[dict], n_steps: int) -> str:
     )
 
 
-def matched_steps(P, ref, Kj, x0_acc, x_tight, err_target: float, method: str):
+def matched_steps(P, ref, Kj, x0_acc, x_tight, err_target: float, method: str, grids=None):
     """(steps, final error, ladder rows): the smallest step count of ``LADDERS[method]`` whose
     worst final-state error against the tight solutions is at most err_target (else the last)."""
     ladder = []
     for n in LADDERS[method]:
-        cfg = integrator_config(method, n)
+        cfg = integrator_config(method, n, grids)
         xf = ro.rollout_batch(P, ref, Kj, jnp.asarray(x0_acc), cfg=cfg, save="summary").x_final
         err = float(np.max(np.abs(np.asarray(xf) - x_tight)))
         ladder.append({"steps": n, "final_error": err})
@@ -423,7 +452,9 @@ def run_benchmark(
     rate_scipy = 1.0 / t_scipy
 
     # matched accuracy: per integrator, the smallest step count not less accurate than scipy
-    matched = {m: matched_steps(P, ref, Kj, x0_acc, x_tight, err_scipy, m) for m in LADDERS}
+    log("equidistributed grids along the hardest screening draws ...")
+    grids = design_grids(P, ref, Kj, seed)
+    matched = {m: matched_steps(P, ref, Kj, x0_acc, x_tight, err_scipy, m, grids) for m in LADDERS}
     n_match, err_jax, ladder = matched["rk4"]
     log(
         f"scipy RK45: {rate_scipy:.1f} rollouts/s, mean nfev {np.mean(nfev):.0f}, "
@@ -448,7 +479,7 @@ def run_benchmark(
         x0s = jnp.asarray(x0_all[:B])
         x0sh = _shard(x0s) if B >= 1024 else None
         for m, (n, err, _) in matched.items():
-            cfg = integrator_config(m, n)
+            cfg = integrator_config(m, n, grids)
             for name, xs in ((f"jax_{m}_batched", x0s), (f"jax_{m}_batched_devices", x0sh)):
                 if xs is None:
                     continue  # the same batch split over the CPU devices (one thread each)
@@ -486,7 +517,7 @@ def run_benchmark(
     x0g = jnp.asarray(x0_all[:Bg])
     gradients = {}
     for m, (n, _, _) in matched.items():
-        cfg = integrator_config(m, n)
+        cfg = integrator_config(m, n, grids)
 
         def loss(K_, cfg=cfg):
             s = ro.rollout_batch(P, ref, K_, x0g, cfg=cfg, save="summary")
@@ -525,7 +556,7 @@ def run_benchmark(
         m_top, n_top = top["integrator"], top["steps"]
 
         def ours(x0s):
-            cfg = integrator_config(m_top, n_top)
+            cfg = integrator_config(m_top, n_top, grids)
             s = ro.rollout_batch(P, ref, Kj, jnp.asarray(x0s), cfg=cfg, save="summary")
             return np.asarray(s.x_final)
 

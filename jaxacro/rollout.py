@@ -98,6 +98,8 @@ __all__ = [
     "initial_state",
     "stage_times",
     "node_times",
+    "equidistribute",
+    "equidistributing_density",
 ]
 
 
@@ -126,6 +128,10 @@ class RolloutConfig:
       end of the step (|τ2| grows from ~30 to ~170 Nm over the last 4% of T with the H2 gain)
       and nearly all of a uniform grid's error is made in its last few steps: a graded grid
       of the same cost is far more accurate there (``experiments.benchmark``).
+    density: a step density g on M equal cells of s = t/T ∈ [0, 1] (M positive numbers), or
+      None; the grid equidistributes it, ∫_{t_k}^{t_k+1} g = (1/N) ∫_0^T g (``node_times``):
+      h(t) ∝ 1/g(t). ``equidistributing_density`` measures the g that makes every step's
+      local error alike along given trajectories; excludes ``grading`` ≠ 1.
     """
 
     n_steps: int = 2048
@@ -133,6 +139,7 @@ class RolloutConfig:
     s_min: float = 0.1
     method: str = "rk4"
     grading: float = 1.0
+    density: tuple | None = None
 
     def __post_init__(self):
         if isinstance(self.n_steps, bool) or not isinstance(self.n_steps, int):
@@ -149,6 +156,10 @@ class RolloutConfig:
             raise InputError(f"grading must be a number ≥ 1 (1: uniform), got {self.grading!r}")
         if not np.isfinite(float(self.grading)):
             raise InputError(f"grading must be finite, got {self.grading!r}")
+        if self.density is not None:
+            object.__setattr__(self, "density", _check_density(self.density))
+            if self.grading != 1.0:
+                raise InputError("give either grading or density, not both")
 
     def replace(self, **changes) -> RolloutConfig:
         """A copy with some fields changed."""
@@ -480,8 +491,12 @@ def node_times(T, cfg: RolloutConfig):
     the distance to a nearby singularity keeps every step's error alike):
 
         t_k = t* (1 − (ε / (1 + ε))^(k/N)),   ε = 1 / (ρ − 1),   ρ = h_0 / h_{N−1} = cfg.grading.
+
+    With ``cfg.density`` the nodes equidistribute it instead (``equidistribute``).
     """
     n = cfg.n_steps
+    if cfg.density is not None:
+        return (T * jnp.asarray(equidistribute(cfg.density, n))).at[-1].set(T)
     if cfg.grading == 1.0:
         return jnp.linspace(0.0, T, n + 1)
     eps = 1.0 / (cfg.grading ** (n / (n - 1)) - 1.0) if n > 1 else 1.0
@@ -489,6 +504,132 @@ def node_times(T, cfg: RolloutConfig):
     u = jnp.arange(n + 1, dtype=jnp.float64) / n
     t = T * (1.0 + eps) * (1.0 - (eps / (1.0 + eps)) ** u)
     return t.at[-1].set(T)
+
+
+def _check_density(density) -> tuple:
+    """``RolloutConfig.density`` as a tuple of floats; InputError unless finite and positive."""
+    try:
+        d = np.asarray(density, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"density must be a sequence of numbers, got {density!r:.60}") from None
+    if d.ndim != 1 or d.size < 1 or not np.all(np.isfinite(d)) or not np.all(d > 0):
+        raise InputError(f"density must be a non-empty sequence of positive numbers, got {d!r:.60}")
+    return tuple(float(v) for v in d)
+
+
+def equidistribute(density, n: int) -> np.ndarray:
+    """The n + 1 points 0 = s_0 < … < s_n = 1 that split ∫ g equally (numpy; trace time).
+
+        ∫_0^{s_k} g = (k/n) ∫_0^1 g,   g piecewise constant on M equal cells (``density``).
+
+    Args:
+      density: g on the cells, M positive numbers; n: number of intervals.
+    Returns:
+      s_k, shape (n + 1,) (docs/performance.md §1).
+    """
+    g = np.asarray(_check_density(density))
+    edges = np.linspace(0.0, 1.0, g.size + 1)
+    cum = np.concatenate([[0.0], np.cumsum(g)]) / np.sum(g)
+    s = np.interp(np.arange(n + 1) / n, cum, edges)
+    s[0], s[-1] = 0.0, 1.0
+    return s
+
+
+@functools.partial(jax.jit, static_argnames=("method", "sub"))
+def _local_errors(plant, K, signal, x0s, t_fine, method: str, sub: int):
+    """‖one step − the same interval in ``sub`` steps‖∞ of ``method`` along trajectories.
+
+    Args:
+      x0s: initial states (B, 4); t_fine: the grid t_0 … t_n with each step cut into ``sub``
+        equal substeps, shape (n·sub + 1,).
+    Returns:
+      local errors, shape (B, n), of the steps [t_{k·sub}, t_{(k+1)·sub}] started on the
+      fine solution.
+    """
+    tab = TABLEAUX[method]
+    field = closed_loop(theta(plant), K)
+
+    def step(x, t0, h):
+        rs = [signal.drive(t0 + c * h) for c in tab.inner_nodes]
+        x1, _ = erk_step(tab, field, x, field(x, signal.drive(t0)), h, rs, signal.drive(t0 + h))
+        return x1
+
+    def path(x0):
+        def body(x, th):
+            x1 = step(x, th[0], th[1])
+            return x1, jnp.stack(x1)
+
+        _, xs = jax.lax.scan(body, _unpack(x0), (t_fine[:-1], jnp.diff(t_fine)))
+        return jnp.concatenate([x0[None], xs])
+
+    xs = jax.vmap(path)(x0s)[:, ::sub]  # (B, n + 1, 4): the fine solution at the coarse nodes
+    t = t_fine[::sub]
+    one = jax.vmap(jax.vmap(lambda x, t0, h: jnp.stack(step(_unpack(x), t0, h))), (0, None, None))
+    x1 = one(xs[:, :-1], t[:-1], jnp.diff(t))
+    return jnp.max(jnp.abs(x1 - xs[:, 1:]), axis=-1)
+
+
+def equidistributing_density(
+    plant: Params,
+    ref,
+    K,
+    x0s,
+    *,
+    method: str = "dop853",
+    n_steps: int = 32,
+    cells: int = 128,
+    sweeps: int = 3,
+    sub: int = 16,
+):
+    """A ``RolloutConfig.density`` whose grid gives every step the same local error.
+
+    A step of order p has local error ≈ C(t) h^(p+1); for a fixed number of steps the sum of
+    the local errors is least when they are all alike, h(t) ∝ C(t)^(−1/(p+1)), i.e. step
+    density g = C^(1/(p+1)) (de Boor's equidistribution). C is measured along the closed-loop
+    rollouts from x0s (worst over them, so that one grid serves the whole batch): each step of
+    an n_steps grid against the same interval in ``sub`` steps; ``sweeps`` times, each on the
+    grid that equidistributes the previous measurement (the first: uniform).
+
+    Args:
+      plant, ref, K: as ``rollout`` (unsaturated, no model mismatch).
+      x0s: initial states, shape (B, 4), representative of those to be integrated (e.g. the
+        corners or a few draws of the range of initial errors; not the states of a test).
+      method: a key of ``integrators.TABLEAUX``; n_steps: steps of the measuring grid.
+      cells: M, the number of equal cells of the returned density.
+      sweeps: measure-and-equidistribute rounds; sub: substeps of the reference solution.
+    Returns:
+      g, a tuple of M positive floats (hashable: ``RolloutConfig(density=g)``).
+    Raises:
+      InputError for bad arguments or when a trajectory from x0s is not finite.
+    Source: docs/performance.md §1.
+    """
+    if method not in TABLEAUX:
+        raise InputError(f"method must be one of {', '.join(TABLEAUX)}; got {method!r}")
+    for name, v in (("n_steps", n_steps), ("cells", cells), ("sweeps", sweeps), ("sub", sub)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < (2 if name == "sub" else 1):
+            raise InputError(f"{name} must be a positive integer (sub ≥ 2), got {v!r}")
+    x0s = jnp.asarray(x0s, dtype=jnp.float64)
+    if x0s.ndim != 2 or x0s.shape[1] != 4:
+        raise InputError(f"x0s must have shape (B, 4), got {x0s.shape}")
+    plant, signal = _as_f64((plant, _signal(ref)))
+    K = jnp.asarray(K, dtype=jnp.float64)
+    T = float(signal.T)
+    p1 = TABLEAUX[method].order + 1
+    g = np.ones(cells)
+    centres = (np.arange(cells) + 0.5) / cells
+    for _ in range(sweeps):
+        s = equidistribute(g, n_steps)
+        s_fine = np.concatenate(
+            [np.linspace(a, b, sub, endpoint=False) for a, b in zip(s[:-1], s[1:])] + [[1.0]]
+        )
+        le = np.asarray(_local_errors(plant, K, signal, x0s, jnp.asarray(T * s_fine), method, sub))
+        if not np.all(np.isfinite(le)):
+            raise InputError("a trajectory from x0s is not finite on the measuring grid")
+        h = T * np.diff(s)
+        # worst over the trajectories; the floor keeps g > 0 where the error is round-off
+        c = np.max(np.maximum(le, 1e-300), axis=0) / h**p1
+        g = c[np.clip(np.searchsorted(s, centres) - 1, 0, n_steps - 1)] ** (1.0 / p1)
+    return tuple(float(v) for v in g)
 
 
 def _mode(tau_u, u_max):
@@ -520,7 +661,7 @@ def _scan(field, signal: ReferenceSignal, x0, u_max, cfg: RolloutConfig, store: 
     """
     n_steps, s_min = cfg.n_steps, cfg.s_min
     t_nodes = node_times(signal.T, cfg)
-    uniform = cfg.grading == 1.0
+    uniform = cfg.grading == 1.0 and cfg.density is None
     hs = jnp.full((n_steps,), signal.T / n_steps) if uniform else t_nodes[1:] - t_nodes[:-1]
     if cfg.method == "rk4":
         times = stage_times(signal, n_steps) if uniform else None
