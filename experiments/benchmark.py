@@ -13,9 +13,11 @@ Matched accuracy: both final states are compared with a tight solution of the sa
 (``INTEGRATORS``: classical RK4 and Dormand–Prince's 8th-order formula on the uniform grid, and
 the 8th-order formula on the graded grid ``RolloutConfig(grading=5)``, whose steps shrink
 towards the end of the step, where the closed loop gets fast and a uniform grid makes nearly all
-of its error; docs/performance.md) the step count is the smallest on a ladder whose worst
-final-state error ‖x(T) − x_tight(T)‖∞ over the accuracy set is not larger than the scipy
-baseline's; all errors are reported. Rows are named ``jax_<integrator>_batched``.
+of its error, and on the grid that equidistributes its local error along the hardest of 256
+screening draws of another seed, ``design_grids``; docs/performance.md §1) the step count is
+the smallest on a ladder whose worst final-state error ‖x(T) − x_tight(T)‖∞ over the accuracy
+set is not larger than the scipy baseline's; all errors are reported. Rows are named
+``jax_<integrator>_batched``.
 
 Test case (a decision: the paper gives none): the paper's, velocity errors δ uniform in ±20%,
 the H2-sampling design, no saturation (the saturated closed loop has a kink in its vector field,
