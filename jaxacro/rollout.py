@@ -536,37 +536,44 @@ def equidistribute(density, n: int) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames=("method", "sub"))
-def _local_errors(plant, K, signal, x0s, t_fine, method: str, sub: int):
+def _local_errors(plant, K, signal, x0s, t, method: str, sub: int):
     """‖one step − the same interval in ``sub`` steps‖∞ of ``method`` along trajectories.
 
     Args:
-      x0s: initial states (B, 4); t_fine: the grid t_0 … t_n with each step cut into ``sub``
-        equal substeps, shape (n·sub + 1,).
+      x0s: initial states (B, 4); t: the grid t_0 … t_n, shape (n + 1,).
     Returns:
-      local errors, shape (B, n), of the steps [t_{k·sub}, t_{(k+1)·sub}] started on the
-      fine solution.
+      local errors, shape (B, n), of the steps [t_k, t_k+1] started on the solution in ``sub``
+      substeps a step.
     """
     tab = TABLEAUX[method]
-    field = closed_loop(theta(plant), K)
+    plain_field = closed_loop(theta(plant), K)
+
+    def field(x, r):  # each stage's dx kept in memory, as in ``_scan``
+        ev = plain_field(x, r)
+        return ev._replace(dx=tuple(materialise(v) for v in ev.dx))
 
     def step(x, t0, h):
         rs = [signal.drive(t0 + c * h) for c in tab.inner_nodes]
         x1, _ = erk_step(tab, field, x, field(x, signal.drive(t0)), h, rs, signal.drive(t0 + h))
         return x1
 
-    def path(x0):
-        def body(x, th):
-            x1 = step(x, th[0], th[1])
-            return x1, jnp.stack(x1)
+    def coarse_step(x, th):
+        # two lanes through one step (one copy of the step in the program): the substeps, and
+        # the whole step taken at the first substep (then h = 0 keeps it)
+        t0, h = th
 
-        _, xs = jax.lax.scan(body, _unpack(x0), (t_fine[:-1], jnp.diff(t_fine)))
-        return jnp.concatenate([x0[None], xs])
+        def sub_step(pair, j):
+            hs = jnp.stack([h / sub, jnp.where(j == 0, h, 0.0)])
+            return jax.vmap(step)(pair, jnp.stack([t0 + j * h / sub, t0]), hs), None
 
-    xs = jax.vmap(path)(x0s)[:, ::sub]  # (B, n + 1, 4): the fine solution at the coarse nodes
-    t = t_fine[::sub]
-    one = jax.vmap(jax.vmap(lambda x, t0, h: jnp.stack(step(_unpack(x), t0, h))), (0, None, None))
-    x1 = one(xs[:, :-1], t[:-1], jnp.diff(t))
-    return jnp.max(jnp.abs(x1 - xs[:, 1:]), axis=-1)
+        pair, _ = jax.lax.scan(sub_step, tuple(jnp.stack([v, v]) for v in x), jnp.arange(sub))
+        fine = tuple(v[0] for v in pair)
+        return fine, jnp.max(jnp.stack([jnp.abs(v[1] - v[0]) for v in pair]))
+
+    def one(x0):
+        return jax.lax.scan(coarse_step, _unpack(x0), (t[:-1], jnp.diff(t)))[1]
+
+    return jax.vmap(one)(x0s)
 
 
 def equidistributing_density(
@@ -619,10 +626,7 @@ def equidistributing_density(
     centres = (np.arange(cells) + 0.5) / cells
     for _ in range(sweeps):
         s = equidistribute(g, n_steps)
-        s_fine = np.concatenate(
-            [np.linspace(a, b, sub, endpoint=False) for a, b in zip(s[:-1], s[1:])] + [[1.0]]
-        )
-        le = np.asarray(_local_errors(plant, K, signal, x0s, jnp.asarray(T * s_fine), method, sub))
+        le = np.asarray(_local_errors(plant, K, signal, x0s, jnp.asarray(T * s), method, sub))
         if not np.all(np.isfinite(le)):
             raise InputError("a trajectory from x0s is not finite on the measuring grid")
         h = T * np.diff(s)

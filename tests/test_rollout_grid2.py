@@ -45,25 +45,28 @@ def test_density_config_validation_and_nodes():
         )
 
 
-def _hardest(P, ref, K, n, seed):
-    """The draw of the benchmark's error range (±20%) with the smallest min |s(q)| of n."""
-    x0 = ro.initial_state(ref, bm.sample_regular_errors(P, ref, K, n, seed=seed))
+def _hardest(P, ref, K, seed):
+    """Of 64 draws of the benchmark's error range (δ ±20%), the regular one with the smallest
+    min |s(q)| (the closed loop gets fast near s = 0), shape (1, 4)."""
+    x0 = ro.initial_state(ref, np.random.default_rng(seed).uniform(-0.2, 0.2, (64, 2)))
     s = ro.rollout_batch(P, ref, K, x0, cfg=ro.RolloutConfig(n_steps=512), save="summary")
-    return np.asarray(x0)[np.argsort(np.asarray(s.min_abs_s))[:1]]
+    min_s = np.where(np.asarray(s.flags.failed), np.inf, np.asarray(s.min_abs_s))
+    return np.asarray(x0)[np.argsort(min_s)[:1]]
 
 
 def test_equidistributed_grid_beats_uniform_against_scipy():
-    """The DOP853 density measured along the hardest of 32 draws (one seed) makes DOP853 on
-    the hardest of 32 other draws (another seed) far more accurate than the uniform grid of the
-    same cost, against solve_ivp DOP853 at rtol 1e-11."""
+    """The DOP853 density measured along the hardest of 64 draws (one seed; min |s| = 0.97)
+    makes DOP853 on the hardest of 64 other draws (another seed; min |s| = 0.87) far more
+    accurate than the uniform grid of the same cost (7.8e-7 against 5.3e-5 at 20 steps),
+    against solve_ivp DOP853 at rtol 1e-11."""
     P = model.DEFAULT_PARAMS
     ref = R.pseudo_passive_step(P)
     K = jnp.asarray(bm.design_gain("h2-sampling", ref))
     g = ro.equidistributing_density(
-        P, ref, K, _hardest(P, ref, K, 32, 1000), n_steps=16, cells=64, sweeps=2, sub=4
+        P, ref, K, _hardest(P, ref, K, 1000), n_steps=16, cells=64, sweeps=2, sub=4
     )
     assert len(g) == 64 and all(v > 0 for v in g)
-    x0 = _hardest(P, ref, K, 32, 2)
+    x0 = _hardest(P, ref, K, 2)
     loop = bm.NumpyClosedLoop(P, ref, np.asarray(K))
     tight = bm.scipy_final_state(loop, x0[0], "DOP853", 1e-11, 1e-11)[0]
     err = {}
