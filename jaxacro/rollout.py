@@ -599,8 +599,10 @@ def equidistributing_density(
 
     Args:
       plant, ref, K: as ``rollout`` (unsaturated, no model mismatch).
-      x0s: initial states, shape (B, 4), representative of those to be integrated (e.g. the
-        corners or a few draws of the range of initial errors; not the states of a test).
+      x0s: initial states, shape (B, 4), the hardest of those to be integrated (the worst
+        local error decides: e.g. of many draws of the range of initial errors the few with the
+        smallest ``Summary.min_abs_s``, near which the closed loop gets fast; not the states of
+        a test).
       method: a key of ``integrators.TABLEAUX``; n_steps: steps of the measuring grid.
       cells: M, the number of equal cells of the returned density.
       sweeps: measure-and-equidistribute rounds; sub: substeps of the reference solution.
