@@ -13,9 +13,11 @@ Matched accuracy: both final states are compared with a tight solution of the sa
 (``INTEGRATORS``: classical RK4 and Dormand–Prince's 8th-order formula on the uniform grid, and
 the 8th-order formula on the graded grid ``RolloutConfig(grading=5)``, whose steps shrink
 towards the end of the step, where the closed loop gets fast and a uniform grid makes nearly all
-of its error; docs/performance.md) the step count is the smallest on a ladder whose worst
-final-state error ‖x(T) − x_tight(T)‖∞ over the accuracy set is not larger than the scipy
-baseline's; all errors are reported. Rows are named ``jax_<integrator>_batched``.
+of its error, and on the grid that equidistributes its local error along the hardest of 256
+screening draws of another seed, ``design_grids``; docs/performance.md §1) the step count is
+the smallest on a ladder whose worst final-state error ‖x(T) − x_tight(T)‖∞ over the accuracy
+set is not larger than the scipy baseline's; all errors are reported. Rows are named
+``jax_<integrator>_batched``.
 
 Test case (a decision: the paper gives none): the paper's, velocity errors δ uniform in ±20%,
 the H2-sampling design, no saturation (the saturated closed loop has a kink in its vector field,
@@ -26,7 +28,9 @@ replaced by fresh draws, so that both integrators run on trajectories that stay 
 Devices: run as a script, it asks XLA for one CPU device per core (unless XLA_FLAGS already sets
 a device count); batches of 1024 and more are then also timed split over
 the devices (rows ``jax_<method>_batched_<n>_devices``), next to the single-device rows
-``jax_<method>_batched``. For one-core numbers run it pinned (``taskset -c 0``).
+``jax_<method>_batched``. The scipy baseline, the single-device rows and the peers are timed with
+every thread of the process pinned to one core (``pinned_core``, the highest allowed), so that
+they are one-core numbers without ``taskset``; the multi-device rows use every allowed core.
 
 Timings: compile first, then the best of several repeats (``block_until_ready``) for batch sizes
 from 1 to 8192 (16384 in the full run); the scipy rate is measured in the same process on the
@@ -60,6 +64,7 @@ if __name__ == "__main__" and "host_platform_device_count" not in os.environ.get
         f"device_count={os.cpu_count() or 1}"
     ).strip()
 
+import contextlib  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
@@ -76,22 +81,51 @@ from experiments import cli  # noqa: E402
 from jaxacro import designs, model  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro import rollout as ro  # noqa: E402
-from jaxacro.fastmath import arctan, sincos  # noqa: E402
+from jaxacro.fastmath import arctan, compiler_options, kernel_jit, sincos  # noqa: E402
 from jaxacro.integrators import TABLEAUX  # noqa: E402
 
 STEP_LADDER = (64, 96, 128, 160, 192, 256, 384, 512, 1024, 2048)
-# the fixed-step integrators timed: name → (``RolloutConfig.method``, ``grading``) and ladders
-INTEGRATORS = {"rk4": ("rk4", 1.0), "dop853": ("dop853", 1.0), "dop853_graded": ("dop853", 5.0)}
+# the fixed-step integrators timed: name → (``RolloutConfig.method``, ``grading``) and ladders;
+# grading "equidistributed": ``RolloutConfig(density=…)`` from ``design_grids``
+EQUI = "equidistributed"
+INTEGRATORS = {
+    "rk4": ("rk4", 1.0),
+    "dop853": ("dop853", 1.0),
+    "dop853_graded": ("dop853", 5.0),
+    "dop853_equi": ("dop853", EQUI),
+}
 LADDERS = {
     "rk4": STEP_LADDER,
     "dop853": (10, 11, 12, 14, 16, 20, 24, 32, 48, 64, 80, 96, 128),
     "dop853_graded": (16, 20, 24, 28, 32, 36, 40, 44, 48, 56, 64, 80),
+    "dop853_equi": (16, 18, 20, 22, 24, 26, 28, 32, 36, 40, 48, 64),
 }
+# the equidistributed grid is measured along the HARDEST of SCREEN draws of the same error range
+# (smallest min |s(q)|: the closed loop gets fast near s = 0) with the seed --seed + SCREEN_SEED
+SCREEN, HARDEST, SCREEN_SEED = 256, 4, 1000
 
 
-def integrator_config(name: str, n_steps: int) -> ro.RolloutConfig:
-    """The ``RolloutConfig`` of a benchmark integrator (a key of ``INTEGRATORS``)."""
+def design_grids(P, ref, K, seed: int) -> dict:
+    """name → ``RolloutConfig.density`` of the equidistributed integrators (``INTEGRATORS``):
+    ``rollout.equidistributing_density`` along the ``HARDEST`` of ``SCREEN`` draws (a seed
+    other than the accuracy set's), so that the grid is not fitted to the trajectories it is
+    tested on."""
+    screen = ro.initial_state(ref, sample_regular_errors(P, ref, K, SCREEN, seed + SCREEN_SEED))
+    s = ro.rollout_batch(P, ref, K, screen, cfg=ro.RolloutConfig(n_steps=512), save="summary")
+    hard = np.asarray(screen)[np.argsort(np.asarray(s.min_abs_s))[:HARDEST]]
+    return {
+        m: ro.equidistributing_density(P, ref, K, hard, method=method)
+        for m, (method, grading) in INTEGRATORS.items()
+        if grading == EQUI
+    }
+
+
+def integrator_config(name: str, n_steps: int, grids: dict | None = None) -> ro.RolloutConfig:
+    """The ``RolloutConfig`` of a benchmark integrator (a key of ``INTEGRATORS``; grids: from
+    ``design_grids``, needed by the equidistributed ones)."""
     method, grading = INTEGRATORS[name]
+    if grading == EQUI:
+        return ro.RolloutConfig(n_steps=n_steps, method=method, density=grids[name])
     return ro.RolloutConfig(n_steps=n_steps, method=method, grading=grading)
 
 
@@ -265,8 +299,8 @@ def _stripped_kernels(P, ref, K):
     def atan_fast(x, xr):  # the one arctan of ξ1 = p(q) per stage
         return jnp.stack([arctan(x[0]), x[1], x[2], x[3]]) * 1e-9
 
-    def atan_jnp(x, xr):
-        return jnp.stack([jnp.arctan(x[0]), x[1], x[2], x[3]]) * 1e-9
+    def atan_jnp(x, xr):  # XLA's own (libm's atan2: its atan kernel is wrong at 512 bits)
+        return jnp.stack([jnp.arctan2(x[0], 1.0 + 0.0 * x[0]), x[1], x[2], x[3]]) * 1e-9
 
     def closed_loop(x, xr):  # the rollout's fused controller + plant kernel
         return ro.closed_loop_field(P, x, xr, K)
@@ -303,7 +337,8 @@ def breakdown(P, ref, K, x0s, n_steps: int, repeats: int) -> list[dict]:
         }
     ]
     for name, field in _stripped_kernels(P, ref, jnp.asarray(K)).items():
-        fn = jax.jit(lambda x0s, f=field: _rk4_scan(f, x0s, n_steps, ref.T, inputs))
+        # compiled like the rollout (fastmath.kernel_jit: 512-bit vectors on the CPU)
+        fn = kernel_jit(lambda x0s, f=field: _rk4_scan(f, x0s, n_steps, ref.T, inputs))
         t = best_time(lambda fn=fn: fn(x0s), repeats)
         out.append(
             {
@@ -354,12 +389,12 @@ def where_time_goes(bd: list[dict], n_steps: int) -> str:
     )
 
 
-def matched_steps(P, ref, Kj, x0_acc, x_tight, err_target: float, method: str):
+def matched_steps(P, ref, Kj, x0_acc, x_tight, err_target: float, method: str, grids=None):
     """(steps, final error, ladder rows): the smallest step count of ``LADDERS[method]`` whose
     worst final-state error against the tight solutions is at most err_target (else the last)."""
     ladder = []
     for n in LADDERS[method]:
-        cfg = integrator_config(method, n)
+        cfg = integrator_config(method, n, grids)
         xf = ro.rollout_batch(P, ref, Kj, jnp.asarray(x0_acc), cfg=cfg, save="summary").x_final
         err = float(np.max(np.abs(np.asarray(xf) - x_tight)))
         ladder.append({"steps": n, "final_error": err})
@@ -387,6 +422,8 @@ def run_benchmark(
     P = model.DEFAULT_PARAMS
     ref = R.pseudo_passive_step(P)
     K = np.asarray(design_gain(design, ref), dtype=float)
+    # the core of the one-core timings (scipy, the single-device rows, the peers)
+    core = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 0
     Kj = jnp.asarray(K)
     repeats = 2 if quick else 7
     # the accuracy set: large enough that its worst case speaks for the timed batches
@@ -409,11 +446,12 @@ def run_benchmark(
     log("scipy RK45 baseline ...")
     # per trajectory, the best of several repeats (robust to other load on the machine)
     times = np.full(n_acc, math.inf)
-    for _ in range(2 if quick else 5):
-        for i, x0 in enumerate(x0_acc):
-            t0 = time.perf_counter()
-            res_i = scipy_final_state(loop, x0)
-            times[i] = min(times[i], time.perf_counter() - t0)
+    with peers.pinned({core}):
+        for _ in range(2 if quick else 5):
+            for i, x0 in enumerate(x0_acc):
+                t0 = time.perf_counter()
+                res_i = scipy_final_state(loop, x0)
+                times[i] = min(times[i], time.perf_counter() - t0)
     res = [scipy_final_state(loop, x0) for x0 in x0_acc]
     t_scipy = float(np.mean(times))
     x_scipy = np.array([r[0] for r in res])
@@ -423,7 +461,9 @@ def run_benchmark(
     rate_scipy = 1.0 / t_scipy
 
     # matched accuracy: per integrator, the smallest step count not less accurate than scipy
-    matched = {m: matched_steps(P, ref, Kj, x0_acc, x_tight, err_scipy, m) for m in LADDERS}
+    log("equidistributed grids along the hardest screening draws ...")
+    grids = design_grids(P, ref, Kj, seed)
+    matched = {m: matched_steps(P, ref, Kj, x0_acc, x_tight, err_scipy, m, grids) for m in LADDERS}
     n_match, err_jax, ladder = matched["rk4"]
     log(
         f"scipy RK45: {rate_scipy:.1f} rollouts/s, mean nfev {np.mean(nfev):.0f}, "
@@ -448,7 +488,7 @@ def run_benchmark(
         x0s = jnp.asarray(x0_all[:B])
         x0sh = _shard(x0s) if B >= 1024 else None
         for m, (n, err, _) in matched.items():
-            cfg = integrator_config(m, n)
+            cfg = integrator_config(m, n, grids)
             for name, xs in ((f"jax_{m}_batched", x0s), (f"jax_{m}_batched_devices", x0sh)):
                 if xs is None:
                     continue  # the same batch split over the CPU devices (one thread each)
@@ -458,7 +498,11 @@ def run_benchmark(
                 def fn(xs=xs, cfg=cfg):
                     return ro.rollout_batch(P, ref, Kj, xs, cfg=cfg, save="summary").x_final
 
-                t = best_time(fn, repeats, number=max(1, 256 // B) if B < 256 else 1)
+                # one device on one core (every thread pinned: XLA's pool would spread a single
+                # device's loops over the cores), the devices rows on all of them
+                one = not name.endswith("_devices")
+                with peers.pinned({core}) if one else contextlib.nullcontext():
+                    t = best_time(fn, repeats, number=max(1, 256 // B) if B < 256 else 1)
                 rows.append(
                     {
                         "name": name,
@@ -486,7 +530,7 @@ def run_benchmark(
     x0g = jnp.asarray(x0_all[:Bg])
     gradients = {}
     for m, (n, _, _) in matched.items():
-        cfg = integrator_config(m, n)
+        cfg = integrator_config(m, n, grids)
 
         def loss(K_, cfg=cfg):
             s = ro.rollout_batch(P, ref, K_, x0g, cfg=cfg, save="summary")
@@ -525,7 +569,7 @@ def run_benchmark(
         m_top, n_top = top["integrator"], top["steps"]
 
         def ours(x0s):
-            cfg = integrator_config(m_top, n_top)
+            cfg = integrator_config(m_top, n_top, grids)
             s = ro.rollout_batch(P, ref, Kj, jnp.asarray(x0s), cfg=cfg, save="summary")
             return np.asarray(s.x_final)
 
@@ -571,6 +615,8 @@ def run_benchmark(
         },
         "tight_reference": {"method": "solve_ivp DOP853", "rtol": 1e-12, "atol": 1e-12},
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "compiler_options": compiler_options(),
+        "pinned_core": core,
         "jax": {
             "integrator": "fixed-step RK4 (lax.scan, vmap)",
             "steps": n_match,
