@@ -887,9 +887,6 @@ class Projector:
         (:func:`_polish_projection`, docs/method.md §9): the objective is flat in K, so the
         interior-point answer fixes K only to ~1e-4 relative, the polished one to ~1e-8.
         Targets moved by less than :data:`POLISH_BELOW` are not polished. Not with ``extra``.
-      capacity: None, or the number of vertex slots (≥ m): the vertex matrices become cvxpy
-        Parameters, so :meth:`set_vertices` swaps the vertices without recompiling (unused
-        slots repeat vertices); the working-set projector of ``jaxacro.activeset`` uses it.
     """
 
     def __init__(
@@ -903,13 +900,9 @@ class Projector:
         solver_opts: dict | None = None,
         extra: ExtraConstraints | None = None,
         polish: bool = False,
-        capacity: int | None = None,
     ):
         A_all = _vertex_matrices(vertices)
         self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-        if capacity is not None and not A_all.shape[0] <= capacity:
-            raise InputError(f"capacity {capacity} is below the {A_all.shape[0]} vertices")
-        self.capacity = capacity
         if not margin > 0:
             raise InputError(f"margin must be positive, got {margin}")
         if not q_min > 0:
@@ -930,14 +923,7 @@ class Projector:
         Yh = cp.Variable((1, 4), name="Yh")
         kt = cp.Parameter((1, 4), name="kt")  # K_t T / r
         cons = [Qt >> self.q_min * np.eye(4), cp.trace(Qt) == 4.0]
-        if capacity is None:
-            cons += vertex_lmis(A_all, self.basis, Qt, Yh, decay=self.margin)
-        else:  # the vertex matrices Ã_i as Parameters: new vertices without recompiling
-            self._slots = [cp.Parameter((4, 4)) for _ in range(capacity)]
-            Bt = (B_ERR / d[:, None]) * r  # r T⁻¹B
-            for At in self._slots:
-                L = At @ Qt + Bt @ Yh
-                cons.append(L + L.T + self.margin * Qt << 0)
+        cons += vertex_lmis(A_all, self.basis, Qt, Yh, decay=self.margin)
         self.has_extra = extra is not None
         if polish and extra is not None:
             raise InputError("polish is for the projection without extra constraints")
@@ -964,20 +950,6 @@ class Projector:
         At = self.basis.similar(A_all)
         self._A = A_all
         self._F0, self._Fk = _projection_blocks(At, r * B_ERR[:, 0] / d, self.margin, self.q_min)
-        if self.capacity is not None:  # unused slots repeat the vertices (the same LMIs)
-            for i, slot in enumerate(self._slots):
-                slot.value = At[i % At.shape[0]]
-
-    def set_vertices(self, vertices) -> None:
-        """New vertices (m ≤ capacity, 3) for a projector built with ``capacity``: the next
-        :meth:`project` re-solves without recompiling."""
-        if self.capacity is None:
-            raise InputError("set_vertices needs a projector built with a capacity")
-        A_all = _vertex_matrices(vertices)
-        if A_all.shape[0] > self.capacity:
-            raise InputError(f"{A_all.shape[0]} vertices exceed the capacity {self.capacity}")
-        self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-        self._set_blocks(A_all)
 
     def lmi_slack(self, K, Q) -> float:
         """−max_i λ_max(P^{-½}(A_clᵀP + PA_cl + γP)P^{-½}) with P = Q⁻¹ and A_cl = A_i + BK,

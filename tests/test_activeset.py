@@ -127,24 +127,6 @@ def test_projector_by_working_set(full_h2, hull):
     assert not same.sdp and np.array_equal(same.K, b.K)
 
 
-def test_capacity_projector_is_the_plain_one(full_h2, hull):
-    """A projector with vertex slots (cvxpy Parameters), given new vertices, answers as one
-    built for those vertices (both polished)."""
-    v = hull[0].vertices
-    W1, W2 = np.arange(0, v.shape[0], 3), np.arange(1, v.shape[0], 2)[:32]
-    slots = lmi.Projector(v[W1], full_h2.Q, full_h2.Y, capacity=32, polish=True)
-    K_t = full_h2.K * np.array([1.0, 1.0, 0.3, 0.3])
-    for W in (W1, W2):
-        slots.set_vertices(v[W])
-        plain = lmi.Projector(v[W], full_h2.Q, full_h2.Y, polish=True)
-        a, b = plain.project(K_t, force_sdp=True), slots.project(K_t, force_sdp=True)
-        assert a.distance > 1e-3
-        np.testing.assert_allclose(b.K, a.K, rtol=1e-6, atol=0)
-        assert slots.lmi_slack(b.K, b.Q) > -1e-9
-    with pytest.raises(InputError, match="capacity"):
-        slots.set_vertices(v)
-
-
 def test_polish_is_not_for_extra_constraints(full_h2, hull):
     with pytest.raises(InputError, match="polish"):
         lmi.Projector(hull[0].vertices, full_h2.Q, full_h2.Y, extra=lambda q, y, b: [], polish=True)
