@@ -43,6 +43,7 @@ __all__ = [
     "sincos",
     "arctan",
     "materialise",
+    "quotient",
     "use_polynomials",
     "compiler_options",
     "kernel_jit",
@@ -105,6 +106,24 @@ def _materialised_one(x):
 
 
 @jax.custom_jvp
+def quotient(a, b):
+    """a / b, with the derivative written around one division:
+
+        d(a/b) = (da − (a/b) db) / b
+
+    (JAX's own rule, da/b − a db/b², divides twice; transposed for reverse mode this one shares
+    the cotangent's division ct/b between a and b)."""
+    return a / b
+
+
+@quotient.defjvp
+def _quotient_jvp(primals, tangents):
+    (a, b), (da, db) = primals, tangents
+    q = a / b
+    return q, (da - q * db) / b
+
+
+@jax.custom_jvp
 def materialise(x):
     """x itself (exactly, for finite x), computed once: XLA keeps the result of the division by
     an exact runtime 1 in memory instead of re-deriving x inside every consumer fusion (see
@@ -115,9 +134,11 @@ def materialise(x):
 
 @materialise.defjvp
 def _materialise_jvp(primals, tangents):
-    # the identity's derivative (the division by an exact 1 is not differentiated)
+    # the identity's derivative (the division by an exact 1 is not differentiated), kept in
+    # memory as well: the tangent (and, transposed, the cotangent) of a kept value has as many
+    # consumers as the value (4.2× faster reverse-mode gradients of the DOP853 rollout)
     (x,), (dx,) = primals, tangents
-    return materialise(x), dx
+    return materialise(x), (dx / _materialised_one(x) if use_polynomials() else dx)
 
 
 def _sincos(x):

@@ -69,7 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import InputError
-from .fastmath import arctan, kernel_jit, materialise, sincos
+from .fastmath import arctan, kernel_jit, materialise, quotient, sincos
 from .integrators import TABLEAUX, erk_split, erk_step, linear_crossing, rk4_fsal, rk4_split
 from .model import Params, Theta, theta
 from .reference import Reference, reference_state, reference_xi
@@ -368,7 +368,7 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, r: Drive, K, u_max, s_min) -> Fi
     r1 = cc.g4 * c1 + cc.g5 * c12
     r2 = cc.g5 * c12
     # continuous branch of q2/2 + c arctan(k tan(q2/2)) (see coords._f)
-    branch = 0.5 * q2 + arctan((cc.k - 1) * s2 / ((1 + cc.k) + (1 - cc.k) * c2))
+    branch = 0.5 * q2 + arctan(quotient((cc.k - 1) * s2, (1 + cc.k) + (1 - cc.k) * c2))
     e = (
         q1 + 0.5 * q2 + cc.c * branch - xi_ref[0],
         d11 * dq1 + d12 * dq2 - xi_ref[1],
@@ -378,7 +378,7 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, r: Drive, K, u_max, s_min) -> Fi
     xi3 = e[2] + xi_ref[2]
 
     det_phi = d11 * r2 - d12 * r1  # det Φ2
-    s = det_phi / d11  # paper (24)
+    s = quotient(det_phi, d11)  # paper (24)
     # α = det Φ2 / det D, kept away from 0 (|s| ≥ s_min, d11 > 0) so that the kernel never
     # divides by 0; states with |s| < s_min are flagged singular by the caller.
     lim = s_min * d11
@@ -394,13 +394,13 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, r: Drive, K, u_max, s_min) -> Fi
     w = r.w + (K[0] * e[0] + K[1] * e[1] + K[2] * e[2] + K[3] * e[3])  # w = w_ref + K e
     # τ2 = (w − β)/α with α = det Φ2 / det D: one division (each division's result is kept in
     # memory by XLA, the cheap products around it are recomputed where used)
-    tau_u = ((w - beta0) * det_d - (r1 * n1 + r2 * n2)) / det_phi_safe
+    tau_u = quotient((w - beta0) * det_d - (r1 * n1 + r2 * n2), det_phi_safe)
     tau = tau_u if u_max is None else jnp.clip(tau_u, -u_max, u_max)
 
     # --- plant: D ddq + C dq + G = (0, τ2), paper (1)
     if cp is None:
-        ddq1 = (n1 - d12 * tau) / det_d
-        ddq2 = (n2 + d11 * tau) / det_d
+        ddq1 = quotient(n1 - d12 * tau, det_d)
+        ddq2 = quotient(n2 + d11 * tau, det_d)
     else:
         pd11 = cp.t1 + cp.t2 + 2 * cp.t3 * c2
         pd12 = cp.t2 + cp.t3 * c2
@@ -409,8 +409,8 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, r: Drive, K, u_max, s_min) -> Fi
         ph = cp.t3 * s2
         pf1 = ph * (2 * dq1 * dq2 + dq2 * dq2) + cp.g4 * s1 + cp.g5 * s12
         pf2 = tau - ph * dq1 * dq1 + cp.g5 * s12
-        ddq1 = (pd22 * pf1 - pd12 * pf2) / pdet
-        ddq2 = (pd11 * pf2 - pd12 * pf1) / pdet
+        ddq1 = quotient(pd22 * pf1 - pd12 * pf2, pdet)
+        ddq2 = quotient(pd11 * pf2 - pd12 * pf1, pdet)
     return FieldEval((dq1, dq2, ddq1, ddq2), tau, tau_u, e, s)
 
 
