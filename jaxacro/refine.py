@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import lmi, montecarlo, rollout, satcert, walking
+from . import gradient, lmi, montecarlo, rollout, satcert, walking
 from .errors import InputError, LMIError
 from .model import Params, theta
 from .reference import Reference, reference_state
@@ -281,27 +281,17 @@ def make_step(
     optimiser and the loss configuration are closed over, everything else is a traced argument,
     so the function compiles once per batch shape (``step._cache_size() == 1`` after two calls);
     the same arguments (the same optimizer object) return the same compiled step.
-    ``loss_fn(K, plant, ref, x0s, cfg) -> (L, LossAux)``: :func:`loss` (reverse mode) or
-    :func:`walk_loss` with ``forward_mode`` (``jax.jacfwd``, 4 tangents): a failure masked by
-    ``jnp.where`` inside the hybrid rollout sends 0·∞ = NaN into a reverse-mode gradient, while a
+    ``loss_fn(K, plant, ref, x0s, cfg) -> (L, LossAux)``: :func:`loss` (reverse mode, the
+    faster one on XLA:CPU: docs/performance.md §4) or :func:`walk_loss` with ``forward_mode``
+    (:func:`jaxacro.gradient.value_and_grad`, 4 tangents): a failure masked by ``jnp.where``
+    inside the hybrid rollout sends 0·∞ = NaN into a reverse-mode gradient, while a
     forward-mode tangent of the masked branch is discarded with it (docs/walking.md §10).
     """
 
     def f(th, K0, plant, ref, x0s):
         return loss_fn(K0 * (1.0 + th), plant, ref, x0s, cfg)
 
-    if forward_mode:
-
-        def vg(th, *rest):
-            def h(th):
-                value, aux = f(th, *rest)
-                return value, (value, aux)
-
-            g, out = jax.jacfwd(h, has_aux=True)(th)
-            return out, g
-
-    else:
-        vg = jax.value_and_grad(f, has_aux=True)
+    vg = gradient.value_and_grad(f, "forward" if forward_mode else "reverse", has_aux=True)
 
     @jax.jit
     def step(th, opt_state, K0, plant, ref, x0s):
