@@ -43,9 +43,11 @@ one pinned core, interleaved, best of 7 (3 with --quick).
 Writes DIR/benchmark.json (``rows``: name, method, batch, steps, rollouts_per_s, final_error,
 ns_per_stage; ``speedup_vs_scipy``: the best single-device batched rate over the scipy rate, its
 row in ``best``; ``speedup_vs_scipy_all_devices``; ``gradient`` (of the best row's integrator)
-and ``gradients`` per integrator; ``peers``: name → {rollouts_per_s, final_error,
-jaxacro_speedup} at batch 1024, with ``peer_rows`` (every batch, per-stage ns and operation
-counts) and ``peer_details``) and DIR/benchmark.md.
+and ``gradients`` per integrator (batch, steps, forward_s, grad_s, ratio = grad_s / forward_s of
+the faster ``mode``, ``modes`` → reverse/forward → {grad_s, ratio, max_rel_diff_vs_reverse});
+``peers``: name → {rollouts_per_s, final_error, jaxacro_speedup} at batch 1024, with
+``peer_rows`` (every batch, per-stage ns and operation counts) and ``peer_details``) and
+DIR/benchmark.md.
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ from scipy.integrate import solve_ivp  # noqa: E402
 import jaxacro  # noqa: E402, F401  (float64)
 from experiments import _peers as peers  # noqa: E402
 from experiments import cli  # noqa: E402
-from jaxacro import designs, model  # noqa: E402
+from jaxacro import designs, gradient, model  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro import rollout as ro  # noqa: E402
 from jaxacro.fastmath import arctan, sincos  # noqa: E402
@@ -86,6 +88,15 @@ LADDERS = {
     "rk4": STEP_LADDER,
     "dop853": (10, 11, 12, 14, 16, 20, 24, 32, 48, 64, 80, 96, 128),
     "dop853_graded": (16, 20, 24, 28, 32, 36, 40, 44, 48, 56, 64, 80),
+}
+
+
+# the modes of the timed gradients (jaxacro.gradient): forward mode only for RK4, since through
+# the 12-stage DOP853 step it costs hundreds of forward batches on XLA:CPU (docs/performance.md §4)
+GRADIENT_MODES = {
+    "rk4": ("reverse", "forward"),
+    "dop853": ("reverse",),
+    "dop853_graded": ("reverse",),
 }
 
 
@@ -481,7 +492,8 @@ def run_benchmark(
     top = max(one_device, key=lambda r: r["rollouts_per_s"])
     best_all = max(r["rollouts_per_s"] for r in rows if r["name"].startswith("jax_"))
 
-    # gradient of a batch loss with respect to K against one forward batch (B = 1024)
+    # gradient of a batch loss with respect to K against one forward batch (B = 1024), in both
+    # modes where affordable (jaxacro.gradient); grad_s / ratio: the faster mode
     Bg = 1024
     x0g = jnp.asarray(x0_all[:Bg])
     gradients = {}
@@ -493,19 +505,37 @@ def run_benchmark(
             return jnp.mean(jnp.sum(s.e_final**2, axis=-1)) + 1e-3 * jnp.mean(s.peak_tau)
 
         fwd = jax.jit(loss)
-        grad = jax.jit(jax.grad(loss))
         t_fwd = best_time(lambda fwd=fwd: fwd(Kj), repeats)
-        t_grad = best_time(lambda grad=grad: grad(Kj), repeats)
+        t_modes, g_modes = {}, {}
+        for mode in GRADIENT_MODES[m]:
+            grad = jax.jit(gradient.grad(loss, mode))
+            t_modes[mode] = best_time(lambda grad=grad: grad(Kj), repeats)
+            g_modes[mode] = np.asarray(grad(Kj))
+        g_rev = g_modes["reverse"]
+        mode = min(t_modes, key=t_modes.get)
+        t_grad = t_modes[mode]
         gradients[m] = {
             "batch": Bg,
             "steps": n,
             "forward_s": t_fwd,
             "grad_s": t_grad,
             "ratio": t_grad / t_fwd,
+            "mode": mode,
+            "modes": {
+                k: {
+                    "grad_s": t,
+                    "ratio": t / t_fwd,
+                    "max_rel_diff_vs_reverse": float(
+                        np.max(np.abs(g_modes[k] - g_rev) / np.abs(g_rev))
+                    ),
+                }
+                for k, t in t_modes.items()
+            },
         }
         log(
-            f"gradient of a {Bg}-trajectory loss ({m}, {n} steps): {t_grad * 1e3:.1f} ms = "
-            f"{t_grad / t_fwd:.2f}× the forward batch ({t_fwd * 1e3:.1f} ms)"
+            f"gradient of a {Bg}-trajectory loss ({m}, {n} steps): "
+            + ", ".join(f"{k} mode {t * 1e3:.1f} ms = {t / t_fwd:.2f}×" for k, t in t_modes.items())
+            + f" the forward batch ({t_fwd * 1e3:.1f} ms)"
         )
 
     # where the time goes
@@ -633,7 +663,8 @@ def write_markdown(res: dict, path) -> None:
         f"- gradient of a {res['gradient']['batch']}-trajectory loss w.r.t. K: "
         f"{res['gradient']['ratio']:.2f}× one forward batch "
         f"({res['gradient']['grad_s'] * 1e3:.1f} ms vs "
-        f"{res['gradient']['forward_s'] * 1e3:.1f} ms)",
+        f"{res['gradient']['forward_s'] * 1e3:.1f} ms, "
+        f"{res['gradient'].get('mode', 'reverse')} mode)",
         "",
         "| name | batch | steps | rollouts/s | × scipy | final error |",
         "|---|---:|---:|---:|---:|---:|",
