@@ -25,9 +25,10 @@ where a fixed-step RK4 drops to low order and an adaptive solver needs step reje
 different comparison). Initial errors that leave the regular region within the step (a flag) are
 replaced by fresh draws, so that both integrators run on trajectories that stay meaningful.
 
-Devices: run as a script, it asks XLA for one CPU device per core (unless XLA_FLAGS already sets
-a device count); batches of 1024 and more are then also timed split over
-the devices (rows ``jax_<method>_batched_<n>_devices``), next to the single-device rows
+Devices: the process itself has one XLA CPU device (a process with several runs a single
+device's batch about 20% slower); batches of 1024 and more are also timed split over one CPU
+device per core in a child process (rows ``jax_<method>_batched_<n>_devices``, unless XLA_FLAGS
+already gives this process several devices: then here), next to the single-device rows
 ``jax_<method>_batched``. The scipy baseline, the single-device rows and the peers are timed with
 every thread of the process pinned to one core (``pinned_core``, the highest allowed), so that
 they are one-core numbers without ``taskset``; the multi-device rows use every allowed core.
@@ -56,20 +57,19 @@ DIR/benchmark.md.
 
 from __future__ import annotations
 
+import contextlib
+import math
 import os
+import platform
+import time
 
-if __name__ == "__main__" and "host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    # One XLA CPU device per core (set before JAX starts its backend), so that a batch can be
-    # split over the cores; the single-device rows are measured as well.
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
-        f"device_count={os.cpu_count() or 1}"
-    ).strip()
-
-import contextlib  # noqa: E402
-import math  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
+ALL_CORES = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+if __name__ == "__main__" and len(ALL_CORES) > 1:
+    # Run as a script, the process is pinned to one core before JAX starts (as under
+    # ``taskset``): XLA sizes its thread pool by the cores it may use, and a one-device batch
+    # whose loops are split over a pool pinned later to one core runs ~1.7× slower. The
+    # multi-device rows run in a child on every core (``devices_rows``).
+    os.sched_setaffinity(0, {ALL_CORES[-1]})
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -420,6 +420,92 @@ def _shard(x0s):
     return jax.device_put(x0s, NamedSharding(mesh, PartitionSpec("batch", None)))
 
 
+def _row(name: str, m: str, B: int, n: int, err: float, t: float) -> dict:
+    """A row of ``benchmark.json`` → ``rows`` for integrator m at batch B (n steps, t seconds)."""
+    return {
+        "name": name,
+        "method": INTEGRATORS[m][0],
+        "integrator": m,
+        "grading": INTEGRATORS[m][1],
+        "batch": B,
+        "steps": n,
+        "rollouts_per_s": B / t,
+        "final_error": err,
+        "seconds": t,
+        "ns_per_stage": t / (B * n * TABLEAUX[INTEGRATORS[m][0]].stages) * 1e9,
+    }
+
+
+def devices_rows(K, x0_all, matched: dict, grids: dict, batches: list, repeats: int) -> list:
+    """The rows ``jax_<integrator>_batched_<n>_devices``: each batch split over one XLA CPU
+    device per core, timed in a child process (``_devices_child``). The device count is fixed
+    when JAX starts, and a process with several CPU devices runs a single device's batch about
+    20% slower (measured): so the one-device rows are timed here, with one device."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        spec = {
+            "K": np.asarray(K).tolist(),
+            "x0": np.asarray(x0_all[: max(batches)]).tolist(),
+            "matched": {m: [int(n), float(err)] for m, (n, err, _) in matched.items()},
+            "grids": {m: list(g) for m, g in grids.items()},
+            "batches": list(batches),
+            "repeats": repeats,
+        }
+        path = os.path.join(d, "spec.json")
+        with open(path, "w") as f:
+            json.dump(spec, f)
+        flags = os.environ.get("XLA_FLAGS", "")
+        env = dict(
+            os.environ,
+            XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count={len(ALL_CORES)}".strip(),
+        )
+        code = f"from experiments.benchmark import _devices_child; _devices_child({path!r})"
+        cores = set(ALL_CORES) or None
+        out = subprocess.run(
+            [sys.executable, "-c", code],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=False,
+            preexec_fn=(lambda: os.sched_setaffinity(0, cores)) if cores else None,
+        )
+    if out.returncode != 0:
+        raise RuntimeError(f"the multi-device child failed: {out.stderr.strip()[-300:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _devices_child(path: str) -> None:
+    """The child of ``devices_rows``: prints the rows as one JSON line."""
+    import json
+
+    with open(path) as f:
+        spec = json.load(f)
+    P = model.DEFAULT_PARAMS
+    ref = R.pseudo_passive_step(P)
+    Kj = jnp.asarray(spec["K"])
+    grids = {m: tuple(g) for m, g in spec["grids"].items()}
+    rows = []
+    for B in spec["batches"]:
+        xs = _shard(jnp.asarray(np.asarray(spec["x0"])[:B]))
+        if xs is None:
+            continue
+        for m, (n, err) in spec["matched"].items():
+            cfg = integrator_config(m, n, grids)
+
+            def fn(xs=xs, cfg=cfg):
+                return ro.rollout_batch(P, ref, Kj, xs, cfg=cfg, save="summary").x_final
+
+            t = best_time(fn, spec["repeats"])
+            rows.append(
+                _row(f"jax_{m}_batched_{jax.local_device_count()}_devices", m, B, n, err, t)
+            )
+    print(json.dumps(rows))
+
+
 def run_benchmark(
     quick: bool = False,
     design: str = "h2-sampling",
@@ -433,7 +519,7 @@ def run_benchmark(
     # the core of the one-core timings (scipy, the single-device rows, the peers)
     core = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 0
     Kj = jnp.asarray(K)
-    repeats = 2 if quick else 7
+    repeats = 3 if quick else 7
     # the accuracy set: large enough that its worst case speaks for the timed batches
     n_acc = 32 if quick else 64
     batches = (
@@ -492,9 +578,10 @@ def run_benchmark(
             "final_error": err_scipy,
         }
     ]
+    here = jax.local_device_count() > 1  # the devices rows in this process (XLA_FLAGS set)
     for B in batches:
         x0s = jnp.asarray(x0_all[:B])
-        x0sh = _shard(x0s) if B >= 1024 else None
+        x0sh = _shard(x0s) if B >= 1024 and here else None
         for m, (n, err, _) in matched.items():
             cfg = integrator_config(m, n, grids)
             for name, xs in ((f"jax_{m}_batched", x0s), (f"jax_{m}_batched_devices", x0sh)):
@@ -511,24 +598,21 @@ def run_benchmark(
                 one = not name.endswith("_devices")
                 with peers.pinned({core}) if one else contextlib.nullcontext():
                     t = best_time(fn, repeats, number=max(1, 256 // B) if B < 256 else 1)
-                rows.append(
-                    {
-                        "name": name,
-                        "method": INTEGRATORS[m][0],
-                        "integrator": m,
-                        "grading": INTEGRATORS[m][1],
-                        "batch": B,
-                        "steps": n,
-                        "rollouts_per_s": B / t,
-                        "final_error": err,
-                        "seconds": t,
-                        "ns_per_stage": t / (B * n * TABLEAUX[INTEGRATORS[m][0]].stages) * 1e9,
-                    }
-                )
+                rows.append(_row(name, m, B, n, err, t))
                 log(
                     f"  batch {B:6d} {name}: {B / t:12.1f} rollouts/s "
                     f"({B / t / rate_scipy:8.1f}× scipy)"
                 )
+    if not here and len(ALL_CORES) > 1:
+        log(f"  the same batches split over {len(ALL_CORES)} CPU devices (a child process) ...")
+        for r in devices_rows(
+            K, x0_all, matched, grids, [B for B in batches if B >= 1024], repeats
+        ):
+            rows.append(r)
+            log(
+                f"  batch {r['batch']:6d} {r['name']}: {r['rollouts_per_s']:12.1f} rollouts/s "
+                f"({r['rollouts_per_s'] / rate_scipy:8.1f}× scipy)"
+            )
     one_device = [r for r in rows if r["name"] in {f"jax_{m}_batched" for m in LADDERS}]
     top = max(one_device, key=lambda r: r["rollouts_per_s"])
     best_all = max(r["rollouts_per_s"] for r in rows if r["name"].startswith("jax_"))

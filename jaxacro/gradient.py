@@ -14,8 +14,8 @@ docs/performance.md §4. K has 4 entries and the losses of :mod:`jaxacro.refine`
 
 Both give the same gradient to rounding (``tests/test_gradient.py``). Which one is faster depends
 on how the compiler fuses the tangent arithmetic of the kernel: measured on XLA:CPU
-(docs/performance.md §4), reverse mode costs about 7 forward batches through RK4 and 33 through
-DOP853, forward mode about 19 through RK4 and hundreds through DOP853 (the tangents of the
+(docs/performance.md §4), reverse mode costs about 6–7 forward batches through RK4 and DOP853,
+forward mode about 19 through RK4 and hundreds through DOP853 (the tangents of the
 chained stages fuse into large fusions that recompute the primal), so ``"reverse"`` is the
 default and forward mode is for where reverse mode fails.
 """
