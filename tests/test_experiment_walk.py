@@ -126,7 +126,10 @@ def test_recorded_cases_resimulated_independently(run):
         s, errs = _independent_walk(d, K, c["delta"], c["u_max"], N_STEPS)
         if c["steps_survived"] < N_STEPS:
             assert s < N_STEPS, (c["delta"], c["u_max"])
-            np.testing.assert_allclose(c["err_per_step"][:2], errs[:2], rtol=1e-4, atol=1e-4)
+            # the steps both completed agree (rounding decides whether the fall is flagged at
+            # that touchdown or at the next)
+            n = min(len(c["err_per_step"]), len(errs), 2)
+            np.testing.assert_allclose(c["err_per_step"][:n], errs[:n], rtol=1e-4, atol=1e-4)
             continue
         assert s == c["steps_survived"], (c["delta"], c["u_max"])
         # RK4 with T/128 steps; first order across saturation kinks; the reference grid at T/256
