@@ -1,4 +1,5 @@
-"""Vectorisable float64 sin/cos and arctan for the batched rollout kernel on XLA:CPU.
+"""Vectorisable float64 sin/cos and arctan for the batched rollout kernel on XLA:CPU, and the
+per-backend choices of how the kernels are compiled.
 
 Why this exists (measured with ``experiments.benchmark``, see its breakdown):
 
@@ -8,7 +9,8 @@ Why this exists (measured with ``experiments.benchmark``, see its breakdown):
   pass duplicates into every consumer fusion (about ten per RK4 stage), recomputing it each time.
   Ending each result with a division by an exact runtime 1 (``x / (1 + 0·x)``) makes its last op
   *expensive*, so XLA materialises it once instead (``lax.optimization_barrier`` does not help:
-  the CPU pipeline removes barriers before fusion). This halves the cost of a stage.
+  the CPU pipeline removes barriers before fusion; a ``lax.cond`` with trivial branches becomes
+  a select). This halves the cost of a stage (docs/performance.md §2).
 
 Per backend: the polynomials are used where JAX's default backend is the CPU; on a GPU or TPU
 the backend's own sin, cos and arctan (``use_polynomials``, chosen at trace time; the
@@ -23,9 +25,13 @@ rollout's angles stay within a few π, where the reduction is exact either way.
 Methods:
   sincos: k = round(x/π), r = x − kπ (Cody–Waite, two-part π) ∈ [−π/2, π/2]; sin x = (−1)^k
     sin r, cos x = (−1)^k cos r with Taylor polynomials to r²¹ and r²² (truncation < 1.2e-18).
-  arctan: Cephes-style reduction |z| ≤ tan(π/8) → t = |z|; ≤ tan(3π/8) → (|z| − 1)/(|z| + 1)
-    and + π/4; else −1/|z| and + π/2 (one division for all three), then the Taylor series of
-    arctan t to t³⁹ (|t| ≤ 0.4142: truncation < 1.4e-17), sign restored.
+  arctan: Cephes' atan: reduction |z| ≤ 0.66 → t = |z|; ≤ tan(3π/8) → (|z| − 1)/(|z| + 1) and
+    + π/4; else −1/|z| and + π/2 (one division for all three), then the rational
+    t + t³ P(t²)/Q(t²) (degrees 4 and 5; its division keeps the result in memory, so no
+    division by 1 is needed), the low part of π/4 or π/2 added, sign restored.
+  quotient: a / b with the one-division derivative (da − (a/b) db) / b (the kernel's divisions).
+  compiler_options, kernel_jit: the compile options of the batched kernels (512-bit vectors on
+    the CPU; docs/performance.md §3).
 """
 
 from __future__ import annotations
