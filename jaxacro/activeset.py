@@ -371,12 +371,7 @@ def h2(vertices, wx=None, wu: float = 1.0, solver_opts: dict | None = None, **kw
     Keyword arguments go to ``by_active_set`` (``seed=np.arange(m)``: the full problem on the
     same path). Returns ``ActiveSetResult``.
     """
-    wx = np.eye(4) if wx is None else np.asarray(wx, dtype=np.float64)
-    if wx.shape != (4, 4) or not np.allclose(wx, wx.T) or np.min(np.linalg.eigvalsh(wx)) < 0:
-        raise InputError("wx must be a symmetric positive semidefinite 4×4 matrix")
-    if not wu > 0:
-        raise InputError("wu must be positive")
-    wu = float(wu)
+    wx, wu = lmi._h2_weights(wx, wu)
 
     def step(A, basis, s):
         return _h2_pass(A, basis, s, wx, wu, solver_opts)

@@ -356,12 +356,7 @@ def h2(
     Returns:
       :class:`LMIResult` (objective = trace(W_x Q) + W_u Y Q⁻¹ Yᵀ, the squared H2 norm bound).
     """
-    wx = np.eye(4) if wx is None else np.asarray(wx, dtype=np.float64)
-    if wx.shape != (4, 4) or not np.allclose(wx, wx.T) or np.min(np.linalg.eigvalsh(wx)) < 0:
-        raise InputError("wx must be a symmetric positive semidefinite 4×4 matrix")
-    if not wu > 0:
-        raise InputError("wu must be positive")
-    wu = float(wu)
+    wx, wu = _h2_weights(wx, wu)
 
     def build(A_all, basis, s):
         d, r = basis
@@ -379,6 +374,16 @@ def h2(
         return _initial_scaling(A_all, wx, wu)
 
     return _design("h2", vertices, build, ref, max_passes, ktol, solver_opts)
+
+
+def _h2_weights(wx, wu) -> tuple[np.ndarray, float]:
+    """The H2 weights checked: W_x (default I4) symmetric positive semidefinite 4×4, W_u > 0."""
+    wx = np.eye(4) if wx is None else np.asarray(wx, dtype=np.float64)
+    if wx.shape != (4, 4) or not np.allclose(wx, wx.T) or np.min(np.linalg.eigvalsh(wx)) < 0:
+        raise InputError("wx must be a symmetric positive semidefinite 4×4 matrix")
+    if not wu > 0:
+        raise InputError("wu must be positive")
+    return wx, float(wu)
 
 
 def _h2_objective(wx, wu):
@@ -936,7 +941,8 @@ class Projector:
         N *= r
         obj = cp.sum_squares((Yh - kt @ Qt) @ N)
         self._G, self._x0 = N @ N.T, _coords(Qt0, Y0 / d / r)
-        self._set_blocks(A_all)
+        At = self.basis.similar(A_all)
+        self._F0, self._Fk = _projection_blocks(At, r * B_ERR[:, 0] / d, self.margin, self.q_min)
         self._Qt, self._Yh, self._kt = Qt, Yh, kt
         self._prob = cp.Problem(cp.Minimize(obj), cons)
         self._extra_vars = [v for v in self._prob.variables() if v.id not in (Qt.id, Yh.id)]
@@ -944,12 +950,6 @@ class Projector:
             raise InputError("the projection SDP is not DPP (check the extra constraints)")
         self.build_s = time.perf_counter() - t0
         self.n_solves = 0
-
-    def _set_blocks(self, A_all) -> None:
-        d, r = self.basis
-        At = self.basis.similar(A_all)
-        self._A = A_all
-        self._F0, self._Fk = _projection_blocks(At, r * B_ERR[:, 0] / d, self.margin, self.q_min)
 
     def lmi_slack(self, K, Q) -> float:
         """−max_i λ_max(P^{-½}(A_clᵀP + PA_cl + γP)P^{-½}) with P = Q⁻¹ and A_cl = A_i + BK,
