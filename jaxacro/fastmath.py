@@ -264,14 +264,16 @@ def kernel_jit(fun=None, **jit_kwargs):
         return functools.partial(kernel_jit, **jit_kwargs)
     by_choice = {}
 
+    plain = jax.jit(fun, **jit_kwargs)
+
     def jitted():
         options = compiler_options()
+        if not options:
+            return plain
         key = tuple(sorted(options.items()))
         if key not in by_choice:
-            by_choice[key] = jax.jit(fun, compiler_options=options or None, **jit_kwargs)
+            by_choice[key] = jax.jit(fun, compiler_options=options, **jit_kwargs)
         return by_choice[key]
-
-    plain = jax.jit(fun, **jit_kwargs)
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
