@@ -27,11 +27,11 @@ replaced by fresh draws, so that both integrators run on trajectories that stay 
 
 Devices: the process itself has one XLA CPU device (a process with several runs a single
 device's batch about 20% slower); batches of 1024 and more are also timed split over one CPU
-device per core in a child process (rows ``jax_<method>_batched_<n>_devices``, unless XLA_FLAGS
-already gives this process several devices: then here), next to the single-device rows
-``jax_<method>_batched``. The scipy baseline, the single-device rows and the peers are timed with
-every thread of the process pinned to one core (``pinned_core``, the highest allowed), so that
-they are one-core numbers without ``taskset``; the multi-device rows use every allowed core.
+device per core in a child process (rows ``jax_<method>_batched_<n>_devices``), next to the
+single-device rows ``jax_<method>_batched``. The scipy baseline, the single-device rows and the
+peers are timed with every thread of the process pinned to one core (``pinned_core``, the
+highest allowed), so that they are one-core numbers without ``taskset``; the multi-device rows
+use every allowed core.
 
 Timings: compile first, then the best of several repeats (``block_until_ready``) for batch sizes
 from 1 to 8192 (16384 in the full run); the scipy rate is measured in the same process on the
@@ -57,10 +57,13 @@ DIR/benchmark.md.
 
 from __future__ import annotations
 
-import contextlib
+import json
 import math
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 
 ALL_CORES = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
@@ -420,6 +423,17 @@ def _shard(x0s):
     return jax.device_put(x0s, NamedSharding(mesh, PartitionSpec("batch", None)))
 
 
+def time_rollouts(P, ref, Kj, x0s, cfg: ro.RolloutConfig, repeats: int) -> float:
+    """Best time of one ``rollout_batch`` of x0s (summary) [s]; batches below 256 are timed as
+    the mean of several calls."""
+    B = x0s.shape[0]
+
+    def fn():
+        return ro.rollout_batch(P, ref, Kj, x0s, cfg=cfg, save="summary").x_final
+
+    return best_time(fn, repeats, number=max(1, 256 // B) if B < 256 else 1)
+
+
 def _row(name: str, m: str, B: int, n: int, err: float, t: float) -> dict:
     """A row of ``benchmark.json`` → ``rows`` for integrator m at batch B (n steps, t seconds)."""
     return {
@@ -441,11 +455,6 @@ def devices_rows(K, x0_all, matched: dict, grids: dict, batches: list, repeats: 
     device per core, timed in a child process (``_devices_child``). The device count is fixed
     when JAX starts, and a process with several CPU devices runs a single device's batch about
     20% slower (measured): so the one-device rows are timed here, with one device."""
-    import json
-    import subprocess
-    import sys
-    import tempfile
-
     with tempfile.TemporaryDirectory() as d:
         spec = {
             "K": np.asarray(K).tolist(),
@@ -480,8 +489,6 @@ def devices_rows(K, x0_all, matched: dict, grids: dict, batches: list, repeats: 
 
 def _devices_child(path: str) -> None:
     """The child of ``devices_rows``: prints the rows as one JSON line."""
-    import json
-
     with open(path) as f:
         spec = json.load(f)
     P = model.DEFAULT_PARAMS
@@ -494,12 +501,7 @@ def _devices_child(path: str) -> None:
         if xs is None:
             continue
         for m, (n, err) in spec["matched"].items():
-            cfg = integrator_config(m, n, grids)
-
-            def fn(xs=xs, cfg=cfg):
-                return ro.rollout_batch(P, ref, Kj, xs, cfg=cfg, save="summary").x_final
-
-            t = best_time(fn, spec["repeats"])
+            t = time_rollouts(P, ref, Kj, xs, integrator_config(m, n, grids), spec["repeats"])
             rows.append(
                 _row(f"jax_{m}_batched_{jax.local_device_count()}_devices", m, B, n, err, t)
             )
@@ -578,32 +580,20 @@ def run_benchmark(
             "final_error": err_scipy,
         }
     ]
-    here = jax.local_device_count() > 1  # the devices rows in this process (XLA_FLAGS set)
     for B in batches:
         x0s = jnp.asarray(x0_all[:B])
-        x0sh = _shard(x0s) if B >= 1024 and here else None
         for m, (n, err, _) in matched.items():
-            cfg = integrator_config(m, n, grids)
-            for name, xs in ((f"jax_{m}_batched", x0s), (f"jax_{m}_batched_devices", x0sh)):
-                if xs is None:
-                    continue  # the same batch split over the CPU devices (one thread each)
-                if name.endswith("_devices"):
-                    name = f"jax_{m}_batched_{jax.local_device_count()}_devices"
-
-                def fn(xs=xs, cfg=cfg):
-                    return ro.rollout_batch(P, ref, Kj, xs, cfg=cfg, save="summary").x_final
-
-                # one device on one core (every thread pinned: XLA's pool would spread a single
-                # device's loops over the cores), the devices rows on all of them
-                one = not name.endswith("_devices")
-                with peers.pinned({core}) if one else contextlib.nullcontext():
-                    t = best_time(fn, repeats, number=max(1, 256 // B) if B < 256 else 1)
-                rows.append(_row(name, m, B, n, err, t))
-                log(
-                    f"  batch {B:6d} {name}: {B / t:12.1f} rollouts/s "
-                    f"({B / t / rate_scipy:8.1f}× scipy)"
-                )
-    if not here and len(ALL_CORES) > 1:
+            name = f"jax_{m}_batched"
+            # one device on one core (every thread pinned: XLA's pool would spread a single
+            # device's loops over the cores)
+            with peers.pinned({core}):
+                t = time_rollouts(P, ref, Kj, x0s, integrator_config(m, n, grids), repeats)
+            rows.append(_row(name, m, B, n, err, t))
+            log(
+                f"  batch {B:6d} {name}: {B / t:12.1f} rollouts/s "
+                f"({B / t / rate_scipy:8.1f}× scipy)"
+            )
+    if len(ALL_CORES) > 1:
         log(f"  the same batches split over {len(ALL_CORES)} CPU devices (a child process) ...")
         for r in devices_rows(
             K, x0_all, matched, grids, [B for B in batches if B >= 1024], repeats
