@@ -402,16 +402,27 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, r: Drive, K, u_max, s_min) -> Fi
         ddq1 = quotient(n1 - d12 * tau, det_d)
         ddq2 = quotient(n2 + d11 * tau, det_d)
     else:
-        pd11 = cp.t1 + cp.t2 + 2 * cp.t3 * c2
-        pd12 = cp.t2 + cp.t3 * c2
-        pd22 = cp.t2
-        pdet = pd11 * pd22 - pd12 * pd12
-        ph = cp.t3 * s2
-        pf1 = ph * (2 * dq1 * dq2 + dq2 * dq2) + cp.g4 * s1 + cp.g5 * s12
-        pf2 = tau - ph * dq1 * dq1 + cp.g5 * s12
-        ddq1 = quotient(pd22 * pf1 - pd12 * pf2, pdet)
-        ddq2 = quotient(pd11 * pf2 - pd12 * pf1, pdet)
+        ddq1, ddq2 = plant_accel(cp, s1, s2, c2, s12, dq1, dq2, tau)
     return FieldEval((dq1, dq2, ddq1, ddq2), tau, tau_u, e, s)
+
+
+def plant_accel(cp: _Consts, s1, s2, c2, s12, dq1, dq2, tau):
+    """ddq = D⁻¹ ((0, τ2) − C dq − G) in the plant's θ (paper (1)), component-wise.
+
+    Args: cp: ``_consts`` of the plant's θ; s1 = sin q1, s2, c2 = sin, cos q2,
+    s12 = sin(q1 + q2); dq1, dq2; tau: the applied τ2 (scalars, or arrays under ``vmap``).
+    Returns: (ddq1, ddq2). Shared by the fused kernel and the held-torque plant of
+    ``jaxacro.sampled``."""
+    pd11 = cp.t1 + cp.t2 + 2 * cp.t3 * c2
+    pd12 = cp.t2 + cp.t3 * c2
+    pd22 = cp.t2
+    pdet = pd11 * pd22 - pd12 * pd12
+    ph = cp.t3 * s2
+    pf1 = ph * (2 * dq1 * dq2 + dq2 * dq2) + cp.g4 * s1 + cp.g5 * s12
+    pf2 = tau - ph * dq1 * dq1 + cp.g5 * s12
+    ddq1 = quotient(pd22 * pf1 - pd12 * pf2, pdet)
+    ddq2 = quotient(pd11 * pf2 - pd12 * pf1, pdet)
+    return ddq1, ddq2
 
 
 def closed_loop(th_ctrl: Theta, K, *, th_plant: Theta | None = None, u_max=None, s_min=0.0):
