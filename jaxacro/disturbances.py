@@ -10,7 +10,7 @@ Batches carry a leading axis on the leaves that differ per trajectory (``jax.vma
 
 Random parts are drawn from keys split per trajectory (common random numbers): the push instant
 and the footfall heights from ``fold_in(key(seed), trajectory)``, the noise from
-``fold_in(fold_in(fold_in(key(seed), trajectory), step), sample)`` inside the walk, so that the
+``fold_in(fold_in(fold_in(fold_in(key(seed), trajectory), 3), step), sample)`` inside the walk, so that the
 same seed gives the same draws for every design and every level (only the scale changes).
 
 Conventions where SPEC §13 is silent (stated in docs/robustness.md and in the study's JSON):
@@ -45,6 +45,8 @@ __all__ = [
     "trajectory_key",
     "draw_push_times",
     "draw_terrain",
+    "step_key",
+    "sample_noise",
 ]
 
 FILTER_CUTOFF_HZ = 50.0  # cutoff of the first-order velocity filter [Hz]
@@ -157,7 +159,14 @@ def draw_terrain(seed: int, n: int, n_steps: int, H: float) -> np.ndarray:
     return np.asarray(H * (2 * u - 1))
 
 
-def noise_key(key, step, sample):
-    """The key of one sample's noise: fold_in(fold_in(fold_in(key, NOISE), step), sample)."""
-    k = jax.random.fold_in(jax.random.fold_in(key, _NOISE), step)
-    return jax.random.fold_in(k, sample)
+def step_key(key, step):
+    """The noise key of one step (0-based) of a trajectory: fold_in(fold_in(key, 3), step)."""
+    return jax.random.fold_in(jax.random.fold_in(key, _NOISE), step)
+
+
+def sample_noise(key_step, sample):
+    """The standard normals (n_v1, n_v2, n_τ) of one sample: ``jax.random.normal`` of
+    fold_in(key_step, sample) drawn in float32 (half the random bits of float64; noise needs no
+    more) and returned as float64, shape (3,)."""
+    n = jax.random.normal(jax.random.fold_in(key_step, sample), (3,), dtype=jnp.float32)
+    return n.astype(jnp.float64)

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from . import impact, integrators
-from .disturbances import Disturbance, noise_key
+from .disturbances import Disturbance, sample_noise, step_key
 from .errors import InputError
 from .fastmath import kernel_jit, sincos
 from .gait import Gait, gait_torque, gait_xi, w_ref
@@ -55,9 +55,8 @@ class SampledConfig:
     max_steps: steps N; t_max: touchdown must come before t_max · T; s_min: |s(q)| below it is
     'singular'; h_max: longest RK4 step inside a hold interval [s]; continuous: f_c = ∞ (the
     controller at every stage); n_per_step: RK4 steps per T of the continuous walk; noise: draw
-    the per-sample noise (off: σ's ignored, no random numbers drawn); push: the push can happen
-    (each RK4 step is then two pieces, the second of zero length but at the push);
-    delay_max: the longest delay in samples the delay line holds.
+    the per-sample noise (off: σ's ignored, no random numbers drawn); delay_max: the longest
+    delay in samples the delay line holds.
     """
 
     max_steps: int = 30
@@ -67,7 +66,6 @@ class SampledConfig:
     continuous: bool = False
     n_per_step: int = 256
     noise: bool = False
-    push: bool = False
     delay_max: int = 0
 
     def __post_init__(self):
@@ -201,7 +199,7 @@ def _field(c: _Ctx, cfg: SampledConfig, tau_hold):
     return _plant_field(c.cp, tau_hold)
 
 
-def _sample(c: _Ctx, cfg: SampledConfig, x, k, step_i, ctl):
+def _sample(c: _Ctx, cfg: SampledConfig, x, k, key, ctl):
     """The controller at sample k of step step_i: (τ applied, new controller state)."""
     tau_r, buf, ydq, n_samples = ctl
     t_k = k * c.H
@@ -209,7 +207,7 @@ def _sample(c: _Ctx, cfg: SampledConfig, x, k, step_i, ctl):
     dq = (x[2], x[3])
     tau_noise = 0.0
     if cfg.noise:
-        n = jax.random.normal(noise_key(d.key, step_i, k), (3,), dtype=jnp.float64)
+        n = sample_noise(key, k)
         dq = (dq[0] + d.velocity_sigma * n[0], dq[1] + d.velocity_sigma * n[1])
         tau_noise = d.torque_sigma * n[2]
     first = k == 0
@@ -224,73 +222,71 @@ def _sample(c: _Ctx, cfg: SampledConfig, x, k, step_i, ctl):
     return applied + tau_noise, (tau_r, buf, ydq, n_samples + 1)
 
 
-def _piece(c: _Ctx, cfg, field, x, t0, h, active, ground):
-    """One RK4 piece [t0, t0 + h]: (x1 (kept), touch, new_bad (3,), x1 finite)."""
+def _piece(c: _Ctx, cfg, field, x, t0, h, ground):
+    """One RK4 piece [t0, t0 + h]: (x1 (the old x where not finite), touch, new flags (3,))."""
     x1 = integrators.rk4_step(field, x, t0, h)
     finite = jnp.isfinite(x1[0] + x1[1] + x1[2] + x1[3])
     x1 = tuple(jnp.where(finite, a, b) for a, b in zip(x1, x))
     l = c.d.plant.l  # noqa: E741
     g0, g1 = _guard(l, x, ground, c.step_min), _guard(l, x1, ground, c.step_min)
-    touch = active & (g0 > 0) & (g1 <= 0) & finite & (h > 0)
+    touch = (g0 > 0) & (g1 <= 0) & finite
     s1 = c.ctrl(x1, Drive(jnp.zeros(4), jnp.zeros(()))).s
     new_bad = jnp.stack([jnp.abs(x1[0]) >= jnp.pi / 2, jnp.abs(s1) < cfg.s_min, ~finite])
-    return x1, touch, active & ~touch & new_bad
+    return x1, touch, ~touch & new_bad
 
 
 def _one_step(c: _Ctx, cfg: SampledConfig, x_plus, step_i, ctl, pushed):
-    """One step from the post-impact state: (x_next, t_c, peak, F, ok, status (5,), ctl, pushed)."""
+    """One step from the post-impact state: (x_next, t_c, peak, F, ok, status (5,), ctl, pushed).
+
+    The loop runs over RK4 steps j (hold interval k = j // n_sub, piece m = j % n_sub); the one
+    that holds the push instant is cut there (``mid``: the next iteration finishes it)."""
     ground = c.d.terrain[step_i]
     x0 = tuple(x_plus[i] for i in range(4))
-    push_here = (step_i + 1 == c.d.push_step) & ~pushed if cfg.push else None
+    push_here = step_i + 1 == c.d.push_step
+    tp = c.d.push_time
+    key = step_key(c.d.key, step_i) if cfg.noise else None
 
     def cond(s):
-        j, _, landed, bad = s[:4]
+        j, _, _, landed, bad = s[:5]
         return (j < c.n_max) & ~landed & ~jnp.any(bad)
 
     def body(s):
-        j, x, landed, bad, seg, peak, tau_hold, ctl, pushed = s
+        j, mid, x, landed, bad, seg, peak, tau_hold, ctl, pushed = s
         k, m = j // c.n_sub, j % c.n_sub
-        t0 = k * c.H + m * c.h
+        t_nom = k * c.H + m * c.h
+        t0 = jnp.where(mid, tp, t_nom)
+        t_end = t_nom + c.h
         if not cfg.continuous:
-            tau_new, ctl_new = _sample(c, cfg, x, k, step_i, ctl)
-            at = m == 0
+            tau_new, ctl_new = _sample(c, cfg, x, k, key, ctl)
+            at = (m == 0) & ~mid
             tau_hold = jnp.where(at, tau_new, tau_hold)
             ctl = jax.tree_util.tree_map(lambda a, b: jnp.where(at, a, b), ctl_new, ctl)
             peak = jnp.where(at, jnp.maximum(peak, jnp.abs(tau_hold)), peak)
         field = _field(c, cfg, tau_hold)
-        if cfg.push:
-            tp = c.d.push_time
-            split = push_here & ~pushed & (tp > t0) & (tp <= t0 + c.h)
-            h1 = jnp.where(split, tp - t0, c.h)
-            pieces = ((t0, h1), (t0 + h1, c.h - h1))
-        else:
-            pieces = ((t0, c.h),)
-        active = jnp.array(True)
-        for i, (ta, ha) in enumerate(pieces):
-            x1, touch, new_bad = _piece(c, cfg, field, x, ta, ha, active, ground)
-            seg = jax.tree_util.tree_map(
-                lambda o, n: jnp.where(touch, n, o), seg, (x, x1, ta, ha, tau_hold)
-            )
-            bad = bad | new_bad
-            keep = active & ~touch & ~jnp.any(new_bad)
-            x = tuple(jnp.where(keep, a, b) for a, b in zip(x1, x))
-            landed = landed | touch
-            active = keep
-            if i == 0 and cfg.push:
-                kick = split & active
-                dv = push_jump(c.d.plant, x[:2], c.d.push_impulse)
-                x = (x[0], x[1], x[2] + jnp.where(kick, dv[0], 0.0), x[3] + jnp.where(kick, dv[1], 0.0))
-                pushed = pushed | kick
+        cut = push_here & ~pushed & (tp > t0) & (tp <= t_end)
+        t1 = jnp.where(cut, tp, t_end)
+        x1, touch, new_bad = _piece(c, cfg, field, x, t0, t1 - t0, ground)
+        seg = jax.tree_util.tree_map(
+            lambda o, n: jnp.where(touch, n, o), seg, (x, x1, t0, t1 - t0, tau_hold)
+        )
+        keep = ~touch & ~jnp.any(new_bad)
+        x = tuple(jnp.where(keep, a, b) for a, b in zip(x1, x))
+        kick = cut & keep
+        dv = push_jump(c.d.plant, x[:2], c.d.push_impulse)
+        x = (x[0], x[1], x[2] + jnp.where(kick, dv[0], 0.0), x[3] + jnp.where(kick, dv[1], 0.0))
         if cfg.continuous:
-            tau_end = c.loop(x, _drive(c.g, t0 + c.h)).tau
-            peak = jnp.where(active, jnp.maximum(peak, jnp.abs(tau_end)), peak)
-        return (j + 1, x, landed, bad, seg, peak, tau_hold, ctl, pushed)
+            tau_end = c.loop(x, _drive(c.g, t1)).tau
+            peak = jnp.where(keep, jnp.maximum(peak, jnp.abs(tau_end)), peak)
+        mid = kick & (tp < t_end)
+        j = jnp.where(mid, j, j + 1)
+        return (j, mid, x, landed | touch, bad | new_bad, seg, peak, tau_hold, ctl, pushed | kick)
 
     zero = jnp.zeros((), jnp.float64)
     seg0 = (x0, x0, zero, zero, zero)
     peak0 = jnp.abs(c.loop(x0, _drive(c.g, zero)).tau) if cfg.continuous else zero
-    s0 = (jnp.int32(0), x0, jnp.array(False), jnp.zeros(3, bool), seg0, peak0, zero, ctl, pushed)
-    j, x_end, landed, bad, seg, peak, _, ctl, pushed = jax.lax.while_loop(cond, body, s0)
+    no = jnp.array(False)
+    s0 = (jnp.int32(0), no, x0, no, jnp.zeros(3, bool), seg0, peak0, zero, ctl, pushed)
+    _, _, x_end, landed, bad, seg, peak, _, ctl, pushed = jax.lax.while_loop(cond, body, s0)
 
     xa, xb, ta, ha, tau_seg = seg
     field = _field(c, cfg, tau_seg)

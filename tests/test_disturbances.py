@@ -62,7 +62,7 @@ def _replay(g, K, x0, step_min, rate, n_steps, *, plant=None, k_resp=1.0, delay=
     to_xi = jax.jit(lambda x: coords.to_xi(wc, x))
     xi_ref = jax.jit(lambda t: G.gait_xi(g, t))
     tau_ref = jax.jit(lambda t: G.gait_torque(g, t))
-    normal = jax.jit(lambda k, s, j: jax.random.normal(Dist.noise_key(k, s, j), (3,)))
+    normal = jax.jit(lambda k, s, j: Dist.sample_noise(Dist.step_key(k, s), j))
     H, T = 1.0 / rate, float(g.T)
     tol = dict(method="DOP853", rtol=1e-11, atol=1e-11)
     tau_r, hist = float(g.tau[0]), []
@@ -150,7 +150,7 @@ def test_response_and_delay_match_the_sample_sequences(setup):
 
 def test_push_matches_replay_and_is_reported(setup):
     g, K, sm, x0 = setup
-    cfg = S.SampledConfig(max_steps=N, push=True)
+    cfg = S.SampledConfig(max_steps=N)
     for P, t_p in ((0.3, 0.2137), (-0.2, 0.3)):
         d = _disturbance(g, rate_hz=250.0, push_step=np.int32(2), push_time=t_p, push_impulse=P)
         r = S.walk_sampled(g, K, x0, d, U_MAX, sm, cfg)
