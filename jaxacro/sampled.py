@@ -383,11 +383,19 @@ def walk_sampled(
 
 @kernel_jit(static_argnames=("cfg", "batch_d"))
 def walk_sampled_batch(
-    g: Gait, K, x0s, d: Disturbance, u_max=jnp.inf, step_min=0.0, cfg=SampledConfig(),
+    g: Gait,
+    K,
+    x0s,
+    d: Disturbance,
+    u_max=jnp.inf,
+    step_min=0.0,
+    cfg=SampledConfig(),
     batch_d: bool = True,
 ) -> SampledResult:
-    """``walk_sampled`` vmapped over starts x0s (B, 4) and, with batch_d, over the disturbance
-    (every leaf of d with a leading axis B: one record per trajectory)."""
+    """``walk_sampled`` vmapped over starts x0s (B, 4), over the gains when K has shape (B, 4)
+    (one design per row), and with batch_d over the disturbance (every leaf of d with a leading
+    axis B: one record per trajectory)."""
+    Ks = K if jnp.ndim(K) == 2 else jnp.broadcast_to(jnp.asarray(K), (x0s.shape[0], 4))
     if batch_d:
-        return jax.vmap(lambda x, dd: _walk(g, K, x, dd, u_max, step_min, cfg))(x0s, d)
-    return jax.vmap(lambda x: _walk(g, K, x, d, u_max, step_min, cfg))(x0s)
+        return jax.vmap(lambda k, x, dd: _walk(g, k, x, dd, u_max, step_min, cfg))(Ks, x0s, d)
+    return jax.vmap(lambda k, x: _walk(g, k, x, d, u_max, step_min, cfg))(Ks, x0s)

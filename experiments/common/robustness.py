@@ -1,0 +1,535 @@
+"""The walking robustness scorecard of SPEC §13 (docs/robustness.md §3): every gait design ×
+every criterion × every level × the same seeded starts, walked N = 30 steps at ±10 Nm by the
+disturbed hybrid walk (``jaxacro.sampled``).
+
+Conventions (also written into robustness.json under ``conventions``):
+  starts: x⁺₀ = (q*, dq*·(1 + δ)), δ uniform in ±``START_SPREAD`` (numpy default_rng(seed));
+    the same starts for every design, criterion and level.
+  success: N steps completed (then no flag tripped); on_cycle: success and
+    ‖x⁺_N − x*‖₂ ≤ ``ON_CYCLE`` ‖x*‖₂.
+  score: per criterion the mean success over its levels (an impossible walker's level is left
+    out); overall the mean of the criterion scores.
+  control rate f_c = ``RATE_HZ`` except in ``control_rate`` (whose level ∞ is the continuous
+    walk, RK4 with ``N_PER_STEP`` steps per T); the JSON writes ∞ as the string "inf".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from experiments import cli  # noqa: E402
+from experiments.common import walk as W  # noqa: E402
+from jaxacro import designs as D  # noqa: E402
+from jaxacro import disturbances as Dist  # noqa: E402
+from jaxacro import distributed as dist  # noqa: E402
+from jaxacro import sampled as S  # noqa: E402
+from jaxacro.errors import InputError  # noqa: E402
+from jaxacro.walker import Walker  # noqa: E402
+
+U_MAX = 10.0  # Nm
+N_STEPS = 30
+START_SPREAD = 0.05
+RATE_HZ = 1000.0
+ON_CYCLE = 0.05
+N_PER_STEP = 256  # RK4 steps per T of the continuous walk (f_c = ∞)
+H_MAX = 1e-3  # longest RK4 step inside a hold interval [s]
+CHUNK = 256  # rows per compiled batch
+N_CASES = 6  # recorded runs per deterministic criterion and design
+FULL = {"n_starts": 256, "n_steps": N_STEPS}
+QUICK = {"n_starts": 16, "n_steps": 10}
+QUICK_DESIGNS = ("h2-box", "h2-sampling")
+_PCT = [-50, -40, -30, -20, -10, 0, 10, 20, 30, 40, 50]
+_MISMATCH = {"m": "m", "l": "l", "b": "b", "I": "I_c", "mH": "m_H"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Criterion:
+    """One criterion of SPEC §13: its levels, unit, one-line definition and kind."""
+
+    levels: tuple
+    unit: str
+    definition: str
+    kind: str  # mismatch, rate, vnoise, vnoise_f, tnoise, response, delay, push, terrain
+    deterministic: bool = True
+
+
+def _criteria() -> dict:
+    c = {}
+    for key, field in _MISMATCH.items():
+        c[f"mismatch_{key}"] = Criterion(
+            tuple(_PCT), "%", f"plant-only {field} × (1 + p/100), the controller keeps the "
+            "nominal model", "mismatch")
+    c["control_rate"] = Criterion(
+        (math.inf, 2000.0, 1000.0, 500.0, 250.0, 100.0, 50.0, 25.0), "Hz",
+        "state sampled at t = k/f_c of each step's clock, torque held (ZOH); inf: continuous",
+        "rate")
+    vn = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+    c["velocity_noise"] = Criterion(
+        vn, "rad/s", "the controller sees dq + n, n ~ N(0, σ²I) per sample", "vnoise", False)
+    c["velocity_noise_filtered"] = Criterion(
+        vn, "rad/s", f"as velocity_noise, through a first-order low-pass of cutoff "
+        f"{Dist.FILTER_CUTOFF_HZ:g} Hz (reset at each impact)", "vnoise_f", False)
+    c["torque_noise"] = Criterion(
+        (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0), "Nm",
+        "applied τ = sat(τ_cmd) + n, n ~ N(0, σ²) per sample", "tnoise", False)
+    c["torque_response"] = Criterion(
+        (0.05, 0.1, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.5, 1.8), "1",
+        "τ_k = τ_{k−1} + k_resp (τ_cmd,k − τ_{k−1}) per sample, τ_{−1} = τ_ref(0)", "response")
+    c["delay"] = Criterion(
+        (0.0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05), "s",
+        "applied τ = the command of round(d f_c) samples earlier (τ_ref(t) before the start)",
+        "delay")
+    pushes = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
+    for name, sign in (("push_forward", 1.0), ("push_backward", -1.0)):
+        c[name] = Criterion(
+            tuple(sign * p for p in pushes), "N s",
+            f"horizontal impulse P on the hip at push_time ~ U(0.1 T, 0.9 T) of step "
+            f"{Dist.PUSH_STEP}: Δq̇ = D⁻¹ J_hipᵀ (P, 0)", "push")
+    c["terrain"] = Criterion(
+        (0.0, 0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04), "m",
+        "footfall k at height h_k ~ U(−H, H) relative to the stance foot; guard at h_k", "terrain")
+    return c
+
+
+CRITERIA = _criteria()
+
+
+def _progress(msg: str) -> None:
+    if dist.is_main_process():
+        print(msg, file=sys.stderr, flush=True)
+
+
+def level_json(v):
+    """A level as JSON: ∞ as the string "inf"."""
+    return "inf" if math.isinf(v) else v
+
+
+def starts(g, n: int, seed: int) -> np.ndarray:
+    """x⁺₀ = (q*, dq*·(1 + δ)), δ uniform in ±START_SPREAD, shape (n, 4)."""
+    delta = np.random.default_rng(seed).uniform(-START_SPREAD, START_SPREAD, (n, 2))
+    return W.initial_states(g, delta)
+
+
+def _plant(w: Walker, crit: str, level: float) -> Walker | None:
+    """The plant of a mismatch level, None if the walker is impossible."""
+    field = _MISMATCH[crit.split("_", 1)[1]]
+    try:
+        return w.replace(**{field: getattr(w, field) * (1 + level / 100)})
+    except InputError:
+        return None
+
+
+def disturbance_rows(g, crit: str, level: float, n: int, seed: int, n_steps: int):
+    """(cfg kind, per-row numbers {field: array (n, …)}) of one criterion level, or None for an
+    impossible walker. Rows are starts 0 … n−1 (their draws: ``disturbances``)."""
+    c = CRITERIA[crit]
+    w = g.walker
+    plant = w
+    rate, k_resp, delay, vs, va, ts = RATE_HZ, 1.0, 0, 0.0, 1.0, 0.0
+    push_step, push_time, push_p = 0, np.zeros(n), 0.0
+    terrain = np.zeros((n, n_steps))
+    group = "base"
+    if c.kind == "mismatch":
+        plant = _plant(w, crit, level)
+        if plant is None:
+            return None
+    elif c.kind == "rate":
+        rate = level
+        group = "continuous" if math.isinf(level) else "base"
+    elif c.kind in ("vnoise", "vnoise_f"):
+        vs, group = level, "noise"
+        va = Dist.filter_coefficient(RATE_HZ) if c.kind == "vnoise_f" else 1.0
+    elif c.kind == "tnoise":
+        ts, group = level, "noise"
+    elif c.kind == "response":
+        k_resp = level
+    elif c.kind == "delay":
+        delay, group = Dist.delay_samples(level, RATE_HZ), "delay"
+    elif c.kind == "push":
+        push_step, push_p = Dist.PUSH_STEP, level
+        push_time = Dist.draw_push_times(seed, n, float(g.T))
+    elif c.kind == "terrain":
+        terrain = Dist.draw_terrain(seed, n, n_steps, level)
+    full = np.full
+    rows = {
+        **{f: full(n, float(getattr(plant, f))) for f in ("m", "l", "b", "I_c", "m_H", "g")},
+        "rate_hz": full(n, rate if math.isfinite(rate) else RATE_HZ),
+        "k_resp": full(n, k_resp),
+        "delay": full(n, delay, dtype=np.int32),
+        "velocity_sigma": full(n, vs),
+        "velocity_alpha": full(n, va),
+        "torque_sigma": full(n, ts),
+        "push_step": full(n, push_step, dtype=np.int32),
+        "push_time": np.asarray(push_time, float),
+        "push_impulse": full(n, push_p),
+        "terrain": terrain,
+        "key": np.asarray(jax.vmap(lambda i: Dist.trajectory_key(seed, i))(jnp.arange(n))),
+    }
+    return group, rows
+
+
+def _disturbance(rows: dict) -> Dist.Disturbance:
+    plant = Walker(**{f: jnp.asarray(rows[f]) for f in ("m", "l", "b", "I_c", "m_H", "g")})
+    return Dist.Disturbance(plant=plant, **{
+        f: jnp.asarray(rows[f]) for f in Dist.Disturbance._fields if f != "plant"})
+
+
+def config(group: str, n_steps: int) -> S.SampledConfig:
+    """The static config of a row group (one compiled kernel each): base, noise, delay,
+    continuous, or all (noise and the delay line: --quick, fewer compilations; σ = 0 and
+    delay 0 give the same walks bit for bit)."""
+    delay_max = Dist.delay_samples(max(CRITERIA["delay"].levels), RATE_HZ)
+    return S.SampledConfig(
+        max_steps=n_steps,
+        h_max=H_MAX,
+        continuous=group == "continuous",
+        n_per_step=N_PER_STEP,
+        noise=group in ("noise", "all"),
+        delay_max=delay_max if group in ("delay", "all") else 0,
+    )
+
+
+def run_rows(g, Ks, x0s, rows: dict, cfg: S.SampledConfig, step_min: float) -> dict:
+    """The disturbed walks of all rows (chunks of CHUNK, the last one padded): numpy arrays
+    steps_survived (n,), x_final (n, 4), push_applied (n,), flags (n, 5)."""
+    n = x0s.shape[0]
+    out = {"steps_survived": [], "x_final": [], "push_applied": [], "flags": []}
+    for lo in range(0, n, CHUNK):
+        idx = np.minimum(np.arange(lo, lo + CHUNK), n - 1)
+        d = _disturbance({k: v[idx] for k, v in rows.items()})
+        r = S.walk_sampled_batch(
+            g, jnp.asarray(Ks[idx]), jnp.asarray(x0s[idx]), d, U_MAX, step_min, cfg
+        )
+        m = min(CHUNK, n - lo)
+        out["steps_survived"].append(np.asarray(r.steps_survived)[:m])
+        out["x_final"].append(np.asarray(r.x_plus)[:m, -1])
+        out["push_applied"].append(np.asarray(r.push_applied)[:m])
+        out["flags"].append(np.stack([np.asarray(f) for f in r.flags], axis=1)[:m])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def designs_of(g, names, tuned: dict | None = None) -> dict:
+    """name → {K, tuned, certificate}: the registry's designs with a gain on the gait (``names``)
+    and the tuned gains given (name → (K, start design))."""
+    out = {}
+    for name, b in W.gait_builds(g, names).items():
+        margin = "" if b.certificate is None else f", margin {float(b.certificate.margin):.3g}"
+        out[name] = {
+            "K": np.asarray(b.K, float),
+            "tuned": False,
+            "certificate": f"{b.design.summary}: the {b.design.polytope} vertex LMIs of the "
+            f"error dynamics along the gait's μ(t){margin} (first-order, SPEC §14)",
+        }
+    for name, (K, start) in (tuned or {}).items():
+        poly = D.get(start).polytope if start in D.names() else "hull"
+        out[name] = {
+            "K": np.asarray(K, float),
+            "tuned": True,
+            "certificate": f"the {poly} LMIs of its start {start} (every iterate projected; "
+            "first-order, SPEC §14)",
+        }
+    return out
+
+
+def tuned_from(path) -> dict:
+    """Tuned walking gains from a refine.json (its ``walking.starts``): "tuned-<start>" →
+    (K, start)."""
+    import json
+
+    doc = json.loads(Path(path).read_text())
+    starts_ = doc.get("walking", {}).get("starts", {})
+    if not starts_:
+        raise InputError(f"--tuned {path}: no walking.starts in it (a refine.json of "
+                         "experiments.refine --objective walking)")
+    return {f"tuned-{k}": (np.asarray(v["tuned"]["K"], float), k) for k, v in starts_.items()}
+
+
+def _case_levels(levels) -> list:
+    k = len(levels)
+    return sorted(set(int(round(i)) for i in np.linspace(0, k - 1, min(N_CASES, k))))
+
+
+def study(names=None, criteria=None, quick=False, seed=0, tuned=None, log=_progress):
+    """Runs the scorecard; returns the robustness.json record (module docstring)."""
+    t_all = time.perf_counter()
+    size = QUICK if quick else FULL
+    n, N = size["n_starts"], size["n_steps"]
+    g = W.default_gait(W.FULL["gait_n"])
+    step_min = float(0.1 * 2 * g.walker.l * np.sin(g.a))
+    if names is None:
+        names = QUICK_DESIGNS if quick else D.names()
+    designs = designs_of(g, names, tuned)
+    if not designs:
+        raise InputError(f"none of {', '.join(names)} has a gain on the gait")
+    crits = list(CRITERIA) if criteria is None else list(criteria)
+    x0s = starts(g, n, seed)
+    dn = list(designs)
+    # every (criterion, level, design) block of n rows, grouped by compiled config
+    blocks, groups = [], {}
+    for crit in crits:
+        for j, level in enumerate(CRITERIA[crit].levels):
+            made = disturbance_rows(g, crit, level, n, seed, N)
+            if made is None:
+                blocks.append((crit, j, None, None, None))
+                continue
+            group, rows = made
+            if quick and group != "continuous":
+                group = "all"
+            for i in range(len(dn)):
+                blocks.append((crit, j, i, group, rows))
+                groups.setdefault(group, []).append(len(blocks) - 1)
+    results = {}
+    traj_steps, t_run = 0, 0.0
+    for group, ids in groups.items():
+        cfg = config(group, N)
+        rows = {k: np.concatenate([blocks[b][4][k] for b in ids]) for k in blocks[ids[0]][4]}
+        Ks = np.concatenate([np.tile(designs[dn[blocks[b][2]]]["K"], (n, 1)) for b in ids])
+        X = np.tile(x0s, (len(ids), 1))
+        t0 = time.perf_counter()
+        res = dist.map_sharded(
+            lambda r, rows=rows, Ks=Ks, X=X, cfg=cfg: run_rows(
+                g, Ks[r], X[r], {k: v[r] for k, v in rows.items()}, cfg, step_min
+            ),
+            X.shape[0],
+        )
+        dt = time.perf_counter() - t0
+        t_run += dt
+        traj_steps += int(np.sum(res["steps_survived"]))
+        log(f"[robustness] {group}: {X.shape[0]} walks in {dt:.1f} s")
+        for k, b in enumerate(ids):
+            results[b] = {key: v[k * n:(k + 1) * n] for key, v in res.items()}
+    x_star = np.asarray(g.x0)
+    tol = ON_CYCLE * float(np.linalg.norm(x_star))
+    out_designs = {name: {**{k: (v.tolist() if k == "K" else v) for k, v in designs[name].items()},
+                          "by_criterion": {}} for name in dn}
+    cases = []
+    for crit in crits:
+        c = CRITERIA[crit]
+        for i, name in enumerate(dn):
+            succ, cyc, napp = [], [], []
+            for j, _ in enumerate(c.levels):
+                b = next(k for k, bl in enumerate(blocks) if bl[0] == crit and bl[1] == j
+                         and (bl[2] == i or bl[2] is None))
+                if blocks[b][2] is None:
+                    succ.append(None), cyc.append(None), napp.append(None)
+                    continue
+                r = results[b]
+                ok = r["steps_survived"] == N
+                err = np.linalg.norm(r["x_final"] - x_star, axis=1)
+                succ.append(float(np.mean(ok)))
+                cyc.append(float(np.mean(ok & (err <= tol))))
+                napp.append(int(np.sum(~r["push_applied"])) if c.kind == "push" else None)
+            valid = [s for s in succ if s is not None]
+            rec = {"success": succ, "on_cycle": cyc, "score": float(np.mean(valid))}
+            if c.kind == "push":
+                rec["push_not_applied"] = napp
+            out_designs[name]["by_criterion"][crit] = rec
+            if c.deterministic:
+                cases += _cases(g, crit, i, name, blocks, results, x0s, N)
+    for name in dn:
+        by = out_designs[name]["by_criterion"]
+        out_designs[name]["score"] = float(np.mean([v["score"] for v in by.values()]))
+    return {
+        "u_max": U_MAX,
+        "n_steps": N,
+        "step_min": step_min,
+        "n_starts": n,
+        "gait": {
+            "T": float(g.T),
+            "x0": [float(v) for v in g.x0],
+            "w_coeffs": [float(v) for v in g.w_coeffs],
+            "walker": g.walker.to_dict(),
+            "a": float(g.a),
+        },
+        "start_spread": START_SPREAD,
+        "seed": seed,
+        "control_rate_hz": RATE_HZ,
+        "criteria": {
+            k: {"levels": [level_json(v) for v in CRITERIA[k].levels], "unit": CRITERIA[k].unit,
+                "definition": CRITERIA[k].definition}
+            for k in crits
+        },
+        "designs": out_designs,
+        "cases": cases,
+        "conventions": conventions(),
+        "quick": quick,
+        "traj_steps": traj_steps,
+        "traj_steps_per_s": traj_steps / t_run if t_run else None,
+        "wall_s": time.perf_counter() - t_all,
+    }
+
+
+def conventions() -> dict:
+    """Where SPEC §13 is silent, what this study does (docs/robustness.md §1)."""
+    return {
+        "success": f"all n_steps completed; on_cycle: success and ||x+_N - x*||_2 <= "
+        f"{ON_CYCLE} ||x*||_2",
+        "score": "criterion: mean success over its levels (impossible walkers left out); "
+        "overall: mean of the criterion scores",
+        "sampling": "sample clock restarts at every impact; samples at t = k/f_c; hold "
+        f"intervals integrated by RK4 with steps <= {H_MAX} s; guard located on the RK4 step's "
+        "Hermite interpolant",
+        "continuous": f"control_rate inf: the controller at every RK4 stage, {N_PER_STEP} RK4 "
+        "steps per T",
+        "velocity_filter": f"first-order low-pass y_k = y_(k-1) + a (y~_k - y_(k-1)), a = 1 - "
+        f"exp(-2 pi f_cut / f_c), f_cut = {Dist.FILTER_CUTOFF_HZ:g} Hz; y_0 = first "
+        "measurement of each step (reset at impacts)",
+        "torque_response": "tau_r,-1 = tau_ref(0); carries across impacts",
+        "delay": "round(d f_c) samples; before the run's start the delayed command is "
+        "tau_ref(t_k) at the current sample time t_k; carries across impacts",
+        "noise": "per sample, key fold_in(fold_in(fold_in(fold_in(PRNGKey(seed), start), 3), "
+        "step), sample); float32 standard normals (n_v1, n_v2, n_tau) scaled by sigma",
+        "push": f"step {Dist.PUSH_STEP} (from 1), push_time = T (0.1 + 0.8 u), u uniform from "
+        "fold_in(fold_in(PRNGKey(seed), start), 1); not applied (and counted) when that step "
+        "touches down first",
+        "terrain": "h_k = H (2 u_k - 1), u from fold_in(fold_in(PRNGKey(seed), start), 2), "
+        "terrain_heights[k] for the guard of step k+1",
+        "mismatch": "plant only (dynamics, guard geometry, impact); step_min stays the nominal "
+        "gait's",
+    }
+
+
+def _cases(g, crit, i, name, blocks, results, x0s, N) -> list:
+    c = CRITERIA[crit]
+    out = []
+    for s, j in enumerate(_case_levels(c.levels)):
+        b = next(k for k, bl in enumerate(blocks) if bl[0] == crit and bl[1] == j
+                 and (bl[2] == i or bl[2] is None))
+        if blocks[b][2] is None:
+            continue
+        rows, r = blocks[b][4], results[b]
+        level = c.levels[j]
+        rate = level if c.kind == "rate" else RATE_HZ
+        out.append({
+            "design": name,
+            "criterion": crit,
+            "level": level_json(level),
+            "x0": [float(v) for v in x0s[s]],
+            "factor": 1 + level / 100 if c.kind == "mismatch" else 1.0,
+            "plant": {f: float(rows[f][s]) for f in ("m", "l", "b", "I_c", "m_H", "g")},
+            "rate_hz": level_json(rate),
+            "k_resp": float(rows["k_resp"][s]),
+            "delay_s": level if c.kind == "delay" else 0.0,
+            "delay_samples": int(rows["delay"][s]),
+            "push_step": int(rows["push_step"][s]),
+            "push_time": float(rows["push_time"][s]),
+            "push_impulse": float(rows["push_impulse"][s]),
+            "push_applied": bool(r["push_applied"][s]),
+            "terrain_heights": [float(v) for v in rows["terrain"][s]],
+            "steps_survived": int(r["steps_survived"][s]),
+            "success": bool(r["steps_survived"][s] == N),
+        })
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# figures and the README section
+
+
+def success_figure(rec: dict, path) -> None:
+    """Success against level, one panel per criterion, one line per design."""
+    crits = list(rec["criteria"])
+    ncol = 4
+    nrow = -(-len(crits) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4 * ncol, 2.8 * nrow), squeeze=False)
+    for ax, crit in zip(axes.flat, crits):
+        c = rec["criteria"][crit]
+        x = np.arange(len(c["levels"]))
+        for name, d in rec["designs"].items():
+            y = [np.nan if v is None else v for v in d["by_criterion"][crit]["success"]]
+            ax.plot(x, y, marker="o", ms=3, label=name, ls="--" if d["tuned"] else "-")
+        ax.set_xticks(x, [f"{v:g}" if not isinstance(v, str) else "∞" for v in c["levels"]],
+                      fontsize=7, rotation=45)
+        ax.set(title=crit, xlabel=c["unit"], ylim=(-0.05, 1.05))
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(crits):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(f"success ({rec['n_steps']} steps, ±{rec['u_max']:g} Nm, {rec['n_starts']} "
+                 "starts) against level")
+    fig.tight_layout()
+    cli.save_figure(fig, path, dpi=90)
+    plt.close(fig)
+
+
+def score_figure(rec: dict, path) -> None:
+    """The scores as grouped bars: one group per criterion and the overall score."""
+    crits = list(rec["criteria"]) + ["overall"]
+    names = list(rec["designs"])
+    fig, ax = plt.subplots(figsize=(max(8, 0.9 * len(crits) * max(1, len(names)) / 3), 4))
+    w = 0.8 / len(names)
+    for k, name in enumerate(names):
+        d = rec["designs"][name]
+        y = [d["by_criterion"][c]["score"] for c in crits[:-1]] + [d["score"]]
+        ax.bar(np.arange(len(crits)) + k * w, y, w, label=name)
+    ax.set_xticks(np.arange(len(crits)) + 0.4 - w / 2, crits, rotation=45, ha="right",
+                  fontsize=8)
+    ax.set(ylabel="score (mean success over levels)", ylim=(0, 1.05))
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    cli.save_figure(fig, path, dpi=90)
+    plt.close(fig)
+
+
+def markdown(rec: dict) -> str:
+    """The results-README section: scores per design and criterion."""
+    crits = list(rec["criteria"])
+    names = list(rec["designs"])
+    lines = [
+        "# Walking robustness scorecard (SPEC §13, docs/robustness.md)",
+        "",
+        f"{rec['n_starts']} starts (δ uniform in ±{100 * rec['start_spread']:g}%, seed "
+        f"{rec['seed']}), {rec['n_steps']} steps, ±{rec['u_max']:g} Nm, sampled control at "
+        f"{rec['control_rate_hz']:g} Hz (ZOH), one disturbance at a time. Score: mean success "
+        "over a criterion's levels; overall: mean of the criterion scores. Figures: "
+        "`robustness_success.png`, `robustness_scores.png`.",
+        "",
+        "| criterion | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for c in crits:
+        row = [f"{rec['designs'][n]['by_criterion'][c]['score']:.3f}" for n in names]
+        lines.append(f"| {c} | " + " | ".join(row) + " |")
+    lines.append("| **overall** | " + " | ".join(
+        f"**{rec['designs'][n]['score']:.3f}**" for n in names) + " |")
+    best = max(names, key=lambda n: rec["designs"][n]["score"])
+    lines += ["", f"Best overall: {best} ({rec['designs'][best]['score']:.3f}). "
+              f"{rec['traj_steps']} trajectory-steps in {rec['wall_s']:.0f} s "
+              f"({rec['traj_steps_per_s'] or 0:.0f} traj-steps/s while walking).", ""]
+    tuned = [n for n in names if rec["designs"][n]["tuned"]]
+    if tuned:
+        for t in tuned:
+            others = [n for n in names if not rec["designs"][n]["tuned"]]
+            ahead = all(rec["designs"][t]["score"] > rec["designs"][o]["score"] for o in others)
+            lines.append(f"- {t}: overall {rec['designs'][t]['score']:.3f}, "
+                         f"{'ahead of' if ahead else 'not ahead of'} every registry design.")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def write(out, names=None, criteria=None, quick=False, seed=0, tuned_path=None) -> dict:
+    """Runs the study and writes DIR/robustness.json, robustness.md and the two figures."""
+    tuned = tuned_from(tuned_path) if tuned_path else None
+    rec = study(names, criteria, quick, seed, tuned)
+    if not dist.is_main_process():
+        return rec
+    rec["processes"] = dist.process_count()
+    out = Path(out)
+    cli.write_json(out / "robustness.json", rec)
+    success_figure(rec, out / "robustness_success.png")
+    score_figure(rec, out / "robustness_scores.png")
+    cli.write_text(out / "robustness.md", markdown(rec))
+    _progress(f"wrote {out / 'robustness.json'}, robustness.md and 2 figures")
+    return rec
