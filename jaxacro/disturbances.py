@@ -15,7 +15,7 @@ same seed gives the same draws for every design and every level (only the scale 
 
 Conventions where SPEC §13 is silent (stated in docs/robustness.md and in the study's JSON):
   * the measurement filter is first-order, y_k = y_{k−1} + a (ỹ_k − y_{k−1}),
-    a = 1 − exp(−2π f_cut / f_c), f_cut = ``FILTER_CUTOFF_HZ`` = 50 Hz, started at each step's
+    a = 1 − exp(−2π f_cut / f_c), f_cut = ``FILTER_CUTOFF_HZ`` = 100 Hz, started at each step's
     first (contact-triggered) measurement (the controller knows that the legs were swapped);
   * the response filter starts from τ_ref(0) (before the run the applied torque is τ_ref);
   * the delay is a whole number of samples, round(d f_c);
@@ -49,7 +49,7 @@ __all__ = [
     "sample_noise",
 ]
 
-FILTER_CUTOFF_HZ = 50.0  # cutoff of the first-order velocity filter [Hz]
+FILTER_CUTOFF_HZ = 100.0  # cutoff of the first-order velocity filter [Hz], docs/robustness.md §1
 PUSH_STEP = 3  # the push comes in the third step (steps counted from 1), SPEC §13
 PUSH_WINDOW = (0.1, 0.9)  # push_time uniform in (0.1 T, 0.9 T), SPEC §13
 

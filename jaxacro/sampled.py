@@ -235,11 +235,13 @@ def _piece(c: _Ctx, cfg, field, x, t0, h, ground):
     return x1, touch, ~touch & new_bad
 
 
-def _one_step(c: _Ctx, cfg: SampledConfig, x_plus, step_i, ctl, pushed):
+def _one_step(c: _Ctx, cfg: SampledConfig, x_plus, step_i, ctl, pushed, alive):
     """One step from the post-impact state: (x_next, t_c, peak, F, ok, status (5,), ctl, pushed).
 
     The loop runs over RK4 steps j (hold interval k = j // n_sub, piece m = j % n_sub); the one
-    that holds the push instant is cut there (``mid``: the next iteration finishes it)."""
+    that holds the push instant is cut there (``mid``: the next iteration finishes it). A
+    trajectory that already failed (``alive`` False) does not iterate: under ``vmap`` the loop
+    ends when every live lane has landed or failed."""
     ground = c.d.terrain[step_i]
     x0 = tuple(x_plus[i] for i in range(4))
     push_here = step_i + 1 == c.d.push_step
@@ -248,7 +250,7 @@ def _one_step(c: _Ctx, cfg: SampledConfig, x_plus, step_i, ctl, pushed):
 
     def cond(s):
         j, _, _, landed, bad = s[:5]
-        return (j < c.n_max) & ~landed & ~jnp.any(bad)
+        return alive & (j < c.n_max) & ~landed & ~jnp.any(bad)
 
     def body(s):
         j, mid, x, landed, bad, seg, peak, tau_hold, ctl, pushed = s
@@ -337,7 +339,7 @@ def _walk(g: Gait, K, x0, d: Disturbance, u_max, step_min, cfg: SampledConfig) -
     def step(carry, i):
         x, alive, first, ctl, pushed = carry
         x_next, t_c, peak, F, ok, status, ctl_new, pushed_new = _one_step(
-            c, cfg, x, i, ctl, pushed
+            c, cfg, x, i, ctl, pushed, alive
         )
         ok = ok & alive
         first = jnp.where((first < 0) & status & alive, i, first)
