@@ -179,6 +179,7 @@ class _Ctx(NamedTuple):
     n_sub: jax.Array  # RK4 steps per hold interval
     h: jax.Array  # RK4 step
     n_max: jax.Array  # RK4 steps before t_max · T
+    tau_pre: jax.Array  # τ_ref(k/f_c), k = 0 … delay_max (the delay line before the start)
 
 
 def _drive(g: Gait, t):
@@ -218,7 +219,8 @@ def _sample(c: _Ctx, cfg: SampledConfig, x, k, key, ctl):
     if cfg.delay_max:
         buf = jnp.concatenate([buf[1:], tau_r[None]])
         old = buf[cfg.delay_max - jnp.clip(d.delay, 0, cfg.delay_max)]
-        applied = jnp.where(jnp.isnan(old), gait_torque(c.g, t_k), old)
+        # before the run's start (only in the first step: k < delay ≤ delay_max): τ_ref(t_k)
+        applied = jnp.where(jnp.isnan(old), c.tau_pre[jnp.minimum(k, cfg.delay_max)], old)
     return applied + tau_noise, (tau_r, buf, ydq, n_samples + 1)
 
 
@@ -332,7 +334,9 @@ def _walk(g: Gait, K, x0, d: Disturbance, u_max, step_min, cfg: SampledConfig) -
         n_sub = jnp.maximum(jnp.ceil(H / cfg.h_max - 1e-9), 1).astype(jnp.int32)
         h = H / n_sub
         n_max = jnp.ceil(cfg.t_max * g.T / h - 1e-9).astype(jnp.int32)
-    c = _Ctx(g, d, ctrl, loop, _consts(th_p), f64(step_min), H, n_sub, h, n_max)
+    ks = jnp.arange(cfg.delay_max + 1, dtype=jnp.float64)
+    tau_pre = jax.vmap(lambda k: gait_torque(g, k * H))(ks) if cfg.delay_max else ks
+    c = _Ctx(g, d, ctrl, loop, _consts(th_p), f64(step_min), H, n_sub, h, n_max, tau_pre)
     buf0 = jnp.full(cfg.delay_max + 1, jnp.nan) if cfg.delay_max else jnp.zeros(0)
     ctl0 = (g.tau[0], buf0, (x0[2], x0[3]), jnp.int32(0))
 
