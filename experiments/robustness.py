@@ -36,7 +36,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=cli.nonnegative_int, default=0, help="seed of the draws")
     parser.add_argument("--tuned", default=None, help="refine.json with tuned walking gains")
     parser.add_argument(
-        "--processes", type=cli.positive_int, default=1,
+        "--processes",
+        type=cli.positive_int,
+        default=1,
         help="local launch: split the walks over N processes (jax.distributed)",
     )
     cli.add_out_argument(parser)

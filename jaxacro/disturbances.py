@@ -10,8 +10,9 @@ Batches carry a leading axis on the leaves that differ per trajectory (``jax.vma
 
 Random parts are drawn from keys split per trajectory (common random numbers): the push instant
 and the footfall heights from ``fold_in(key(seed), trajectory)``, the noise from
-``fold_in(fold_in(fold_in(fold_in(key(seed), trajectory), 3), step), sample)`` inside the walk, so that the
-same seed gives the same draws for every design and every level (only the scale changes).
+``fold_in(fold_in(fold_in(fold_in(key(seed), trajectory), 3), step), sample)`` inside the
+walk, so that the same seed gives the same draws for every design and every level (only the
+scale changes); ``sample_noise(step_key(key, step), sample)`` gives one sample's normals.
 
 Conventions where SPEC §13 is silent (stated in docs/robustness.md and in the study's JSON):
   * the measurement filter is first-order, y_k = y_{k−1} + a (ỹ_k − y_{k−1}),
@@ -152,9 +153,7 @@ def draw_push_times(seed: int, n: int, T: float, window=PUSH_WINDOW) -> np.ndarr
 def draw_terrain(seed: int, n: int, n_steps: int, H: float) -> np.ndarray:
     """Footfall heights h_k uniform in ±H [m] of trajectories 0 … n−1, shape (n, n_steps); the
     same unit draws for every H (common random numbers)."""
-    keys = jax.vmap(lambda i: jax.random.fold_in(trajectory_key(seed, i), _TERRAIN))(
-        jnp.arange(n)
-    )
+    keys = jax.vmap(lambda i: jax.random.fold_in(trajectory_key(seed, i), _TERRAIN))(jnp.arange(n))
     u = jax.vmap(lambda k: jax.random.uniform(k, (n_steps,), dtype=jnp.float64))(keys)
     return np.asarray(H * (2 * u - 1))
 

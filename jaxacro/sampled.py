@@ -350,7 +350,13 @@ def _walk(g: Gait, K, x0, d: Disturbance, u_max, step_min, cfg: SampledConfig) -
         x_next = jnp.where(ok, x_next, x)
         ctl = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), ctl_new, ctl)
         pushed = jnp.where(alive, pushed_new, pushed)
-        out = (x_next, jnp.where(ok, t_c, 0.0), jnp.where(alive, peak, 0.0), jnp.where(ok, F, 0.0), ok)
+        out = (
+            x_next,
+            jnp.where(ok, t_c, 0.0),
+            jnp.where(alive, peak, 0.0),
+            jnp.where(ok, F, 0.0),
+            ok,
+        )
         return (x_next, ok, first, ctl, pushed), out
 
     c0 = (x0, jnp.array(True), jnp.full(5, -1, dtype=jnp.int32), ctl0, jnp.array(False))

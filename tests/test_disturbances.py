@@ -39,8 +39,10 @@ def _push_dq(w, x, P):
     bs, _ = wp.bodies_of_state(w, x)
     hip = bs[1][2]
     target = np.array(
-        [wp.angular_momentum(bs, np.zeros(2)) + wp.cross(hip, np.array([P, 0.0])),
-         wp.angular_momentum(bs[2:], hip)]
+        [
+            wp.angular_momentum(bs, np.zeros(2)) + wp.cross(hip, np.array([P, 0.0])),
+            wp.angular_momentum(bs[2:], hip),
+        ]
     )
 
     def hs(d1, d2):
@@ -52,8 +54,22 @@ def _push_dq(w, x, P):
     return np.array([d1, d2 - d1]) - x[2:]
 
 
-def _replay(g, K, x0, step_min, rate, n_steps, *, plant=None, k_resp=1.0, delay=0, push=None,
-            terrain=None, noise=None, u_max=U_MAX):
+def _replay(
+    g,
+    K,
+    x0,
+    step_min,
+    rate,
+    n_steps,
+    *,
+    plant=None,
+    k_resp=1.0,
+    delay=0,
+    push=None,
+    terrain=None,
+    noise=None,
+    u_max=U_MAX,
+):
     """Independent replay of SPEC §13's conventions; returns (x_plus (n+1, 4), t_c (n,),
     push applied). noise: (σ_v, a, σ_τ, key) with the per-sample draws of noise_key."""
     wc = g.walker
@@ -116,8 +132,10 @@ def _replay(g, K, x0, step_min, rate, n_steps, *, plant=None, k_resp=1.0, delay=
 
 def _disturbance(g, n_steps=N, **changes):
     return Dist.nominal(g.walker, n_steps).replace(
-        **{k: (jnp.asarray(v) if not isinstance(v, type(g.walker)) else v)
-           for k, v in changes.items()}
+        **{
+            k: (jnp.asarray(v) if not isinstance(v, type(g.walker)) else v)
+            for k, v in changes.items()
+        }
     )
 
 
@@ -169,8 +187,9 @@ def test_push_jump_is_the_momentum_change(setup):
     g = setup[0]
     rng = np.random.default_rng(0)
     for _ in range(5):
-        x = np.concatenate([[rng.uniform(-0.4, 0.4), np.pi + rng.uniform(-0.8, 0.8)],
-                            rng.normal(size=2)])
+        x = np.concatenate(
+            [[rng.uniform(-0.4, 0.4), np.pi + rng.uniform(-0.8, 0.8)], rng.normal(size=2)]
+        )
         P = rng.uniform(-0.5, 0.5)
         dq = np.asarray(S.push_jump(g.walker, jnp.asarray(x[:2]), P))
         np.testing.assert_allclose(dq, _push_dq(g.walker, x, P), rtol=0, atol=1e-12)
@@ -206,8 +225,9 @@ def test_noise_is_common_to_designs_and_seeded(setup):
     cfg = S.SampledConfig(max_steps=2, noise=True)
     a = Dist.filter_coefficient(250.0)
     key = Dist.trajectory_key(7, 3)
-    d = _disturbance(g, 2, rate_hz=250.0, velocity_sigma=0.05, velocity_alpha=a,
-                     torque_sigma=0.2, key=key)
+    d = _disturbance(
+        g, 2, rate_hz=250.0, velocity_sigma=0.05, velocity_alpha=a, torque_sigma=0.2, key=key
+    )
     for gain in (K, 0.7 * K):
         r = S.walk_sampled(g, gain, x0, d, U_MAX, sm, cfg)
         want_x, want_t, _ = _replay(g, gain, x0, sm, 250.0, 2, noise=(0.05, a, 0.2, key))

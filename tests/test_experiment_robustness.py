@@ -34,8 +34,19 @@ def run(tmp_path_factory):
 
 def test_robustness_json_contract(run):
     out, d = run
-    top = {"u_max", "n_steps", "step_min", "n_starts", "gait", "start_spread", "seed",
-           "control_rate_hz", "criteria", "designs", "cases"}
+    top = {
+        "u_max",
+        "n_steps",
+        "step_min",
+        "n_starts",
+        "gait",
+        "start_spread",
+        "seed",
+        "control_rate_hz",
+        "criteria",
+        "designs",
+        "cases",
+    }
     assert top <= set(d)
     assert d["u_max"] == 10.0 and d["n_steps"] == N_STEPS and d["n_starts"] == 8
     assert d["start_spread"] == 0.05 and d["control_rate_hz"] == 1000.0
@@ -54,8 +65,10 @@ def test_robustness_json_contract(run):
         assert all(s in {k / 8 for k in range(9)} for s in c["success"])
     assert e["score"] == pytest.approx(np.mean([c["score"] for c in e["by_criterion"].values()]))
     # level 0 of each disturbance is the undisturbed walk: the same success
-    zero = [e["by_criterion"][c]["success"][d["criteria"][c]["levels"].index(0)]
-            for c in ("delay", "push_backward", "terrain", "mismatch_mH")]
+    zero = [
+        e["by_criterion"][c]["success"][d["criteria"][c]["levels"].index(0)]
+        for c in ("delay", "push_backward", "terrain", "mismatch_mH")
+    ]
     assert len(set(zero)) == 1
     for crit in CRITS:
         cs = [c for c in d["cases"] if c["criterion"] == crit]
@@ -71,16 +84,23 @@ def test_cases_replay_from_the_json(run, crit):
     g = W.default_gait(W.FULL["gait_n"])
     np.testing.assert_allclose(d["gait"]["x0"], np.asarray(g.x0), rtol=0, atol=0)
     K = np.asarray(d["designs"]["h2-box"]["K"])
-    cases = [c for c in d["cases"] if c["criterion"] == crit and c["success"]
-             and (c["level"] != 0)]
+    cases = [c for c in d["cases"] if c["criterion"] == crit and c["success"] and (c["level"] != 0)]
     assert cases, f"no successful disturbed case of {crit}"
     c = max(cases, key=lambda c: abs(c["level"]))  # the strongest one that walks
     push = (c["push_step"], c["push_time"], c["push_impulse"]) if c["push_step"] else None
     xs, tcs, pushed = _replay(
-        g, K, np.asarray(c["x0"]), d["step_min"], float(c["rate_hz"]), d["n_steps"],
-        plant=Walker.from_dict(c["plant"]), k_resp=c["k_resp"],
-        delay=int(round(c["delay_s"] * float(c["rate_hz"]))), push=push,
-        terrain=c["terrain_heights"], u_max=d["u_max"],
+        g,
+        K,
+        np.asarray(c["x0"]),
+        d["step_min"],
+        float(c["rate_hz"]),
+        d["n_steps"],
+        plant=Walker.from_dict(c["plant"]),
+        k_resp=c["k_resp"],
+        delay=int(round(c["delay_s"] * float(c["rate_hz"]))),
+        push=push,
+        terrain=c["terrain_heights"],
+        u_max=d["u_max"],
     )
     assert len(tcs) == c["steps_survived"] == d["n_steps"]
     assert pushed == c["push_applied"]
@@ -88,8 +108,11 @@ def test_cases_replay_from_the_json(run, crit):
 
 @pytest.mark.parametrize(
     "args, what",
-    [(["--criterion", "wind"], "--criterion"), (["--design", "nope"], "nope"),
-     (["--tuned", "/nonexistent.json"], "--tuned")],
+    [
+        (["--criterion", "wind"], "--criterion"),
+        (["--design", "nope"], "nope"),
+        (["--tuned", "/nonexistent.json"], "--tuned"),
+    ],
 )
 def test_bad_input_is_one_line(tmp_path, args, what):
     code, stderr = run_command("robustness", [*args, "--out", str(tmp_path / "o")])

@@ -32,8 +32,8 @@ import numpy as np  # noqa: E402
 from experiments import cli  # noqa: E402
 from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
-from jaxacro import disturbances as Dist  # noqa: E402
 from jaxacro import distributed as dist  # noqa: E402
+from jaxacro import disturbances as Dist  # noqa: E402
 from jaxacro import sampled as S  # noqa: E402
 from jaxacro.errors import InputError  # noqa: E402
 from jaxacro.walker import Walker  # noqa: E402
@@ -69,37 +69,63 @@ def _criteria() -> dict:
     c = {}
     for key, field in _MISMATCH.items():
         c[f"mismatch_{key}"] = Criterion(
-            tuple(_PCT), "%", f"plant-only {field} × (1 + p/100), the controller keeps the "
-            "nominal model", "mismatch")
+            tuple(_PCT),
+            "%",
+            f"plant-only {field} × (1 + p/100), the controller keeps the nominal model",
+            "mismatch",
+        )
     c["control_rate"] = Criterion(
-        (math.inf, 2000.0, 1000.0, 500.0, 250.0, 100.0, 50.0, 25.0), "Hz",
+        (math.inf, 2000.0, 1000.0, 500.0, 250.0, 100.0, 50.0, 25.0),
+        "Hz",
         "state sampled at t = k/f_c of each step's clock, torque held (ZOH); inf: continuous",
-        "rate")
+        "rate",
+    )
     vn = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
     c["velocity_noise"] = Criterion(
-        vn, "rad/s", "the controller sees dq + n, n ~ N(0, σ²I) per sample", "vnoise", False)
+        vn, "rad/s", "the controller sees dq + n, n ~ N(0, σ²I) per sample", "vnoise", False
+    )
     c["velocity_noise_filtered"] = Criterion(
-        vn, "rad/s", f"as velocity_noise, through a first-order low-pass of cutoff "
-        f"{Dist.FILTER_CUTOFF_HZ:g} Hz (reset at each impact)", "vnoise_f", False)
+        vn,
+        "rad/s",
+        f"as velocity_noise, through a first-order low-pass of cutoff "
+        f"{Dist.FILTER_CUTOFF_HZ:g} Hz (reset at each impact)",
+        "vnoise_f",
+        False,
+    )
     c["torque_noise"] = Criterion(
-        (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0), "Nm",
-        "applied τ = sat(τ_cmd) + n, n ~ N(0, σ²) per sample", "tnoise", False)
+        (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0),
+        "Nm",
+        "applied τ = sat(τ_cmd) + n, n ~ N(0, σ²) per sample",
+        "tnoise",
+        False,
+    )
     c["torque_response"] = Criterion(
-        (0.05, 0.1, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.5, 1.8), "1",
-        "τ_k = τ_{k−1} + k_resp (τ_cmd,k − τ_{k−1}) per sample, τ_{−1} = τ_ref(0)", "response")
+        (0.05, 0.1, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.5, 1.8),
+        "1",
+        "τ_k = τ_{k−1} + k_resp (τ_cmd,k − τ_{k−1}) per sample, τ_{−1} = τ_ref(0)",
+        "response",
+    )
     c["delay"] = Criterion(
-        (0.0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05), "s",
+        (0.0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05),
+        "s",
         "applied τ = the command of round(d f_c) samples earlier (τ_ref(t) before the start)",
-        "delay")
+        "delay",
+    )
     pushes = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
     for name, sign in (("push_forward", 1.0), ("push_backward", -1.0)):
         c[name] = Criterion(
-            tuple(sign * p for p in pushes), "N s",
+            tuple(sign * p for p in pushes),
+            "N s",
             f"horizontal impulse P on the hip at push_time ~ U(0.1 T, 0.9 T) of step "
-            f"{Dist.PUSH_STEP}: Δq̇ = D⁻¹ J_hipᵀ (P, 0)", "push")
+            f"{Dist.PUSH_STEP}: Δq̇ = D⁻¹ J_hipᵀ (P, 0)",
+            "push",
+        )
     c["terrain"] = Criterion(
-        (0.0, 0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04), "m",
-        "footfall k at height h_k ~ U(−H, H) relative to the stance foot; guard at h_k", "terrain")
+        (0.0, 0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04),
+        "m",
+        "footfall k at height h_k ~ U(−H, H) relative to the stance foot; guard at h_k",
+        "terrain",
+    )
     return c
 
 
@@ -182,8 +208,9 @@ def disturbance_rows(g, crit: str, level: float, n: int, seed: int, n_steps: int
 
 def _disturbance(rows: dict) -> Dist.Disturbance:
     plant = Walker(**{f: jnp.asarray(rows[f]) for f in ("m", "l", "b", "I_c", "m_H", "g")})
-    return Dist.Disturbance(plant=plant, **{
-        f: jnp.asarray(rows[f]) for f in Dist.Disturbance._fields if f != "plant"})
+    return Dist.Disturbance(
+        plant=plant, **{f: jnp.asarray(rows[f]) for f in Dist.Disturbance._fields if f != "plant"}
+    )
 
 
 def config(group: str, n_steps: int) -> S.SampledConfig:
@@ -251,8 +278,10 @@ def tuned_from(path) -> dict:
     doc = json.loads(Path(path).read_text())
     starts_ = doc.get("walking", {}).get("starts", {})
     if not starts_:
-        raise InputError(f"--tuned {path}: no walking.starts in it (a refine.json of "
-                         "experiments.refine --objective walking)")
+        raise InputError(
+            f"--tuned {path}: no walking.starts in it (a refine.json of "
+            "experiments.refine --objective walking)"
+        )
     return {f"tuned-{k}": (np.asarray(v["tuned"]["K"], float), k) for k, v in starts_.items()}
 
 
@@ -309,19 +338,27 @@ def study(names=None, criteria=None, quick=False, seed=0, tuned=None, log=_progr
         traj_steps += int(np.sum(res["steps_survived"]))
         log(f"[robustness] {group}: {X.shape[0]} walks in {dt:.1f} s")
         for k, b in enumerate(ids):
-            results[b] = {key: v[k * n:(k + 1) * n] for key, v in res.items()}
+            results[b] = {key: v[k * n : (k + 1) * n] for key, v in res.items()}
     x_star = np.asarray(g.x0)
     tol = ON_CYCLE * float(np.linalg.norm(x_star))
-    out_designs = {name: {**{k: (v.tolist() if k == "K" else v) for k, v in designs[name].items()},
-                          "by_criterion": {}} for name in dn}
+    out_designs = {
+        name: {
+            **{k: (v.tolist() if k == "K" else v) for k, v in designs[name].items()},
+            "by_criterion": {},
+        }
+        for name in dn
+    }
     cases = []
     for crit in crits:
         c = CRITERIA[crit]
         for i, name in enumerate(dn):
             succ, cyc, napp = [], [], []
             for j, _ in enumerate(c.levels):
-                b = next(k for k, bl in enumerate(blocks) if bl[0] == crit and bl[1] == j
-                         and (bl[2] == i or bl[2] is None))
+                b = next(
+                    k
+                    for k, bl in enumerate(blocks)
+                    if bl[0] == crit and bl[1] == j and (bl[2] == i or bl[2] is None)
+                )
                 if blocks[b][2] is None:
                     succ.append(None), cyc.append(None), napp.append(None)
                     continue
@@ -357,8 +394,11 @@ def study(names=None, criteria=None, quick=False, seed=0, tuned=None, log=_progr
         "seed": seed,
         "control_rate_hz": RATE_HZ,
         "criteria": {
-            k: {"levels": [level_json(v) for v in CRITERIA[k].levels], "unit": CRITERIA[k].unit,
-                "definition": CRITERIA[k].definition}
+            k: {
+                "levels": [level_json(v) for v in CRITERIA[k].levels],
+                "unit": CRITERIA[k].unit,
+                "definition": CRITERIA[k].definition,
+            }
             for k in crits
         },
         "designs": out_designs,
@@ -405,32 +445,37 @@ def _cases(g, crit, i, name, blocks, results, x0s, N) -> list:
     c = CRITERIA[crit]
     out = []
     for s, j in enumerate(_case_levels(c.levels)):
-        b = next(k for k, bl in enumerate(blocks) if bl[0] == crit and bl[1] == j
-                 and (bl[2] == i or bl[2] is None))
+        b = next(
+            k
+            for k, bl in enumerate(blocks)
+            if bl[0] == crit and bl[1] == j and (bl[2] == i or bl[2] is None)
+        )
         if blocks[b][2] is None:
             continue
         rows, r = blocks[b][4], results[b]
         level = c.levels[j]
         rate = level if c.kind == "rate" else RATE_HZ
-        out.append({
-            "design": name,
-            "criterion": crit,
-            "level": level_json(level),
-            "x0": [float(v) for v in x0s[s]],
-            "factor": 1 + level / 100 if c.kind == "mismatch" else 1.0,
-            "plant": {f: float(rows[f][s]) for f in ("m", "l", "b", "I_c", "m_H", "g")},
-            "rate_hz": level_json(rate),
-            "k_resp": float(rows["k_resp"][s]),
-            "delay_s": level if c.kind == "delay" else 0.0,
-            "delay_samples": int(rows["delay"][s]),
-            "push_step": int(rows["push_step"][s]),
-            "push_time": float(rows["push_time"][s]),
-            "push_impulse": float(rows["push_impulse"][s]),
-            "push_applied": bool(r["push_applied"][s]),
-            "terrain_heights": [float(v) for v in rows["terrain"][s]],
-            "steps_survived": int(r["steps_survived"][s]),
-            "success": bool(r["steps_survived"][s] == N),
-        })
+        out.append(
+            {
+                "design": name,
+                "criterion": crit,
+                "level": level_json(level),
+                "x0": [float(v) for v in x0s[s]],
+                "factor": 1 + level / 100 if c.kind == "mismatch" else 1.0,
+                "plant": {f: float(rows[f][s]) for f in ("m", "l", "b", "I_c", "m_H", "g")},
+                "rate_hz": level_json(rate),
+                "k_resp": float(rows["k_resp"][s]),
+                "delay_s": level if c.kind == "delay" else 0.0,
+                "delay_samples": int(rows["delay"][s]),
+                "push_step": int(rows["push_step"][s]),
+                "push_time": float(rows["push_time"][s]),
+                "push_impulse": float(rows["push_impulse"][s]),
+                "push_applied": bool(r["push_applied"][s]),
+                "terrain_heights": [float(v) for v in rows["terrain"][s]],
+                "steps_survived": int(r["steps_survived"][s]),
+                "success": bool(r["steps_survived"][s] == N),
+            }
+        )
     return out
 
 
@@ -450,15 +495,21 @@ def success_figure(rec: dict, path) -> None:
         for name, d in rec["designs"].items():
             y = [np.nan if v is None else v for v in d["by_criterion"][crit]["success"]]
             ax.plot(x, y, marker="o", ms=3, label=name, ls="--" if d["tuned"] else "-")
-        ax.set_xticks(x, [f"{v:g}" if not isinstance(v, str) else "∞" for v in c["levels"]],
-                      fontsize=7, rotation=45)
+        ax.set_xticks(
+            x,
+            [f"{v:g}" if not isinstance(v, str) else "∞" for v in c["levels"]],
+            fontsize=7,
+            rotation=45,
+        )
         ax.set(title=crit, xlabel=c["unit"], ylim=(-0.05, 1.05))
         ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(crits):]:
+    for ax in list(axes.flat)[len(crits) :]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
-    fig.suptitle(f"success ({rec['n_steps']} steps, ±{rec['u_max']:g} Nm, {rec['n_starts']} "
-                 "starts) against level")
+    fig.suptitle(
+        f"success ({rec['n_steps']} steps, ±{rec['u_max']:g} Nm, {rec['n_starts']} "
+        "starts) against level"
+    )
     fig.tight_layout()
     cli.save_figure(fig, path, dpi=90)
     plt.close(fig)
@@ -474,8 +525,7 @@ def score_figure(rec: dict, path) -> None:
         d = rec["designs"][name]
         y = [d["by_criterion"][c]["score"] for c in crits[:-1]] + [d["score"]]
         ax.bar(np.arange(len(crits)) + k * w, y, w, label=name)
-    ax.set_xticks(np.arange(len(crits)) + 0.4 - w / 2, crits, rotation=45, ha="right",
-                  fontsize=8)
+    ax.set_xticks(np.arange(len(crits)) + 0.4 - w / 2, crits, rotation=45, ha="right", fontsize=8)
     ax.set(ylabel="score (mean success over levels)", ylim=(0, 1.05))
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -502,19 +552,28 @@ def markdown(rec: dict) -> str:
     for c in crits:
         row = [f"{rec['designs'][n]['by_criterion'][c]['score']:.3f}" for n in names]
         lines.append(f"| {c} | " + " | ".join(row) + " |")
-    lines.append("| **overall** | " + " | ".join(
-        f"**{rec['designs'][n]['score']:.3f}**" for n in names) + " |")
+    lines.append(
+        "| **overall** | "
+        + " | ".join(f"**{rec['designs'][n]['score']:.3f}**" for n in names)
+        + " |"
+    )
     best = max(names, key=lambda n: rec["designs"][n]["score"])
-    lines += ["", f"Best overall: {best} ({rec['designs'][best]['score']:.3f}). "
-              f"{rec['traj_steps']} trajectory-steps in {rec['wall_s']:.0f} s "
-              f"({rec['traj_steps_per_s'] or 0:.0f} traj-steps/s while walking).", ""]
+    lines += [
+        "",
+        f"Best overall: {best} ({rec['designs'][best]['score']:.3f}). "
+        f"{rec['traj_steps']} trajectory-steps in {rec['wall_s']:.0f} s "
+        f"({rec['traj_steps_per_s'] or 0:.0f} traj-steps/s while walking).",
+        "",
+    ]
     tuned = [n for n in names if rec["designs"][n]["tuned"]]
     if tuned:
         for t in tuned:
             others = [n for n in names if not rec["designs"][n]["tuned"]]
             ahead = all(rec["designs"][t]["score"] > rec["designs"][o]["score"] for o in others)
-            lines.append(f"- {t}: overall {rec['designs'][t]['score']:.3f}, "
-                         f"{'ahead of' if ahead else 'not ahead of'} every registry design.")
+            lines.append(
+                f"- {t}: overall {rec['designs'][t]['score']:.3f}, "
+                f"{'ahead of' if ahead else 'not ahead of'} every registry design."
+            )
         lines.append("")
     return "\n".join(lines) + "\n"
 
