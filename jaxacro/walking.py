@@ -8,10 +8,13 @@ impact:
 
 with ξ_ref(t) from the gait's Hermite grid. When touchdown comes after T, the controller keeps
 tracking the continuation of the reference ODE past T (stored on the gait's grid up to 1.5 T).
-The first RK4 step after mid-step on which the swing-foot height changes sign from positive to
-non-positive holds the touchdown; it is located on that step's Hermite interpolant
-(``impact.locate_touchdown``), then the impact map and the relabelling give the next step's
-initial state.
+The guard is that of docs/walking.md §3: the first RK4 step on which
+g = max(h, step_min − x_sw) changes sign from positive to non-positive holds the touchdown (the
+swing foot at or below the ground and at least step_min ahead of the stance foot); it is located
+on that step's Hermite interpolant (``impact.locate_guard``), then the impact map and the
+relabelling give the next step's initial state. Dips of the swing foot below the ground nearer
+than step_min are scuffs (the walker goes on; the deepest is recorded), and a foot that reaches
+step_min below the ground lands there (its depth is recorded).
 
 Per trajectory, sticky flags record the step at which they tripped (−1: never): fell (the hip
 at or below the stance foot's height, |q1| ≥ π/2), singular (|s(q)| < s_min), nonfinite,
@@ -43,6 +46,7 @@ __all__ = [
     "walk",
     "walk_batch",
     "controller_torque",
+    "step_min_of",
 ]
 
 
@@ -72,7 +76,8 @@ class WalkConfig:
     n_per_step: RK4 steps per step duration T; max_steps: steps N simulated; t_max: touchdown
     must come before t_max · T; s_min: |s(q)| below it is 'singular'; record_nodes: also return
     the torque and |s(q)| at every RK4 node (:class:`StepNodes`, for the walking loss of
-    docs/walking.md §10).
+    docs/walking.md §10); step_min: the guard's minimum step length [m] (docs/walking.md §3),
+    None for the gait's default 0.1 · 2 l sin a (``impact.default_step_min``).
     """
 
     n_per_step: int = 256
@@ -80,6 +85,10 @@ class WalkConfig:
     t_max: float = 1.5
     s_min: float = 1e-3
     record_nodes: bool = False
+    step_min: float | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "step_min", impact.check_step_min(self.step_min))
 
 
 class Flags(NamedTuple):
@@ -114,7 +123,10 @@ class WalkResult(NamedTuple):
       x_plus: post-impact states, x_plus[0] the initial state, shape (N+1, 4).
       t_touchdown: touchdown time of each step on its clock [s], shape (N,).
       peak_tau: max |τ| of each step over the RK4 nodes [Nm], shape (N,).
-      scuff: deepest dip of the swing foot before mid-step [m], shape (N,).
+      scuff: deepest dip of the swing foot below the ground while nearer than step_min (at the
+        RK4 nodes) [m], shape (N,).
+      landing_depth: how far below the ground the swing foot was when it reached step_min and
+        landed there [m] (0 when it touched down on the ground), shape (N,).
       impulse: (F_x, F_y) of each impact [N s], shape (N, 2).
       completed: whether step n ended in a valid impact, shape (N,) bool.
       steps_survived: number of completed steps (int).
@@ -127,6 +139,7 @@ class WalkResult(NamedTuple):
     t_touchdown: jax.Array
     peak_tau: jax.Array
     scuff: jax.Array
+    landing_depth: jax.Array
     impulse: jax.Array
     completed: jax.Array
     steps_survived: jax.Array
@@ -141,12 +154,20 @@ def controller_torque(g: Gait, K, x, t, u_max):
     return jnp.clip(tau, -u_max, u_max)
 
 
+def step_min_of(g: Gait, cfg: WalkConfig):
+    """The guard's step_min [m]: ``cfg.step_min``, or the gait's default 0.1 · 2 l sin a."""
+    if cfg.step_min is None:
+        return impact.default_step_min(g.walker, g.a)
+    return jnp.asarray(cfg.step_min, dtype=g.x0.dtype)
+
+
 def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
     """One step of the plant ``w`` from the post-impact state: (x_next, t_c, peak_tau, scuff,
-    F, status); the controller uses the gait's (nominal) walker."""
+    landing_depth, F, ok, status, nodes); the controller uses the gait's (nominal) walker."""
     n = cfg.n_per_step
     n_total = int(round(cfg.t_max * n))
     h = g.T / n
+    step_min = step_min_of(g, cfg)
 
     def field(x, t):
         return dynamics(w, x, controller_torque(g, K, x, t, u_max))
@@ -158,13 +179,12 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
         f1 = field(x1, t + h)
         tau1 = controller_torque(g, K, x1, t + h, u_max)
         active = ~landed & ~jnp.any(bad)
-        y0, y1 = impact.swing_height(w, x[:2]), impact.swing_height(w, x1[:2])
-        ahead = impact.swing_ahead(w, x1[:2]) > 0
+        near = impact.swing_ahead(w, x1[:2]) < step_min
         finite = jnp.all(jnp.isfinite(x1)) & jnp.all(jnp.isfinite(f1))
         x1s = jnp.where(finite, x1, x)
         s1 = coords.singularity(g.walker, x1s[:2])
         new_bad = jnp.stack([jnp.abs(x1s[0]) >= jnp.pi / 2, jnp.abs(s1) < cfg.s_min, ~finite])
-        touch = (y0 > 0) & (y1 <= 0) & ahead & finite
+        touch = impact.guard_crossed(w, x, f0, x1s, f1, h, step_min) & finite
         landed_now = active & touch
         seg = jax.tree_util.tree_map(
             lambda old, new: jnp.where(landed_now, new, old), seg, (x, f0, x1s, f1, t)
@@ -172,7 +192,8 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
         bad = bad | (active & ~touch & new_bad)
         keep = active & finite & ~landed_now
         peak = jnp.where(active & finite, jnp.maximum(peak, jnp.abs(tau1)), peak)
-        scuff = jnp.where(active & ~ahead & finite, jnp.maximum(scuff, -y1), scuff)
+        depth1 = -impact.swing_height(w, x1[:2])
+        scuff = jnp.where(active & near & finite, jnp.maximum(scuff, depth1), scuff)
         x_new = jnp.where(keep, x1s, x)
         f_new = jnp.where(keep, jnp.where(finite, f1, f0), f0)
         rec = None
@@ -195,7 +216,8 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
             *(jnp.concatenate([jnp.atleast_1d(v0), v]) for v0, v in zip((tau0, True, s0), rec))
         )
     xa, fa, xb, fb, t0 = seg
-    t_c, x_minus = impact.locate_touchdown(w, xa, fa, xb, fb, t0, h)
+    td = impact.locate_guard(w, xa, fa, xb, fb, t0, h, step_min)
+    t_c, x_minus = td.t, td.x
     r = impact.impact_full(w, x_minus)
     good = landed & jnp.all(jnp.isfinite(r.x_plus)) & jnp.isfinite(t_c)
     bad_impact = landed & ((r.impulse[1] <= 0) | (r.lift_off[1] <= 0) | ~good)
@@ -204,11 +226,26 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
     status = jnp.concatenate([bad, jnp.stack([~landed & ~jnp.any(bad), bad_impact])])
     t_c = jnp.where(ok, t_c, 0.0)
     F = jnp.where(ok, r.impulse, 0.0)
-    return x_next, t_c, peak, scuff, F, ok, status, rec
+    landing = jnp.where(ok, td.depth, 0.0)
+    return x_next, t_c, peak, scuff, landing, F, ok, status, rec
+
+
+def _check_step_min(g: Gait, cfg: WalkConfig) -> None:
+    """cfg.step_min below the gait's step length 2 l sin a (when g holds numbers)."""
+    impact.check_step_min(cfg.step_min, g.walker, g.a)
+
+
+def walk(
+    g: Gait, K, x0, u_max=None, cfg: WalkConfig = WalkConfig(), plant: Walker | None = None
+) -> WalkResult:
+    """The hybrid closed loop for ``cfg.max_steps`` steps from the post-impact state x0
+    (:func:`_walk`, compiled; ``cfg.step_min`` checked against the gait's step length first)."""
+    _check_step_min(g, cfg)
+    return _walk(g, K, x0, u_max, cfg, plant)
 
 
 @kernel_jit(static_argnames=("cfg",))
-def walk(
+def _walk(
     g: Gait, K, x0, u_max=None, cfg: WalkConfig = WalkConfig(), plant: Walker | None = None
 ) -> WalkResult:
     """The hybrid closed loop for ``cfg.max_steps`` steps from the post-impact state x0.
@@ -229,7 +266,9 @@ def walk(
 
     def step(c, i):
         x, alive, first = c
-        x_next, t_c, peak, scuff, F, ok, status, rec = _one_step(g, K, u, x, cfg, plant)
+        x_next, t_c, peak, scuff, landing, F, ok, status, rec = _one_step(
+            g, K, u, x, cfg, plant
+        )
         ok = ok & alive
         first = jnp.where((first < 0) & status & alive, i, first)
         x_next = jnp.where(ok, x_next, x)
@@ -239,6 +278,7 @@ def walk(
             jnp.where(ok, t_c, zero),
             jnp.where(alive, peak, zero),
             jnp.where(alive, scuff, zero),
+            jnp.where(ok, landing, zero),
             jnp.where(ok, F, 0.0),
             ok,
             None if rec is None else rec._replace(active=rec.active & alive),
@@ -246,7 +286,7 @@ def walk(
         return (x_next, ok, first), out
 
     c0 = (x0, jnp.array(True), jnp.full(5, -1, dtype=jnp.int32))
-    (_, _, first), (xs, tcs, peaks, scuffs, Fs, oks, nodes) = jax.lax.scan(
+    (_, _, first), (xs, tcs, peaks, scuffs, lands, Fs, oks, nodes) = jax.lax.scan(
         step, c0, jnp.arange(cfg.max_steps, dtype=jnp.int32)
     )
     return WalkResult(
@@ -254,6 +294,7 @@ def walk(
         t_touchdown=tcs,
         peak_tau=peaks,
         scuff=scuffs,
+        landing_depth=lands,
         impulse=Fs,
         completed=oks,
         steps_survived=jnp.sum(oks.astype(jnp.int32)),
@@ -262,15 +303,21 @@ def walk(
     )
 
 
-@kernel_jit(static_argnames=("cfg",))
 def walk_batch(
     g: Gait, K, x0s, u_max=None, cfg: WalkConfig = WalkConfig(), plants: Walker | None = None
 ) -> WalkResult:
     """``walk`` vmapped over initial states x0s (B, 4) and, if given, over plants (a Walker
     whose leaves have shape (B,): one perturbed plant per trajectory; scalar leaves: one plant
     for all)."""
+    _check_step_min(g, cfg)
+    return _walk_batch(g, K, x0s, u_max, cfg, plants)
+
+
+@kernel_jit(static_argnames=("cfg",))
+def _walk_batch(g: Gait, K, x0s, u_max=None, cfg: WalkConfig = WalkConfig(), plants=None):
+    """:func:`walk_batch`, compiled."""
     if plants is None:
-        return jax.vmap(lambda x: walk(g, K, x, u_max, cfg))(x0s)
+        return jax.vmap(lambda x: _walk(g, K, x, u_max, cfg))(x0s)
     if all(jnp.ndim(v) == 0 for v in jax.tree_util.tree_leaves(plants)):
-        return jax.vmap(lambda x: walk(g, K, x, u_max, cfg, plants))(x0s)
-    return jax.vmap(lambda x, p: walk(g, K, x, u_max, cfg, p))(x0s, plants)
+        return jax.vmap(lambda x: _walk(g, K, x, u_max, cfg, plants))(x0s)
+    return jax.vmap(lambda x, p: _walk(g, K, x, u_max, cfg, p))(x0s, plants)

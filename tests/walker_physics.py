@@ -11,6 +11,7 @@ a leg is −φ̇; the planar cross product is r × v = r_x v_y − r_y v_x.
 from __future__ import annotations
 
 import numpy as np
+from scipy.integrate import solve_ivp
 
 
 def e(phi):
@@ -150,3 +151,82 @@ def tracking_field(w, c, K, to_xi, u_max=None):
         return np.concatenate([x[2:], ddq(w, x, tau), xr[2:], ddq(w, xr, tau_for_w(w, xr, wt))])
 
     return f
+
+
+def swing_foot(w, q):
+    """The swing foot's position (stance foot at the origin), from the bodies."""
+    return bodies(w, q[0], q[0] + q[1], 0.0, 0.0)[1]
+
+
+def guard(w, q, step_min, ground=0.0):
+    """SPEC §11: max(foot height above the footfall, step_min − foot's distance ahead)."""
+    x_f, y_f = swing_foot(w, q)
+    return max(y_f - ground, step_min - x_f)
+
+
+def impact_ok(w, x_minus, x_plus):
+    """The ground's impulse (linear momentum change) pushes up and the old stance foot lifts."""
+    before, _ = bodies_of_state(w, x_minus)
+    after, _ = bodies_of_state(w, x_plus)
+    F = linear_momentum(after) - linear_momentum(before)
+    phi2, dphi2 = x_plus[0] + x_plus[1], x_plus[2] + x_plus[3]
+    v_old_foot = after[1][3] + w.l * dphi2 * de(phi2)
+    return F[1] > 0 and v_old_foot[1] > 0
+
+
+def first_touchdown(w, sol, step_min, ground=0.0):
+    """The first time the swing foot is at or below the ground and ≥ step_min ahead, from a
+    dense solve_ivp solution with the two events "height" (h falls through 0) and "ahead"
+    (x_f − step_min rises through 0): the first event of either kind at which the other
+    condition holds (found this way, a short window of both is not stepped over). None if none.
+    """
+    cand = []
+    for t in sol.t_events[0]:
+        if swing_foot(w, sol.sol(t)[:2])[0] >= step_min:
+            cand.append(t)
+    for t in sol.t_events[1]:
+        if swing_foot(w, sol.sol(t)[:2])[1] - ground <= 0:
+            cand.append(t)
+    return min(cand) if cand else None
+
+
+def hybrid_walk(w, f, x0, x_ref0, t_end, step_min, n_steps, rtol=1e-11, atol=1e-11):
+    """Event-located hybrid walk: per step, solve_ivp (DOP853) of the tracking loop
+    z = (x, x_ref) (``tracking_field``) from (x⁺, x_ref(0)) to the first zero of the SPEC §11
+    guard (:func:`first_touchdown`) or |q1| = π/2 (fall), then the conservation-law impact.
+
+    Returns:
+      (xs (k+1, 4) post-impact states, t_c (k,), x_minus (k, 4), reason: "ok", "fell",
+      "no_touchdown" or "bad_impact"), k the steps completed.
+    """
+
+    def height(t, z):
+        return swing_foot(w, z[:2])[1]
+
+    def ahead(t, z):
+        return swing_foot(w, z[:2])[0] - step_min
+
+    def fell(t, z):
+        return np.pi / 2 - abs(z[0])
+
+    height.direction, ahead.direction = -1, 1
+    fell.terminal = True
+    xs, tcs, xms = [np.asarray(x0, dtype=float)], [], []
+    for _ in range(n_steps):
+        z0 = np.concatenate([xs[-1], np.asarray(x_ref0, dtype=float)])  # the clock restarts
+        sol = solve_ivp(
+            f, (0.0, t_end), z0, events=[height, ahead, fell], method="DOP853", rtol=rtol,
+            atol=atol, dense_output=True,
+        )
+        t_c = first_touchdown(w, sol, step_min)
+        if t_c is None:
+            why = "fell" if sol.t_events[2].size else "no_touchdown"
+            return np.array(xs), np.array(tcs), np.array(xms), why
+        x_minus = sol.sol(t_c)[:4]
+        x_plus = impact_conservation(w, x_minus)
+        if not impact_ok(w, x_minus, x_plus):
+            return np.array(xs), np.array(tcs), np.array(xms), "bad_impact"
+        tcs.append(t_c)
+        xms.append(x_minus)
+        xs.append(x_plus)
+    return np.array(xs), np.array(tcs), np.array(xms), "ok"
