@@ -1,7 +1,8 @@
 """Walking, part 2: many steps from perturbed starts, per design; the walking animation.
 
     python -m experiments.walk [--design NAME] [--steps N] [--quick] [--mismatch PCT]
-                               [--seed S] [--mc-n M] [--processes N] --out DIR
+                               [--seed S] [--mc-n M] [--processes N] [--step-min METRES]
+                               --out DIR
 
 Writes DIR/walk.json, DIR/walk.md and the figures DIR/walk_decay.png (error at each impact,
 log scale, with ρⁿ), DIR/walk_hist.png (steps survived), DIR/walk_map.png (success over
@@ -42,6 +43,13 @@ def main(argv: list[str] | None = None) -> dict:
         default=1,
         help="local launch: split the Monte-Carlo starts over N processes (jax.distributed)",
     )
+    parser.add_argument(
+        "--step-min",
+        type=cli.nonnegative_float,
+        default=None,
+        help="the guard's minimum step length [m] (docs/walking.md §3); default: one tenth of "
+        "the gait's step length 2 l sin a",
+    )
     cli.add_out_argument(parser)
     args = parser.parse_args(argv)
     W.check_mismatch(args.mismatch)
@@ -52,7 +60,10 @@ def main(argv: list[str] | None = None) -> dict:
     ):
         return json.loads((Path(args.out) / "walk.json").read_text())
     out = cli.out_dir(args.out, overwrite=args.overwrite)
-    return W.write(out, args.design, args.steps, args.quick, args.mismatch, args.seed, args.mc_n)
+    return W.write(
+        out, args.design, args.steps, args.quick, args.mismatch, args.seed, args.mc_n,
+        step_min=args.step_min,
+    )
 
 
 if __name__ == "__main__":

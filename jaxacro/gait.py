@@ -302,15 +302,17 @@ def step_index(g: Gait) -> int:
     return g.n_step
 
 
-def diagnostics(g: Gait) -> dict:
+def diagnostics(g: Gait, step_min=None) -> dict:
     """What a gait must satisfy, measured (docs/walking.md §4): plain floats and lists.
 
     Keys: tau_peak, impact_energy_loss (E(x⁻) − E(x⁺)), energy_injected (E(x(T)) − E(x(0)),
     the hip's work over the step), periodicity_residual (max |Δ(x(T)) − x(0)|), impulse {Fx, Fy},
     Fx_over_Fy, lift_off_speed (old stance foot's vertical speed after the impact), scuff_depth
-    (deepest dip of the swing foot below the ground before mid-step, ≥ 0), early_touchdown
-    (swing foot at or below the ground after mid-step before T), s_min (min |s(q)|),
-    in_lemma_region (along the whole step), swing_foot_speed_down (−dy_sw/dt at T, > 0).
+    (deepest dip of the swing foot below the ground while nearer than step_min, ≥ 0),
+    early_touchdown (the guard max(h, step_min − x_sw) of docs/walking.md §3 at or below 0 at a
+    grid node before T), s_min (min |s(q)|), in_lemma_region (along the whole step),
+    swing_foot_speed_down (−dy_sw/dt at T, > 0). step_min [m]: None for the gait's default
+    0.1 · 2 l sin a (``impact.default_step_min``).
     """
     from .model import energy
 
@@ -319,13 +321,13 @@ def diagnostics(g: Gait) -> dict:
     xs, ts = g.x[: n + 1], g.t[: n + 1]
     xT = xs[-1]
     r = impact.impact_full(w, xT)
-    hts = jax.vmap(lambda x: impact.swing_height(w, x[:2]))(xs)
-    ahead = jax.vmap(lambda x: impact.swing_ahead(w, x[:2]))(xs)
-    before = np.asarray(ahead) <= 0
-    hts = np.asarray(hts)
-    scuff = float(max(0.0, -np.min(hts[before]))) if np.any(before) else 0.0
-    after = (~before) & (np.asarray(ts) < 0.999 * g.T)
-    early = bool(np.any(hts[after] <= 0)) if np.any(after) else False
+    sm = impact.default_step_min(w, g.a) if step_min is None else step_min
+    hts = np.asarray(jax.vmap(lambda x: impact.swing_height(w, x[:2]))(xs))
+    ahead = np.asarray(jax.vmap(lambda x: impact.swing_ahead(w, x[:2]))(xs))
+    gv = np.asarray(jax.vmap(lambda x: impact.guard_value(w, x[:2], sm))(xs))
+    near = ahead < float(sm)
+    scuff = float(max(0.0, -np.min(hts[near]))) if np.any(near) else 0.0
+    early = bool(np.any(gv[np.asarray(ts) < 0.999 * g.T] <= 0))
     grad_h = jax.grad(lambda q: impact.swing_height(w, q))(xT[:2])
     s = jax.vmap(lambda x: coords.singularity(w, x[:2]))(xs)
     e_minus, e_plus = float(energy(w, xT)), float(energy(w, r.x_plus))

@@ -72,17 +72,20 @@ def closed_loop_field(g: Gait, K):
     return field
 
 
-def return_map(g: Gait, K, x_plus, n_steps: int | None = None, newton_iters: int = 8):
+def return_map(
+    g: Gait, K, x_plus, n_steps: int | None = None, newton_iters: int = 8, step_min=None
+):
     """P(x⁺) = Δ(φ(t_c, x⁺)) and the touchdown time t_c (docs/walking.md §6).
 
-    RK4 with n steps over [0, T] continues to 1.5 T; the touchdown is the first step after
-    mid-step (the swing foot ahead of the stance foot) on which the swing-foot height changes
-    sign from positive to non-positive, located inside it by ``impact.locate_touchdown``.
+    RK4 with n steps over [0, T] continues to 1.5 T; the touchdown is the first step on which
+    the guard g = max(h, step_min − x_sw) of docs/walking.md §3 has a downward zero
+    (``impact.guard_crossed``), located inside it by ``impact.locate_guard``.
 
     Args:
       g: the gait; K: gain (4,), u = K e; x_plus: post-impact state (4,).
       n_steps: RK4 steps over [0, T] (default: the gait's own grid).
       newton_iters: Newton iterations for the touchdown time.
+      step_min: the guard's minimum step [m]; None: the gait's default 0.1 · 2 l sin a.
     Returns:
       (x_next (4,), t_c); both NaN when there is no touchdown before 1.5 T.
     """
@@ -100,14 +103,14 @@ def return_map(g: Gait, K, x_plus, n_steps: int | None = None, newton_iters: int
     z_end, (xs, fs) = jax.lax.scan(body, (x_plus, g.x0), jnp.arange(n_total, dtype=g.x0.dtype))
     xs = jnp.concatenate([xs, z_end[0][None]])
     fs = jnp.concatenate([fs, field(z_end, n_total * h)[0][None]])
-    y = jax.vmap(lambda x: impact.swing_height(w, x[:2]))(xs)
-    ahead = jax.vmap(lambda x: impact.swing_ahead(w, x[:2]))(xs)
-    crossing = (y[:-1] > 0) & (y[1:] <= 0) & (ahead[1:] > 0)
+    sm = impact.default_step_min(w, g.a) if step_min is None else step_min
+    crossing = jax.vmap(lambda a, fa, b, fb: impact.guard_crossed(w, a, fa, b, fb, h, sm))(
+        xs[:-1], fs[:-1], xs[1:], fs[1:]
+    )
     found = jnp.any(crossing)
     k = jnp.argmax(crossing)
-    t_c, x_minus = impact.locate_touchdown(
-        w, xs[k], fs[k], xs[k + 1], fs[k + 1], k * h, h, newton_iters
-    )
+    td = impact.locate_guard(w, xs[k], fs[k], xs[k + 1], fs[k + 1], k * h, h, sm, 0.0, newton_iters)
+    t_c, x_minus = td.t, td.x
     x_next = impact.impact(w, x_minus)[0]
     nan = jnp.full_like(x_next, jnp.nan)
     return jnp.where(found, x_next, nan), jnp.where(found, t_c, jnp.nan)

@@ -1633,9 +1633,11 @@ def walk_check(
     steps: int = 20,
     n_per_step: int = 128,
     boundary_fraction: float = 0.25,
+    step_min: float | None = None,
 ) -> WalkCheck:
     """Walk the saturated walker (``walking.walk_batch``, ±u_max, RK4 with n_per_step steps per
-    T) for ``steps`` steps from x0 = (q_ref(0), dq_ref(0)·(1 + δ)): the four corners of the
+    T, the guard of docs/walking.md §3 with step_min [m], None: the gait's default) for
+    ``steps`` steps from x0 = (q_ref(0), dq_ref(0)·(1 + δ)): the four corners of the
     certified δ-box, then n − 4 points of E's δ-section (:func:`sample_ellipse`, a quarter on
     its boundary); docs/saturation.md §10.
 
@@ -1650,7 +1652,7 @@ def walk_check(
     delta = _starts(delta_section(P, J), radius, n, seed, boundary_fraction)
     x0 = np.asarray(g.x0)
     x0s = np.concatenate([np.broadcast_to(x0[:2], delta.shape), x0[2:] * (1 + delta)], axis=1)
-    cfg = wk.WalkConfig(n_per_step=int(n_per_step), max_steps=int(steps))
+    cfg = wk.WalkConfig(n_per_step=int(n_per_step), max_steps=int(steps), step_min=step_min)
     res = wk.walk_batch(g, jnp.asarray(K), jnp.asarray(x0s), float(u_max), cfg)
     xp = np.asarray(res.x_plus)  # (n, N+1, 4)
     err = np.linalg.norm(xp - x0, axis=-1)

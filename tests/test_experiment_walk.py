@@ -69,72 +69,65 @@ def test_walk_json_contract(run):
         assert (out / name).stat().st_size > 1000, name
 
 
-def _independent_walk(d, K, delta, u_max, n_steps):
-    """(steps survived, errors ‖x⁺ₙ − x_ref(0)‖ for n = 0 … survived) from the JSON alone."""
+def _independent_walk(d, K, x0, u_max, n_steps):
+    """(steps survived, post-impact states, why it stopped) from the JSON alone: the event-
+    located walker of ``walker_physics`` with the recorded step_min (SPEC §11 guard)."""
     w = Walker.from_dict(d["gait"]["walker"])
     x_ref0 = np.asarray(d["gait"]["x0"])
     c = np.asarray(d["gait"]["w_coeffs"])
     T = d["gait"]["T"]
     f = wp.tracking_field(w, c, K, jax.jit(lambda x: coords.to_xi(w, x)), u_max)
-
-    def ahead(t, z):
-        return np.sin(z[0]) + np.sin(z[0] + z[1])
-
-    def height(t, z):
-        return np.cos(z[0]) + np.cos(z[0] + z[1])
-
-    def fell(t, z):
-        return np.pi / 2 - abs(z[0])
-
-    height.direction = -1  # every down-crossing; touchdown is the first with the foot ahead
-    fell.terminal = True
-    tol = dict(method="DOP853", rtol=1e-10, atol=1e-10)
-    x = x_ref0 * np.array([1, 1, 1 + delta[0], 1 + delta[1]])
-    errs = [np.linalg.norm(x - x_ref0)]
-    for _ in range(n_steps):
-        z0 = np.concatenate([x, x_ref0])
-        b = solve_ivp(f, (0.0, 1.5 * T), z0, events=[height, fell], **tol)
-        valid = [z for z in b.y_events[0] if ahead(0.0, z) > 0]
-        if not valid:  # fell or no touchdown before 1.5 T
-            break
-        x_minus = valid[0][:4]
-        x_plus = wp.impact_conservation(w, x_minus)
-        # the ground's impulse (linear momentum change) must push up; the old foot must lift
-        before, _ = wp.bodies_of_state(w, x_minus)
-        after, _ = wp.bodies_of_state(w, x_plus)
-        F = wp.linear_momentum(after) - wp.linear_momentum(before)
-        phi2, dphi2 = x_plus[0] + x_plus[1], x_plus[2] + x_plus[3]
-        v_old_foot = after[1][3] + w.l * dphi2 * wp.de(phi2)
-        if F[1] <= 0 or v_old_foot[1] <= 0:
-            break
-        x = x_plus
-        errs.append(np.linalg.norm(x - x_ref0))
-    return len(errs) - 1, np.array(errs)
+    xs, _, _, why = wp.hybrid_walk(
+        w, f, x0, x_ref0, 1.5 * T, d["step_min"], n_steps, rtol=1e-10, atol=1e-10
+    )
+    return len(xs) - 1, xs, why
 
 
 def test_recorded_cases_resimulated_independently(run):
     _, d = run
     e = d["designs"]["h2-box"]
     K = np.asarray(e["K"])
-    # Falls: δ = (0.2, 0.2) brings the swing foot to the ground only as the legs pass each other
-    # (q2 = π: foot height and x_sw both 0), where which crossing counts as touchdown is decided
-    # by rounding; both integrators must see it fail, the step it is flagged at may differ.
-    # Unsaturated, that run needs > 100 Nm, where solve_ivp at this tolerance takes minutes.
+    x_ref0 = np.asarray(d["gait"]["x0"])
     for c in e["cases"]:
         if c["steps_survived"] < N_STEPS and c["u_max"] is None:
-            continue
-        s, errs = _independent_walk(d, K, c["delta"], c["u_max"], N_STEPS)
-        if c["steps_survived"] < N_STEPS:
-            assert s < N_STEPS, (c["delta"], c["u_max"])
-            # the steps both completed agree (rounding decides whether the fall is flagged at
-            # that touchdown or at the next)
-            n = min(len(c["err_per_step"]), len(errs), 2)
-            np.testing.assert_allclose(c["err_per_step"][:n], errs[:n], rtol=1e-4, atol=1e-4)
-            continue
+            continue  # unsaturated, that run needs > 100 Nm: solve_ivp takes minutes on it
+        x0 = x_ref0 * np.array([1, 1, 1 + c["delta"][0], 1 + c["delta"][1]])
+        s, xs, _ = _independent_walk(d, K, x0, c["u_max"], N_STEPS)
         assert s == c["steps_survived"], (c["delta"], c["u_max"])
+        errs = np.linalg.norm(xs - x_ref0, axis=-1)
         # RK4 with T/128 steps; first order across saturation kinks; the reference grid at T/256
         atol = 1e-5 if c["u_max"] is None else 1e-4
         np.testing.assert_allclose(c["err_per_step"], errs, rtol=1e-4, atol=atol)
+
+
+def test_recorded_starts_replayed_independently(run):
+    """walk.json "starts": the contract, and three recorded Monte-Carlo starts at ±10 Nm
+    replayed from the JSON alone (the same steps survived, the same post-impact states); no
+    recorded impact has a step shorter than step_min."""
+    _, d = run
+    assert d["n_steps"] == N_STEPS and 0 < d["step_min"] < 0.1
+    starts = d["starts"]
+    assert len(starts) == 2 * MC_N  # MC_N < 64: every start, unsaturated and at ±10 Nm
+    w = Walker.from_dict(d["gait"]["walker"])
+    for st in starts:
+        assert set(st) == {
+            "design", "u_max", "K", "x0", "steps_survived", "walks", "status", "x_plus"
+        }
+        assert st["design"] == "h2-box" and len(st["K"]) == 4 and len(st["x0"]) == 4
+        xp = np.asarray(st["x_plus"])
+        assert xp.shape == (st["steps_survived"] + 1, 4)
+        assert (st["status"] == "ok") == (st["steps_survived"] == N_STEPS)
+        assert st["status"] in {"ok", *W.Wk.Flags._fields}
+        if st["walks"]:
+            assert st["steps_survived"] == N_STEPS
+        # post-impact: the step just taken was −l (sin(q1⁺ + q2⁺) + sin q1⁺) long
+        steps = -w.l * (np.sin(xp[1:, 0] + xp[1:, 1]) + np.sin(xp[1:, 0]))
+        assert np.all(steps >= d["step_min"] - 1e-9)
+    sat = [st for st in starts if st["u_max"] == 10.0][:3]
+    for st in sat:
+        s, xs, _ = _independent_walk(d, np.asarray(st["K"]), np.asarray(st["x0"]), 10.0, N_STEPS)
+        assert s == st["steps_survived"]
+        np.testing.assert_allclose(np.asarray(st["x_plus"]), xs, rtol=0, atol=1e-3)
 
 
 def test_montecarlo_statistics_reproducible_for_a_seed(run):

@@ -1,6 +1,7 @@
 """The plastic impact: conservation laws, energy, the impulse, the relabelling, the
 compass-gait closed form (Goswami et al.) and an independent impact map."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -120,8 +121,114 @@ def test_extended_mass_matrix_and_guard():
     np.testing.assert_allclose(De[:2, :2], model.mass_matrix(DEFAULT_WALKER, q), rtol=1e-13)
     np.testing.assert_allclose(De[2:, 2:], DEFAULT_WALKER.total_mass * np.eye(2), rtol=1e-13)
     assert np.all(np.linalg.eigvalsh(De) > 0)
-    h, armed = impact.guard(DEFAULT_WALKER, jnp.array([0.2, np.pi - 0.4, 1.0, 1.0]))
+    h, armed = impact.guard(DEFAULT_WALKER, jnp.array([0.2, np.pi - 0.4, 1.0, 1.0]), 0.01)
     np.testing.assert_allclose(float(h), 0.0, atol=1e-15)
     assert bool(armed)
-    _, armed = impact.guard(DEFAULT_WALKER, jnp.array([-0.2, np.pi + 0.4, 1.0, 1.0]))
+    _, armed = impact.guard(DEFAULT_WALKER, jnp.array([-0.2, np.pi + 0.4, 1.0, 1.0]), 0.01)
     assert not bool(armed)  # the swing foot behind the stance foot: contact ignored
+
+
+def test_guard_value_against_the_bodies():
+    """g = max(h, step_min − x_sw) against the swing foot of the independent body positions;
+    as the feet pass (q2 = π) the foot is at ground level and g = step_min > 0."""
+    rng = np.random.default_rng(1)
+    for w in (DEFAULT_WALKER, THICK):
+        for _ in range(5):
+            q = np.array([rng.uniform(-0.5, 0.5), rng.uniform(2.4, 3.9)])
+            sm, ground = rng.uniform(0, 0.05), rng.uniform(-0.02, 0.02)
+            want = wp.guard(w, q, sm, ground)
+            got = float(impact.guard_value(w, jnp.asarray(q), sm, ground))
+            assert got == pytest.approx(want, abs=1e-15)
+        q_pass = jnp.array([0.1, np.pi])
+        assert float(impact.guard_value(w, q_pass, 0.01)) == pytest.approx(0.01, abs=1e-15)
+    sm = float(impact.default_step_min(DEFAULT_WALKER, 0.2))
+    assert sm == pytest.approx(0.1 * 2 * DEFAULT_WALKER.l * np.sin(0.2), rel=1e-15)
+
+
+def _np_hermite(x0, f0, x1, f1, h, s):
+    """Cubic Hermite on [0, h] at s ∈ [0, 1] (written out again for the test)."""
+    return (
+        (1 + 2 * s) * (1 - s) ** 2 * x0
+        + s * (1 - s) ** 2 * h * f0
+        + s**2 * (3 - 2 * s) * x1
+        + s**2 * (s - 1) * h * f1
+    )
+
+
+def _segment(q_start, dq, ddq, h):
+    """A step of a smooth trajectory q(t) = q_start + dq t + ddq t²/2: (x0, f0, x1, f1)."""
+    q0, q1 = np.asarray(q_start), np.asarray(q_start) + dq * h + 0.5 * ddq * h**2
+    v0, v1 = np.asarray(dq), np.asarray(dq) + ddq * h
+    return (
+        np.concatenate([q0, v0]),
+        np.concatenate([v0, ddq]),
+        np.concatenate([q1, v1]),
+        np.concatenate([v1, ddq]),
+    )
+
+
+_QB = (0.05, np.pi - 0.04002)  # x_sw ≈ 0.01 m with the foot ≈ 0.3 mm below the ground
+_X_A = 2 * DEFAULT_WALKER.l * np.sin(0.2)  # x_sw at the mirror configuration (0.2, π − 0.4)
+
+
+@pytest.mark.parametrize(
+    "q_mid, dq, step_min, branch",
+    [
+        # the foot comes down on the ground well ahead: the h = 0 branch
+        ((0.2, np.pi - 0.4), (1.0, -1.0), 0.01, False),
+        # the foot is below the ground and reaches step_min on this step: the x_sw branch
+        (_QB, (1.0, -2.0), 0.01, True),
+        # the foot comes down while it retracts past step_min (g > 0 at both ends)
+        ((0.2, np.pi - 0.4), (1.0, 0.5), _X_A - 1e-4, False),
+    ],
+)
+def test_locate_guard_is_the_first_zero_on_the_interpolant(q_mid, dq, step_min, branch):
+    """The located time against brentq on g(hermite(t)) (scipy, xtol 1e-15), both branches,
+    and the implicit-function derivative of t_c against central differences."""
+    from scipy.optimize import brentq
+
+    w, h = DEFAULT_WALKER, 4e-3
+    dq, ddq = np.asarray(dq), np.array([0.3, -0.4])
+    seg = _segment(np.asarray(q_mid) - dq * h / 2, dq, ddq, h)  # the crossing near mid-step
+    seg = tuple(jnp.asarray(v) for v in seg)
+    assert bool(impact.guard_crossed(w, *seg, h, step_min))
+    td = impact.locate_guard(w, *seg, 0.0, h, step_min)
+    assert bool(td.on_step_min) == branch
+
+    def g_at(t):
+        x = _np_hermite(*(np.asarray(v) for v in seg), h, t / h)
+        return wp.guard(w, x[:2], step_min)
+
+    ts = np.linspace(0, h, 2001)
+    gs = np.array([g_at(t) for t in ts])
+    k = int(np.argmax(gs <= 0))  # the first sampled node at or below 0
+    assert 0 < k and (gs[-1] > 0) == (step_min > 0.09)  # the retraction: g > 0 at the end
+    want = brentq(g_at, ts[k - 1], ts[k], xtol=1e-15, rtol=1e-15)
+    assert float(td.t) == pytest.approx(want, abs=1e-12)
+    depth = max(0.0, -wp.swing_foot(w, np.asarray(td.x[:2]))[1]) if branch else 0.0
+    assert float(td.depth) == pytest.approx(depth, abs=1e-14)
+
+    # dt_c/dx1 by the implicit-function derivative against central differences
+    def tc(x1):
+        return impact.locate_guard(w, seg[0], seg[1], x1, seg[3], 0.0, h, step_min).t
+
+    grad = np.asarray(jax.grad(tc)(seg[2]))
+    eps = 1e-7
+    fd = [
+        (float(tc(seg[2] + eps * e)) - float(tc(seg[2] - eps * e))) / (2 * eps)
+        for e in np.eye(4)
+    ]
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9)
+
+
+def test_check_step_min():
+    from jaxacro.errors import InputError
+
+    assert impact.check_step_min(None) is None
+    assert impact.check_step_min(0.0, DEFAULT_WALKER, 0.2) == 0.0
+    for bad in (-0.01, float("nan"), float("inf"), "x"):
+        with pytest.raises(InputError, match="step_min"):
+            impact.check_step_min(bad)
+    L = float(impact.step_length(DEFAULT_WALKER, 0.2))
+    with pytest.raises(InputError, match="step length"):
+        impact.check_step_min(L, DEFAULT_WALKER, 0.2)

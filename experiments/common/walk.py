@@ -15,6 +15,11 @@ Conventions (written into walk.md):
   ``peak_tau_median`` / ``peak_tau_p95``: over the trajectories that walk, of max |τ| over the
     N steps (null when none walks).
   ``by_u_max`` keys: "none" (unsaturated) and the level in Nm formatted with ``%g`` ("10").
+  guard: touchdown at the first downward zero of max(h, step_min − x_sw) (docs/walking.md §3);
+    ``step_min`` [m] is recorded (default 0.1 · 2 l sin a of the gait).
+  ``starts``: per design and torque limit, its first N_STARTS Monte-Carlo starts with their
+    post-impact states (steps_survived + 1 rows), ``walks`` and ``status`` (the first flag
+    that tripped, or "ok"), so that an independent walker can replay them.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from experiments import cli  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
 from jaxacro import distributed as dist
 from jaxacro import gait as G
+from jaxacro import impact
 from jaxacro import montecarlo as MC
 from jaxacro import poincare as P
 from jaxacro import walking as Wk
@@ -54,6 +60,7 @@ NOMINAL_STEPS = 50
 CHUNK_STEPS = 10  # steps per compiled multi-step rollout; longer runs chain these
 PLANT_FIELDS = ("m", "l", "b", "I_c", "m_H")  # perturbed by --mismatch (g is not)
 MAX_MISMATCH = 30.0  # percent; keeps b ≤ l for every draw
+N_STARTS = 64  # Monte-Carlo starts recorded per design and torque limit (walk.json "starts")
 
 FULL = {"steps": 30, "mc_n": 2048, "mc_chunk": 256, "n_per_step": 128, "gait_n": 256}
 QUICK = {"steps": 10, "mc_n": 64, "mc_chunk": 64, "n_per_step": 128, "gait_n": 256}
@@ -127,18 +134,22 @@ def perturbed_plants(w: Walker, rel: np.ndarray) -> Walker:
     return Walker(**vals, g=np.full(rel.shape[0], w.g))
 
 
-def walk_many(g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None) -> dict:
-    """``walking.walk_batch`` over n_steps steps, chained in compiled chunks of CHUNK_STEPS.
+def walk_many(
+    g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None, step_min=None
+) -> dict:
+    """``walking.walk_batch`` over n_steps steps, chained in compiled chunks of CHUNK_STEPS,
+    with the guard's step_min [m] (None: the gait's default).
 
     Returns numpy arrays: x_plus (B, n+1, 4), peak_tau (B, n), t_touchdown (B, n),
-    completed (B, n), steps_survived (B,), flags (B, 5) (step or −1).
+    scuff (B, n), landing_depth (B, n), completed (B, n), steps_survived (B,), flags (B, 5)
+    (step or −1).
     """
-    cfg = Wk.WalkConfig(n_per_step=n_per_step, max_steps=CHUNK_STEPS)
+    cfg = Wk.WalkConfig(n_per_step=n_per_step, max_steps=CHUNK_STEPS, step_min=step_min)
     x = jnp.asarray(x0s)
     B = x.shape[0]
     alive = np.ones(B, bool)
     flags = np.full((B, 5), -1, dtype=int)
-    xs, peaks, tcs, oks = [np.asarray(x0s)[:, None]], [], [], []
+    xs, peaks, tcs, oks, scuffs, lands = [np.asarray(x0s)[:, None]], [], [], [], [], []
     u = None if u_max is None else float(u_max)
     for c in range(-(-n_steps // CHUNK_STEPS)):
         r = Wk.walk_batch(g, jnp.asarray(K), x, u, cfg, plants)
@@ -149,6 +160,8 @@ def walk_many(g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None) -> d
         xs.append(np.where(alive[:, None, None], np.asarray(r.x_plus[:, 1:]), xs[-1][:, -1:]))
         peaks.append(np.where(alive[:, None], np.asarray(r.peak_tau), 0.0))
         tcs.append(np.where(ok, np.asarray(r.t_touchdown), 0.0))
+        scuffs.append(np.where(alive[:, None], np.asarray(r.scuff), 0.0))
+        lands.append(np.where(ok, np.asarray(r.landing_depth), 0.0))
         oks.append(ok)
         alive = alive & ok.all(axis=1)
         x = jnp.asarray(xs[-1][:, -1])
@@ -157,9 +170,11 @@ def walk_many(g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None) -> d
         "x_plus": np.concatenate(xs, axis=1)[:, : n_steps + 1],
         "peak_tau": np.concatenate(peaks, axis=1)[:, :n_steps],
         "t_touchdown": np.concatenate(tcs, axis=1)[:, :n_steps],
+        "scuff": np.concatenate(scuffs, axis=1)[:, :n_steps],
+        "landing_depth": np.concatenate(lands, axis=1)[:, :n_steps],
         "completed": ok,
         "steps_survived": ok.sum(axis=1),
-        "flags": flags,
+        "flags": np.where(flags < n_steps, flags, -1),  # the last chunk may run past N
     }
 
 
@@ -186,6 +201,35 @@ def _case_record(g, res, i, delta, u_max) -> dict:
     }
 
 
+def first_flag(flags) -> str:
+    """The name of the flag that tripped first (the earliest step; ties in ``Flags`` order),
+    or "ok"."""
+    f = np.asarray(flags)
+    if not np.any(f >= 0):
+        return "ok"
+    return Wk.Flags._fields[int(np.argmin(np.where(f >= 0, f, np.iinfo(np.int64).max)))]
+
+
+def start_records(name, K, u_max, res, walks, n: int = N_STARTS) -> list:
+    """walk.json "starts": the first n Monte-Carlo starts of one design and torque limit."""
+    out = []
+    for i in range(min(n, res["steps_survived"].shape[0])):
+        s = int(res["steps_survived"][i])
+        out.append(
+            {
+                "design": name,
+                "u_max": u_max,
+                "K": [float(v) for v in K],
+                "x0": res["x_plus"][i, 0].tolist(),
+                "steps_survived": s,
+                "walks": bool(walks[i]),
+                "status": first_flag(res["flags"][i]),
+                "x_plus": res["x_plus"][i, : s + 1].tolist(),
+            }
+        )
+    return out
+
+
 def mc_statistics(g, res, n_steps: int) -> dict:
     """walk_rate, steps_hist (counts of 0 … N steps survived), and the median and 95th
     percentile over the trajectories that walk of their peak |τ| over the N steps (None when
@@ -210,8 +254,10 @@ def run(
     seed: int = 0,
     mc_n: int | None = None,
     progress=_progress,
+    step_min: float | None = None,
 ) -> tuple[dict, dict]:
-    """The whole study; (the walk.json record, internals for the figures)."""
+    """The whole study; (the walk.json record, internals for the figures). step_min [m]: the
+    guard's (docs/walking.md §3), None for the gait's default 0.1 · 2 l sin a."""
     sz = dict(QUICK if quick else FULL)
     if steps is not None:
         sz["steps"] = int(steps)
@@ -225,6 +271,8 @@ def run(
     t0 = time.perf_counter()
     progress(f"[1/4] gait (RK4 grid {sz['gait_n']}) and the designs {', '.join(names)}")
     g = default_gait(sz["gait_n"])
+    impact.check_step_min(step_min, g.walker, g.a)
+    sm = float(impact.default_step_min(g.walker, g.a)) if step_min is None else float(step_min)
     gains = gait_designs(g, names)
     gains = dist.from_main(lambda: gains, gains)  # process 0's gains on every process
     if not gains:
@@ -233,7 +281,9 @@ def run(
     first = next(iter(gains.values()))
     t1 = time.perf_counter()
     progress(f"[2/4] nominal gait over {NOMINAL_STEPS} steps")
-    nom = walk_many(g, first, initial_states(g, [(0.0, 0.0)] * 2), None, NOMINAL_STEPS, nps)
+    nom = walk_many(
+        g, first, initial_states(g, [(0.0, 0.0)] * 2), None, NOMINAL_STEPS, nps, step_min=sm
+    )
     e_nom = errors(g, nom["x_plus"][0])
     drift = float(e_nom[-1] / NOMINAL_STEPS)
     nominal = {
@@ -247,13 +297,14 @@ def run(
     sample = MC.draw(sz["mc_n"], seed, dq_span=MC_SPAN, mismatch=mismatch / 100)
     rel = sample.plant_rel[:, : len(PLANT_FIELDS)]
     out, internals = {}, {"gait": g, "mc": {}, "cases": {}, "delta": sample.delta_dq}
+    starts = []
     for name, K in gains.items():
         t2 = time.perf_counter()
         r = rho(g, K)
         progress(f"[3/4] {name}: ρ = {r:.4f}; cases over {N} steps")
         cases = []
         for u in (None, U_MAX):
-            res = walk_many(g, K, initial_states(g, CASE_DELTAS), u, N, nps)
+            res = walk_many(g, K, initial_states(g, CASE_DELTAS), u, N, nps, step_min=sm)
             internals["cases"][(name, umax_key(u))] = res
             for i, d in enumerate(CASE_DELTAS):
                 cases.append(_case_record(g, res, i, d, u))
@@ -264,8 +315,9 @@ def run(
         progress(f"[4/4] {name}: Monte-Carlo, {sz['mc_n']} starts, mismatch {mismatch:g}%")
         by_u = {}
         for u in (None, U_MAX):
-            res = _mc(g, K, sample, rel, mismatch, u, N, nps, sz["mc_chunk"])
+            res = _mc(g, K, sample, rel, mismatch, u, N, nps, sz["mc_chunk"], step_min=sm)
             by_u[umax_key(u)], walks = mc_statistics(g, res, N)
+            starts += start_records(name, K, u, res, walks)
             internals["mc"][(name, umax_key(u))] = (res["steps_survived"], walks)
             progress(f"      u_max = {u}: walk rate {by_u[umax_key(u)]['walk_rate']:.3f}")
         out[name] = {
@@ -278,6 +330,9 @@ def run(
     record = {
         "designs": out,
         "nominal": nominal,
+        "step_min": sm,
+        "n_steps": N,
+        "starts": starts,
         "gait": {
             "a": g.a,
             "T": g.T,
@@ -302,7 +357,7 @@ def run(
     return record, internals
 
 
-def _mc(g, K, sample, rel, mismatch, u, N, nps, chunk) -> dict:
+def _mc(g, K, sample, rel, mismatch, u, N, nps, chunk, step_min=None) -> dict:
     """The sweep in fixed-size chunks (the last one padded): one compiled shape.
 
     The rows are split over all processes (``jaxacro.distributed.map_sharded``, docs/
@@ -316,7 +371,7 @@ def _mc(g, K, sample, rel, mismatch, u, N, nps, chunk) -> dict:
         for s0 in range(0, rows.size, chunk):
             idx = rows[np.arange(s0, s0 + chunk) % rows.size]
             plants = perturbed_plants(g.walker, rel[idx]) if mismatch > 0 else None
-            parts.append(walk_many(g, K, x0s[idx], u, N, nps, plants))
+            parts.append(walk_many(g, K, x0s[idx], u, N, nps, plants, step_min))
         return {k: np.concatenate([p[k] for p in parts])[: rows.size] for k in parts[0]}
 
     return dist.map_sharded(block, x0s.shape[0])
@@ -475,7 +530,9 @@ def markdown(rec: dict) -> str:
         "# Walking, part 2: many steps from perturbed starts",
         "",
         f"Gait a = {rec['gait']['a']} rad, T = {rec['gait']['T']} s (default walker); RK4 with "
-        f"T/{cfg['n_per_step']} steps, touchdown located inside the step (docs/walking.md §9).",
+        f"T/{cfg['n_per_step']} steps, touchdown located inside the step (docs/walking.md §9) "
+        f"at the first downward zero of max(h, step_min − x_sw), step_min = "
+        f"{1e3 * rec['step_min']:.3g} mm (docs/walking.md §3).",
         "",
         f"Nominal gait ({nom['design']}, {NOMINAL_STEPS} steps): {nom['steps_survived']} "
         f"steps walked, drift ‖x⁺₅₀ − x_ref(0)‖/50 = {nom['drift_per_step']:.3g} per step "
@@ -554,9 +611,11 @@ def write(
     mismatch: float = 0.0,
     seed: int = 0,
     mc_n: int | None = None,
+    step_min: float | None = None,
 ) -> dict:
     """Runs the study and writes DIR/walk.json, walk.md, the three figures and walk.gif."""
-    rec, internals = run(design, steps, quick, mismatch, seed, mc_n)
+    rec, internals = run(design, steps, quick, mismatch, seed, mc_n, step_min=step_min)
+    sm = rec["step_min"]
     if not dist.is_main_process():  # the Monte-Carlo outcomes are merged everywhere; 0 writes
         return rec
     rec["processes"] = dist.process_count()
@@ -571,12 +630,16 @@ def write(
     if pick is not None:
         name, c = pick
         K = np.asarray(rec["designs"][name]["K"])
-        res = walk_many(g, K, initial_states(g, [c["delta"]] * 2), c["u_max"], GIF_STEPS, nps)
+        res = walk_many(
+            g, K, initial_states(g, [c["delta"]] * 2), c["u_max"], GIF_STEPS, nps, step_min=sm
+        )
         title = f"{name}, δ = {tuple(c['delta'])}, u_max = {c['u_max'] or 'none'}"
     else:
         name = rec["nominal"]["design"]
         K = np.asarray(rec["designs"][name]["K"])
-        res = walk_many(g, K, initial_states(g, [(0.0, 0.0)] * 2), None, GIF_STEPS, nps)
+        res = walk_many(
+            g, K, initial_states(g, [(0.0, 0.0)] * 2), None, GIF_STEPS, nps, step_min=sm
+        )
         title = f"{name}, nominal start (no recorded case walks {GIF_STEPS} steps)"
     u = None if pick is None else pick[1]["u_max"]
     walking_gif(walking_path(g, K, res, 0, u, GIF_STEPS), title, out / "walk.gif")
