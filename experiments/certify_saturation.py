@@ -132,6 +132,14 @@ def main(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="skip the walking certificates across the impact (docs/saturation.md §10)",
     )
+    parser.add_argument(
+        "--step-min",
+        type=cli.nonnegative_float,
+        default=None,
+        dest="step_min",
+        help="walking part: the guard's minimum step length [m] (docs/walking.md §3; default "
+        "one tenth of the gait's step length)",
+    )
     cli.add_out_argument(parser)
     args = parser.parse_args(argv)
     kw = dict(SC.QUICK if args.quick else SC.FULL)
@@ -158,6 +166,7 @@ def main(argv: list[str] | None = None) -> dict:
         polytope=args.polytope,
         seed=args.seed,
         walking=not args.no_walking,
+        step_min=args.step_min,
         **kw,
     )
     print(f"wrote {out / 'saturation_cert.json'} ({record['wall_s']:.0f} s)")

@@ -152,6 +152,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         help=f"steps in the walking loss (default {RFW.WALK_STEPS})",
     )
     ap.add_argument(
+        "--step-min",
+        type=cli.nonnegative_float,
+        default=None,
+        dest="step_min",
+        help="walking objective: the guard's minimum step length [m] (docs/walking.md §3; "
+        "default one tenth of the gait's step length)",
+    )
+    ap.add_argument(
         "--walk-w-track",
         type=cli.nonnegative_float,
         default=RF.WalkLossConfig().loss.w_track,
@@ -227,7 +235,7 @@ def main(argv=None):
         out,
         wst,
         cfg._replace(steps=wst.steps),
-        RFW.loss_config(args.walk_steps, args.w_track_walk, args.temp),
+        RFW.loss_config(args.walk_steps, args.w_track_walk, args.temp, args.step_min),
         args.quick,
     )
     return RFW.add_to(out, doc, wdoc, lines)

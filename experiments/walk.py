@@ -61,7 +61,13 @@ def main(argv: list[str] | None = None) -> dict:
         return json.loads((Path(args.out) / "walk.json").read_text())
     out = cli.out_dir(args.out, overwrite=args.overwrite)
     return W.write(
-        out, args.design, args.steps, args.quick, args.mismatch, args.seed, args.mc_n,
+        out,
+        args.design,
+        args.steps,
+        args.quick,
+        args.mismatch,
+        args.seed,
+        args.mc_n,
         step_min=args.step_min,
     )
 

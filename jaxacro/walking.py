@@ -266,9 +266,7 @@ def _walk(
 
     def step(c, i):
         x, alive, first = c
-        x_next, t_c, peak, scuff, landing, F, ok, status, rec = _one_step(
-            g, K, u, x, cfg, plant
-        )
+        x_next, t_c, peak, scuff, landing, F, ok, status, rec = _one_step(g, K, u, x, cfg, plant)
         ok = ok & alive
         first = jnp.where((first < 0) & status & alive, i, first)
         x_next = jnp.where(ok, x_next, x)

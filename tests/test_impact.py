@@ -215,8 +215,7 @@ def test_locate_guard_is_the_first_zero_on_the_interpolant(q_mid, dq, step_min, 
     grad = np.asarray(jax.grad(tc)(seg[2]))
     eps = 1e-7
     fd = [
-        (float(tc(seg[2] + eps * e)) - float(tc(seg[2] - eps * e))) / (2 * eps)
-        for e in np.eye(4)
+        (float(tc(seg[2] + eps * e)) - float(tc(seg[2] - eps * e))) / (2 * eps) for e in np.eye(4)
     ]
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9)
 

@@ -131,8 +131,9 @@ def test_swing_foot_passing_the_stance_foot_is_not_a_touchdown(setup):
     )
     assert step > float(impact.default_step_min(g.walker, g.a))
     # the compass-gait guard max(h, −x_sw): touchdown as the feet pass, a zero-length step
-    r0 = Wk.walk(g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1,
-                                                             step_min=0.0))
+    r0 = Wk.walk(
+        g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1, step_min=0.0)
+    )
     assert float(r0.t_touchdown[0]) == pytest.approx(sol.t_events[0][0], abs=1e-3)
     assert abs(float(r0.x_plus[1, 1]) - np.pi) < 1e-3
 
@@ -151,13 +152,15 @@ def test_touchdown_just_over_step_min_is_a_touchdown(setup):
     ref = Wk.walk(g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1))
     _, tc, xm = _scipy_walk(g, K, x0, None, 1)
     L = _step_length(g.walker, xm[0])
-    r = Wk.walk(g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1,
-                                                           step_min=L - 1e-4))
+    r = Wk.walk(
+        g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1, step_min=L - 1e-4)
+    )
     assert int(r.steps_survived) == 1 and float(r.landing_depth[0]) == 0.0
     assert float(r.t_touchdown[0]) == pytest.approx(float(ref.t_touchdown[0]), abs=1e-12)
     np.testing.assert_allclose(float(r.t_touchdown[0]), tc[0], rtol=0, atol=1e-8)
-    r = Wk.walk(g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1,
-                                                           step_min=L + 1e-4))
+    r = Wk.walk(
+        g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1, step_min=L + 1e-4)
+    )
     assert int(r.steps_survived) == 0 and int(r.flags.no_touchdown) == 0
     f = _field(g, K)
     _, _, _, why = wp.hybrid_walk(g.walker, f, x0, np.asarray(g.x0), 1.5 * g.T, L + 1e-4, 1)
@@ -204,8 +207,11 @@ def test_walk_batch_and_walk_agree(setup):
             assert int(one.steps_survived) == int(b.steps_survived[i])
             for f in ("x_plus", "t_touchdown", "scuff", "landing_depth", "peak_tau"):
                 np.testing.assert_allclose(
-                    np.asarray(getattr(one, f)), np.asarray(getattr(b, f)[i]), rtol=1e-12,
-                    atol=1e-12, err_msg=f
+                    np.asarray(getattr(one, f)),
+                    np.asarray(getattr(b, f)[i]),
+                    rtol=1e-12,
+                    atol=1e-12,
+                    err_msg=f,
                 )
             np.testing.assert_array_equal(np.stack(one.flags), np.stack(b.flags)[:, i])
 

@@ -215,8 +215,14 @@ def hybrid_walk(w, f, x0, x_ref0, t_end, step_min, n_steps, rtol=1e-11, atol=1e-
     for _ in range(n_steps):
         z0 = np.concatenate([xs[-1], np.asarray(x_ref0, dtype=float)])  # the clock restarts
         sol = solve_ivp(
-            f, (0.0, t_end), z0, events=[height, ahead, fell], method="DOP853", rtol=rtol,
-            atol=atol, dense_output=True,
+            f,
+            (0.0, t_end),
+            z0,
+            events=[height, ahead, fell],
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+            dense_output=True,
         )
         t_c = first_touchdown(w, sol, step_min)
         if t_c is None:

@@ -32,14 +32,22 @@ WALK_STEPS = 4  # k: steps in the loss
 EVAL_STEPS = {False: W.FULL["steps"], True: W.QUICK["steps"]}  # held-out steps N (quick: True)
 
 
-def loss_config(walk_steps: int = WALK_STEPS, w_track: float | None = None, temp=None):
-    """:class:`jaxacro.refine.WalkLossConfig` with k = walk_steps, the walk study's RK4 grid."""
+def loss_config(
+    walk_steps: int = WALK_STEPS, w_track: float | None = None, temp=None, step_min=None
+):
+    """:class:`jaxacro.refine.WalkLossConfig` with k = walk_steps, the walk study's RK4 grid and
+    the guard's step_min [m] (None: the gait's default; docs/walking.md §3)."""
     base = RF.WalkLossConfig()
     lc = base.loss._replace(
         **({} if w_track is None else {"w_track": w_track}),
         **({} if temp is None else {"temp": temp}),
     )
-    wc = Wk.WalkConfig(n_per_step=W.FULL["n_per_step"], max_steps=walk_steps, record_nodes=True)
+    wc = Wk.WalkConfig(
+        n_per_step=W.FULL["n_per_step"],
+        max_steps=walk_steps,
+        record_nodes=True,
+        step_min=step_min,
+    )
     return base._replace(loss=lc, walk=wc)
 
 
@@ -47,7 +55,7 @@ def _quantile(v, q):
     return float(np.percentile(v, q)) if np.size(v) else None
 
 
-def evaluate(g, K, x0s, u_max, n_steps: int, k: int) -> dict:
+def evaluate(g, K, x0s, u_max, n_steps: int, k: int, step_min=None) -> dict:
     """The held-out walking record of one gain at one torque limit (None: unsaturated).
 
     steps_survived_mean, steps_hist, walk_rate (and the walkers' peak |τ| median / p95) as
@@ -55,7 +63,7 @@ def evaluate(g, K, x0s, u_max, n_steps: int, k: int) -> dict:
     complete step n of that step's peak |τ|, n = 1 … N; reach_k: the share that completes k
     steps; err_ratio_k_median / _p95: ‖x⁺_k − x_ref(0)‖ / ‖x⁺_0 − x_ref(0)‖ over those.
     """
-    res = W.walk_many(g, K, x0s, u_max, n_steps, W.FULL["n_per_step"])
+    res = W.walk_many(g, K, x0s, u_max, n_steps, W.FULL["n_per_step"], step_min=step_min)
     stats, _ = W.mc_statistics(g, res, n_steps)
     done = res["completed"]
     peaks = [res["peak_tau"][done[:, n], n] for n in range(n_steps)]
@@ -103,7 +111,8 @@ def run_start(name, b, g, poly, mu, st, cfg, loss_cfg, x_train, x_held, n_eval, 
     k = loss_cfg.walk.max_steps
     for key, K, Q in (("start", out.K0, res.Q), ("tuned", out.K, out.Q)):
         cert = lmi.certify(K, poly.vertices, mu, Q=Q)
-        ev = {W.umax_key(u): evaluate(g, K, x_held, u, n_eval, k) for u in (None, st.u_max)}
+        sm = loss_cfg.walk.step_min
+        ev = {W.umax_key(u): evaluate(g, K, x_held, u, n_eval, k, sm) for u in (None, st.u_max)}
         rec[key] = {
             "K": K,
             "Q": Q,

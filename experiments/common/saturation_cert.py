@@ -414,14 +414,17 @@ def markdown(record: dict, fig_names: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write(out, params, walking: bool = True, **kw) -> tuple[dict, str]:
+def write(out, params, walking: bool = True, step_min=None, **kw) -> tuple[dict, str]:
     """Run :func:`study` and write DIR/saturation_cert.json, .md and one figure per design; with
-    ``walking`` also :func:`walking_study` (the ``walking`` key, its table and figure)."""
+    ``walking`` also :func:`walking_study` (the ``walking`` key, its table and figure; the
+    walks with the guard's step_min [m], None: the gait's default)."""
     out = cli.out_dir(out)
     record, figs = study(params, **kw)
     wmd = ""
     if walking:
-        rec_w, wrows = walking_study(kw.get("quick", False), kw.get("design_u_max", C.PAPER_UMAX))
+        rec_w, wrows = walking_study(
+            kw.get("quick", False), kw.get("design_u_max", C.PAPER_UMAX), step_min=step_min
+        )
         record["walking"] = rec_w
         with cli.atomic(out / "saturation_cert_walking.png") as tmp:
             walking_figure(wrows, tmp)
@@ -457,12 +460,16 @@ def _walk_pc(wc: S.WalkCheck) -> dict:
     }
 
 
-def _validated(g, K, P, radius, u_max, sz, seed):
+def _walk_check(g, K, P, radius, u_max, sz, seed, step_min) -> S.WalkCheck:
+    """``satcert.walk_check`` with the study's sizes sz (n_check, steps, n_per_step)."""
+    n, steps, nps = sz["n_check"], sz["steps"], sz["n_per_step"]
+    return S.walk_check(g, K, P, radius, u_max, n, seed, steps, nps, step_min=step_min)
+
+
+def _validated(g, K, P, radius, u_max, sz, seed, step_min=None):
     """The largest of the scales s (descending) at which every walk from s·E converges."""
     for s in sz["scales"]:
-        wc = S.walk_check(
-            g, K, P / s**2, s * radius, u_max, sz["n_check"], seed, sz["steps"], sz["n_per_step"]
-        )
+        wc = _walk_check(g, K, P / s**2, s * radius, u_max, sz, seed, step_min)
         if wc.success_rate == 1.0:
             return {"scale": s, "radius": s * radius, "n": wc.n, "steps": wc.steps}
     return {"scale": 0.0, "radius": 0.0, "n": sz["n_check"], "steps": sz["steps"]}
@@ -524,9 +531,12 @@ def _step_entry(sm: S.StepMapCertificate) -> dict:
     return d
 
 
-def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 0, progress=None):
+def walking_study(
+    quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 0, progress=None, step_min=None
+):
     """The walking certificates of every paper design on the default gait at ±u_max
-    (docs/saturation.md §10); returns (the ``walking`` record, figure rows)."""
+    (docs/saturation.md §10), the walks with the guard's step_min [m] (None: the gait's
+    default, docs/walking.md §3); returns (the ``walking`` record, figure rows)."""
     progress = progress or _log
     t0 = time.perf_counter()
     sz = WALK_QUICK if quick else WALK_FULL
@@ -578,15 +588,13 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
             if not c.certified:
                 continue
             P0 = c.P[0] if key == "across_impact_scheduled" else c.P
-            wc = S.walk_check(
-                g, K, P0, c.radius, u_max, sz["n_check"], seed, sz["steps"], sz["n_per_step"]
-            )
+            wc = _walk_check(g, K, P0, c.radius, u_max, sz, seed, step_min)
             entry[key]["plant_check"] = _walk_pc(wc)
             checks.append((key, wc))
             wcs[key] = wc
         if sm.certified and sz["scales"]:
             entry["step_map"]["plant_validated"] = _validated(
-                g, K, sm.P, sm.radius, u_max, sz, seed
+                g, K, sm.P, sm.radius, u_max, sz, seed, step_min
             )
         tm["walks"] += time.perf_counter() - t4
         n_all = sum(w.n for _, w in checks)

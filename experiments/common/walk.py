@@ -134,9 +134,7 @@ def perturbed_plants(w: Walker, rel: np.ndarray) -> Walker:
     return Walker(**vals, g=np.full(rel.shape[0], w.g))
 
 
-def walk_many(
-    g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None, step_min=None
-) -> dict:
+def walk_many(g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None, step_min=None) -> dict:
     """``walking.walk_batch`` over n_steps steps, chained in compiled chunks of CHUNK_STEPS,
     with the guard's step_min [m] (None: the gait's default).
 
