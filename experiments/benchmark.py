@@ -838,7 +838,9 @@ def main(argv: list[str] | None = None) -> dict:
     res = run_benchmark(args.quick, args.design, args.seed, with_peers=not args.no_peers)
     from experiments.common import walk as WALK  # the multi-step rollout's throughput
 
-    res["walking"] = WALK.throughput(args.design, args.quick, args.seed, log=print)
+    res["walking"] = WALK.throughput(
+        args.design, args.quick, args.seed, log=print, with_peers=not args.no_peers
+    )
     cli.write_json(out / "benchmark.json", res)
     write_markdown(res, out / "benchmark.md")
     WALK.append_throughput_markdown(res["walking"], out / "benchmark.md")

@@ -589,7 +589,8 @@ def write(
 # throughput of the multi-step rollout (experiments.benchmark)
 
 BENCH = {"n_steps": 10, "batches": (256, 1024), "n_single": 32, "repeats": 3}
-BENCH_QUICK = {"n_steps": 4, "batches": (256,), "n_single": 8, "repeats": 2}
+# quick: 10 steps at batch 256, the shape the walking peers use (one compiled program)
+BENCH_QUICK = {"n_steps": 10, "batches": (256,), "n_single": 8, "repeats": 2}
 
 
 def _best_time(fn, repeats: int) -> float:
@@ -602,10 +603,16 @@ def _best_time(fn, repeats: int) -> float:
 
 
 def throughput(
-    design: str = "h2-sampling", quick: bool = False, seed: int = 0, log=_progress
+    design: str = "h2-sampling",
+    quick: bool = False,
+    seed: int = 0,
+    log=_progress,
+    with_peers: bool = True,
 ) -> dict:
-    """Trajectory-steps per second of ``walking.walk_batch`` (batched) against ``walking.walk``
-    (compiled once, called one start at a time from Python) on the same starts.
+    """Trajectory-steps per second of the batched walk (``walk_bench.jaxacro_walk``) against
+    ``walking.walk`` (compiled once, called one start at a time from Python) on the same starts,
+    then the walking peers, jaxacro's accuracy and the gradient's cost
+    (``walk_bench.walking_peers``; with_peers=False: scipy only, no numba or diffrax).
 
     Starts: δ uniform in ±20% (the Monte-Carlo's), unsaturated, N steps, T/128 RK4 steps; the
     design (or H2-box where it has no gain on the gait). Both are compiled first and timed best
@@ -615,8 +622,16 @@ def throughput(
 
     Returns {n_steps, batch (the fastest batch), batched_traj_steps_per_s (its rate),
     single_traj_steps_per_s, batched_over_single, rows: [{batch, traj_steps_per_s}], design,
-    n_single}.
+    n_single, n_per_step} and the keys of ``walk_bench.walking_peers``: peers,
+    speedup_vs_scipy, gradient_over_forward, accuracy, gradient, timing, targets,
+    jaxacro_traj_steps_per_s, skipped.
     """
+    import math
+
+    from experiments.common import walk_bench as WB
+
+    if with_peers:
+        WB.start_numba_compile()  # meanwhile XLA compiles the walk
     sz = BENCH_QUICK if quick else BENCH
     N, nps = sz["n_steps"], FULL["n_per_step"]
     g = default_gait(FULL["gait_n"])
@@ -630,18 +645,24 @@ def throughput(
     rows, ref = [], None
     for B in sz["batches"]:
         x0s = x0_all[:B]
-        ref = Wk.walk_batch(g, K, x0s, None, cfg)  # compile (and the results to check)
-        dt = _best_time(lambda x0s=x0s: Wk.walk_batch(g, K, x0s, None, cfg).x_plus, sz["repeats"])
+        ref = WB.jaxacro_walk(g, K, x0s, math.inf, N)  # compile (and the results to check)
+        dt = _best_time(lambda x0s=x0s: WB.jaxacro_walk(g, K, x0s, math.inf, N), sz["repeats"])
         rows.append({"batch": B, "traj_steps_per_s": B * N / dt})
     n1 = sz["n_single"]
     one = [Wk.walk(g, K, x0_all[i], None, cfg) for i in range(n1)]  # compile once, then check
     got_x = np.stack([np.asarray(r.x_plus) for r in one])
     got_s = np.array([int(r.steps_survived) for r in one])
+    ref_x, ref_t = np.asarray(ref[0][:n1]), np.asarray(ref[1][:n1])
+    # the starts that walk all N steps in the batch must walk them alike one at a time; a
+    # failing start may fail a step apart (a borderline fall decided by rounding): counted
+    ref_s = np.sum(np.isfinite(ref_t), axis=1)
+    walks = ref_s == N
     if not (
-        np.allclose(got_x, np.asarray(ref.x_plus[:n1]), rtol=0, atol=1e-9)
-        and np.array_equal(got_s, np.asarray(ref.steps_survived[:n1]))
+        np.allclose(got_x[walks], ref_x[walks], rtol=0, atol=1e-9)
+        and np.array_equal(got_s[walks], ref_s[walks])
     ):
         raise SolverError("walk and walk_batch disagree on the benchmark's starts")
+    mismatch = int(np.sum(got_s != ref_s))
 
     def singles():  # one at a time: each call waits for the previous one's result
         return [
@@ -658,7 +679,9 @@ def throughput(
             f"| {r['batch']} | {r['traj_steps_per_s']:.0f} | {r['traj_steps_per_s'] / single:.0f} |"
         )
     log(f"| 1 (walk, Python loop over {n1}) | {single:.0f} | 1 |")
+    rec = WB.walking_peers(g, np.asarray(K), quick, seed, log=log, with_peers=with_peers)
     return {
+        **rec,
         "n_steps": N,
         "batch": best["batch"],
         "batched_traj_steps_per_s": best["traj_steps_per_s"],
@@ -668,6 +691,7 @@ def throughput(
         "design": design,
         "n_single": n1,
         "n_per_step": nps,
+        "single_batch_steps_mismatch": mismatch,
     }
 
 
@@ -690,5 +714,9 @@ def append_throughput_markdown(rec: dict, path) -> None:
         for r in rec["rows"]
     ]
     lines.append(f"| 1 (one at a time) | {single:.0f} | 1 |")
+    if "peers" in rec:
+        from experiments.common import walk_bench as WB
+
+        lines += WB.markdown(rec)
     text = Path(path).read_text().rstrip("\n") + "\n" + "\n".join(lines) + "\n"
     cli.write_text(path, text)
