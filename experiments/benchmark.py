@@ -51,8 +51,13 @@ row in ``best``; ``speedup_vs_scipy_all_devices``; ``gradient`` (of the best row
 and ``gradients`` per integrator (batch, steps, forward_s, grad_s, ratio = grad_s / forward_s of
 the faster ``mode``, ``modes`` → reverse/forward → {grad_s, ratio, max_rel_diff_vs_reverse});
 ``peers``: name → {rollouts_per_s, final_error, jaxacro_speedup} at batch 1024, with
-``peer_rows`` (every batch, per-stage ns and operation counts) and ``peer_details``) and
-DIR/benchmark.md.
+``peer_rows`` (every batch, per-stage ns and operation counts) and ``peer_details``;
+``walking``: the multi-step walk (``experiments.common.walk.throughput``: batched_traj_steps_per_s,
+single_traj_steps_per_s, rows, …) and its peers at matched accuracy
+(``experiments.common.walk_bench``: ``peers`` → scipy_dop853 / diffrax_tsit5_event /
+numba_rk4_hermite → {traj_steps_per_s, touchdown_error, state_error, jaxacro_speedup, setting,
+agreement_with_jaxacro}, ``speedup_vs_scipy``, ``gradient_over_forward``, ``accuracy``
+{touchdown_time_max_err, state_max_err, by_u_max, …}) and DIR/benchmark.md.
 """
 
 from __future__ import annotations

@@ -76,3 +76,33 @@ def test_best_time_and_markdown(tmp_path):
     }
     bm.write_markdown(res, tmp_path / "b.md")
     assert "300×" in (tmp_path / "b.md").read_text()
+
+
+def test_walking_peers_record_keys():
+    """walking_peers (tiny sizes, scipy only): the keys of benchmark.json's walking object, all
+    finite, and jaxacro's accuracy against the rtol-1e-12 reference at its RK4 T/128 level."""
+    import math
+
+    from experiments.common import walk_bench as WB
+    from jaxacro import gait as G
+    from jaxacro import lmi, polytopes
+
+    g = G.solve_gait(n_steps=256)
+    _, mu = G.mu_samples(g, 100)
+    K = np.asarray(lmi.h2(polytopes.box(mu).vertices).require().K)
+    sizes = dict(batch=8, batch_diffrax=4, batch_grad=8, n_scipy=1, repeats=1, n_steps=2)
+    rec = WB.walking_peers(g, K, True, log=lambda m: None, with_peers=False, sizes=sizes)
+    p = rec["peers"]["scipy_dop853"]
+    for key in ("traj_steps_per_s", "touchdown_error", "state_error", "jaxacro_speedup"):
+        assert math.isfinite(p[key]) and p[key] >= 0
+    assert p["touchdown_error"] <= WB.TARGET_T and p["state_error"] <= WB.TARGET_X
+    assert p["jaxacro_speedup"] == pytest.approx(
+        rec["jaxacro_traj_steps_per_s"] / p["traj_steps_per_s"]
+    )
+    assert rec["speedup_vs_scipy"] == pytest.approx(p["jaxacro_speedup"])
+    assert math.isfinite(rec["gradient_over_forward"]) and rec["gradient_over_forward"] > 0
+    acc = rec["accuracy"]
+    assert 0 < acc["touchdown_time_max_err"] < 1e-6 and 0 < acc["state_max_err"] < 1e-5
+    assert set(acc["by_u_max"]) == {"none", "10"}
+    lines = WB.markdown(rec)
+    assert any(line.startswith("| scipy_dop853 |") for line in lines)

@@ -49,6 +49,8 @@ SIZES = {
     "quick": {"batch": 256, "batch_diffrax": 32, "batch_grad": 32, "n_scipy": 2, "repeats": 2},
     "full": {"batch": 256, "batch_diffrax": 256, "batch_grad": 256, "n_scipy": 8, "repeats": 3},
 }
+for _s in SIZES.values():
+    _s["n_steps"] = ACC_STEPS
 
 
 # --------------------------------------------------------------------------------------------
@@ -124,13 +126,17 @@ def _cheapest(ladder, errors_of) -> tuple:
     return ladder[-1], e, tried
 
 
-def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool = True) -> dict:
+def walking_peers(
+    g, K, quick: bool, seed: int = 0, log=print, with_peers: bool = True, sizes=None
+) -> dict:
     """The walking peers, jaxacro's accuracy and the gradient's cost (module docstring).
 
     Args:
       g: the gait (``experiments.common.walk.default_gait``); K: the gain (4,).
       quick: the small sizes (SIZES["quick"]); seed: the Monte-Carlo starts' seed.
       with_peers: also the numba and diffrax peers (the ``bench`` extra); scipy always runs.
+      sizes: overrides of SIZES (batch, batch_diffrax, batch_grad, n_scipy, repeats, n_steps:
+        the steps of the accuracy check and of the timing).
     Returns:
       {"peers": name → {traj_steps_per_s, touchdown_error, state_error, jaxacro_speedup,
        setting, agreement_with_jaxacro {touchdown, state}}, "speedup_vs_scipy",
@@ -145,7 +151,8 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
     from experiments.common import walk as WALK
     from jaxacro import montecarlo as MC
 
-    sz = SIZES["quick" if quick else "full"]
+    sz = dict(SIZES["quick" if quick else "full"], **(sizes or {}))
+    N = sz["n_steps"]
     B, reps, B_dfx = sz["batch"], sz["repeats"], sz["batch_diffrax"]
     Kj = jnp.asarray(K, dtype=jnp.float64)
     levels = (None, U_MAX)
@@ -165,7 +172,7 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
 
     # the reference, and the starts where the old and the SPEC guard agree
     t0 = time.perf_counter()
-    ref = {u: wp.scipy_walks(data[u], x_acc, ACC_STEPS, REF_RTOL)[:2] for u in levels}
+    ref = {u: wp.scipy_walks(data[u], x_acc, N, REF_RTOL)[:2] for u in levels}
     for u in levels:
         for i in range(n_acc):
             if not wp.guards_agree(data[u], ref[u][0][i], ref[u][1][i]):
@@ -183,14 +190,14 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
     xw = np.concatenate([x_acc, x_mc])
     t_mc = np.concatenate(
         [
-            _np(jaxacro_walk(g, Kj, jnp.asarray(xw[i : i + B]), math.inf, ACC_STEPS))[1]
+            _np(jaxacro_walk(g, Kj, jnp.asarray(xw[i : i + B]), math.inf, N))[1]
             for i in range(0, 2 * B, B)
         ]
     )
     x_time = xw[: 2 * B][np.all(np.isfinite(t_mc), axis=1)]
     if x_time.shape[0] < B or not np.all(np.isfinite(t_mc[:n_acc])):
         raise SolverError(
-            f"only {x_time.shape[0]} of {2 * B} starts walk {ACC_STEPS} steps "
+            f"only {x_time.shape[0]} of {2 * B} starts walk {N} steps "
             f"(the accuracy starts included); {B} needed for the timing batch"
         )
     x_time = np.ascontiguousarray(x_time[:B])
@@ -198,7 +205,7 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
 
     # jaxacro's accuracy
     def ours_at(u):
-        w = _np(jaxacro_walk(g, Kj, xt_j, math.inf if u is None else u, ACC_STEPS))
+        w = _np(jaxacro_walk(g, Kj, xt_j, math.inf if u is None else u, N))
         return w[0][:n_acc], w[1][:n_acc]
 
     ours = {u: ours_at(u) for u in levels}
@@ -246,16 +253,16 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
     s_scipy = settle(
         "scipy_dop853",
         wp.SCIPY_RTOL_LADDER,
-        lambda u, s: wp.scipy_walks(data[u], x_acc, ACC_STEPS, s)[:2],
+        lambda u, s: wp.scipy_walks(data[u], x_acc, N, s)[:2],
     )
     n_sc = sz["n_scipy"]
     fns = {
         "jaxacro": (
-            lambda: jax.block_until_ready(jaxacro_walk(g, Kj, xt_j, math.inf, ACC_STEPS)),
+            lambda: jax.block_until_ready(jaxacro_walk(g, Kj, xt_j, math.inf, N)),
             B,
         ),
         "scipy_dop853": (
-            lambda: wp.scipy_walks(data[None], x_time[:n_sc], ACC_STEPS, s_scipy),
+            lambda: wp.scipy_walks(data[None], x_time[:n_sc], N, s_scipy),
             n_sc,
         ),
     }
@@ -268,7 +275,7 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
             d = data[u]
             return k(
                 np.ascontiguousarray(x0s),
-                ACC_STEPS,
+                N,
                 n,
                 d.cs,
                 d.ws,
@@ -283,7 +290,7 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
         n_numba = settle("numba_rk4_hermite", wp.NUMBA_STEP_LADDER, numba_walk)
         fns["numba_rk4_hermite"] = (lambda: numba_walk(None, n_numba, x_time), B)
     if use_diffrax:
-        dfx = wp.diffrax_walker(g, K, ACC_STEPS, wp.default_step_min(g))
+        dfx = wp.diffrax_walker(g, K, N, wp.default_step_min(g))
         xd_j = jnp.asarray(x_time[:B_dfx])  # the accuracy starts first
 
         def diffrax_walk(u, tol):
@@ -298,18 +305,18 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
     # every timed walk must complete every step (the same work for all)
     for name, (fn, _) in fns.items():
         if not np.all(np.isfinite(np.asarray(fn()[1]))):
-            raise SolverError(f"{name} does not walk all {ACC_STEPS} steps from the timing starts")
+            raise SolverError(f"{name} does not walk all {N} steps from the timing starts")
 
     # the gradient's cost: reverse mode through the walk, over a forward walk of the same batch
     xg_j = xt_j[: sz["batch_grad"]]
-    grad_fn = jax.jit(jax.grad(lambda K_: walk_loss(g, K_, xg_j, ACC_STEPS)))
+    grad_fn = jax.jit(jax.grad(lambda K_: walk_loss(g, K_, xg_j, N)))
     gK = np.asarray(jax.block_until_ready(grad_fn(Kj)))
 
     def run_grad():
         return jax.block_until_ready(grad_fn(Kj))
 
     def run_forward():
-        return jax.block_until_ready(jaxacro_walk(g, Kj, xg_j, math.inf, ACC_STEPS))
+        return jax.block_until_ready(jaxacro_walk(g, Kj, xg_j, math.inf, N))
 
     run_forward()  # compiled at this batch
 
@@ -321,7 +328,7 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
                 best[name] = min(best[name], _best(fn, 1))
             best["gradient"] = min(best["gradient"], _best(run_grad, 1))
             best["forward"] = min(best["forward"], _best(run_forward, 1))
-    rate = {name: nb * ACC_STEPS / best[name] for name, (_, nb) in fns.items()}
+    rate = {name: nb * N / best[name] for name, (_, nb) in fns.items()}
     ours_rate = rate["jaxacro"]
     for name in peers:
         peers[name]["traj_steps_per_s"] = rate[name]
@@ -344,7 +351,7 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
             "finite": finite,
             "value": gK.tolist(),
             "batch": sz["batch_grad"],
-            "n_steps": ACC_STEPS,
+            "n_steps": N,
             "mode": "reverse",
         },
         "accuracy": {
@@ -352,14 +359,14 @@ def walking_peers(g, K, quick: bool, seed: int = 0, log=print, with_peers: bool 
             "state_max_err": acc_x,
             "by_u_max": by_u,
             "saturation_active": sat,
-            "n_steps": ACC_STEPS,
+            "n_steps": N,
             "starts": [list(d) for d in ACC_DELTAS],
             "reference": f"scipy solve_ivp DOP853 rtol = atol = {REF_RTOL:g}, terminal events",
             "step_min": wp.default_step_min(g),
         },
         "timing": {
             "batch": B,
-            "n_steps": ACC_STEPS,
+            "n_steps": N,
             "scipy_trajectories": n_sc,
             "pinned_core": core,
             "repeats": reps,
