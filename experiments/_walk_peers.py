@@ -47,8 +47,8 @@ import numpy as np
 from jaxacro.errors import InputError, SolverError
 
 WALK_PEER_NAMES = ("scipy_dop853", "diffrax_tsit5_event", "numba_rk4_hermite")
-SCIPY_RTOL_LADDER = (1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10, 1e-11)
-DIFFRAX_TOL_LADDER = (1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10, 3e-11, 1e-11)
+SCIPY_RTOL_LADDER = (1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10, 1e-11)
+DIFFRAX_TOL_LADDER = (1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10, 3e-11, 1e-11)
 NUMBA_STEP_LADDER = (64, 96, 128, 192, 256, 384, 512, 768)
 T_MAX = 1.5  # touchdown must come before T_MAX · T (the gait's grid ends there)
 
