@@ -188,6 +188,10 @@ def _validate(p: Params) -> None:
             )
         if a.ndim:
             shapes[f] = a.shape
+        if a.ndim == 0:
+            object.__setattr__(p, f, float(a))  # numpy / JAX scalars, float32: a Python float
+        elif getattr(v, "dtype", None) != np.float64:
+            object.__setattr__(p, f, a)  # float32 / integer arrays: float64
     if len(set(shapes.values())) > 1:
         raise InputError(f"array parameters must share one shape, got {shapes}")
     if shapes or any(isinstance(getattr(p, f), jax.core.Tracer) for f in _FIELDS):

@@ -68,6 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import validate as V
 from .errors import InputError
 from .fastmath import arctan, kernel_jit, materialise, quotient, sincos
 from .integrators import TABLEAUX, erk_split, erk_step, linear_crossing, rk4_fsal, rk4_split
@@ -142,22 +143,14 @@ class RolloutConfig:
     density: tuple | None = None
 
     def __post_init__(self):
-        if isinstance(self.n_steps, bool) or not isinstance(self.n_steps, int):
-            raise InputError(f"n_steps must be an integer, got {self.n_steps!r}")
-        if self.n_steps < 1:
-            raise InputError(f"n_steps must be positive, got {self.n_steps}")
-        if not isinstance(self.locate_switches, bool):
-            raise InputError(f"locate_switches must be a bool, got {self.locate_switches!r}")
-        if not (float(self.s_min) > 0):
-            raise InputError(f"s_min must be positive (it guards α ≠ 0), got {self.s_min}")
-        if self.method not in TABLEAUX:
-            raise InputError(f"method must be one of {', '.join(TABLEAUX)}; got {self.method!r}")
-        if isinstance(self.grading, bool) or not (float(self.grading) >= 1.0):
-            raise InputError(f"grading must be a number ≥ 1 (1: uniform), got {self.grading!r}")
-        if not np.isfinite(float(self.grading)):
-            raise InputError(f"grading must be finite, got {self.grading!r}")
+        set_ = functools.partial(object.__setattr__, self)
+        set_("n_steps", V.count("n_steps", self.n_steps))
+        set_("locate_switches", V.flag("locate_switches", self.locate_switches))
+        set_("s_min", V.number("s_min", self.s_min, positive=True, what="a positive finite number (it guards α ≠ 0)"))
+        V.choice("method", self.method, TABLEAUX)
+        set_("grading", V.number("grading", self.grading, lo=1.0, what="a finite number ≥ 1 (1: uniform)"))
         if self.density is not None:
-            object.__setattr__(self, "density", _check_density(self.density))
+            set_("density", _check_density(self.density))
             if self.grading != 1.0:
                 raise InputError("give either grading or density, not both")
 
@@ -194,6 +187,7 @@ def tracks(failed, x_err_final, x_err_initial, rho: float = RHO, tol: float = 0.
     Returns:
       bool array of that shape (a JAX array; ``bool(...)`` for a scalar).
     """
+    rho, tol = V.number("rho", rho, nonneg=True), V.number("tol", tol, nonneg=True)
     return jnp.logical_and(jnp.logical_not(failed), x_err_final <= rho * x_err_initial + tol)
 
 
@@ -429,6 +423,8 @@ def closed_loop(th_ctrl: Theta, K, *, th_plant: Theta | None = None, u_max=None,
     Returns:
       field(x, r): x a 4-tuple of scalars (q1, q2, dq1, dq2), r a ``Drive`` at the stage time.
     """
+    u_max = V.number("u_max", u_max, positive=True, none=True)
+    s_min = V.number("s_min", s_min, nonneg=True)
     cc = _consts(th_ctrl)
     cp = None if th_plant is None else _consts(th_plant)
     return functools.partial(_field, cc, cp, K, u_max, s_min)
@@ -460,6 +456,10 @@ def control(ctrl: Params, x, xi_ref, K, u_max=None, w_ref=0.0):
     Returns:
       τ2 (scalar). Not guarded near s(q) = 0 (unlike the rollout kernel).
     """
+    _plant_kind("ctrl", ctrl)
+    x, xi_ref, K = V.vector("x", x, 4), V.vector("xi_ref", xi_ref, 4), V.vector("K", K, 4)
+    u_max = V.number("u_max", u_max, positive=True, none=True)
+    w_ref = V.number("w_ref", w_ref)
     field = closed_loop(theta(ctrl), jnp.asarray(K), u_max=u_max)
     return field(_unpack(jnp.asarray(x)), _drive_of(xi_ref, w_ref)).tau
 
@@ -471,6 +471,12 @@ def closed_loop_field(
 
     Args/shapes as ``control``. Returns dx/dt, shape (4,).
     """
+    _plant_kind("plant", plant)
+    if ctrl is not None:
+        _plant_kind("ctrl", ctrl)
+    x, xi_ref, K = V.vector("x", x, 4), V.vector("xi_ref", xi_ref, 4), V.vector("K", K, 4)
+    u_max = V.number("u_max", u_max, positive=True, none=True)
+    w_ref = V.number("w_ref", w_ref)
     th_c = theta(plant if ctrl is None else ctrl)
     th_p = None if ctrl is None else theta(plant)
     field = closed_loop(th_c, jnp.asarray(K), th_plant=th_p, u_max=u_max)
@@ -483,7 +489,8 @@ def closed_loop_field(
 
 def stage_times(ref, n_steps: int):
     """The 2N+1 RK4 stage times t_k and t_k + h/2 on [0, T] (h = T/N), shape (2N+1,)."""
-    return jnp.linspace(0.0, ref.T, 2 * n_steps + 1)
+    n_steps = V.count("n_steps", n_steps)
+    return jnp.linspace(0.0, V.number("ref.T", ref.T, positive=True), 2 * n_steps + 1)
 
 
 def node_times(T, cfg: RolloutConfig):
@@ -497,6 +504,8 @@ def node_times(T, cfg: RolloutConfig):
 
     With ``cfg.density`` the nodes equidistribute it instead (``equidistribute``).
     """
+    V.instance("cfg", cfg, RolloutConfig)
+    T = V.number("T", T, positive=True)
     n = cfg.n_steps
     if cfg.density is not None:
         return (T * jnp.asarray(equidistribute(cfg.density, n))).at[-1].set(T)
@@ -511,12 +520,9 @@ def node_times(T, cfg: RolloutConfig):
 
 def _check_density(density) -> tuple:
     """``RolloutConfig.density`` as a tuple of floats; InputError unless finite and positive."""
-    try:
-        d = np.asarray(density, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"density must be a sequence of numbers, got {density!r:.60}") from None
-    if d.ndim != 1 or d.size < 1 or not np.all(np.isfinite(d)) or not np.all(d > 0):
-        raise InputError(f"density must be a non-empty sequence of positive numbers, got {d!r:.60}")
+    d = V.vector("density", density, what="a non-empty sequence of positive finite numbers")
+    if not np.all(d > 0):
+        raise InputError(f"density must be a non-empty sequence of positive finite numbers, got {V.show(density)}")
     return tuple(float(v) for v in d)
 
 
@@ -531,6 +537,7 @@ def equidistribute(density, n: int) -> np.ndarray:
       s_k, shape (n + 1,) (docs/performance.md §1).
     """
     g = np.asarray(_check_density(density))
+    n = V.count("n", n)
     edges = np.linspace(0.0, 1.0, g.size + 1)
     cum = np.concatenate([[0.0], np.cumsum(g)]) / np.sum(g)
     s = np.interp(np.arange(n + 1) / n, cum, edges)
@@ -613,14 +620,12 @@ def equidistributing_density(
       InputError for bad arguments or when a trajectory from x0s is not finite.
     Source: docs/performance.md §1.
     """
-    if method not in TABLEAUX:
-        raise InputError(f"method must be one of {', '.join(TABLEAUX)}; got {method!r}")
-    for name, v in (("n_steps", n_steps), ("cells", cells), ("sweeps", sweeps), ("sub", sub)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < (2 if name == "sub" else 1):
-            raise InputError(f"{name} must be a positive integer (sub ≥ 2), got {v!r}")
-    x0s = jnp.asarray(x0s, dtype=jnp.float64)
-    if x0s.ndim != 2 or x0s.shape[1] != 4:
-        raise InputError(f"x0s must have shape (B, 4), got {x0s.shape}")
+    V.choice("method", method, TABLEAUX)
+    n_steps, cells, sweeps = (V.count(k, v) for k, v in (("n_steps", n_steps), ("cells", cells), ("sweeps", sweeps)))
+    sub = V.count("sub", sub, lo=2)
+    x0s = jnp.asarray(V.batch("x0s", x0s))
+    K = V.vector("K", K, 4)
+    _plant_kind("plant", plant)
     plant, signal = _as_f64((plant, _signal(ref)))
     K = jnp.asarray(K, dtype=jnp.float64)
     T = float(signal.T)
@@ -821,39 +826,28 @@ def _rollout_batch_jit(plant, ctrl, signal, K, x0s, u_max, cfg, save, batch_plan
     return jax.lax.map(fn, args, batch_size=chunk)
 
 
-def _check_positive_scalar(name: str, v, hint: str) -> None:
-    """InputError unless v is a real scalar > 0 and finite (traced values are not checked)."""
-    if isinstance(v, jax.core.Tracer):
-        return
-    if isinstance(v, (bool, np.bool_, str, bytes)) or np.ndim(v) != 0:
-        raise InputError(f"{name} must be a positive number {hint}, got {v!r:.60}")
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be a positive number {hint}, got {v!r:.60}") from None
-    if not (np.isfinite(f) and f > 0):
-        raise InputError(f"{name} must be a positive finite number {hint}, got {f}")
+def _plant_kind(name: str, p) -> None:
+    """InputError unless p is a model of the model layer (``Params``, ``Walker``, ``Theta``)."""
+    if not (isinstance(p, (Params, Theta)) or hasattr(p, "to_theta")):
+        V.instance(name, p, Params, "a model.Params (or a walker.Walker)")
 
 
 def _prepare(plant, ref, K, x0, ctrl, u_max, cfg, save, batched=False, batch_plant=False):
-    if not isinstance(cfg, RolloutConfig):
-        raise InputError(f"cfg must be a RolloutConfig, got {type(cfg).__name__}")
-    if save not in SAVE:
-        raise InputError(f"save must be one of {', '.join(SAVE)}; got {save!r}")
-    if u_max is not None:  # checked when concrete (u_max may be traced, e.g. under jax.grad)
-        _check_positive_scalar("u_max", u_max, "or None")
+    V.instance("cfg", cfg, RolloutConfig)
+    V.choice("save", save, SAVE)
+    # checked when concrete (u_max may be traced, e.g. under jax.grad)
+    u_max = V.number("u_max", u_max, positive=True, none=True)
+    V.flag("batch_plant", batch_plant)
+    _plant_kind("plant", plant)
+    if ctrl is not None:
+        _plant_kind("ctrl", ctrl)
     if batch_plant and ctrl is None:
         raise InputError("batch_plant=True needs the controller's nominal model as ctrl")
-    if jnp.ndim(x0) != (2 if batched else 1):
-        want = "(B, 4) for a batch" if batched else "(4,) for one trajectory"
-        raise InputError(f"x0 must have shape {want}, got {jnp.shape(x0)}")
+    if not isinstance(ref, (Reference,)) and not hasattr(ref, "drive"):
+        V.instance("ref", ref, Reference, "a reference.Reference or a ReferenceSignal")
     f64 = functools.partial(jnp.asarray, dtype=jnp.float64)
-    K, x0 = f64(K), f64(x0)
-    if K.shape != (4,) or x0.shape[-1:] != (4,):
-        raise InputError(f"K must have shape (4,) and x0 (..., 4), got {K.shape} and {x0.shape}")
-    for name, v in (("K", K), ("x0", x0)):  # numpy: under an outer jit, jnp would trace
-        if not isinstance(v, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(v))):
-            raise InputError(f"{name} contains non-finite values")
+    K = f64(V.vector("K", K, 4))
+    x0 = f64(V.batch("x0s", x0) if batched else V.vector("x0", x0, 4))
     plant, ctrl, signal = _as_f64((plant, ctrl, _signal(ref)))
     return plant, ctrl, signal, K, x0, (None if u_max is None else f64(u_max))
 
@@ -911,8 +905,7 @@ def rollout_batch(
     ``Trajectory`` or ``Summary`` with a leading axis B on every field (t: (B, N+1)). A batch of
     trajectories takes O(B N) memory: for large batches save the summary.
     """
-    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
-        raise InputError(f"chunk must be a positive integer or None, got {chunk!r}")
+    chunk = V.count("chunk", chunk, none=True)
     args = _prepare(plant, ref, K, x0s, ctrl, u_max, cfg, save, True, batch_plant)
     return _rollout_batch_jit(*args, cfg=cfg, save=save, batch_plant=batch_plant, chunk=chunk)
 
@@ -925,6 +918,10 @@ def initial_state(ref: Reference, delta=(0.2, 0.2)):
     Returns:
       x0, shape (4,) or (B, 4).
     """
+    V.instance("ref", ref, Reference)
+    delta = V.array("delta", delta)
+    if delta.ndim not in (1, 2) or delta.shape[-1] != 2:
+        raise InputError(f"delta must have shape (2,) or (B, 2), got {V.show(delta)}")
     delta = jnp.asarray(delta, dtype=jnp.float64)
     x_ref0 = ref.x[0]
     dq = jnp.broadcast_to(x_ref0[2:], delta.shape) * (1.0 + delta)

@@ -27,14 +27,13 @@ parameters.
 from __future__ import annotations
 
 import dataclasses
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .errors import InputError
-from .model import Theta, numbers_from_dict
+from . import validate
+from .model import PARAM_RANGE, Theta, numbers_from_dict
 
 __all__ = [
     "Walker",
@@ -46,13 +45,6 @@ __all__ = [
 _FIELDS = ("m", "l", "b", "I_c", "m_H", "g")
 
 
-def _is_concrete(v) -> bool:
-    if isinstance(v, (int, float, np.floating, np.integer)):
-        return True
-    return isinstance(v, np.ndarray) and v.ndim == 0
-
-
-@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Walker:
     """Physical parameters of the two-leg walker with identical legs (SI units; a pytree).
@@ -61,7 +53,9 @@ class Walker:
       m: leg mass [kg]; l: leg length [m]; b: distance from the hip to each leg's centre of
         mass [m] (0 < b ≤ l); I_c: leg inertia about its centre of mass [kg m²] (≥ 0; 0 gives
         point-mass legs); m_H: hip point mass [kg] (≥ 0); g: gravity [m/s²].
-    Validated on construction whenever the leaves are concrete numbers.
+    Validated on construction (:func:`_validate`; traced leaves are skipped). Pytree operations
+    (jit, vmap, grad, ``jax.tree.map``) rebuild a ``Walker`` from its leaves without validation,
+    like ``model.Params``.
     """
 
     m: float
@@ -72,8 +66,7 @@ class Walker:
     g: float = 9.81
 
     def __post_init__(self):
-        if all(_is_concrete(getattr(self, f)) for f in _FIELDS):
-            _validate(self)
+        _validate(self)
 
     @property
     def a(self):
@@ -109,21 +102,58 @@ class Walker:
         return dataclasses.replace(self, **changes)
 
 
+def _walker_unflatten(_aux, leaves) -> Walker:
+    # Rebuilt without __post_init__: pytree leaves are tracers, gradients or placeholders.
+    w = object.__new__(Walker)
+    for f, v in zip(_FIELDS, leaves, strict=True):
+        object.__setattr__(w, f, v)
+    return w
+
+
+jax.tree_util.register_pytree_with_keys(
+    Walker,
+    lambda w: (tuple((jax.tree_util.GetAttrKey(f), getattr(w, f)) for f in _FIELDS), None),
+    _walker_unflatten,
+    flatten_func=lambda w: (tuple(getattr(w, f) for f in _FIELDS), None),
+)
+
+
 def _validate(w: Walker) -> None:
+    """Each field a real number (or array: a batch of plants) in ``model.PARAM_RANGE``, m, l, b,
+    g > 0 (I_c, m_H may be 0), b ≤ l and θ1 θ2 > θ3² (D(q) ≻ 0) for a scalar walker.
+
+    Traced leaves (a Walker built inside jit/vmap) are skipped; raises InputError naming the field.
+    """
+    lo, hi = PARAM_RANGE
+    vals = {}
     for f in _FIELDS:
-        v = float(getattr(w, f))
-        if not math.isfinite(v):
-            raise InputError(f"walker parameter {f} must be finite, got {v}")
-    for f in ("m", "l", "b", "g"):
-        if float(getattr(w, f)) <= 0:
-            raise InputError(f"walker parameter {f} must be positive, got {getattr(w, f)}")
-    for f in ("I_c", "m_H"):
-        if float(getattr(w, f)) < 0:
-            raise InputError(f"walker parameter {f} must be non-negative, got {getattr(w, f)}")
-    if float(w.b) > float(w.l):
+        v = getattr(w, f)
+        if validate.traced(v):
+            continue
+        zero_ok = f in ("I_c", "m_H")
+        what = (
+            f"a finite real number in [{lo:g}, {hi:g}] (SI units)"
+            + (" or 0" if zero_ok else "")
+            + (", or an array of them" if np.ndim(v) else "")
+        )
+        if isinstance(v, (list, tuple)):  # a batch of plants is an array, not a list
+            raise InputError(f"walker parameter {f} must be {what}, got {validate.show(v)}")
+        conv = validate.array(f"walker parameter {f}", v, what=what)
+        a = np.asarray(conv)
+        object.__setattr__(w, f, float(a) if a.ndim == 0 else conv)  # float32 → float64
+        if not np.all(((a >= lo) & (a <= hi)) | ((a == 0) & zero_ok)):
+            raise InputError(f"walker parameter {f} must be {what}, got {validate.show(v)}")
+        vals[f] = a
+    if len(vals) < len(_FIELDS):
+        return  # traced leaves: checked when concrete
+    shapes = {a.shape for a in vals.values() if a.ndim}
+    if len(shapes) > 1:
+        raise InputError(f"array walker parameters must share one shape, got {sorted(shapes)}")
+    if np.any(vals["b"] > vals["l"]):
         raise InputError(f"walker parameter b = {w.b} must not exceed the leg length l = {w.l}")
     th = w.to_theta()
-    if not th.theta1 * th.theta2 > th.theta3**2 * (1 + 1e-12):
+    det = np.asarray(th.theta1 * th.theta2 - th.theta3**2 * (1 + 1e-12))
+    if not np.all(det > 0):
         raise InputError(
             "walker mass matrix is singular (θ1 θ2 ≤ θ3²): give the legs inertia, a hip mass or "
             "b < l"
