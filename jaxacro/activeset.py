@@ -54,6 +54,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import lmi
+from . import validate as V
 from .errordyn import B_ERR, error_matrices
 from .errors import InputError, LMISolverError, Status
 
@@ -76,16 +77,24 @@ DEFAULT_TOL = 1e-8
 
 
 def _vertices(vertices) -> np.ndarray:
-    v = np.asarray(vertices, dtype=np.float64)
-    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 1 or not np.all(np.isfinite(v)):
-        raise InputError(f"vertices must be a finite (m, 3) array of (μ1, μ2, μ3), got {v.shape}")
-    return v
+    return np.asarray(
+        V.batch("vertices", vertices, 3, what="a finite (m, 3) array of (μ1, μ2, μ3)")
+    )
+
+
+def _seed(seed, m: int) -> np.ndarray:
+    """Working-set indices: non-empty integers in [0, m)."""
+    what = f"non-empty integer indices into the {m} vertices"
+    a = V.array("seed", seed, what=what)
+    if a.ndim != 1 or a.size == 0 or not np.all(a == np.round(a)) or a.min() < 0 or a.max() >= m:
+        raise InputError(f"seed must be {what}, got {V.show(seed)}")
+    return np.unique(a.astype(int))
 
 
 def _residuals(Q, Y, A, rhs, decay) -> np.ndarray:
     """``vertex_residuals`` for the vertex matrices A (m, 4, 4)."""
-    Q = np.asarray(Q, dtype=np.float64)
-    Y = np.asarray(Y, dtype=np.float64).reshape(4)
+    Q = np.asarray(V.matrix("Q", Q, 4, symmetric_pd=True))
+    Y = np.asarray(V.vector("Y", Y, 4))
     basis = lmi.Basis.of(Q, Y)
     L = A @ Q + (B_ERR @ Y[None])[None]
     L = L + np.swapaxes(L, -1, -2)
@@ -110,6 +119,8 @@ def vertex_residuals(Q, Y, vertices, rhs: float | None = 1.0, decay: float | Non
     Returns:
       (m,) residuals; the vertex LMI L_i ⪯ 0 holds iff r_i ≤ 0.
     """
+    rhs = V.number("rhs", rhs, none=True)
+    decay = V.number("decay", decay, none=True)
     return _residuals(Q, Y, error_matrices(_vertices(vertices)), rhs, decay)
 
 
@@ -117,6 +128,7 @@ def seed_vertices(vertices, n: int = 16) -> np.ndarray:
     """The starting working set: every ⌈m/n⌉-th vertex (the hull's vertices follow μ(t) in
     time order, so this samples the whole step) and those extreme in one of μ1, μ2, μ3."""
     v = _vertices(vertices)
+    n = V.count("n", n)
     every = np.arange(0, v.shape[0], max(1, -(-v.shape[0] // n)))
     return np.unique(np.concatenate([every, np.argmin(v, axis=0), np.argmax(v, axis=0)]))
 
@@ -324,11 +336,9 @@ def by_active_set(
     """
     t0 = time.perf_counter()
     v = _vertices(vertices)
-    if add < 1 or max_rounds < 1 or not tol >= 0:
-        raise InputError(f"add and max_rounds must be positive and tol ≥ 0, got {add}, {tol}")
-    W = seed_vertices(v) if seed is None else np.unique(np.asarray(seed, dtype=int))
-    if W.size == 0 or W.min() < 0 or W.max() >= v.shape[0]:
-        raise InputError("the seed must be non-empty indices into the vertices")
+    add, max_rounds = V.count("add", add), V.count("max_rounds", max_rounds)
+    tol, ktol = V.number("tol", tol, nonneg=True), V.number("ktol", ktol, positive=True)
+    W = seed_vertices(v) if seed is None else _seed(seed, v.shape[0])
     A = error_matrices(v)
     basis, s, prev_K, prev_W = lmi.Basis.of(*ref(A)), None, None, None
     setup = 0.0
@@ -388,8 +398,8 @@ def quadratic_min_norm(
 ) -> ActiveSetResult:
     """``lmi.quadratic_stabilisation(objective="min_norm")`` (paper (51), minimise ‖Y‖₂) by
     working set. Keyword arguments go to ``by_active_set``."""
-    if not (scale > 0 and margin > 0):
-        raise InputError("scale and margin must be positive")
+    scale = V.number("scale", scale, positive=True)
+    margin = V.number("margin", margin, positive=True)
 
     def step(A, basis, s):
         return _min_norm_pass(A, basis, s, scale, margin, solver_opts)
@@ -451,22 +461,17 @@ class ActiveSetProjector:
     ):
         t0 = time.perf_counter()
         defaults = inspect.signature(lmi.Projector).parameters
-        self.margin = float(defaults["margin"].default if margin is None else margin)
-        self.q_min = float(defaults["q_min"].default if q_min is None else q_min)
-        if not (self.margin > 0 and self.q_min > 0):
-            raise InputError(f"margin and q_min must be positive, got {self.margin}, {self.q_min}")
+        margin = defaults["margin"].default if margin is None else margin
+        q_min = defaults["q_min"].default if q_min is None else q_min
+        self.margin = V.number("margin", margin, positive=True)
+        self.q_min = V.number("q_min", q_min, positive=True)
         self.vertices = _vertices(vertices)
-        self.Q0 = np.asarray(Q0, dtype=np.float64)
-        self.Y0 = np.asarray(Y0, dtype=np.float64).reshape(4)
-        if self.Q0.shape != (4, 4) or not (
-            np.all(np.isfinite(self.Q0)) and np.all(np.isfinite(self.Y0))
-        ):
-            raise InputError("Q0 must be a finite 4×4 matrix and Y0 a finite 4-vector")
-        self.samples, self._opts, self.polish = samples, solver_opts, bool(polish)
-        self.n_seed, self.near, self.add, self.tol = int(n_seed), float(near), int(add), float(tol)
-        if self.n_seed < 1 or self.add < 1 or not self.tol >= 0:
-            raise InputError("n_seed and add must be positive and tol ≥ 0")
-        self.every_vertex = bool(every_vertex)
+        self.Q0 = np.asarray(V.matrix("Q0", Q0, 4))
+        self.Y0 = np.asarray(V.vector("Y0", Y0, 4))
+        self.samples, self._opts, self.polish = samples, solver_opts, V.flag("polish", polish)
+        self.n_seed, self.add = V.count("n_seed", n_seed), V.count("add", add)
+        self.near, self.tol = V.number("near", near, nonneg=True), V.number("tol", tol, nonneg=True)
+        self.every_vertex = V.flag("every_vertex", every_vertex)
         self.basis = lmi.Basis.of(self.Q0, self.Y0)
         d, r = self.basis
         self.K0 = np.linalg.solve(self.Q0, self.Y0)
@@ -481,9 +486,7 @@ class ActiveSetProjector:
         if seed is None:
             self.active = np.arange(m) if self.every_vertex else np.zeros(0, dtype=int)
         else:
-            self.active = np.unique(np.asarray(seed, dtype=int))
-            if self.active.size == 0 or self.active.min() < 0 or self.active.max() >= m:
-                raise InputError("the seed must be non-empty indices into the vertices")
+            self.active = _seed(seed, m)
         self._r_last = np.zeros(m)  # the seed counts as nearly active for the first target
         self._Q_last = self.Q0
         self._boundary = np.zeros(0, dtype=int)  # nearly active at the last moved answer
@@ -498,8 +501,8 @@ class ActiveSetProjector:
 
     def residuals(self, K, Q) -> np.ndarray:
         """``vertex_residuals`` of the projector's LMI at (Q, KQ), every vertex."""
-        K = np.asarray(K, dtype=np.float64).reshape(4)
-        Q = np.asarray(Q, dtype=np.float64)
+        K = np.asarray(V.vector("K", K, 4))
+        Q = np.asarray(V.matrix("Q", Q, 4))
         return _residuals(Q, K @ Q, self._A, None, self.margin)
 
     def objective(self, K_t, K, Q) -> float:
@@ -538,7 +541,7 @@ class ActiveSetProjector:
     def project(self, K_t, Q=None, force_sdp: bool = False) -> lmi.Projection:
         """``lmi.Projector.project`` for all vertices, solved on the working set; solve_s is
         the wall time of the rounds (assembly, CLARABEL, checks, polish)."""
-        K_t = np.asarray(K_t, dtype=np.float64).reshape(4)
+        K_t = np.asarray(V.vector("K_t", K_t, 4))
         if not np.all(np.isfinite(K_t)):
             raise InputError("the target gain K_t must be finite")
         if Q is not None and not force_sdp and self.lmi_slack(K_t, Q) > 0:

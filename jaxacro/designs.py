@@ -155,8 +155,7 @@ def get(name: str) -> Design:
 
 def polytope(kind: str, mu_samples) -> polytopes.Polytope:
     """The polytope ``kind`` (a key of :data:`POLYTOPES`) around the samples (n, 3)."""
-    if kind not in POLYTOPES:
-        raise InputError(f"unknown polytope {kind!r}; expected one of {', '.join(POLYTOPES)}")
+    V.choice("polytope kind", kind, POLYTOPES)
     return POLYTOPES[kind](mu_samples)
 
 
@@ -172,7 +171,7 @@ def build(name: str, mu_samples, polys: dict | None = None) -> Built:
     ``polys`` (a dict, filled on the way) shares the polytopes between designs.
     """
     d = get(name)
-    mu = np.asarray(mu_samples, dtype=np.float64)
+    mu = V.batch("mu_samples", mu_samples, 3)
     polys = {} if polys is None else polys
     if d.polytope not in polys:
         polys[d.polytope] = polytope(d.polytope, mu)
@@ -184,6 +183,8 @@ def build(name: str, mu_samples, polys: dict | None = None) -> Built:
 
 def build_all(names_: Iterable[str], mu_samples) -> dict[str, Built]:
     """:func:`build` for several designs, sharing their polytopes; name → :class:`Built`."""
+    if isinstance(names_, str):
+        raise InputError(f"names_ must be an iterable of design names, not the string {names_!r}")
     polys: dict = {}
     return {n: build(n, mu_samples, polys) for n in names_}
 
@@ -192,9 +193,8 @@ def _samples(ref_or_params: R.Reference | Params, n_samples: int) -> np.ndarray:
     ref = ref_or_params
     if isinstance(ref, Params):
         ref = R.pseudo_passive_step(ref)
-    if not isinstance(ref, R.Reference):
-        raise InputError("expected a Reference or Params")
-    return R.mu_samples(ref, n_samples)[1]
+    V.instance("ref_or_params", ref, (R.Reference, Params))
+    return R.mu_samples(ref, V.count("n_samples", n_samples, lo=2))[1]
 
 
 def gains(
@@ -204,6 +204,8 @@ def gains(
 
     Raises LMIInfeasibleError / LMISolverError when a design finds no gain.
     """
+    if isinstance(names_, str):
+        raise InputError(f"names_ must be an iterable of design names, not the string {names_!r}")
     mu = _samples(ref_or_params, n_samples)
     built = build_all(list(names_), mu)
     return {n: np.asarray(b.result.require().K, dtype=float) for n, b in built.items()}

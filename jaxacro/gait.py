@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import coords, impact, integrators
+from . import validate as V
 from .errors import ReferenceStepError, SolverError
 from .model import dynamics
 from .reference import mu_along, node_fields, pseudo_passive_step
@@ -204,11 +205,16 @@ def solve_gait(
     Raises:
       ReferenceStepError: bad a, T, degree or grid; SolverError: no convergence.
     """
-    a, T = float(a), float(T)
-    if not (isinstance(degree, int) and degree >= 1):
-        raise ReferenceStepError(f"degree of w_ref must be an integer ≥ 1, got {degree!r}")
-    if not (np.isfinite(ext) and ext >= 0):
-        raise ReferenceStepError(f"ext must be a non-negative number, got {ext}")
+    V.instance("walker", walker, Walker)
+    err = ReferenceStepError
+    a = V.number("half inter-leg angle a", a, lo=0.0, hi=np.pi / 4, open_lo=True, open_hi=True,
+                 what="a finite number in (0, π/4)", error=err)
+    T = V.number("step duration T", T, positive=True, error=err)
+    degree = V.count("degree of w_ref", degree, error=err)
+    n_steps = V.count("n_steps", n_steps, lo=16, error=err)
+    ext = V.number("ext", ext, nonneg=True, error=err)
+    tol = V.number("tol", tol, positive=True, error=err)
+    max_iter = V.count("max_iter", max_iter, error=err)
     # validates a, T and n_steps, and gives the initial velocities (the w ≡ 0 step)
     guess = pseudo_passive_step(walker, a, T, n_steps=max(min(n_steps, 128), 16))
     z = jnp.concatenate([guess.x[0, 2:], jnp.zeros(degree + 1)])
@@ -271,18 +277,27 @@ def _interp(g: Gait, t, y, dy):
     return integrators.interpolate(y, dy, g.t[1] - g.t[0], g.t[-1], t)
 
 
+def _check_gait_t(g, t) -> None:
+    """The arguments (g, t) of ``gait_state`` and friends: a Gait and a real scalar time."""
+    V.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
+    V.number("t", t)
+
+
 def gait_state(g: Gait, t):
     """x_ref(t), shape (4,), for scalar t in [0, (1 + ext) T]."""
+    _check_gait_t(g, t)
     return _interp(g, t, g.x, g.dx)
 
 
 def gait_xi(g: Gait, t):
     """ξ_ref(t), shape (4,), for scalar t in [0, (1 + ext) T]."""
+    _check_gait_t(g, t)
     return _interp(g, t, g.xi, g.dxi)
 
 
 def gait_torque(g: Gait, t):
     """τ_ref(t) = (w_ref(t) − β)/α at x_ref(t)."""
+    _check_gait_t(g, t)
     return reference_torque_of(g.walker, gait_state(g, t), w_ref(g.w_coeffs, t))
 
 
@@ -294,11 +309,13 @@ def mu_samples(g: Gait, n: int = 279):
     Returns:
       (t, mu): numpy arrays of shape (n,) and (n, 3) (``jaxacro.reference.mu_along``).
     """
+    V.instance("g", g, Gait)
     return mu_along(g.walker, lambda t: gait_state(g, t), g.T, n)
 
 
 def step_index(g: Gait) -> int:
     """Index of the node t = T."""
+    V.instance("g", g, Gait)
     return g.n_step
 
 
@@ -314,6 +331,7 @@ def diagnostics(g: Gait) -> dict:
     """
     from .model import energy
 
+    V.instance("g", g, Gait)
     w = g.walker
     n = step_index(g)
     xs, ts = g.x[: n + 1], g.t[: n + 1]

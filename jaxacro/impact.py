@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from . import integrators
+from . import validate as V
 from .walker import Walker, positions
 
 __all__ = [
@@ -57,6 +58,8 @@ def extended_mass_matrix(w: Walker, q):
     J_i = ∂(COM of body i)/∂q_e (legs m, hip m_H), j_k = ∂(angle of leg k)/∂q_e. Its upper-left
     2×2 block is D(q) of the pinned model (a test).
     """
+    V.instance("w", w, Walker)
+    q = V.vector("q", q, 2)
     qe = jnp.concatenate([q, jnp.zeros(2, dtype=jnp.result_type(q, float))])
     J, j = jax.jacfwd(lambda z: _bodies(w, z))(qe)  # (3, 2, 4), (2, 4)
     masses = jnp.stack([w.m, w.m_H, w.m]).astype(J.dtype)
@@ -66,6 +69,8 @@ def extended_mass_matrix(w: Walker, q):
 
 def swing_foot_jacobian(w: Walker, q):
     """E = ∂(swing foot)/∂q_e, shape (2, 4)."""
+    V.instance("w", w, Walker)
+    q = V.vector("q", q, 2)
     qe = jnp.concatenate([q, jnp.zeros(2, dtype=jnp.result_type(q, float))])
     return jax.jacfwd(lambda z: positions(w, z[:2], foot=z[2:])["swing_foot"])(qe)
 
@@ -97,6 +102,8 @@ def impact_full(w: Walker, x_minus) -> Impact:
 
     Solves [[D_e, −Eᵀ], [E, 0]] (q̇_e⁺, F) = (D_e q̇_e⁻, 0), then relabels.
     """
+    V.instance("w", w, Walker)
+    x_minus = V.vector("x_minus", x_minus, 4)
     q, dq = x_minus[:2], x_minus[2:]
     De = extended_mass_matrix(w, q)
     E = swing_foot_jacobian(w, q)
@@ -116,11 +123,13 @@ def impact(w: Walker, x_minus):
 
 def swing_height(w: Walker, q):
     """y_sw(q) = l cos q1 + l cos(q1 + q2), the swing foot's height above the stance foot."""
+    V.instance("w", w, Walker)
     return w.l * (jnp.cos(q[0]) + jnp.cos(q[0] + q[1]))
 
 
 def swing_ahead(w: Walker, q):
     """x_sw(q) = l sin q1 + l sin(q1 + q2): positive once the swing foot has passed mid-step."""
+    V.instance("w", w, Walker)
     return w.l * (jnp.sin(q[0]) + jnp.sin(q[0] + q[1]))
 
 
@@ -143,6 +152,9 @@ def locate_touchdown(w, x0, f0, x1, f1, t0, h, newton_iters: int = 8):
     Returns:
       (t_c, x(t_c)) on the interpolant.
     """
+    V.instance("w", w, Walker)
+    V.number("h", h, positive=True)
+    newton_iters = V.count("newton_iters", newton_iters, lo=0)
 
     def state_at(t):
         return integrators.hermite(x0, f0, x1, f1, h, (t - t0) / h)

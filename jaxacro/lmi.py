@@ -44,7 +44,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from .errordyn import B_ERR, error_matrices
-from .errors import InputError, LMIError, LMIInfeasibleError, LMISolverError, Status
+from . import validate as V
+from .errors import InputError, LMIError, LMIInfeasibleError, LMISolverError, SolverError, Status
 
 __all__ = [
     "CLARABEL_OPTS",
@@ -231,13 +232,12 @@ def _solve(problem: cp.Problem, solver_opts: dict | None) -> tuple[Status, str]:
 
 
 def _vertex_matrices(vertices) -> np.ndarray:
-    v = np.asarray(vertices, dtype=np.float64)
+    what = "a finite real array of shape (m, 3) of (μ1, μ2, μ3) (or one vertex (3,))"
+    v = V.array("vertices", vertices, what=what)
     if v.ndim == 1:
         v = v[None]
     if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 1:
-        raise InputError(f"vertices must have shape (m, 3) of (μ1, μ2, μ3), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise InputError("vertices contain non-finite values")
+        raise InputError(f"vertices must be {what}, got {V.show(vertices)}")
     return error_matrices(v)
 
 
@@ -247,9 +247,13 @@ def lqr(A, wx=None, wu=1.0):
     The independent reference of the H2 design: for one vertex, the H2 LMI optimum is
     K = −W_u⁻¹ BᵀP with AᵀP + PA − P B W_u⁻¹ Bᵀ P + W_x = 0.
     """
-    wx = np.eye(4) if wx is None else np.asarray(wx, dtype=np.float64)
-    r = np.atleast_2d(np.asarray(wu, dtype=np.float64))
-    P = sla.solve_continuous_are(A, B_ERR, wx, r)
+    A = V.matrix("A", A, 4)
+    wx, wu = _h2_weights(wx, wu)
+    r = np.atleast_2d(wu)
+    try:
+        P = sla.solve_continuous_are(A, B_ERR, wx, r)
+    except (ValueError, np.linalg.LinAlgError) as err:
+        raise SolverError(f"lqr: the Riccati equation has no stabilising solution ({err})") from None
     K = -np.linalg.solve(r, B_ERR.T @ P)
     return K[0], P
 
@@ -261,9 +265,9 @@ def _initial_scaling(A_all, wx, wu):
         Acl = A_all.mean(axis=0) + B_ERR @ K0[None]
         Q0 = sla.solve_continuous_lyapunov(Acl, -np.eye(4))
         if not np.all(np.isfinite(Q0)) or np.min(np.linalg.eigvalsh(Q0)) <= 0:
-            raise ValueError
+            raise np.linalg.LinAlgError("not positive definite")
         return Q0, K0 @ Q0
-    except (ValueError, np.linalg.LinAlgError):
+    except (ValueError, np.linalg.LinAlgError, SolverError):
         return np.eye(4), np.ones(4)
 
 
@@ -279,6 +283,10 @@ def _design(
 ) -> LMIResult:
     """Scaled solve, iterated: ``build(A_all, basis, s)`` → (problem, Qt, Yh, objective_fn)."""
     t0 = time.perf_counter()
+    max_passes = V.count("max_passes", max_passes)
+    ktol = V.number("ktol", ktol, positive=True)
+    if solver_opts is not None and not isinstance(solver_opts, dict):
+        V.instance("solver_opts", solver_opts, dict, "a dict of CLARABEL settings or None")
     A_all = _vertex_matrices(vertices)
     basis = Basis.of(*q_y_ref(A_all))
     s = None
@@ -378,12 +386,11 @@ def h2(
 
 def _h2_weights(wx, wu) -> tuple[np.ndarray, float]:
     """The H2 weights checked: W_x (default I4) symmetric positive semidefinite 4×4, W_u > 0."""
-    wx = np.eye(4) if wx is None else np.asarray(wx, dtype=np.float64)
-    if wx.shape != (4, 4) or not np.allclose(wx, wx.T) or np.min(np.linalg.eigvalsh(wx)) < 0:
-        raise InputError("wx must be a symmetric positive semidefinite 4×4 matrix")
-    if not wu > 0:
-        raise InputError("wu must be positive")
-    return wx, float(wu)
+    what = "a symmetric positive semidefinite 4×4 matrix or None (I4)"
+    wx = np.eye(4) if wx is None else np.asarray(V.matrix("wx", wx, 4, what=what))
+    if not np.allclose(wx, wx.T) or np.min(np.linalg.eigvalsh(wx)) < 0:
+        raise InputError(f"wx must be {what}, got {V.show(wx)}")
+    return wx, V.number("wu", wu, positive=True)
 
 
 def _h2_objective(wx, wu):
@@ -413,10 +420,9 @@ def quadratic_stabilisation(
     large gains); ``"min_norm"`` (deterministic) minimises ‖Y‖₂, which bounds
     ‖K‖₂ ≤ ‖Y‖₂ ‖Q⁻¹‖₂ ≤ ‖Y‖₂ / scale.
     """
-    if objective not in ("min_norm", "feasibility"):
-        raise InputError("objective must be 'min_norm' or 'feasibility'")
-    if not (scale > 0 and margin > 0):
-        raise InputError("scale and margin must be positive")
+    V.choice("objective", objective, ("min_norm", "feasibility"))
+    scale = V.number("scale", scale, positive=True)
+    margin = V.number("margin", margin, positive=True)
 
     def build(A_all, basis, s):
         d, r = basis
@@ -474,17 +480,9 @@ class Certificate(NamedTuple):
 
 
 def _real_array(name: str, v, shape: tuple) -> np.ndarray:
-    try:
-        a = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be a real array of shape {shape}") from None
-    if shape == (4,) and a.shape == (1, 4):
-        a = a[0]  # a row gain u = K e
-    if a.shape != shape:
-        raise InputError(f"{name} must have shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"{name} contains non-finite values")
-    return a
+    if shape == (4,) and np.shape(v) == (1, 4) and not isinstance(v, str):
+        v = np.asarray(v)[0]  # a row gain u = K e
+    return np.asarray(V.array(name, v, shape))
 
 
 def _certify_inputs(K, Q, P):
@@ -555,7 +553,8 @@ def lyapunov_for_gain(K, vertices, samples=None, max_passes: int = 4, solver_opt
     For checking a gain that came without a Q (e.g. a tuned one). The answer is returned only
     if :func:`certify` (which does not trust the solve) accepts it on the vertices (and samples).
     """
-    K = np.asarray(K, dtype=np.float64).reshape(4)
+    K = _real_array("K", K, (4,))
+    max_passes = V.count("max_passes", max_passes)
     A_all = _vertex_matrices(vertices)
     Acl = A_all + B_ERR @ K[None]
     basis = Basis.unit()
@@ -600,8 +599,10 @@ def polish_h2(res: LMIResult, vertices, wx=None, wu: float = 1.0, gap_rel: float
     import jax
     import jax.numpy as jnp
 
+    V.instance("res", res, LMIResult)
     res.require()
-    wx = np.eye(4) if wx is None else np.asarray(wx, dtype=np.float64)
+    wx, wu = _h2_weights(wx, wu)
+    gap_rel = V.number("gap_rel", gap_rel, positive=True)
     t0 = time.perf_counter()
     A_all = _vertex_matrices(vertices)
     basis = Basis.of(res.Q, res.Y)
@@ -908,17 +909,13 @@ class Projector:
     ):
         A_all = _vertex_matrices(vertices)
         self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-        if not margin > 0:
-            raise InputError(f"margin must be positive, got {margin}")
-        if not q_min > 0:
-            raise InputError(f"q_min must be positive, got {q_min}")
+        margin = V.number("margin", margin, positive=True)
+        q_min = V.number("q_min", q_min, positive=True)
         self.margin, self.q_min = float(margin), float(q_min)
         self.samples = samples
         self._opts = solver_opts
-        Q0 = np.asarray(Q0, dtype=np.float64)
-        Y0 = np.asarray(Y0, dtype=np.float64).reshape(4)
-        if Q0.shape != (4, 4) or not np.all(np.isfinite(Q0)) or not np.all(np.isfinite(Y0)):
-            raise InputError("Q0 must be a finite 4×4 matrix and Y0 a finite 4-vector")
+        Q0 = np.asarray(V.matrix("Q0", Q0, 4))
+        Y0 = _real_array("Y0", Y0, (4,))
         self.K0 = np.linalg.solve(Q0, Y0)
         self.basis = Basis.of(Q0, Y0)
         self._A = A_all
@@ -954,7 +951,7 @@ class Projector:
     def lmi_slack(self, K, Q) -> float:
         """−max_i λ_max(P^{-½}(A_clᵀP + PA_cl + γP)P^{-½}) with P = Q⁻¹ and A_cl = A_i + BK,
         computed in the scaled basis: ≥ 0 iff (Q, KQ) satisfies the projection's vertex LMIs."""
-        K = np.asarray(K, dtype=np.float64).reshape(4)
+        K = _real_array("K", K, (4,))
         Qt, _ = self.basis.to_scaled(Q, np.zeros(4))
         At = self.basis.similar(self._A + B_ERR @ K[None])  # T⁻¹ A_cl T
         L = At @ Qt
@@ -970,7 +967,7 @@ class Projector:
         scale of Q), so the vertex LMIs alone cannot vouch for the target. Raises
         :class:`LMIInfeasibleError` / :class:`LMISolverError` if the SDP fails.
         """
-        K_t = np.asarray(K_t, dtype=np.float64).reshape(4)
+        K_t = _real_array("K_t", K_t, (4,))
         if not np.all(np.isfinite(K_t)):
             raise InputError("the target gain K_t must be finite")
         skip = Q is not None and not force_sdp and not self.has_extra
@@ -1002,7 +999,7 @@ class Projector:
         does not lower the objective. Not with extra constraints."""
         if self.has_extra:
             raise InputError("refine is for the projection without extra constraints")
-        K_t = np.asarray(K_t, dtype=np.float64).reshape(4)
+        K_t = _real_array("K_t", K_t, (4,))
         if p.distance <= POLISH_BELOW:
             return p
         d, r = self.basis

@@ -39,6 +39,8 @@ import numpy as np
 
 from . import coords, errordyn, impact, integrators
 from .gait import Gait, gait_state, reference_field, reference_torque_of, step_index, w_ref
+from . import validate as V
+from .errors import SolverError
 from .model import dynamics
 
 __all__ = [
@@ -59,6 +61,8 @@ def closed_loop_field(g: Gait, K):
 
     τ = (w_ref(t) + K (T(x) − T(x_ref)) − β(x))/α(x); the reference follows τ_ref of the gait.
     """
+    V.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
+    K = V.vector("K", K, 4)
     w = g.walker
     ref = reference_field(w, g.w_coeffs)
     K = jnp.asarray(K, dtype=g.x0.dtype)
@@ -70,6 +74,13 @@ def closed_loop_field(g: Gait, K):
         return dynamics(w, x, tau), ref(xr, t)
 
     return field
+
+
+def _check(g, K, n_steps):
+    """(g, K, n_steps) of the return map checked (InputError naming the argument); n_steps."""
+    V.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
+    V.vector("K", K, 4)
+    return V.count("n_steps", n_steps, lo=2, none=True)
 
 
 def return_map(g: Gait, K, x_plus, n_steps: int | None = None, newton_iters: int = 8):
@@ -86,6 +97,8 @@ def return_map(g: Gait, K, x_plus, n_steps: int | None = None, newton_iters: int
     Returns:
       (x_next (4,), t_c); both NaN when there is no touchdown before 1.5 T.
     """
+    n_steps, newton_iters = _check(g, K, n_steps), V.count("newton_iters", newton_iters, lo=0)
+    x_plus = V.vector("x_plus", x_plus, 4)
     w = g.walker
     n = step_index(g) if n_steps is None else int(n_steps)
     n_total = n + (n + 1) // 2
@@ -125,11 +138,13 @@ def _map_batch(g, K, xs, n_steps):
 
 def jacobian_autodiff(g: Gait, K, n_steps: int | None = None):
     """∂P/∂x⁺ at x_ref(0) by ``jax.jacfwd`` through the hybrid step, shape (4, 4)."""
+    n_steps = _check(g, K, n_steps)
     return np.asarray(_jac_autodiff(g, jnp.asarray(K, dtype=g.x0.dtype), n_steps))
 
 
 def jacobian_fd(g: Gait, K, eps: float = 1e-6, n_steps: int | None = None):
     """∂P/∂x⁺ at x_ref(0) by central differences with step eps, shape (4, 4)."""
+    n_steps, eps = _check(g, K, n_steps), V.number("eps", eps, positive=True)
     d = eps * jnp.eye(4, dtype=g.x0.dtype)
     xs = jnp.concatenate([g.x0[None, :] + d, g.x0[None, :] - d])
     out = _map_batch(g, jnp.asarray(K, dtype=g.x0.dtype), xs, n_steps)
@@ -138,11 +153,14 @@ def jacobian_fd(g: Gait, K, eps: float = 1e-6, n_steps: int | None = None):
 
 def xi_jacobian(g: Gait, x):
     """DT(x) = ∂ξ/∂x, shape (4, 4)."""
+    V.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
+    x = V.vector("x", x, 4)
     return jax.jacfwd(lambda z: coords.to_xi(g.walker, z))(x)
 
 
 def jacobian_linear(g: Gait, K, n_steps: int | None = None):
     """M = Ξ Φ(T, 0) in ξ-error coordinates (docs/walking.md §6), shape (4, 4); see ``_linear``."""
+    n_steps = _check(g, K, n_steps)
     return np.asarray(_linear(g, jnp.asarray(K, dtype=g.x0.dtype), n_steps))
 
 
@@ -182,7 +200,7 @@ def _linear(g: Gait, K, n_steps: int | None = None):
 
 def spectrum(M):
     """(ρ, eigenvalues sorted by decreasing modulus) of a square matrix."""
-    ev = np.linalg.eigvals(np.asarray(M))
+    ev = np.linalg.eigvals(V.matrix("M", M))
     ev = ev[np.argsort(-np.abs(ev), kind="stable")]
     return float(np.max(np.abs(ev))), ev
 
@@ -204,11 +222,22 @@ class PoincareResult(NamedTuple):
 
 
 def poincare(g: Gait, K, n_steps: int | None = None, eps: float = 1e-6) -> PoincareResult:
-    """ρ and the eigenvalues of the return map at the gait, three ways (docs/walking.md §6)."""
+    """ρ and the eigenvalues of the return map at the gait, three ways (docs/walking.md §6).
+
+    Raises InputError for a bad argument, SolverError when a Jacobian is not finite (no
+    touchdown before 1.5 T from a neighbour of x_ref(0): the map is not defined there).
+    """
+    n_steps, eps = _check(g, K, n_steps), V.number("eps", eps, positive=True)
     DT = np.asarray(xi_jacobian(g, g.x0))
     DTi = np.linalg.inv(DT)
     Ma = DT @ jacobian_autodiff(g, K, n_steps) @ DTi
     Mf = DT @ jacobian_fd(g, K, eps, n_steps) @ DTi
     Ml = jacobian_linear(g, K, n_steps)
+    for what, M in (("autodiff", Ma), ("finite-difference", Mf), ("linearised", Ml)):
+        if not np.all(np.isfinite(M)):
+            raise SolverError(
+                f"the {what} return-map Jacobian is not finite (K = {np.asarray(K).tolist()}): "
+                "no touchdown before 1.5 T near x_ref(0); try another gain or more steps"
+            )
     ra, ev = spectrum(Ma)
     return PoincareResult(Ma, Mf, Ml, ra, spectrum(Mf)[0], spectrum(Ml)[0], ev)

@@ -23,6 +23,7 @@ import itertools
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
+from . import validate as V
 from .errors import PolytopeError
 
 __all__ = [
@@ -67,11 +68,10 @@ class Polytope:
 
 
 def _check_samples(mu_samples) -> np.ndarray:
-    m = np.asarray(mu_samples, dtype=np.float64)
-    if m.ndim != 2 or m.shape[1] != 3 or m.shape[0] < 4:
-        raise PolytopeError(f"mu_samples must have shape (n >= 4, 3), got {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise PolytopeError("mu_samples contains non-finite values")
+    what = "a finite real array of shape (n ≥ 4, 3)"
+    m = np.asarray(V.batch("mu_samples", mu_samples, 3, what=what, error=PolytopeError))
+    if m.shape[0] < 4:
+        raise PolytopeError(f"mu_samples must be {what}, got {V.show(mu_samples)}")
     return m
 
 
@@ -98,9 +98,15 @@ def contains(vertices, points, rtol: float = 1e-10) -> np.ndarray:
     Uses the facet inequalities of the qhull hull of the vertices. Args: vertices (m, 3),
     points (n, 3). Returns a bool array (n,).
     """
-    v = np.asarray(vertices, dtype=np.float64)
-    p = np.atleast_2d(np.asarray(points, dtype=np.float64))
-    h = ConvexHull(v)
+    v = _check_samples(vertices)
+    p = np.atleast_2d(V.array("points", points, error=PolytopeError))
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise PolytopeError(f"points must have shape (3,) or (n, 3), got {V.show(points)}")
+    rtol = V.number("rtol", rtol, nonneg=True, error=PolytopeError)
+    try:
+        h = ConvexHull(v)
+    except QhullError as err:
+        raise PolytopeError(f"vertices span no 3-D hull: {err}") from None
     eq = h.equations  # unit outward normals n·x + c <= 0 inside
     scale = max(1.0, float(np.max(np.abs(v))))
     return np.all(p @ eq[:, :3].T + eq[:, 3] <= rtol * scale, axis=1)
@@ -158,11 +164,12 @@ def prism(
     :data:`PAPER_PRISM_HALF_WIDTH`); check them with :func:`contains`.
     """
     m = _check_samples(mu_samples)
+    V.flag("normalised", normalised)
+    rel_tol = V.number("rel_tol", rel_tol, positive=True, error=PolytopeError)
+    max_iter = V.count("max_iter", max_iter, error=PolytopeError)
     _check_full_rank(m, "prism")
     if half_width is not None:
-        h = float(half_width)
-        if not (np.isfinite(h) and h > 0):
-            raise PolytopeError(f"half_width must be a positive number, got {half_width!r}")
+        h = V.number("half_width", half_width, positive=True, error=PolytopeError)
         v = _prism_vertices(m, h, normalised)
         try:
             n_facets = _n_facets(ConvexHull(v))
@@ -174,7 +181,7 @@ def prism(
     def ok(h):
         try:
             return bool(np.all(contains(_prism_vertices(m, h, normalised), m)))
-        except QhullError:
+        except (QhullError, PolytopeError):
             return False
 
     hi = span

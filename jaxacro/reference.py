@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import coords, errordyn, integrators
+from . import validate as V
 from .errors import ReferenceStepError
 from .model import DEFAULT_PARAMS, Params, dynamics
 
@@ -102,13 +103,17 @@ def _initial_state(p: Params, a, T, sigma0):
     return jnp.concatenate([q0, dq0])
 
 
-def _validate_step(p: Params, a: float, T: float, n_steps: int) -> None:
-    if not (np.isfinite(a) and 0 < a < np.pi / 4):
-        raise ReferenceStepError(f"half inter-leg angle a must lie in (0, π/4), got {a}")
-    if not (np.isfinite(T) and T > 0):
-        raise ReferenceStepError(f"step duration T must be positive, got {T}")
-    if n_steps < 16:
-        raise ReferenceStepError(f"n_steps must be at least 16, got {n_steps}")
+def _validate_step(p: Params, a, T, n_steps) -> tuple[float, float, int]:
+    """(a, T, n_steps) checked (ReferenceStepError naming the argument), then the step's two
+    configurations: inside Lemma 2.1's region and not singular."""
+    if not (isinstance(p, Params) or hasattr(p, "to_theta")):
+        V.instance("params", p, Params, "a model.Params (or a walker.Walker)")
+    err = ReferenceStepError
+    a = V.number("half inter-leg angle a", a, lo=0.0, hi=np.pi / 4, open_lo=True, open_hi=True,
+                 what="a finite number in (0, π/4)", error=err)
+    T = V.number("step duration T", T, positive=True, what="positive (a finite number > 0)",
+                 error=err)
+    n_steps = V.count("n_steps", n_steps, lo=16, error=err)
     for q in ((-a, np.pi + 2 * a), (a, np.pi - 2 * a)):
         q = jnp.asarray(q)
         if not bool(coords.in_lemma_region(q)):
@@ -119,6 +124,7 @@ def _validate_step(p: Params, a: float, T: float, n_steps: int) -> None:
             raise ReferenceStepError(
                 f"step configuration q = {tuple(map(float, q))} is singular (s(q) = 0)"
             )
+    return a, T, n_steps
 
 
 def pseudo_passive_step(
@@ -143,8 +149,9 @@ def pseudo_passive_step(
     Raises:
       ReferenceStepError: bad a or T, a singular or out-of-region configuration, or no convergence.
     """
-    a, T = float(a), float(T)
-    _validate_step(params, a, T, n_steps)
+    a, T, n_steps = _validate_step(params, a, T, n_steps)
+    tol = V.number("tol", tol, positive=True, error=ReferenceStepError)
+    max_iter = V.count("max_iter", max_iter, error=ReferenceStepError)
     p = params
     p_target = float(coords.p_of_q(p, jnp.array([a, np.pi - 2 * a])))
 
@@ -217,8 +224,7 @@ def mu_along(p, state, T: float, n: int = 279):
     Returns:
       (t, mu): numpy arrays of shape (n,) and (n, 3).
     """
-    if n < 2:
-        raise ValueError(f"need at least 2 samples of μ(t), got {n}")
+    n = V.count("n (samples of μ(t))", n, lo=2)
     ts = jnp.linspace(0.0, T, n)
     xs = jax.vmap(state)(ts)
     mus = jax.vmap(lambda x: errordyn.mu(p, x))(xs)
@@ -232,11 +238,15 @@ def _hermite(ref: Reference, t, y, dy):
 
 def reference_state(ref: Reference, t):
     """x_ref(t), shape (4,), for scalar t in [0, T] (cubic Hermite between nodes)."""
+    V.instance("ref", ref, Reference)
+    V.number("t", t)
     return _hermite(ref, t, ref.x, ref.dx)
 
 
 def reference_xi(ref: Reference, t):
     """ξ_ref(t), shape (4,), for scalar t in [0, T] (cubic Hermite between nodes)."""
+    V.instance("ref", ref, Reference)
+    V.number("t", t)
     return _hermite(ref, t, ref.xi, ref.dxi)
 
 
@@ -251,4 +261,5 @@ def mu_samples(ref: Reference, n: int = 279):
     Returns:
       (t, mu): numpy arrays of shape (n,) and (n, 3) (:func:`mu_along`).
     """
+    V.instance("ref", ref, Reference)
     return mu_along(ref.params, lambda t: reference_state(ref, t), ref.T, n)

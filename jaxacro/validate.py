@@ -72,8 +72,8 @@ def show(v) -> str:
     return f"{type(v).__name__} {text}"
 
 
-def _refuse(name: str, v, allowed: str):
-    raise InputError(f"{name} must be {allowed}, got {show(v)}")
+def _refuse(name: str, v, allowed: str, error: type[InputError] = InputError):
+    raise error(f"{name} must be {allowed}, got {show(v)}")
 
 
 def _real_kind(v) -> str | None:
@@ -117,6 +117,7 @@ def number(
     finite: bool = True,
     none: bool = False,
     what: str = "",
+    error: type[InputError] = InputError,
 ):
     """A real scalar ``v`` (Python, numpy or JAX number, or a 0-d array) as a Python float.
 
@@ -126,6 +127,7 @@ def number(
       finite: refuse NaN and ±inf (an infinite bound is allowed with finite=False).
       none: None is allowed and returned as is.
       what: words for the message's "what is allowed" (default: built from the bounds).
+      error: the InputError subclass to raise (e.g. ``ReferenceStepError``).
     Returns:
       ``float(v)``; v itself when it is traced (only its shape is checked) or None.
     Raises:
@@ -139,16 +141,16 @@ def number(
         allowed += " or None"
     if traced(v):
         if jnp.ndim(v) != 0:
-            _refuse(name, v, allowed + " (a scalar)")
+            _refuse(name, v, allowed + " (a scalar)", error)
         return v
     if _real_kind(v) is None or np.ndim(v) != 0:
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     try:
         f = float(v)
     except OverflowError:
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     if math.isnan(f) or (finite and not math.isfinite(f)):
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     ok = (
         (not positive or f > 0)
         and (not nonneg or f >= 0)
@@ -156,11 +158,19 @@ def number(
         and (hi is None or (f < hi if open_hi else f <= hi))
     )
     if not ok:
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     return f
 
 
-def count(name: str, v, *, lo: int = 1, hi: int | None = None, none: bool = False):
+def count(
+    name: str,
+    v,
+    *,
+    lo: int = 1,
+    hi: int | None = None,
+    none: bool = False,
+    error: type[InputError] = InputError,
+):
     """An integer ``v`` ≥ lo (≤ hi): Python int, numpy integer or 0-d integer array, as an int.
 
     Floats are refused even when integral (a count is not a measurement); so are bools. Traced
@@ -172,10 +182,10 @@ def count(name: str, v, *, lo: int = 1, hi: int | None = None, none: bool = Fals
     if none:
         allowed += " or None"
     if traced(v) or _real_kind(v) != "i" or np.ndim(v) != 0:
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     i = int(v)
     if i < lo or (hi is not None and i > hi):
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     return i
 
 
@@ -192,6 +202,7 @@ def array(
     *,
     finite: bool = True,
     what: str = "",
+    error: type[InputError] = InputError,
 ):
     """A real array (a list, numpy or JAX array; ints and float32 become float64) of ``shape``.
 
@@ -200,6 +211,7 @@ def array(
         batches); None: any shape.
       finite: refuse NaN and ±inf entries.
       what: the words for the message (default: "a real array of shape ...").
+      error: the InputError subclass to raise (e.g. ``PolytopeError``).
     Returns:
       A float64 array: a JAX array stays a JAX array, anything else becomes numpy; a traced
       value is returned as is after the shape check.
@@ -216,30 +228,31 @@ def array(
 
     if traced(v):
         if _real_kind(v) is None or not shape_ok(jnp.shape(v)):
-            _refuse(name, v, allowed)
+            _refuse(name, v, allowed, error)
         return v
     if isinstance(v, jax.Array):
         if _real_kind(v) is None:
-            _refuse(name, v, allowed)
+            _refuse(name, v, allowed, error)
         a = v if v.dtype == jnp.float64 else v.astype(jnp.float64)
         if not shape_ok(a.shape):
-            _refuse(name, v, allowed)
-        if finite and not bool(jnp.all(jnp.isfinite(a))):
-            _refuse(name, v, allowed)
+            _refuse(name, v, allowed, error)
+        # on the host (zero-copy on the CPU): no kernel launch for the check
+        if finite and not np.all(np.isfinite(np.asarray(a))):
+            _refuse(name, v, allowed, error)
         return a
     if isinstance(v, (str, bytes, bool, np.bool_)) or v is None:
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     try:
         raw = np.asarray(v)
     except (TypeError, ValueError, OverflowError):  # ragged lists and the like
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     if raw.dtype.kind not in "iuf":
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     a = raw.astype(np.float64)
     if not shape_ok(a.shape):
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     if finite and not np.all(np.isfinite(a)):
-        _refuse(name, v, allowed)
+        _refuse(name, v, allowed, error)
     return a
 
 

@@ -23,12 +23,15 @@ trajectory; batch with ``jax.vmap`` or ``walk_batch``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from . import coords, impact, integrators
+from . import validate as V
+from .errors import InputError
 from .fastmath import kernel_jit
 from .gait import Gait, gait_state, gait_xi, reference_torque_of, w_ref
 from .model import dynamics
@@ -80,6 +83,14 @@ class WalkConfig:
     t_max: float = 1.5
     s_min: float = 1e-3
     record_nodes: bool = False
+
+    def __post_init__(self):
+        set_ = functools.partial(object.__setattr__, self)
+        set_("n_per_step", V.count("n_per_step", self.n_per_step))
+        set_("max_steps", V.count("max_steps", self.max_steps))
+        set_("t_max", V.number("t_max", self.t_max, lo=1.0, open_lo=True))
+        set_("s_min", V.number("s_min", self.s_min, nonneg=True))
+        set_("record_nodes", V.flag("record_nodes", self.record_nodes))
 
 
 class Flags(NamedTuple):
@@ -136,6 +147,10 @@ class WalkResult(NamedTuple):
 
 def controller_torque(g: Gait, K, x, t, u_max):
     """τ = sat((w_ref(t) + K (T(x) − ξ_ref(t)) − β)/α), u_max = inf for no saturation."""
+    V.instance("g", g, Gait)
+    K, x = V.vector("K", K, 4), V.vector("x", x, 4)
+    V.number("t", t)
+    V.number("u_max", u_max, positive=True, finite=False)
     e = coords.to_xi(g.walker, x) - gait_xi(g, t)
     tau = reference_torque_of(g.walker, x, w_ref(g.w_coeffs, t) + K @ e)
     return jnp.clip(tau, -u_max, u_max)
@@ -207,7 +222,18 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
     return x_next, t_c, peak, scuff, F, ok, status, rec
 
 
-@kernel_jit(static_argnames=("cfg",))
+def _check(g, K, x0, u_max, cfg, plant, x0_name="x0"):
+    """The arguments of ``walk`` / ``walk_batch`` checked (the validation layer; traced values
+    pass): InputError naming the argument."""
+    V.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
+    V.instance("cfg", cfg, WalkConfig)
+    if plant is not None:
+        V.instance(x0_name.replace("x0s", "plants").replace("x0", "plant"), plant, Walker)
+    K = V.vector("K", K, 4)
+    x0 = V.batch(x0_name, x0) if x0_name == "x0s" else V.vector(x0_name, x0, 4)
+    return K, x0, V.number("u_max", u_max, positive=True, none=True)
+
+
 def walk(
     g: Gait, K, x0, u_max=None, cfg: WalkConfig = WalkConfig(), plant: Walker | None = None
 ) -> WalkResult:
@@ -221,7 +247,15 @@ def walk(
         controller's model ``g.walker`` (model mismatch); None: ``g.walker``.
     Returns:
       :class:`WalkResult`.
+    Raises:
+      InputError for a bad argument (docs/errors.md); traced arguments are not checked.
     """
+    K, x0, u_max = _check(g, K, x0, u_max, cfg, plant)
+    return _walk(g, K, x0, u_max, cfg, plant)
+
+
+@kernel_jit(static_argnames=("cfg",))
+def _walk(g: Gait, K, x0, u_max, cfg: WalkConfig, plant: Walker | None) -> WalkResult:
     x0 = jnp.asarray(x0, dtype=g.x0.dtype)
     plant = g.walker if plant is None else plant
     K = jnp.asarray(K, dtype=g.x0.dtype)
@@ -262,15 +296,26 @@ def walk(
     )
 
 
-@kernel_jit(static_argnames=("cfg",))
 def walk_batch(
     g: Gait, K, x0s, u_max=None, cfg: WalkConfig = WalkConfig(), plants: Walker | None = None
 ) -> WalkResult:
     """``walk`` vmapped over initial states x0s (B, 4) and, if given, over plants (a Walker
     whose leaves have shape (B,): one perturbed plant per trajectory; scalar leaves: one plant
-    for all)."""
+    for all). InputError for a bad argument, as ``walk``."""
+    K, x0s, u_max = _check(g, K, x0s, u_max, cfg, plants, "x0s")
+    if plants is not None and not V.traced(x0s):
+        shapes = {jnp.shape(v) for v in jax.tree_util.tree_leaves(plants)} - {()}
+        if shapes - {(x0s.shape[0],)}:
+            raise InputError(
+                f"plants' array leaves must have shape ({x0s.shape[0]},) like x0s, got {shapes}"
+            )
+    return _walk_batch(g, K, x0s, u_max, cfg, plants)
+
+
+@kernel_jit(static_argnames=("cfg",))
+def _walk_batch(g: Gait, K, x0s, u_max, cfg: WalkConfig, plants: Walker | None) -> WalkResult:
     if plants is None:
-        return jax.vmap(lambda x: walk(g, K, x, u_max, cfg))(x0s)
+        return jax.vmap(lambda x: _walk(g, K, x, u_max, cfg, None))(x0s)
     if all(jnp.ndim(v) == 0 for v in jax.tree_util.tree_leaves(plants)):
-        return jax.vmap(lambda x: walk(g, K, x, u_max, cfg, plants))(x0s)
-    return jax.vmap(lambda x, p: walk(g, K, x, u_max, cfg, p))(x0s, plants)
+        return jax.vmap(lambda x: _walk(g, K, x, u_max, cfg, plants))(x0s)
+    return jax.vmap(lambda x, p: _walk(g, K, x, u_max, cfg, p))(x0s, plants)

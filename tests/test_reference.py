@@ -112,7 +112,7 @@ def test_error_matrices_and_controllability():
 
 @pytest.mark.parametrize(
     "kwargs, message",
-    [({"a": -0.1}, "a must lie"), ({"a": 1.0}, "a must lie"), ({"T": 0.0}, "T must be positive")],
+    [({"a": -0.1}, "a must be"), ({"a": 1.0}, "a must be"), ({"T": 0.0}, "T must be positive")],
 )
 def test_bad_step_raises(kwargs, message):
     with pytest.raises(R.ReferenceStepError, match=message):
