@@ -33,6 +33,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from . import validate as V
 from .errors import InputError, JaxacroError, SolverError
 
 __all__ = [
@@ -76,6 +77,7 @@ def launch_or_join(n: int, module: str, argv: list[str]) -> bool:
     copies of ``python -m module argv`` (``launch_local``) and returns True (the caller then
     reads what process 0 wrote); otherwise joins the cluster the environment names, if any
     (``initialize``), and returns False (the caller does the work)."""
+    n = V.count("n (processes)", n)
     if n > 1 and not is_worker():
         launch_local(n, module, argv)
         return True
@@ -106,6 +108,10 @@ def initialize(
     coordinator = coordinator or env.get(ENV_COORDINATOR)
     if coordinator is None:
         return False
+    if not isinstance(coordinator, str) or ":" not in coordinator:
+        raise InputError(f"coordinator must be 'host:port', got {V.show(coordinator)}")
+    for name, v in (("num_processes", num_processes), ("process_id", process_id)):
+        V.count(name, v, lo=0, none=True)
     try:
         n = int(num_processes if num_processes is not None else env[ENV_NUM_PROCESSES])
         pid = int(process_id if process_id is not None else env[ENV_PROCESS_ID])
@@ -169,6 +175,7 @@ def _layout(n: int):
 def shard_rows(n: int) -> np.ndarray:
     """Indices (into the n rows) this process integrates: its block of the global batch, the
     padding rows repeating row n − 1 (so that every process has a block of the same size)."""
+    n = V.count("n (rows)", n)
     _, lo, hi = _layout(n)
     return np.minimum(np.arange(lo, hi), n - 1)
 
@@ -180,6 +187,7 @@ def gather_rows(local: np.ndarray, n: int) -> np.ndarray:
     from jax.experimental import multihost_utils
 
     local = np.asarray(local)
+    n = V.count("n (rows)", n)
     n_pad, lo, hi = _layout(n)
     if local.shape[0] != hi - lo:
         raise InputError(f"expected {hi - lo} local rows, got {local.shape[0]}")
@@ -197,6 +205,8 @@ def from_main(fn: Callable, template):
     import jax
     from jax.experimental import multihost_utils
 
+    if not callable(fn):
+        raise InputError(f"fn must be callable, got {V.show(fn)}")
     if jax.process_count() == 1:
         return fn()
     value = fn() if jax.process_index() == 0 else template
@@ -214,6 +224,8 @@ def map_sharded(fn: Callable, n: int):
     Returns:
       The merged result: the same type with leading size n, identical on every process.
     """
+    if not callable(fn):
+        raise InputError(f"fn must be callable, got {V.show(fn)}")
     rows = shard_rows(n)
     out = fn(rows)
     if isinstance(out, dict):
@@ -228,6 +240,7 @@ def evaluate(plant, ref, K, sample, *, progress=None, **kw):
     go to ``montecarlo.evaluate``; ``progress`` is reported by process 0 only (its block)."""
     from . import montecarlo as mc
 
+    V.instance("sample", sample, mc.Sample, "a montecarlo.Sample (montecarlo.draw)")
     if process_count() == 1:
         return mc.evaluate(plant, ref, K, sample, progress=progress, **kw)
 
@@ -256,8 +269,12 @@ def launch_local(n: int, module: str, argv: list[str], timeout: float | None = N
     Returns:
       0 on success; raises ``JaxacroError`` naming the first process that failed.
     """
-    if not (isinstance(n, int) and n >= 1):
-        raise InputError(f"the number of processes must be a positive integer, got {n}")
+    n = V.count("n (the number of processes)", n)
+    if not isinstance(module, str) or not module:
+        raise InputError(f"module must be a module name (str), got {V.show(module)}")
+    if isinstance(argv, str) or not all(isinstance(a, str) for a in argv):
+        raise InputError(f"argv must be a list of strings, got {V.show(argv)}")
+    timeout = V.number("timeout", timeout, positive=True, none=True)
     env = dict(os.environ)
     env[ENV_COORDINATOR] = f"127.0.0.1:{_free_port()}"
     env[ENV_NUM_PROCESSES] = str(n)

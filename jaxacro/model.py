@@ -97,11 +97,11 @@ class Params:
         try:
             d = json.loads(Path(path).read_text())
         except FileNotFoundError:
-            raise ValueError(f"parameter file not found: {path}") from None
+            raise InputError(f"parameter file not found: {path}") from None
         except json.JSONDecodeError as err:
-            raise ValueError(f"parameter file {path} is not valid JSON: {err}") from None
+            raise InputError(f"parameter file {path} is not valid JSON: {err}") from None
         if not isinstance(d, dict):
-            raise ValueError(f"parameter file {path} must hold a JSON object")
+            raise InputError(f"parameter file {path} must hold a JSON object")
         return cls.from_dict(d)
 
     def to_dict(self) -> dict:

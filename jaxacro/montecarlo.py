@@ -38,6 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import rollout as ro
+from . import validate as V
+from .errors import InputError
 from .model import Params, theta
 from .reference import Reference, reference_state
 
@@ -91,19 +93,12 @@ def draw(
       q_span: half-width of the position errors [rad].
       mismatch: half-width of the relative plant perturbation (0.05 = ±5%); must be < 0.5.
     """
-    if not (isinstance(n, (int, np.integer)) and n >= 1):
-        raise ValueError(f"the number of trajectories must be a positive integer, got {n}")
-    for name, v in (
-        ("velocity-error span", dq_span),
-        ("position-error span", q_span),
-        ("mismatch", mismatch),
-    ):
-        if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} must be finite and non-negative, got {v}")
-    if mismatch >= 0.5:
-        raise ValueError(f"mismatch must be below 50%, got {100 * mismatch:g}%")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise ValueError(f"seed must be an integer (results are reproducible), got {seed!r}")
+    n = V.count("n (the number of trajectories)", n)
+    dq_span = V.number("dq_span (velocity-error span)", dq_span, nonneg=True)
+    q_span = V.number("q_span (position-error span)", q_span, nonneg=True)
+    mismatch = V.number("mismatch", mismatch, lo=0.0, hi=0.5, open_hi=True,
+                        what="a finite number in [0, 0.5) (below 50%)")
+    seed = V.count("seed (results are reproducible)", seed, lo=0)
     rng = np.random.default_rng(seed)
     u_dq = rng.uniform(-1.0, 1.0, size=(n, 2))
     u_q = rng.uniform(-1.0, 1.0, size=(n, 2))
@@ -113,6 +108,8 @@ def draw(
 
 def initial_states(ref: Reference, sample: Sample) -> np.ndarray:
     """x0 = (q_ref(0) + δq, dq_ref(0)·(1 + δ)), shape (N, 4)."""
+    V.instance("ref", ref, Reference)
+    V.instance("sample", sample, Sample, "a montecarlo.Sample (montecarlo.draw)")
     x_ref0 = np.asarray(ref.x[0])
     q = x_ref0[:2] + sample.delta_q
     dq = x_ref0[2:] * (1.0 + sample.delta_dq)
@@ -128,7 +125,8 @@ def perturbed_params(nominal: Params, plant_rel: np.ndarray) -> Params:
     can flip its sign. It only has to be a physical Acrobot, D(q) ≻ 0 for every q, i.e.
     θ1 θ2 > θ3² (true for positive masses, lengths and inertias); ValueError otherwise.
     """
-    rel = np.asarray(plant_rel, dtype=np.float64)
+    V.instance("nominal", nominal, Params)
+    rel = np.asarray(V.batch("plant_rel", plant_rel, len(PERTURBED_FIELDS)))
     n = rel.shape[0]
     vals = {
         f: float(getattr(nominal, f)) * (1.0 + rel[:, i]) for i, f in enumerate(PERTURBED_FIELDS)
@@ -138,7 +136,7 @@ def perturbed_params(nominal: Params, plant_rel: np.ndarray) -> Params:
     th = theta(p)
     bad = ~((th.theta1 * th.theta2 > th.theta3**2) & (rel > -1).all(axis=1))
     if bad.any():
-        raise ValueError(f"{int(bad.sum())} perturbed plant(s) are not physical (D(q) ⊁ 0)")
+        raise InputError(f"{int(bad.sum())} perturbed plant(s) are not physical (D(q) ⊁ 0)")
     return p
 
 
@@ -212,10 +210,16 @@ def evaluate(
     Returns:
       ``Outcome`` with arrays of shape (N,).
     """
-    if chunk < 1:
-        raise ValueError(f"chunk must be positive, got {chunk}")
-    if not (rho >= 0 and tol >= 0):
-        raise ValueError(f"rho and tol must be non-negative, got {rho}, {tol}")
+    V.instance("plant", plant, Params)
+    V.instance("ref", ref, Reference)
+    V.instance("sample", sample, Sample, "a montecarlo.Sample (montecarlo.draw)")
+    V.instance("cfg", cfg, ro.RolloutConfig)
+    K = V.vector("K", K, 4)
+    u_max = V.number("u_max", u_max, positive=True, none=True)
+    chunk = V.count("chunk", chunk)
+    rho, tol = V.number("rho", rho, nonneg=True), V.number("tol", tol, nonneg=True)
+    if progress is not None and not callable(progress):
+        raise InputError(f"progress must be callable or None, got {V.show(progress)}")
     N = sample.n
     x0 = initial_states(ref, sample)
     mismatch = bool(np.any(sample.plant_rel != 0))
@@ -279,6 +283,7 @@ def _dist(v: np.ndarray) -> dict:
 
 def statistics(o: Outcome) -> Stats:
     """The reported statistics of one sweep."""
+    V.instance("o", o, Outcome, "a montecarlo.Outcome (montecarlo.evaluate)")
     failed = o.singular | o.nonfinite | o.fell
     ok = ~failed
     nz = ok & (o.e0 > 0)

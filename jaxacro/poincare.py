@@ -76,11 +76,12 @@ def closed_loop_field(g: Gait, K):
     return field
 
 
-def _check(g, K, n_steps):
-    """(g, K, n_steps) of the return map checked (InputError naming the argument); n_steps."""
+def _check(g, K, n_steps, lo: int = 1):
+    """(g, K, n_steps) of the return map checked (InputError naming the argument); n_steps
+    (≥ lo, or None: the gait's grid)."""
     V.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
     V.vector("K", K, 4)
-    return V.count("n_steps", n_steps, lo=2, none=True)
+    return V.count("n_steps", n_steps, lo=lo, none=True)
 
 
 def return_map(g: Gait, K, x_plus, n_steps: int | None = None, newton_iters: int = 8):
@@ -159,8 +160,10 @@ def xi_jacobian(g: Gait, x):
 
 
 def jacobian_linear(g: Gait, K, n_steps: int | None = None):
-    """M = Ξ Φ(T, 0) in ξ-error coordinates (docs/walking.md §6), shape (4, 4); see ``_linear``."""
-    n_steps = _check(g, K, n_steps)
+    """M = Ξ Φ(T, 0) in ξ-error coordinates (docs/walking.md §6), shape (4, 4); see ``_linear``.
+
+    n_steps = 0 gives Ξ alone (Φ = I: ``satcert.impact_jacobian``)."""
+    n_steps = _check(g, K, n_steps, lo=0)
     return np.asarray(_linear(g, jnp.asarray(K, dtype=g.x0.dtype), n_steps))
 
 

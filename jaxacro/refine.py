@@ -53,6 +53,7 @@ import numpy as np
 import optax
 
 from . import gradient, lmi, montecarlo, rollout, satcert, walking
+from . import validate as V
 from .errors import InputError, LMIError
 from .model import Params, theta
 from .reference import Reference, reference_state
@@ -132,6 +133,7 @@ class LossAux(NamedTuple):
 def smooth_max(x, temp, where=None):
     """temp · log Σ exp(x / temp) over all entries (optionally only where ``where``):
     max x ≤ smooth_max ≤ max x + temp·log n."""
+    temp = V.number("temp", temp, positive=True)
     return temp * jax.scipy.special.logsumexp(x / temp, b=None if where is None else where)
 
 
@@ -176,6 +178,7 @@ def loss(K, plant: Params, ref: Reference, x0s, cfg: LossConfig):
     Returns:
       (L, ``LossAux``).
     """
+    V.instance("cfg", cfg, LossConfig)
     tr = rollout.rollout_batch(plant, ref, K, x0s, cfg=rollout.RolloutConfig(n_steps=cfg.n_steps))
     alive = jax.lax.stop_gradient(alive_mask(tr.x))  # (B, N+1)
     a = jnp.sqrt(tr.tau**2 + cfg.eps**2)
@@ -241,6 +244,7 @@ def walk_loss(K, plant, g, x0s, cfg: WalkLossConfig):
     Returns:
       (L, :class:`LossAux`); min_s: the smallest |s(q)| on the completed steps' nodes.
     """
+    V.instance("cfg", cfg, WalkLossConfig)
     lc, k = cfg.loss, cfg.walk.max_steps
     if not cfg.walk.record_nodes:
         raise InputError("walk_loss needs WalkConfig(record_nodes=True)")
@@ -268,6 +272,7 @@ def walk_loss(K, plant, g, x0s, cfg: WalkLossConfig):
 
 def make_optimizer(lr: float = 0.02, clip: float = 1.0) -> optax.GradientTransformation:
     """``optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))`` (brax/optax idiom)."""
+    lr, clip = V.number("lr", lr, positive=True), V.number("clip", clip, positive=True)
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
 
 
@@ -517,8 +522,21 @@ def refine(
     Raises:
       InputError: if the start is not certified or does not satisfy the projector's LMIs.
     """
-    Q = np.asarray(Q0, dtype=np.float64)
-    K0 = np.linalg.solve(Q, np.asarray(Y0, dtype=np.float64).reshape(4))
+    V.instance("cfg", cfg, RefineConfig)
+    V.count("cfg.steps", cfg.steps, lo=0)
+    V.number("cfg.lr", cfg.lr, positive=True)
+    V.number("cfg.clip", cfg.clip, positive=True)
+    V.count("cfg.print_every", cfg.print_every, lo=0)
+    V.instance("loss_cfg", loss_cfg, (LossConfig, WalkLossConfig))
+    if not (hasattr(cset, "certify") and hasattr(cset, "project")):
+        V.instance("cset", cset, lmi.Projector, "an lmi.Projector or activeset.ActiveSetProjector")
+    if keep is not None:
+        V.instance("keep", keep, SectorRegion)
+    if not callable(loss_fn):
+        raise InputError(f"loss_fn must be callable, got {V.show(loss_fn)}")
+    x0s = V.batch("x0s", x0s)
+    Q = np.asarray(V.matrix("Q0", Q0, 4, symmetric_pd=True))
+    K0 = np.linalg.solve(Q, np.asarray(V.vector("Y0", Y0, 4)))
     cert0 = cset.certify(K0, Q)
     if not cert0.certified or cset.lmi_slack(K0, Q) < 0:
         raise InputError(
@@ -630,4 +648,5 @@ def sample_deltas(n: int, seed: int, bound: float = STUDY.delta_bound) -> np.nda
     The sampling of the Monte-Carlo sweeps (``montecarlo.draw(n, seed).delta_dq``), so a
     held-out batch of seed s is the first n cases of the sweep of seed s.
     """
+    bound = V.number("bound", bound, nonneg=True)
     return montecarlo.draw(n, seed, dq_span=bound).delta_dq

@@ -54,6 +54,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import coords, integrators, poincare
+from . import validate as vd
 from . import montecarlo as mc
 from . import rollout as ro
 from . import walking as wk
@@ -173,6 +174,7 @@ class _Track(NamedTuple):
 def _track(ref) -> _Track:
     """The reference step (w_ref = 0) or the step of a :class:`jaxacro.gait.Gait` (nodes up to
     T; w_ref the gait's polynomial)."""
+    vd.instance("ref", ref, (Reference, Gait), "a reference.Reference or a gait.Gait")
     if isinstance(ref, Gait):
         n = step_index(ref) + 1
         t = ref.t[:n]
@@ -197,10 +199,9 @@ def saturation_model(
     Raises:
       InputError: u_max not a finite number above max |τ_ref|.
     """
-    try:
-        u = float(u_max)
-    except (TypeError, ValueError):
-        raise InputError(f"u_max must be a number [Nm], got {u_max!r}") from None
+    u = vd.number("u_max", u_max, positive=True, what="a positive finite torque limit [Nm]")
+    vd.choice("model", model, ("frozen", "first_order"))
+    every = vd.count("every", every)
     tr = _track(ref)
     alpha = np.asarray(_alphas(tr.params, tr.x))
     tau = np.asarray(tr.tau)
@@ -280,7 +281,8 @@ def _sensitivities(p: Params, xs):
 def neglected_torque(P, c) -> float:
     """max over t and over E = {eᵀPe ≤ 1} of |c(t) e| = max_t sqrt(c(t) P⁻¹ c(t)ᵀ) [Nm]: the
     largest first-order torque change on E that the frozen-α, β model leaves out."""
-    t, Pt = _unit_diag(np.asarray(P, dtype=np.float64))
+    t, Pt = _unit_diag(_pd("P", P))
+    c = np.asarray(vd.batch("c", c, 4))
     L = np.linalg.cholesky(Pt)
     z = np.linalg.solve(L, (np.asarray(c) * t[None]).T)
     return float(np.max(np.linalg.norm(z, axis=0)))
@@ -291,39 +293,44 @@ def neglected_torque(P, c) -> float:
 
 
 def _gain(K) -> np.ndarray:
-    k = np.asarray(K, dtype=np.float64)
-    if k.size != 4 or not np.all(np.isfinite(k)):
-        raise InputError(f"K must be 4 finite numbers (u = K e), got shape {k.shape}")
-    return k.reshape(4)
+    if np.shape(K) == (1, 4) and not isinstance(K, str):
+        K = np.asarray(K)[0]  # a row gain
+    return np.asarray(vd.vector("K", K, 4, what="4 finite numbers (u = K e)"))
 
 
 def _vertices(vertices, name="vertices") -> np.ndarray:
-    v = np.asarray(vertices, dtype=np.float64)
+    what = "a finite (m, 3) array of (μ1, μ2, μ3)"
+    v = np.asarray(vd.array(name, vertices, what=what))
     if v.ndim == 1:
         v = v[None]
-    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 1 or not np.all(np.isfinite(v)):
-        raise InputError(f"{name} must be a finite (m, 3) array of (μ1, μ2, μ3), got {v.shape}")
+    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 1:
+        raise InputError(f"{name} must be {what}, got {vd.show(vertices)}")
     return v
 
 
 def _jmap(J) -> np.ndarray:
-    j = np.asarray(J, dtype=np.float64)
-    if j.shape != (4, 2) or not np.all(np.isfinite(j)) or np.linalg.matrix_rank(j) < 2:
-        raise InputError(f"J must be a finite rank-2 (4, 2) matrix, got shape {j.shape}")
+    what = "a finite rank-2 (4, 2) matrix"
+    j = np.asarray(vd.array("J", J, (4, 2), what=what))
+    if np.linalg.matrix_rank(j) < 2:
+        raise InputError(f"J must be {what}, got {vd.show(J)}")
     return j
 
 
 def _rate(rate) -> float:
-    r = float(rate)
-    if not (np.isfinite(r) and r >= 0):
-        raise InputError(f"the decay rate must be finite and non-negative, got {rate}")
-    return r
+    return vd.number("the decay rate", rate, nonneg=True)
 
 
 def _sat(sat) -> SaturationModel:
-    if not isinstance(sat, SaturationModel):
-        raise InputError("sat must be a SaturationModel (see saturation_model)")
-    return sat
+    return vd.instance("sat", sat, SaturationModel, "a SaturationModel (see saturation_model)")
+
+
+def _pd(name: str, P) -> np.ndarray:
+    """A symmetric positive definite 4×4 matrix (an ellipsoid's P), InputError otherwise."""
+    return np.asarray(vd.matrix(name, P, 4, symmetric_pd=True))
+
+
+def _radius(radius) -> float:
+    return vd.number("radius", radius, positive=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -384,7 +391,8 @@ def box_radius(P, J) -> float:
 
 def delta_section(P, J) -> np.ndarray:
     """P_δ = JᵀPJ (2, 2): the δ with J δ ∈ E form the ellipse δᵀP_δδ ≤ 1 (E's section)."""
-    P = np.asarray(P, dtype=np.float64)
+    P = _pd("P", P)
+    J = _jmap(J)
     Pd = J.T @ P @ J
     return 0.5 * (Pd + Pd.T)
 
@@ -420,14 +428,13 @@ def check(
     J = _jmap(J)
     sat = _sat(sat)
     rate = _rate(rate)
-    P = np.asarray(P, dtype=np.float64)
-    if P.shape != (4, 4) or not np.all(np.isfinite(P)):
-        raise InputError(f"P must be a finite (4, 4) matrix, got shape {P.shape}")
+    P = np.asarray(vd.matrix("P", P, 4))
+    radius = vd.number("radius", radius, nonneg=True)
     P = 0.5 * (P + P.T)
     sector = G is not None
     if sector:
         G = _gain(G)
-        T = float(T)
+        T = vd.number("T", T)
     sets = [_vertices(vertices)]
     if samples is not None:
         sets.append(_vertices(samples, "samples"))
@@ -657,7 +664,7 @@ def _start_scaling(A_all, K, ub, rate) -> np.ndarray:
     try:
         Q0 = sla.solve_continuous_lyapunov(Acl, -np.eye(4))
         if not (np.all(np.isfinite(Q0)) and np.min(np.linalg.eigvalsh(Q0)) > 0):
-            raise ValueError
+            raise np.linalg.LinAlgError("not positive definite")
     except (ValueError, np.linalg.LinAlgError):
         Q0 = np.eye(4)
     kq = float(K @ Q0 @ K)
@@ -845,13 +852,9 @@ def sample_ellipse(P_delta, n: int, seed: int, boundary_fraction: float = 0.25) 
     Returns:
       δ, shape (n, 2).
     """
-    if not (isinstance(n, (int, np.integer)) and n >= 1):
-        raise InputError(f"n must be a positive integer, got {n!r}")
-    if not 0 <= boundary_fraction <= 1:
-        raise InputError(f"boundary_fraction must lie in [0, 1], got {boundary_fraction}")
-    Pd = np.asarray(P_delta, dtype=np.float64)
-    if Pd.shape != (2, 2) or not np.all(np.isfinite(Pd)) or np.min(np.linalg.eigvalsh(Pd)) <= 0:
-        raise InputError("P_delta must be a finite positive definite (2, 2) matrix")
+    n, seed = vd.count("n", n), vd.count("seed", seed, lo=0)
+    boundary_fraction = vd.number("boundary_fraction", boundary_fraction, lo=0.0, hi=1.0)
+    Pd = np.asarray(vd.matrix("P_delta", P_delta, 2, symmetric_pd=True))
     rng = np.random.default_rng(seed)
     nb = int(round(boundary_fraction * n))
     rad = np.concatenate([np.ones(nb), np.sqrt(rng.uniform(0.0, 1.0, n - nb))])
@@ -940,9 +943,15 @@ def plant_check(
     Returns:
       :class:`PlantCheck`.
     """
+    ro._plant_kind("plant", plant)
+    vd.instance("ref", ref, Reference)
+    vd.instance("cert", cert, EllipsoidCertificate)
+    vd.instance("cfg", cfg, ro.RolloutConfig)
     cert.require()
-    if not (isinstance(n, (int, np.integer)) and n >= 4):
-        raise InputError(f"the plant check needs n ≥ 4 initial errors (the box corners), got {n}")
+    n = vd.count("n (initial errors: the 4 box corners and more)", n, lo=4)
+    seed = vd.count("seed", seed, lo=0)
+    rho, tol = vd.number("rho", rho, nonneg=True), vd.number("tol", tol, nonneg=True)
+    unsaturated = vd.flag("unsaturated", unsaturated)
     r = cert.radius
     delta = _starts(cert.P_delta, r, n, seed, boundary_fraction)
     x0 = np.asarray(ro.initial_state(ref, delta))
@@ -1059,6 +1068,7 @@ def impact_jacobian(g: Gait) -> np.ndarray:
     """Ξ (4, 4): the error after the impact, e⁺ = Ξ e(T) to first order, in ξ-error coordinates
     (the impact Jacobian times the saltation factor, docs/walking.md §6). It is the return-map
     Jacobian M = Ξ Φ(T, 0) of ``poincare.jacobian_linear`` over an empty step (Φ = I)."""
+    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
     return poincare.jacobian_linear(g, np.zeros(4), n_steps=0)
 
 
@@ -1086,12 +1096,14 @@ def step_transitions(g: Gait, K) -> np.ndarray:
     """Φ(t_k, 0) at the step's nodes t_k = k T/n, k = 0 … n, shape (n+1, 4, 4): RK4 on
     dΦ/dt = (A(μ(t)) + BK) Φ on the gait's grid (the integration of ``poincare.jacobian_linear``,
     so that Ξ Φ(T, 0) is its M)."""
+    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
     return np.asarray(_transitions(g, jnp.asarray(_gain(K), dtype=g.x0.dtype)))
 
 
 def impact_growth(P, Xi) -> float:
     """λmax(ΞᵀPΞ, P): the largest factor by which the impact Ξ multiplies V = eᵀPe."""
-    t, Pt = _unit_diag(np.asarray(P, dtype=np.float64))
+    t, Pt = _unit_diag(_pd("P", P))
+    Xi = np.asarray(vd.matrix("Xi", Xi, 4))
     Xt = np.asarray(Xi) * (t[None, :] / t[:, None])  # diag(t)⁻¹ Ξ diag(t)
     return float(whitened_max_eig(Xt.T @ Pt @ Xt, Pt))
 
@@ -1120,8 +1132,7 @@ class WalkingModel(NamedTuple):
 
 def walking_model(g: Gait, u_max: float) -> WalkingModel:
     """The :class:`WalkingModel` of gait g at ±u_max (InputError if u_max ≤ max |τ_ref|)."""
-    if not isinstance(g, Gait):
-        raise InputError("g must be a jaxacro.gait.Gait")
+    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
     sat = saturation_model(g, u_max)
     c = torque_sensitivity(g, every=1)
     limits = np.abs(sat.alpha_ref) * (sat.u_max - np.abs(sat.tau_ref))
@@ -1196,6 +1207,7 @@ def max_common_rate(K, vertices, iters: int = 10, solver_opts=None) -> float:
     """The largest rate ρ (bisection, ``iters`` halvings) for which one P gives V̇ ≤ −ρV at every
     vertex of the unsaturated loop, re-checked with numpy; 0 if none decays (ρ ≤ 0)."""
     K, V = _gain(K), _vertices(vertices)
+    iters = vd.count("iters", iters)
     A_all = error_matrices(V)
     Acl = A_all + B_ERR @ K[None]
     hi = -2.0 * float(np.max(np.real(np.linalg.eigvals(Acl))))
@@ -1220,7 +1232,8 @@ def min_impact_growth(K, vertices, Xi, rate: float, solver_opts=None):
     point found, re-checked with numpy (γ* = impact_growth(P)); (inf, None) if none below
     GROWTH_MAX or no P decays at ``rate``."""
     K, V = _gain(K), _vertices(vertices)
-    Xi = np.asarray(Xi, dtype=np.float64)
+    Xi = np.asarray(vd.matrix("Xi", Xi, 4))
+    rate = _rate(rate)
     A_all = error_matrices(V)
     Acl = A_all + B_ERR @ K[None]
     d = _start_scaling(A_all, K, 1.0, rate)
@@ -1421,6 +1434,10 @@ class StepMapCertificate(NamedTuple):
 def step_rows(K, Phis, wm: WalkingModel) -> np.ndarray:
     """v_k = (K + α_ref(t_k) c(t_k)) Φ(t_k, 0) / ū(t_k), shape (n+1, 4): the torque stays
     unsaturated at t_k, to first order, iff |v_k e(0)| ≤ 1."""
+    vd.instance("wm", wm, WalkingModel, "a WalkingModel (see walking_model)")
+    Phis = np.asarray(vd.array("Phis", Phis))
+    if Phis.ndim != 3 or Phis.shape[1:] != (4, 4) or Phis.shape[0] != wm.c.shape[0]:
+        raise InputError(f"Phis must have shape ({wm.c.shape[0]}, 4, 4), got {vd.show(Phis)}")
     h = _gain(K)[None] + wm.alpha[:, None] * wm.c
     return np.einsum("ki,kij->kj", h, Phis) / wm.limits[:, None]
 
@@ -1428,8 +1445,12 @@ def step_rows(K, Phis, wm: WalkingModel) -> np.ndarray:
 def check_step_map(P, M, rows, J, lam: float, radius: float) -> StepMapCheck:
     """Re-check a step-map certificate with numpy: P ≻ 0, √λmax(MᵀPM, P) ≤ lam < 1,
     rows_k P⁻¹ rows_kᵀ ≤ 1 at every node (rows from :func:`step_rows`), r²(Jc)ᵀP(Jc) ≤ 1."""
-    P = np.asarray(P, dtype=np.float64)
-    if P.shape != (4, 4) or not np.all(np.isfinite(P)):
+    P = np.asarray(vd.matrix("P", P, 4, finite=False))
+    M, J = np.asarray(vd.matrix("M", M, 4)), _jmap(J)
+    rows = np.asarray(vd.batch("rows", rows, 4))
+    lam = vd.number("lam", lam, lo=0.0, hi=1.0, open_lo=True, open_hi=True)
+    radius = vd.number("radius", radius, nonneg=True)
+    if not np.all(np.isfinite(P)):
         return StepMapCheck(False, -np.inf, np.inf, np.inf, np.inf)
     P = 0.5 * (P + P.T)
     t, Pt = _unit_diag(P)
@@ -1498,14 +1519,11 @@ def certify_step_map(
       :class:`StepMapCertificate`.
     """
     t0 = time.perf_counter()
+    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
+    vd.instance("wm", wm, WalkingModel, "a WalkingModel (see walking_model)")
     K = _gain(K)
-    lam = float(lam)
-    if not (np.isfinite(lam) and 0 < lam < 1):
-        raise InputError(f"the step contraction λ must lie in (0, 1), got {lam}")
-    if not (isinstance(every, (int, np.integer)) and every >= 1):
-        raise InputError(f"every must be a positive integer, got {every!r}")
-    if not (isinstance(max_passes, int) and max_passes >= 1):
-        raise InputError(f"max_passes must be a positive integer, got {max_passes!r}")
+    lam = vd.number("the step contraction λ", lam, lo=0.0, hi=1.0, open_lo=True, open_hi=True)
+    every, max_passes = vd.count("every", every), vd.count("max_passes", max_passes)
     Phis = step_transitions(g, K)
     M = wm.Xi @ Phis[-1]
     rho = float(np.max(np.abs(np.linalg.eigvals(M))))
@@ -1521,7 +1539,7 @@ def certify_step_map(
     try:
         Q0 = sla.solve_discrete_lyapunov(M / lam, np.eye(4))
         if not (np.all(np.isfinite(Q0)) and np.min(np.linalg.eigvalsh(Q0)) > 0):
-            raise ValueError
+            raise np.linalg.LinAlgError("not positive definite")
     except (ValueError, np.linalg.LinAlgError):
         Q0 = np.eye(4)
     s0 = float(np.max(np.einsum("ki,ij,kj->k", rows, Q0, rows)))
@@ -1642,10 +1660,15 @@ def walk_check(
     Returns:
       :class:`WalkCheck`.
     """
-    if not (isinstance(n, (int, np.integer)) and n >= 4):
-        raise InputError(f"the walk check needs n ≥ 4 initial errors (the box corners), got {n}")
+    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
+    n = vd.count("n (initial errors: the 4 box corners and more)", n, lo=4)
+    seed, steps = vd.count("seed", seed, lo=0), vd.count("steps", steps)
+    n_per_step = vd.count("n_per_step", n_per_step)
+    boundary_fraction = vd.number("boundary_fraction", boundary_fraction, lo=0.0, hi=1.0)
+    radius = _radius(radius)
+    u_max = vd.number("u_max", u_max, positive=True)
     K = _gain(K)
-    P = np.asarray(P, dtype=np.float64)
+    P = _pd("P", P)
     J = initial_error_map(g)
     delta = _starts(delta_section(P, J), radius, n, seed, boundary_fraction)
     x0 = np.asarray(g.x0)
@@ -1825,6 +1848,9 @@ def certify_scheduled(
       :class:`ScheduledCertificate` (status "certified" only after :func:`check_scheduled`).
     """
     t0 = time.perf_counter()
+    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
+    vd.instance("wm", wm, WalkingModel, "a WalkingModel (see walking_model)")
+    segments = vd.count("segments", segments)
     K = _gain(K)
     Acl, ub = _segment_data(g, K, wm, segments)
     N = segments
@@ -1833,7 +1859,7 @@ def certify_scheduled(
         Q0 = sla.solve_discrete_lyapunov(M / STEP_LAMBDA, np.eye(4))
         d = np.sqrt(np.diag(Q0))
         if not np.all(np.isfinite(d) & (d > 0)):
-            raise ValueError
+            raise np.linalg.LinAlgError("not positive definite")
     except (ValueError, np.linalg.LinAlgError):
         d = np.ones(4)
     D, Di = np.diag(d), np.diag(1 / d)
