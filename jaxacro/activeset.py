@@ -191,7 +191,7 @@ def conic_solve(
     Returns: ``ConicSolution``.
     """
     t0 = time.perf_counter()
-    c = np.asarray(c, dtype=np.float64)
+    c = np.asarray(V.vector("c", c))
     n = c.shape[0]
     rows_A, rows_b, cones = [], [], []
     if eq is not None:

@@ -34,6 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import lmi, polytopes
+from . import validate as V
 from . import reference as R
 from .errors import InputError
 from .model import Params

@@ -26,6 +26,7 @@ from collections.abc import Callable
 
 import jax
 
+from . import validate as V
 from .errors import InputError
 
 __all__ = ["MODES", "value_and_grad", "grad"]
@@ -52,8 +53,10 @@ def value_and_grad(f: Callable, mode: str = "reverse", has_aux: bool = False) ->
     Raises:
       InputError: for an unknown mode.
     """
-    if mode not in MODES:
-        raise InputError(f"mode must be one of {', '.join(MODES)}; got {mode!r}")
+    if not callable(f):
+        raise InputError(f"f must be callable, got {V.show(f)}")
+    V.choice("mode", mode, MODES)
+    has_aux = V.flag("has_aux", has_aux)
     if mode == "reverse":
         return jax.value_and_grad(f, has_aux=has_aux)
 

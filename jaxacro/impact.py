@@ -77,6 +77,7 @@ def swing_foot_jacobian(w: Walker, q):
 
 def relabel(x):
     """Swap the legs: (q1 + q2 − π, 2π − q2, q̇1 + q̇2, −q̇2) for x = (q1, q2, q̇1, q̇2)."""
+    x = V.vector("x", x, 4)
     return jnp.stack([x[0] + x[1] - jnp.pi, 2 * jnp.pi - x[1], x[2] + x[3], -x[3]])
 
 

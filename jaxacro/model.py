@@ -236,6 +236,11 @@ def theta(p) -> Theta:
         return p
     if not isinstance(p, Params) and hasattr(p, "to_theta"):
         return p.to_theta()
+    if not isinstance(p, Params):
+        raise InputError(
+            "the model must be a model.Params, a walker.Walker or a model.Theta, got "
+            f"{_describe(p)}"
+        )
     return Theta(
         theta1=(p.m1 + p.m2) * p.l1**2 + p.I1,
         theta2=p.m2 * p.l2**2 + p.I2,
@@ -250,6 +255,13 @@ def theta(p) -> Theta:
 DEFAULT_PARAMS = Params(
     m1=4.777967, m2=1.759031, l1=0.250999, l2=0.250999, I1=0.340403, I2=0.009981, g=9.81
 )
+
+
+def _state(name: str, x, n: int = 4) -> None:
+    """InputError unless x has n leading entries (shape only: x may be traced; no copy)."""
+    shape = jnp.shape(x) if not isinstance(x, (str, bytes)) and x is not None else None
+    if not shape or shape[0] != n:
+        raise InputError(f"{name} must be an array of shape ({n},), got {_describe(x)}")
 
 
 def mass_matrix(p: Params, q: jax.Array) -> jax.Array:
@@ -288,6 +300,7 @@ def dynamics(p: Params, x: jax.Array, tau: jax.Array) -> jax.Array:
       dx/dt, shape (4,).
     """
     th = theta(p)
+    _state("x", x)
     q1, q2, dq1, dq2 = x[0], x[1], x[2], x[3]
     c2, s2 = jnp.cos(q2), jnp.sin(q2)
     d11 = th.theta1 + th.theta2 + 2 * th.theta3 * c2
@@ -307,6 +320,7 @@ def dynamics(p: Params, x: jax.Array, tau: jax.Array) -> jax.Array:
 def energy(p: Params, x: jax.Array) -> jax.Array:
     """Total energy ½ dqᵀ D dq + g(θ4 cos q1 + θ5 cos(q1+q2)); conserved when τ2 = 0."""
     th = theta(p)
+    _state("x", x)
     dq = x[2:]
     kinetic = 0.5 * dq @ mass_matrix(p, x[:2]) @ dq
     potential = th.g * (th.theta4 * jnp.cos(x[0]) + th.theta5 * jnp.cos(x[0] + x[1]))

@@ -67,11 +67,11 @@ class Polytope:
         return int(self.vertices.shape[0])
 
 
-def _check_samples(mu_samples) -> np.ndarray:
+def _check_samples(mu_samples, name: str = "mu_samples") -> np.ndarray:
     what = "a finite real array of shape (n ≥ 4, 3)"
-    m = np.asarray(V.batch("mu_samples", mu_samples, 3, what=what, error=PolytopeError))
+    m = np.asarray(V.batch(name, mu_samples, 3, what=what, error=PolytopeError))
     if m.shape[0] < 4:
-        raise PolytopeError(f"mu_samples must be {what}, got {V.show(mu_samples)}")
+        raise PolytopeError(f"{name} must be {what}, got {V.show(mu_samples)}")
     return m
 
 
@@ -98,7 +98,7 @@ def contains(vertices, points, rtol: float = 1e-10) -> np.ndarray:
     Uses the facet inequalities of the qhull hull of the vertices. Args: vertices (m, 3),
     points (n, 3). Returns a bool array (n,).
     """
-    v = _check_samples(vertices)
+    v = _check_samples(vertices, "vertices")
     p = np.atleast_2d(V.array("points", points, error=PolytopeError))
     if p.ndim != 2 or p.shape[1] != 3:
         raise PolytopeError(f"points must have shape (3,) or (n, 3), got {V.show(points)}")

@@ -252,6 +252,7 @@ def reference_xi(ref: Reference, t):
 
 def reference_torque(ref: Reference, t):
     """τ_ref(t) = −β/α at x_ref(t)."""
+    V.instance("ref", ref, Reference)
     return pseudo_passive_torque(ref.params, reference_state(ref, t))
 
 

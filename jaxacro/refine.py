@@ -417,9 +417,22 @@ class SectorRegion:
     T0: float
     samples: np.ndarray | None = None
 
+    def __post_init__(self):
+        set_ = functools.partial(object.__setattr__, self)
+        set_("vertices", np.asarray(V.batch("vertices", self.vertices, 3)))
+        set_("J", np.asarray(V.array("J", self.J, (4, 2))))
+        V.instance("sat", self.sat, satcert.SaturationModel, "a satcert.SaturationModel")
+        set_("region", V.number("region", self.region, positive=True))
+        set_("rate", V.number("rate", self.rate, nonneg=True))
+        set_("G0", np.asarray(V.vector("G0", self.G0, 4)))
+        set_("T0", V.number("T0", self.T0))
+        if self.samples is not None:
+            set_("samples", np.asarray(V.batch("samples", self.samples, 3)))
+
     @classmethod
     def of(cls, cert: satcert.EllipsoidCertificate, vertices, J, sat, region, samples=None):
         """From a start's sector certificate (Q0 = cert.P⁻¹; its radius should be ≥ region)."""
+        V.instance("cert", cert, satcert.EllipsoidCertificate)
         cert.require()
         return cls(
             np.asarray(vertices),

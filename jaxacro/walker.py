@@ -170,6 +170,8 @@ def positions(w: Walker, q, foot=(0.0, 0.0)) -> dict:
     Returns:
       dict of shape-(2,) arrays: "hip", "stance_com", "swing_com", "swing_foot", "stance_foot".
     """
+    validate.instance("w", w, Walker, "a walker.Walker")
+    validate.array("q", q, what="an array of shape (2,) (or (4,): the state)")
     foot = jnp.asarray(foot, dtype=jnp.result_type(q, float))
     e1 = jnp.stack([jnp.sin(q[0]), jnp.cos(q[0])])
     e12 = jnp.stack([jnp.sin(q[0] + q[1]), jnp.cos(q[0] + q[1])])
