@@ -231,16 +231,19 @@ def poincare(g: Gait, K, n_steps: int | None = None, eps: float = 1e-6) -> Poinc
     touchdown before 1.5 T from a neighbour of x_ref(0): the map is not defined there).
     """
     n_steps, eps = _check(g, K, n_steps), V.number("eps", eps, positive=True)
-    DT = np.asarray(xi_jacobian(g, g.x0))
-    DTi = np.linalg.inv(DT)
-    Ma = DT @ jacobian_autodiff(g, K, n_steps) @ DTi
-    Mf = DT @ jacobian_fd(g, K, eps, n_steps) @ DTi
-    Ml = jacobian_linear(g, K, n_steps)
-    for what, M in (("autodiff", Ma), ("finite-difference", Mf), ("linearised", Ml)):
+
+    def finite(what, M):
         if not np.all(np.isfinite(M)):
             raise SolverError(
                 f"the {what} return-map Jacobian is not finite (K = {np.asarray(K).tolist()}): "
                 "no touchdown before 1.5 T near x_ref(0); try another gain or more steps"
             )
+        return M
+
+    DT = np.asarray(xi_jacobian(g, g.x0))
+    DTi = np.linalg.inv(DT)
+    Ma = finite("autodiff", DT @ jacobian_autodiff(g, K, n_steps) @ DTi)
+    Mf = finite("finite-difference", DT @ jacobian_fd(g, K, eps, n_steps) @ DTi)
+    Ml = finite("linearised", jacobian_linear(g, K, n_steps))
     ra, ev = spectrum(Ma)
     return PoincareResult(Ma, Mf, Ml, ra, spectrum(Mf)[0], spectrum(Ml)[0], ev)

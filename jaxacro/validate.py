@@ -84,7 +84,7 @@ def _real_kind(v) -> str | None:
         return "i" if isinstance(v, (int, np.integer)) else "f"
     dt = getattr(v, "dtype", None)
     if dt is not None and hasattr(v, "shape"):
-        kind = np.dtype(dt).kind
+        kind = getattr(dt, "kind", None) or np.dtype(dt).kind
         return {"i": "i", "u": "i", "f": "f"}.get(kind)
     return None
 
@@ -133,24 +133,27 @@ def number(
     Raises:
       InputError naming ``name``, the value and what is allowed.
     """
-    rng = _range_text(positive, nonneg, lo, hi, open_lo, open_hi)
-    allowed = what or (("a finite " if finite else "a ") + "real number" + (f" {rng}" if rng else ""))
     if none and v is None:
         return None
-    if none:
-        allowed += " or None"
+
+    def refuse(extra=""):  # the message is built only when needed (this runs on every call)
+        rng = _range_text(positive, nonneg, lo, hi, open_lo, open_hi)
+        base = ("a finite " if finite else "a ") + "real number" + (f" {rng}" if rng else "")
+        allowed = what or base
+        _refuse(name, v, allowed + (" or None" if none else "") + extra, error)
+
     if traced(v):
         if jnp.ndim(v) != 0:
-            _refuse(name, v, allowed + " (a scalar)", error)
+            refuse(" (a scalar)")
         return v
     if _real_kind(v) is None or np.ndim(v) != 0:
-        _refuse(name, v, allowed, error)
+        refuse()
     try:
         f = float(v)
     except OverflowError:
-        _refuse(name, v, allowed, error)
+        refuse()
     if math.isnan(f) or (finite and not math.isfinite(f)):
-        _refuse(name, v, allowed, error)
+        refuse()
     ok = (
         (not positive or f > 0)
         and (not nonneg or f >= 0)
@@ -158,7 +161,7 @@ def number(
         and (hi is None or (f < hi if open_hi else f <= hi))
     )
     if not ok:
-        _refuse(name, v, allowed, error)
+        refuse()
     return f
 
 
@@ -216,8 +219,11 @@ def array(
       A float64 array: a JAX array stays a JAX array, anything else becomes numpy; a traced
       value is returned as is after the shape check.
     """
-    shape_txt = "" if shape is None else f" of shape {_shape_text(shape)}"
-    allowed = what or f"a {'finite ' if finite else ''}real array{shape_txt}"
+
+    def refuse(reason: str = ""):  # the message is built only when needed (runs every call)
+        shape_txt = "" if shape is None else f" of shape {_shape_text(shape)}"
+        allowed = what or f"a {'finite ' if finite else ''}real array{shape_txt}"
+        raise error(f"{name} must be {allowed}, got {show(v)}" + (f": {reason}" if reason else ""))
 
     def shape_ok(s):
         if shape is None:
@@ -228,31 +234,36 @@ def array(
 
     if traced(v):
         if _real_kind(v) is None or not shape_ok(jnp.shape(v)):
-            _refuse(name, v, allowed, error)
+            refuse()
         return v
     if isinstance(v, jax.Array):
-        if _real_kind(v) is None:
-            _refuse(name, v, allowed, error)
-        a = v if v.dtype == jnp.float64 else v.astype(jnp.float64)
-        if not shape_ok(a.shape):
-            _refuse(name, v, allowed, error)
+        kind = v.dtype.kind
+        if kind not in "iuf":
+            refuse()
+        if not shape_ok(v.shape):
+            refuse(f"its shape is {v.shape}")
+        a = v if kind == "f" and v.dtype.itemsize == 8 else v.astype(jnp.float64)
         # on the host (zero-copy on the CPU): no kernel launch for the check
-        if finite and not np.all(np.isfinite(np.asarray(a))):
-            _refuse(name, v, allowed, error)
+        if finite and kind == "f" and not np.isfinite(np.asarray(a)).all():
+            refuse("it has non-finite entries")
         return a
     if isinstance(v, (str, bytes, bool, np.bool_)) or v is None:
-        _refuse(name, v, allowed, error)
-    try:
-        raw = np.asarray(v)
-    except (TypeError, ValueError, OverflowError):  # ragged lists and the like
-        _refuse(name, v, allowed, error)
-    if raw.dtype.kind not in "iuf":
-        _refuse(name, v, allowed, error)
-    a = raw.astype(np.float64)
-    if not shape_ok(a.shape):
-        _refuse(name, v, allowed, error)
-    if finite and not np.all(np.isfinite(a)):
-        _refuse(name, v, allowed, error)
+        refuse()
+    if isinstance(v, np.ndarray):
+        raw = v
+    else:
+        try:
+            raw = np.asarray(v)
+        except (TypeError, ValueError, OverflowError):  # ragged lists and the like
+            refuse()
+    kind = raw.dtype.kind
+    if kind not in "iuf":
+        refuse()
+    if not shape_ok(raw.shape):
+        refuse(f"its shape is {raw.shape}")
+    a = raw if raw.dtype == np.float64 else raw.astype(np.float64)
+    if finite and kind == "f" and not np.isfinite(a).all():
+        refuse("it has non-finite entries")
     return a
 
 

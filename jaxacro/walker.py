@@ -132,7 +132,8 @@ def _validate(w: Walker) -> None:
             continue
         zero_ok = f in ("I_c", "m_H")
         what = (
-            f"a finite real number in [{lo:g}, {hi:g}] (SI units)"
+            ("non-negative" if zero_ok else "positive")
+            + f", a finite real number in [{lo:g}, {hi:g}] (SI units)"
             + (" or 0" if zero_ok else "")
             + (", or an array of them" if np.ndim(v) else "")
         )
