@@ -34,7 +34,7 @@ from . import coords, impact, integrators
 from . import validate as V
 from .errors import ReferenceStepError, SolverError
 from .model import dynamics
-from .reference import mu_along, node_fields, pseudo_passive_step
+from .reference import mu_along, node_fields, pseudo_passive_step, step_args
 from .walker import DEFAULT_WALKER, Walker
 
 DEFAULT_GAIT_A = 0.2  # half inter-leg angle [rad], docs/walking.md §5
@@ -207,9 +207,7 @@ def solve_gait(
     """
     V.instance("walker", walker, Walker)
     err = ReferenceStepError
-    a = V.number("half inter-leg angle a", a, lo=0.0, hi=np.pi / 4, open_lo=True, open_hi=True,
-                 what="a finite number in (0, π/4)", error=err)
-    T = V.number("step duration T", T, positive=True, error=err)
+    a, T = step_args(a, T)
     degree = V.count("degree of w_ref", degree, error=err)
     n_steps = V.count("n_steps", n_steps, lo=16, error=err)
     ext = V.number("ext", ext, nonneg=True, error=err)

@@ -253,7 +253,9 @@ def lqr(A, wx=None, wu=1.0):
     try:
         P = sla.solve_continuous_are(A, B_ERR, wx, r)
     except (ValueError, np.linalg.LinAlgError) as err:
-        raise SolverError(f"lqr: the Riccati equation has no stabilising solution ({err})") from None
+        raise SolverError(
+            f"lqr: the Riccati equation has no stabilising solution ({err})"
+        ) from None
     K = -np.linalg.solve(r, B_ERR.T @ P)
     return K[0], P
 

@@ -96,8 +96,8 @@ def draw(
     n = V.count("n (the number of trajectories)", n)
     dq_span = V.number("dq_span (velocity-error span)", dq_span, nonneg=True)
     q_span = V.number("q_span (position-error span)", q_span, nonneg=True)
-    mismatch = V.number("mismatch", mismatch, lo=0.0, hi=0.5, open_hi=True,
-                        what="a finite number in [0, 0.5) (below 50%)")
+    below = "a finite number in [0, 0.5) (below 50%)"
+    mismatch = V.number("mismatch", mismatch, lo=0.0, hi=0.5, open_hi=True, what=below)
     seed = V.count("seed (results are reproducible)", seed, lo=0)
     rng = np.random.default_rng(seed)
     u_dq = rng.uniform(-1.0, 1.0, size=(n, 2))

@@ -103,17 +103,27 @@ def _initial_state(p: Params, a, T, sigma0):
     return jnp.concatenate([q0, dq0])
 
 
+def step_args(a, T) -> tuple[float, float]:
+    """(a, T) of a step (of the reference or a gait) as floats: 0 < a < π/4, T > 0, finite;
+    ReferenceStepError naming the argument otherwise."""
+    a = V.number(
+        "half inter-leg angle a", a, lo=0.0, hi=np.pi / 4, open_lo=True, open_hi=True,
+        what="a finite number in (0, π/4)", error=ReferenceStepError,
+    )  # fmt: skip
+    T = V.number(
+        "step duration T", T, positive=True, what="positive (a finite number > 0)",
+        error=ReferenceStepError,
+    )  # fmt: skip
+    return a, T
+
+
 def _validate_step(p: Params, a, T, n_steps) -> tuple[float, float, int]:
     """(a, T, n_steps) checked (ReferenceStepError naming the argument), then the step's two
     configurations: inside Lemma 2.1's region and not singular."""
     if not (isinstance(p, Params) or hasattr(p, "to_theta")):
         V.instance("params", p, Params, "a model.Params (or a walker.Walker)")
-    err = ReferenceStepError
-    a = V.number("half inter-leg angle a", a, lo=0.0, hi=np.pi / 4, open_lo=True, open_hi=True,
-                 what="a finite number in (0, π/4)", error=err)
-    T = V.number("step duration T", T, positive=True, what="positive (a finite number > 0)",
-                 error=err)
-    n_steps = V.count("n_steps", n_steps, lo=16, error=err)
+    a, T = step_args(a, T)
+    n_steps = V.count("n_steps", n_steps, lo=16, error=ReferenceStepError)
     for q in ((-a, np.pi + 2 * a), (a, np.pi - 2 * a)):
         q = jnp.asarray(q)
         if not bool(coords.in_lemma_region(q)):

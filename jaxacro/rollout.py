@@ -146,9 +146,11 @@ class RolloutConfig:
         set_ = functools.partial(object.__setattr__, self)
         set_("n_steps", V.count("n_steps", self.n_steps))
         set_("locate_switches", V.flag("locate_switches", self.locate_switches))
-        set_("s_min", V.number("s_min", self.s_min, positive=True, what="a positive finite number (it guards α ≠ 0)"))
+        guard = "a positive finite number (it guards α ≠ 0)"
+        set_("s_min", V.number("s_min", self.s_min, positive=True, what=guard))
         V.choice("method", self.method, TABLEAUX)
-        set_("grading", V.number("grading", self.grading, lo=1.0, what="a finite number ≥ 1 (1: uniform)"))
+        uniform = "a finite number ≥ 1 (1: uniform)"
+        set_("grading", V.number("grading", self.grading, lo=1.0, what=uniform))
         if self.density is not None:
             set_("density", _check_density(self.density))
             if self.grading != 1.0:
@@ -522,7 +524,10 @@ def _check_density(density) -> tuple:
     """``RolloutConfig.density`` as a tuple of floats; InputError unless finite and positive."""
     d = V.vector("density", density, what="a non-empty sequence of positive finite numbers")
     if not np.all(d > 0):
-        raise InputError(f"density must be a non-empty sequence of positive finite numbers, got {V.show(density)}")
+        raise InputError(
+            "density must be a non-empty sequence of positive finite numbers, got "
+            f"{V.show(density)}"
+        )
     return tuple(float(v) for v in d)
 
 
@@ -621,7 +626,8 @@ def equidistributing_density(
     Source: docs/performance.md §1.
     """
     V.choice("method", method, TABLEAUX)
-    n_steps, cells, sweeps = (V.count(k, v) for k, v in (("n_steps", n_steps), ("cells", cells), ("sweeps", sweeps)))
+    n_steps, cells = V.count("n_steps", n_steps), V.count("cells", cells)
+    sweeps = V.count("sweeps", sweeps)
     sub = V.count("sub", sub, lo=2)
     x0s = jnp.asarray(V.batch("x0s", x0s))
     K = V.vector("K", K, 4)

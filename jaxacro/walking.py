@@ -75,7 +75,8 @@ class WalkConfig:
     n_per_step: RK4 steps per step duration T; max_steps: steps N simulated; t_max: touchdown
     must come before t_max · T; s_min: |s(q)| below it is 'singular'; record_nodes: also return
     the torque and |s(q)| at every RK4 node (:class:`StepNodes`, for the walking loss of
-    docs/walking.md §10).
+    docs/walking.md §10). Checked on construction (InputError): n_per_step, max_steps integers
+    ≥ 1, t_max > 1, s_min ≥ 0 (finite), record_nodes a bool.
     """
 
     n_per_step: int = 256
@@ -222,15 +223,15 @@ def _one_step(g: Gait, K, u_max, x_plus, cfg: WalkConfig, w):
     return x_next, t_c, peak, scuff, F, ok, status, rec
 
 
-def _check(g, K, x0, u_max, cfg, plant, x0_name="x0"):
+def _check(g, K, x0, u_max, cfg, plant, batched: bool = False):
     """The arguments of ``walk`` / ``walk_batch`` checked (the validation layer; traced values
     pass): InputError naming the argument."""
     V.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
     V.instance("cfg", cfg, WalkConfig)
     if plant is not None:
-        V.instance(x0_name.replace("x0s", "plants").replace("x0", "plant"), plant, Walker)
+        V.instance("plants" if batched else "plant", plant, Walker)
     K = V.vector("K", K, 4)
-    x0 = V.batch(x0_name, x0) if x0_name == "x0s" else V.vector(x0_name, x0, 4)
+    x0 = V.batch("x0s", x0) if batched else V.vector("x0", x0, 4)
     return K, x0, V.number("u_max", u_max, positive=True, none=True)
 
 
@@ -302,7 +303,7 @@ def walk_batch(
     """``walk`` vmapped over initial states x0s (B, 4) and, if given, over plants (a Walker
     whose leaves have shape (B,): one perturbed plant per trajectory; scalar leaves: one plant
     for all). InputError for a bad argument, as ``walk``."""
-    K, x0s, u_max = _check(g, K, x0s, u_max, cfg, plants, "x0s")
+    K, x0s, u_max = _check(g, K, x0s, u_max, cfg, plants, batched=True)
     if plants is not None and not V.traced(x0s):
         shapes = {jnp.shape(v) for v in jax.tree_util.tree_leaves(plants)} - {()}
         if shapes - {(x0s.shape[0],)}:
