@@ -156,7 +156,8 @@ def get(name: str) -> Design:
 
 def polytope(kind: str, mu_samples) -> polytopes.Polytope:
     """The polytope ``kind`` (a key of :data:`POLYTOPES`) around the samples (n, 3)."""
-    V.choice("polytope kind", kind, POLYTOPES)
+    if not isinstance(kind, str) or kind not in POLYTOPES:
+        raise InputError(f"unknown polytope {kind!r}; expected one of {', '.join(POLYTOPES)}")
     return POLYTOPES[kind](mu_samples)
 
 

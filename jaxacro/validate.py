@@ -89,19 +89,14 @@ def _real_kind(v) -> str | None:
     return None
 
 
-def _range_text(positive, nonneg, lo, hi, open_lo, open_hi) -> str:
-    parts = []
-    if positive:
-        parts.append("> 0")
-    if nonneg:
-        parts.append("≥ 0")
+def _range_text(lo, hi, open_lo, open_hi) -> str:
     if lo is not None and hi is not None:
-        parts.append(f"in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'}")
-    elif lo is not None:
-        parts.append(f"{'>' if open_lo else '≥'} {lo:g}")
-    elif hi is not None:
-        parts.append(f"{'<' if open_hi else '≤'} {hi:g}")
-    return " and ".join(parts)
+        return f"in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'}"
+    if lo is not None:
+        return f"{'>' if open_lo else '≥'} {lo:g}"
+    if hi is not None:
+        return f"{'<' if open_hi else '≤'} {hi:g}"
+    return ""
 
 
 def number(
@@ -137,8 +132,10 @@ def number(
         return None
 
     def refuse(extra=""):  # the message is built only when needed (this runs on every call)
-        rng = _range_text(positive, nonneg, lo, hi, open_lo, open_hi)
-        base = ("a finite " if finite else "a ") + "real number" + (f" {rng}" if rng else "")
+        fin = "finite " if finite else ""
+        rng = _range_text(lo, hi, open_lo, open_hi)
+        sign = "positive " if positive else "non-negative " if nonneg else ""
+        base = f"a {sign}{fin}{'number' if sign else 'real number'}" + (f" {rng}" if rng else "")
         allowed = what or base
         _refuse(name, v, allowed + (" or None" if none else "") + extra, error)
 
@@ -179,7 +176,8 @@ def count(
     Floats are refused even when integral (a count is not a measurement); so are bools. Traced
     counts are refused too: a count fixes shapes, it must be static.
     """
-    allowed = f"an integer ≥ {lo}" + (f" and ≤ {hi}" if hi is not None else "")
+    words = {0: "a non-negative integer", 1: "a positive integer"}
+    allowed = words.get(lo, f"an integer ≥ {lo}") + (f" ≤ {hi}" if hi is not None else "")
     if none and v is None:
         return None
     if none:
@@ -241,11 +239,11 @@ def array(
         if kind not in "iuf":
             refuse()
         if not shape_ok(v.shape):
-            refuse(f"its shape is {v.shape}")
+            refuse(f"{name} has shape {v.shape}")
         a = v if kind == "f" and v.dtype.itemsize == 8 else v.astype(jnp.float64)
         # on the host (zero-copy on the CPU): no kernel launch for the check
         if finite and kind == "f" and not np.isfinite(np.asarray(a)).all():
-            refuse("it has non-finite entries")
+            refuse(f"{name} contains non-finite values")
         return a
     if isinstance(v, (str, bytes, bool, np.bool_)) or v is None:
         refuse()
@@ -260,10 +258,10 @@ def array(
     if kind not in "iuf":
         refuse()
     if not shape_ok(raw.shape):
-        refuse(f"its shape is {raw.shape}")
+        refuse(f"{name} has shape {raw.shape}")
     a = raw if raw.dtype == np.float64 else raw.astype(np.float64)
     if finite and kind == "f" and not np.isfinite(a).all():
-        refuse("it has non-finite entries")
+        refuse(f"{name} contains non-finite values")
     return a
 
 

@@ -458,8 +458,8 @@ def test_library_entry_points_name_the_problem():
     K, Q = np.asarray(GAINS["h2-sampling"]), np.eye(4)
     v = np.array([[0.0, 1.4, 0.0]])
     for kw, word in (
-        (dict(K=K[:3], vertices=v, Q=Q), "K must have shape"),
-        (dict(K=K, vertices=v, Q=Q[:3, :3]), "Q must have shape"),
+        (dict(K=K[:3], vertices=v, Q=Q), "K has shape"),
+        (dict(K=K, vertices=v, Q=Q[:3, :3]), "Q has shape"),
         (dict(K=K * np.nan, vertices=v, Q=Q), "K contains non-finite"),
         (dict(K=K, vertices=v, Q=Q * np.nan), "Q contains non-finite"),
         (dict(K=K, vertices=v, Q=np.triu(np.ones((4, 4)))), "symmetric"),
