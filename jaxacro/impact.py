@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from . import integrators
+from . import validate as V
 from .errors import InputError
 from .walker import Walker, positions
 
@@ -73,6 +74,8 @@ def extended_mass_matrix(w: Walker, q):
     J_i = ∂(COM of body i)/∂q_e (legs m, hip m_H), j_k = ∂(angle of leg k)/∂q_e. Its upper-left
     2×2 block is D(q) of the pinned model (a test).
     """
+    V.instance("w", w, Walker)
+    q = V.vector("q", q, 2)
     qe = jnp.concatenate([q, jnp.zeros(2, dtype=jnp.result_type(q, float))])
     J, j = jax.jacfwd(lambda z: _bodies(w, z))(qe)  # (3, 2, 4), (2, 4)
     masses = jnp.stack([w.m, w.m_H, w.m]).astype(J.dtype)
@@ -82,12 +85,15 @@ def extended_mass_matrix(w: Walker, q):
 
 def swing_foot_jacobian(w: Walker, q):
     """E = ∂(swing foot)/∂q_e, shape (2, 4)."""
+    V.instance("w", w, Walker)
+    q = V.vector("q", q, 2)
     qe = jnp.concatenate([q, jnp.zeros(2, dtype=jnp.result_type(q, float))])
     return jax.jacfwd(lambda z: positions(w, z[:2], foot=z[2:])["swing_foot"])(qe)
 
 
 def relabel(x):
     """Swap the legs: (q1 + q2 − π, 2π − q2, q̇1 + q̇2, −q̇2) for x = (q1, q2, q̇1, q̇2)."""
+    x = V.vector("x", x, 4)
     return jnp.stack([x[0] + x[1] - jnp.pi, 2 * jnp.pi - x[1], x[2] + x[3], -x[3]])
 
 
@@ -113,6 +119,8 @@ def impact_full(w: Walker, x_minus) -> Impact:
 
     Solves [[D_e, −Eᵀ], [E, 0]] (q̇_e⁺, F) = (D_e q̇_e⁻, 0), then relabels.
     """
+    V.instance("w", w, Walker)
+    x_minus = V.vector("x_minus", x_minus, 4)
     q, dq = x_minus[:2], x_minus[2:]
     De = extended_mass_matrix(w, q)
     E = swing_foot_jacobian(w, q)
@@ -133,11 +141,13 @@ def impact(w: Walker, x_minus):
 def swing_height(w: Walker, q, ground=0.0):
     """h(q) = l cos q1 + l cos(q1 + q2) − ground: the swing foot's height above a footfall at
     height ``ground`` relative to the stance foot (0: level ground)."""
+    V.instance("w", w, Walker)
     return w.l * (jnp.cos(q[0]) + jnp.cos(q[0] + q[1])) - ground
 
 
 def swing_ahead(w: Walker, q):
     """x_sw(q) = l sin q1 + l sin(q1 + q2): how far the swing foot is ahead of the stance foot."""
+    V.instance("w", w, Walker)
     return w.l * (jnp.sin(q[0]) + jnp.sin(q[0] + q[1]))
 
 
@@ -323,5 +333,8 @@ def locate_touchdown(w, x0, f0, x1, f1, t0, h, newton_iters: int = 8):
     Returns:
       (t_c, x(t_c)) on the interpolant.
     """
+    V.instance("w", w, Walker)
+    V.number("h", h, positive=True)
+    newton_iters = V.count("newton_iters", newton_iters, lo=0)
     r = locate_guard(w, x0, f0, x1, f1, t0, h, -jnp.inf, 0.0, newton_iters)
     return r.t, r.x

@@ -26,12 +26,15 @@ trajectory; batch with ``jax.vmap`` or ``walk_batch``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from . import coords, impact, integrators
+from . import validate as V
+from .errors import InputError
 from .fastmath import kernel_jit
 from .gait import Gait, gait_state, gait_xi, reference_torque_of, w_ref
 from .model import dynamics
@@ -77,7 +80,9 @@ class WalkConfig:
     must come before t_max · T; s_min: |s(q)| below it is 'singular'; record_nodes: also return
     the torque and |s(q)| at every RK4 node (:class:`StepNodes`, for the walking loss of
     docs/walking.md §10); step_min: the guard's minimum step length [m] (docs/walking.md §3),
-    None for the gait's default 0.1 · 2 l sin a (``impact.default_step_min``).
+    None for the gait's default 0.1 · 2 l sin a (``impact.default_step_min``). Checked on
+    construction (InputError): n_per_step, max_steps integers ≥ 1, t_max > 1, s_min ≥ 0
+    (finite), record_nodes a bool, step_min None or finite ≥ 0.
     """
 
     n_per_step: int = 256
@@ -88,7 +93,13 @@ class WalkConfig:
     step_min: float | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "step_min", impact.check_step_min(self.step_min))
+        set_ = functools.partial(object.__setattr__, self)
+        set_("n_per_step", V.count("n_per_step", self.n_per_step))
+        set_("max_steps", V.count("max_steps", self.max_steps))
+        set_("t_max", V.number("t_max", self.t_max, lo=1.0, open_lo=True))
+        set_("s_min", V.number("s_min", self.s_min, nonneg=True))
+        set_("record_nodes", V.flag("record_nodes", self.record_nodes))
+        set_("step_min", impact.check_step_min(self.step_min))
 
 
 class Flags(NamedTuple):
@@ -149,6 +160,10 @@ class WalkResult(NamedTuple):
 
 def controller_torque(g: Gait, K, x, t, u_max):
     """τ = sat((w_ref(t) + K (T(x) − ξ_ref(t)) − β)/α), u_max = inf for no saturation."""
+    V.instance("g", g, Gait)
+    K, x = V.vector("K", K, 4), V.vector("x", x, 4)
+    V.number("t", t)
+    V.number("u_max", u_max, positive=True, finite=False)
     e = coords.to_xi(g.walker, x) - gait_xi(g, t)
     tau = reference_torque_of(g.walker, x, w_ref(g.w_coeffs, t) + K @ e)
     return jnp.clip(tau, -u_max, u_max)
@@ -235,17 +250,20 @@ def _check_step_min(g: Gait, cfg: WalkConfig) -> None:
     impact.check_step_min(cfg.step_min, g.walker, g.a)
 
 
-def walk(
-    g: Gait, K, x0, u_max=None, cfg: WalkConfig = WalkConfig(), plant: Walker | None = None
-) -> WalkResult:
-    """The hybrid closed loop for ``cfg.max_steps`` steps from the post-impact state x0
-    (:func:`_walk`, compiled; ``cfg.step_min`` checked against the gait's step length first)."""
+def _check(g, K, x0, u_max, cfg, plant, batched: bool = False):
+    """The arguments of ``walk`` / ``walk_batch`` checked (the validation layer; traced values
+    pass): InputError naming the argument."""
+    V.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
+    V.instance("cfg", cfg, WalkConfig)
+    if plant is not None:
+        V.instance("plants" if batched else "plant", plant, Walker)
+    K = V.vector("K", K, 4)
+    x0 = V.batch("x0s", x0) if batched else V.vector("x0", x0, 4)
     _check_step_min(g, cfg)
-    return _walk(g, K, x0, u_max, cfg, plant)
+    return K, x0, V.number("u_max", u_max, positive=True, none=True)
 
 
-@kernel_jit(static_argnames=("cfg",))
-def _walk(
+def walk(
     g: Gait, K, x0, u_max=None, cfg: WalkConfig = WalkConfig(), plant: Walker | None = None
 ) -> WalkResult:
     """The hybrid closed loop for ``cfg.max_steps`` steps from the post-impact state x0.
@@ -258,7 +276,15 @@ def _walk(
         controller's model ``g.walker`` (model mismatch); None: ``g.walker``.
     Returns:
       :class:`WalkResult`.
+    Raises:
+      InputError for a bad argument (docs/errors.md); traced arguments are not checked.
     """
+    K, x0, u_max = _check(g, K, x0, u_max, cfg, plant)
+    return _walk(g, K, x0, u_max, cfg, plant)
+
+
+@kernel_jit(static_argnames=("cfg",))
+def _walk(g: Gait, K, x0, u_max, cfg: WalkConfig, plant: Walker | None) -> WalkResult:
     x0 = jnp.asarray(x0, dtype=g.x0.dtype)
     plant = g.walker if plant is None else plant
     K = jnp.asarray(K, dtype=g.x0.dtype)
@@ -306,16 +332,22 @@ def walk_batch(
 ) -> WalkResult:
     """``walk`` vmapped over initial states x0s (B, 4) and, if given, over plants (a Walker
     whose leaves have shape (B,): one perturbed plant per trajectory; scalar leaves: one plant
-    for all)."""
-    _check_step_min(g, cfg)
+    for all). InputError for a bad argument, as ``walk``."""
+    K, x0s, u_max = _check(g, K, x0s, u_max, cfg, plants, batched=True)
+    if plants is not None and not V.traced(x0s):
+        shapes = {jnp.shape(v) for v in jax.tree_util.tree_leaves(plants)} - {()}
+        if shapes - {(x0s.shape[0],)}:
+            raise InputError(
+                f"plants' array leaves must have shape ({x0s.shape[0]},) like x0s, got {shapes}"
+            )
     return _walk_batch(g, K, x0s, u_max, cfg, plants)
 
 
 @kernel_jit(static_argnames=("cfg",))
-def _walk_batch(g: Gait, K, x0s, u_max=None, cfg: WalkConfig = WalkConfig(), plants=None):
+def _walk_batch(g: Gait, K, x0s, u_max, cfg: WalkConfig, plants: Walker | None) -> WalkResult:
     """:func:`walk_batch`, compiled."""
     if plants is None:
-        return jax.vmap(lambda x: _walk(g, K, x, u_max, cfg))(x0s)
+        return jax.vmap(lambda x: _walk(g, K, x, u_max, cfg, None))(x0s)
     if all(jnp.ndim(v) == 0 for v in jax.tree_util.tree_leaves(plants)):
         return jax.vmap(lambda x: _walk(g, K, x, u_max, cfg, plants))(x0s)
     return jax.vmap(lambda x, p: _walk(g, K, x, u_max, cfg, p))(x0s, plants)
