@@ -19,13 +19,19 @@ holds the results of one configuration (command, parameters by value, options): 
 one is refused unless ``--overwrite``, which deletes the files of the manifest first (the
 results are replaced completely; files the manifest does not list are left alone); a rerun of
 the same configuration replaces files one by one. The summary ``README.md`` is
-deleted when a run starts and written last, listing only files of the same run
+deleted when a run writes its first file and written last, listing only files of the same run
 (:func:`produced`). Every file is written atomically (a temporary file in the same folder, then
 ``os.replace``): a run that stops leaves complete files or none, and the manifest says which run
-made each. JSON is strict (:func:`write_json`): no NaN/Infinity tokens (a non-finite value is
-``null``, its place and value listed under ``nonfinite_values``), and every JSON object records
-the run it came from under ``run``. A folder created by a run that fails before writing any
-result is removed again.
+made each. A folder that holds files of a run that has not completed (still running, killed,
+interrupted or failed after writing) carries a marker file ``INCOMPLETE``, written before the
+run's first file (or before ``--overwrite`` deletes anything) and removed only when the run
+completes: a run stopped at any moment, even by SIGKILL, leaves its folder as it was or visibly
+incomplete. The next run of the same configuration says so, replaces the partial files and, when
+it completes, deletes those it did not rewrite (never new results beside stale ones); the old
+summary ``README.md`` goes with the run's first file. JSON is strict (:func:`write_json`): no
+NaN/Infinity tokens (a non-finite value is ``null``, its place and value listed under
+``nonfinite_values``), and every JSON object records the run it came from under ``run``. A
+folder created by a run that fails before writing any result is removed again.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import signal
 import sys
 import traceback
@@ -56,6 +63,7 @@ EXIT_INTERNAL = 1
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
 MANIFEST = "run.json"
+INCOMPLETE = "INCOMPLETE"  # present while the folder holds files of a run that did not complete
 SUMMARIES = ("README.md",)  # written last by the main job; deleted when a run starts
 MANIFEST_FORMAT = "jaxacro-results/1"
 MAX_PARAMS_BYTES = 1 << 20
@@ -365,6 +373,8 @@ class _Folder:
     record: dict
     created: list  # folders this run created (deepest last)
     manifest: dict
+    stale: list = dataclasses.field(default_factory=list)  # summaries to delete at first write
+    writing: bool = False  # this run has begun to change the folder (INCOMPLETE is there)
 
 
 def _empty_manifest() -> dict:
@@ -468,9 +478,12 @@ def out_dir(
     """Checks, claims and creates the results folder ``path``; returns it as a Path.
 
     Refuses (InputError) a folder that holds results of another command or other parameters
-    unless ``overwrite`` (then the files its manifest lists are deleted first), and a folder
-    another live process is writing into. Deletes the old summary README. A folder already
-    claimed by this process (a job running its sub-experiments into one folder) is joined.
+    unless ``overwrite`` (then the files its manifest lists are deleted first, the folder marked
+    ``INCOMPLETE`` meanwhile), and a folder another live process is writing into. The old summary
+    README is deleted when this run writes its first file (:func:`_begin_writing`). A folder
+    left ``INCOMPLETE`` by an earlier run of the same configuration is taken over with a note on
+    stderr. A folder already claimed by this process (a job running its sub-experiments into one
+    folder) is joined.
     """
     out = check_out(path, option)
     if dist.is_secondary():
@@ -480,10 +493,21 @@ def out_dir(
         return out
     record = run_record(params if params is not None else _RUN.params, command)
     manifest = _read_manifest(out, option) if not overwrite else None
+    stale: list = []
     if overwrite:
         with contextlib.suppress(InputError):
             manifest = _read_manifest(out, option)
         if manifest is not None:
+            live = [r for r in manifest["runs"].values() if isinstance(r, dict)]
+            for rec in live:
+                if rec.get("status") == "running" and _pid_alive(rec.get("pid")):
+                    if rec.get("pid") != os.getpid():
+                        raise InputError(
+                            f"{option} {out}: another run (pid {rec.get('pid')}, "
+                            f"{rec.get('command')}) is writing into it"
+                        )
+            if manifest["files"]:
+                _write_marker(out, record, "deleting the results of the earlier runs")
             for name in manifest["files"]:
                 with contextlib.suppress(FileNotFoundError):
                     (out / name).unlink()
@@ -512,19 +536,24 @@ def out_dir(
                     if theirs[1] != mine[1]
                     else f" with other options: {opts}"
                 )
+                done = "" if rec.get("status") == "complete" else ", did not complete"
                 raise InputError(
                     f"{option} {out} holds results of another run ({rec.get('command')}{what}, "
-                    f"{rec.get('time')}); pass --overwrite to replace them or choose another folder"
+                    f"{rec.get('time')}{done}); pass --overwrite to replace them or choose another "
+                    "folder"
                 )
         for rid in [r for r in manifest["runs"] if r not in owners]:
             del manifest["runs"][rid]  # runs whose files were all replaced since
-        for name in SUMMARIES:
-            if name in manifest["files"]:
-                with contextlib.suppress(FileNotFoundError):
-                    (out / name).unlink()
-                del manifest["files"][name]
+        stale = [n for n in SUMMARIES if n in manifest["files"]]
+        if (out / INCOMPLETE).exists():
+            print(
+                f"note: {out} was left incomplete by an earlier run (see {out / INCOMPLETE}); "
+                "this run replaces its files",
+                file=sys.stderr,
+                flush=True,
+            )
     elif (out / "README.md").is_file() and _is_summary(out / "README.md"):
-        (out / "README.md").unlink()  # a summary from before manifests: it may describe anything
+        stale = ["README.md"]  # a summary from before manifests: it may describe anything
     p = out
     missing = []
     while not p.exists():
@@ -535,12 +564,83 @@ def out_dir(
     except OSError as err:
         raise InputError(f"{option} {out} cannot be created: {err.strerror or err}") from None
     created = list(reversed(missing))
+    _remove_dead_temporaries(out)
     manifest = manifest or _empty_manifest()
     manifest["runs"][record["run_id"]] = record | {"pid": os.getpid(), "status": "running"}
-    folder = _Folder(out, record, created, manifest)
+    folder = _Folder(out, record, created, manifest, stale)
     _FOLDERS[key] = folder
     _write_manifest(folder)
     return out
+
+
+_TMP_NAME = re.compile(r"^\..+\.tmp(\d+)")  # the temporaries of atomic() and write_text()
+
+
+def _remove_dead_temporaries(out: Path) -> None:
+    """Temporary files left in ``out`` by killed processes (their pid is not alive) go."""
+    for f in out.iterdir():
+        m = _TMP_NAME.match(f.name)
+        if m and int(m.group(1)) != os.getpid() and not _pid_alive(m.group(1)):
+            with contextlib.suppress(OSError):
+                f.unlink()
+
+
+def _write_marker(out: Path, record: dict, doing: str) -> None:
+    """DIR/INCOMPLETE: which run is changing the folder (written before it changes anything)."""
+    text = (
+        f"This folder is incomplete: run {record['run_id']} ({record['command']}, started "
+        f"{record['time']}, pid {os.getpid()}) is {doing} and has not completed.\n"
+        f"If that process is gone, the run was stopped: the files {MANIFEST} lists under its run "
+        "id are partial results. Run the same command again to complete them (or another one "
+        "with --overwrite to replace them). This file goes when a run completes.\n"
+    )
+    _atomic_write_bytes(out / INCOMPLETE, text.encode())
+
+
+def _begin_writing(path: Path) -> None:
+    """Before this run's first file in a folder: the INCOMPLETE marker, then the old summary
+    README goes (a summary never sits beside results it does not describe)."""
+    folder = _folder_of(path)
+    if folder is None or folder.writing or path.name in (MANIFEST, INCOMPLETE):
+        return
+    _write_marker(folder.path, folder.record, "writing its results")
+    folder.writing = True
+    for name in folder.stale:
+        with contextlib.suppress(FileNotFoundError):
+            (folder.path / name).unlink()
+        folder.manifest["files"].pop(name, None)
+    folder.stale = []
+    _write_manifest(folder)
+
+
+def _partial(manifest: dict) -> list[str]:
+    """The files the manifest lists whose run has not completed (running, stopped, failed)."""
+    runs = manifest["runs"]
+    return [
+        n
+        for n, e in manifest["files"].items()
+        if not isinstance(e, dict) or (runs.get(e.get("run")) or {}).get("status") != "complete"
+    ]
+
+
+def _settle_marker(folder: _Folder) -> None:
+    """INCOMPLETE stays exactly while the manifest lists a file of a run that did not complete."""
+    if _partial(folder.manifest):
+        if not (folder.path / INCOMPLETE).exists():
+            _write_marker(folder.path, folder.record, "stopped")
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            (folder.path / INCOMPLETE).unlink()
+
+
+def note_run(out, **fields) -> None:
+    """Adds ``fields`` (JSON values, e.g. ``stages``, ``total_s``) to this run's record in
+    DIR/run.json; nothing if this process has not claimed ``out``."""
+    folder = _FOLDERS.get(Path(out).resolve())
+    if folder is None:
+        return
+    folder.manifest["runs"][folder.record["run_id"]].update(to_jsonable(fields))
+    _write_manifest(folder)
 
 
 def _is_summary(path: Path) -> bool:
@@ -598,6 +698,7 @@ def atomic(path) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _begin_writing(path)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
     try:
         yield tmp
@@ -625,6 +726,7 @@ def write_text(path, text: str) -> Path:
     """Writes text atomically (and records the file in its folder's manifest)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _begin_writing(path)
     _atomic_write_bytes(path, text.encode("utf-8"))
     _register(path)
     return path
@@ -687,30 +789,43 @@ def save_figure(fig, path, **kwargs) -> Path:
 def _finish(status: str, message: str | None) -> list[str]:
     """Marks this run's record in every folder it opened; removes folders it left empty.
 
-    Returns notes for the error line (where partial results were left).
+    A complete run deletes the files left by earlier runs of its configuration that did not
+    complete and that it did not rewrite; INCOMPLETE goes when no listed file is of such a run
+    (:func:`_settle_marker`). Returns notes for the error line (where partial results were left).
     """
     notes = []
     for key, folder in list(_FOLDERS.items()):
         rid = folder.record["run_id"]
-        mine = [n for n, e in folder.manifest["files"].items() if e.get("run") == rid]
+        files, runs = folder.manifest["files"], folder.manifest["runs"]
+        mine = [n for n, e in files.items() if e.get("run") == rid]
         if status != "complete" and not mine:
-            del folder.manifest["runs"][rid]
-            if folder.manifest["files"] or folder.manifest["runs"]:
+            del runs[rid]
+            if files or runs:
                 _write_manifest(folder)
             else:
                 with contextlib.suppress(FileNotFoundError):
                     (folder.path / MANIFEST).unlink()
+            _settle_marker(folder)
             for d in reversed(folder.created):
                 with contextlib.suppress(OSError):
                     d.rmdir()  # only if empty
         else:
-            entry = folder.manifest["runs"][rid]
+            entry = runs[rid]
             entry.update(status=status, finished=_now())
             if message:
                 entry["error"] = message
+            if status == "complete":
+                for name in _partial(folder.manifest):  # this run's own are complete now
+                    with contextlib.suppress(FileNotFoundError):
+                        (folder.path / name).unlink()
+                    del files[name]
+                owners = {e.get("run") for e in files.values()}
+                for r in [r for r in runs if r not in owners and r != rid]:
+                    del runs[r]
             _write_manifest(folder)
+            _settle_marker(folder)
             if status != "complete":
-                notes.append(f"partial results of this run in {folder.path} (see {MANIFEST})")
+                notes.append(f"partial results of this run in {folder.path} (see {INCOMPLETE})")
         del _FOLDERS[key]
     return notes
 
