@@ -131,3 +131,16 @@ def test_reproduce_quick(tmp_path):
     assert "h2-prism-paper" in readme
     assert {r["design"] for r in res["montecarlo"]["results"]} == set(C.DESIGNS)
     assert res["refine"]["tuned"]["certified"]
+    # every stage's wall time: in run.json under this run and in the README's table, the same
+    # numbers (main is called as a function here: the run is finished by cli.run, not by it)
+    from experiments import cli
+
+    (run,) = json.loads((tmp_path / cli.MANIFEST).read_text())["runs"].values()
+    stages = run["stages"]
+    assert list(stages) == [*res["timings"]] and "walk" in stages and "readme" in stages
+    assert all(v > 0 for v in stages.values())
+    assert sum(stages.values()) <= run["total_s"] <= sum(stages.values()) + 60
+    table = readme.split("## Wall time per stage")[1]
+    for name, v in stages.items():
+        if name != "readme":  # written before its own time is known
+            assert f"| {name} | {v:.1f} |" in table
