@@ -25,9 +25,12 @@ import numpy as np
 
 from experiments import cli
 from jaxacro import designs as D
+from jaxacro import gait as G
 from jaxacro import reference as R
 from jaxacro import rollout as RO
+from jaxacro.errors import PolytopeError
 from jaxacro.model import Params
+from jaxacro.walker import DEFAULT_WALKER, Walker
 
 DESIGNS = D.PAPER_DESIGNS  # the paper's five, the default of every study
 PAPER_UMAX = 10.0  # Nm, the paper's saturation level
@@ -62,13 +65,14 @@ def parse_umax(text: str | None) -> float | None:
 
 
 @functools.lru_cache(maxsize=4)
-def _reference(params_items: tuple) -> R.Reference:
-    return R.pseudo_passive_step(Params(**dict(params_items)))
+def _reference(params_items: tuple, a: float, T: float) -> R.Reference:
+    return R.pseudo_passive_step(Params(**dict(params_items)), a, T)
 
 
-def reference(params: Params) -> R.Reference:
-    """The default step (docs/method.md §3, §10) for these parameters (cached)."""
-    return _reference(tuple(params.to_dict().items()))
+def reference(params: Params, a: float = R.DEFAULT_A, T: float = R.DEFAULT_T) -> R.Reference:
+    """The step (docs/method.md §3, §10) for these parameters, by default the paper's a and T
+    (``pseudo_passive_step(params, a, T)``, solved once per process)."""
+    return _reference(tuple(params.to_dict().items()), float(a), float(T))
 
 
 def gains_from_table(table: dict) -> dict:
@@ -103,7 +107,7 @@ def write_gains(out: Path, params: Params, gains: dict) -> None:
 
 @functools.lru_cache(maxsize=8)
 def _built(params_items: tuple, names: tuple) -> dict:
-    mu = R.mu_samples(_reference(params_items), D.N_SAMPLES)[1]
+    mu = R.mu_samples(reference(Params(**dict(params_items))), D.N_SAMPLES)[1]
     out = {}
     for n, b in D.build_all(names, mu).items():
         K = None if b.K is None else [float(k) for k in b.K]
@@ -113,6 +117,41 @@ def _built(params_items: tuple, names: tuple) -> dict:
             "certified": bool(b.certificate is not None and b.certificate.certified),
         }
     return out
+
+
+_SOLVED_GAITS: dict = {}  # (walker, a, T, degree, n_steps) → Gait
+_BUILT_ON: dict = {}  # the bytes of μ samples → (the polytopes, name → Built or PolytopeError)
+
+
+def solved_gait(
+    walker: Walker = DEFAULT_WALKER,
+    a: float = G.DEFAULT_GAIT_A,
+    T: float = G.DEFAULT_GAIT_T,
+    degree: int = 1,
+    n_steps: int = 1024,
+) -> G.Gait:
+    """``jaxacro.gait.solve_gait(walker, a, T, degree, n_steps)``, solved once per process (the
+    main job's stages share the walker's gait)."""
+    key = (tuple(walker.to_dict().items()), float(a), float(T), int(degree), int(n_steps))
+    if key not in _SOLVED_GAITS:
+        _SOLVED_GAITS[key] = G.solve_gait(walker, a, T, degree=degree, n_steps=n_steps)
+    return _SOLVED_GAITS[key]
+
+
+def build_on(name: str, mu) -> D.Built:
+    """``jaxacro.designs.build(name, mu)``, once per process for these exact μ samples (n, 3)
+    (several stages of the main job build the designs on the gait's samples); the polytopes are
+    shared between the designs. A PolytopeError is raised again on every call."""
+    mu = np.asarray(mu, dtype=float)
+    polys, built = _BUILT_ON.setdefault((mu.shape, mu.tobytes()), ({}, {}))
+    if name not in built:
+        try:
+            built[name] = D.build(name, mu, polys)
+        except PolytopeError as err:
+            built[name] = err
+    if isinstance(built[name], PolytopeError):
+        raise PolytopeError(str(built[name]))
+    return built[name]
 
 
 def design_gains(params: Params, out: Path | None = None, names=DESIGNS) -> dict:

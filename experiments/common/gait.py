@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 from scipy.spatial import ConvexHull  # noqa: E402
 
 from experiments import cli  # noqa: E402
+from experiments import common as C  # noqa: E402
 from jaxacro import designs  # noqa: E402
 from jaxacro import gait as G  # noqa: E402
 from jaxacro import poincare as P  # noqa: E402
@@ -34,13 +35,12 @@ def _progress(msg: str) -> None:
 def build_designs(mu) -> dict:
     """The paper's five designs on the gait's μ samples (``jaxacro.designs``): name → Built, or
     the PolytopeError message when the design's polytope cannot be built around these samples."""
-    polys: dict = {}
     out = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # cvxpy's "may be inaccurate"; status kept
         for name in DESIGNS:
             try:
-                out[name] = designs.build(name, mu, polys)
+                out[name] = C.build_on(name, mu)  # designs.build, once per process
             except PolytopeError as err:
                 # e.g. the paper's prism needs μ2 extreme at T/2 (a time-symmetric step)
                 out[name] = f"no {designs.get(name).polytope}: {err}"
@@ -59,7 +59,7 @@ def run(
     n_mu = 100 if quick else 279
     t0 = time.perf_counter()
     progress(f"[1/3] periodic gait (a = {a}, T = {T}, degree {degree}, {n_steps} RK4 steps)")
-    g = G.solve_gait(walker, a, T, degree=degree, n_steps=n_steps)
+    g = C.solved_gait(walker, a, T, degree, n_steps)  # G.solve_gait, once per process
     diag = G.diagnostics(g)
     t_gait = time.perf_counter() - t0
     progress(

@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments import cli  # noqa: E402
+from experiments import common as C  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro.model import Params  # noqa: E402
 
@@ -70,7 +71,7 @@ def write(
 ) -> tuple[R.Reference, dict]:
     """Build the step and write DIR/reference.json and DIR/reference.png."""
     out = Path(out)
-    ref = R.pseudo_passive_step(params, a, T)
+    ref = C.reference(params, a, T)  # R.pseudo_passive_step(params, a, T), once per process
     record = summarise(ref, n_samples)
     cli.write_json(out / "reference.json", record)
     with cli.atomic(out / "reference.png") as tmp:

@@ -478,7 +478,7 @@ def study(
     at ±U Nm (or the start's largest radius where R exceeds it; docs/saturation.md §9)."""
     out = Path(out)
     t_all = time.perf_counter()
-    ref = R.pseudo_passive_step(plant)
+    ref = C.reference(plant)  # R.pseudo_passive_step(plant), once per process
     _, mus = R.mu_samples(ref, 279)
     hull = polytopes.hull(mus)
     poly = D.polytope(st.polytope, mus)

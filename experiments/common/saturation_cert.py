@@ -532,7 +532,7 @@ def walking_study(quick: bool = False, u_max: float = C.PAPER_UMAX, seed: int = 
     sz = WALK_QUICK if quick else WALK_FULL
     progress(f"walking: default gait (RK4 grid {sz['gait_n']}), designs, Ξ, ū(t) at ±{u_max:g}")
     tm = {k: 0.0 for k in ("gait", "model", "step_map", "across_impact", "scheduled", "walks")}
-    g = G.solve_gait(n_steps=sz["gait_n"])
+    g = C.solved_gait(n_steps=sz["gait_n"])  # G.solve_gait, once per process
     tm["gait"] = time.perf_counter() - t0
     _, mu = G.mu_samples(g, 100)
     built = GAIT.build_designs(mu)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import cli
+from experiments import common as C
 from jaxacro import designs as D
 from jaxacro import lmi, polytopes, reference
 from jaxacro.model import Params
@@ -60,7 +61,7 @@ def _paper_prism_entry(b: D.Built, hull: polytopes.Polytope, mu: np.ndarray) -> 
 def run(params: Params, n_samples: int, polish: bool = False) -> tuple[dict, dict]:
     """Compute Table 1; returns (json-able table, internals for the figures)."""
     t0 = time.perf_counter()
-    ref = reference.pseudo_passive_step(params=params)
+    ref = C.reference(params)  # reference.pseudo_passive_step(params), once per process
     t, mu = reference.mu_samples(ref, n=n_samples)
     ref_s = time.perf_counter() - t0
     polys = {k: D.polytope(k, mu) for k in ("box", "prism", "hull", "prism-paper")}

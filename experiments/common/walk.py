@@ -19,7 +19,6 @@ Conventions (written into walk.md):
 
 from __future__ import annotations
 
-import functools
 import math
 import sys
 import time
@@ -35,6 +34,7 @@ import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
 from experiments import cli  # noqa: E402
+from experiments import common as C  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
 from jaxacro import distributed as dist
 from jaxacro import gait as G
@@ -79,10 +79,9 @@ def check_mismatch(pct: float) -> float:
 GAIT_N_MU = 100  # μ(t) samples of the gait the designs are built on
 
 
-@functools.lru_cache(maxsize=4)
 def default_gait(n_steps: int) -> G.Gait:
     """The default walker's gait on an RK4 grid of n_steps (solved once per process)."""
-    return G.solve_gait(DEFAULT_WALKER, n_steps=n_steps)
+    return C.solved_gait(DEFAULT_WALKER, n_steps=n_steps)
 
 
 def gait_builds(g: G.Gait, names, n_mu: int = GAIT_N_MU) -> dict:
@@ -93,10 +92,10 @@ def gait_builds(g: G.Gait, names, n_mu: int = GAIT_N_MU) -> dict:
     time-symmetric, docs/walking.md §7) or whose LMI finds no gain is left out.
     """
     _, mu = G.mu_samples(g, n_mu)
-    out, polys = {}, {}
+    out = {}
     for name in names:
         try:
-            b = D.build(name, mu, polys)
+            b = C.build_on(name, mu)  # D.build, once per process for these samples
         except PolytopeError:
             continue
         if b.result.ok:
