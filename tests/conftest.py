@@ -1,4 +1,73 @@
-import jax
+"""Test-session settings and the objects many test files share (no test here).
+
+JAX's persistent compilation cache: every compiled program is kept on disk, in one folder shared
+by the xdist workers and by the commands the tests start as subprocesses (they inherit the
+environment), so that a program compiled once (the rollout kernel, the walk, the gait's Newton
+step) is loaded, not compiled again, by the next jit object, file, worker or process that needs
+it. A fresh folder per session (removed at its end), as on a clean CI machine, unless
+``JAX_COMPILATION_CACHE_DIR`` is set already (then that folder is used and kept).
+
+Session fixtures: the default reference step, its μ samples, the default gait: built once per
+worker (they are also the experiments' own cached objects, ``experiments.common.reference`` and
+``experiments.common.walk.default_gait``, so the commands the tests run in-process reuse them).
+"""
+
+import atexit
+import os
+import shutil
+import tempfile
+
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    # set by the first process (the xdist controller, or a plain pytest); workers inherit it
+    _cache = tempfile.mkdtemp(prefix="jaxacro-tests-jaxcache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+@pytest.fixture(scope="session")
+def paper_ref():
+    """The default pseudo-passive step (``pseudo_passive_step()``, 4096 RK4 steps)."""
+    from experiments import common as C
+    from jaxacro.model import DEFAULT_PARAMS
+
+    return C.reference(DEFAULT_PARAMS)
+
+
+@pytest.fixture(scope="session")
+def paper_mu(paper_ref):
+    """μ(t) of the default step at the registry's 279 samples, shape (279, 3)."""
+    from jaxacro import designs, reference
+
+    return reference.mu_samples(paper_ref, designs.N_SAMPLES)[1]
+
+
+@pytest.fixture(scope="session")
+def ref_1024():
+    """The default step on a 1024-step grid (``pseudo_passive_step(n_steps=1024)``)."""
+    from jaxacro import reference
+
+    return reference.pseudo_passive_step(n_steps=1024)
+
+
+@pytest.fixture(scope="session")
+def gait_256():
+    """The default walker's gait on a 256-step RK4 grid (``solve_gait(n_steps=256)``)."""
+    from experiments.common import walk
+
+    return walk.default_gait(256)
+
+
+@pytest.fixture(scope="session")
+def gait_mu(gait_256):
+    """μ(t) of the 256-step gait at 100 samples, shape (100, 3)."""
+    from jaxacro import gait
+
+    return gait.mu_samples(gait_256, 100)[1]

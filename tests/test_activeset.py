@@ -17,9 +17,9 @@ from jaxacro.errors import InputError, Status
 
 
 @pytest.fixture(scope="module")
-def hull():
+def hull(paper_ref):
     """The hull of 60 samples of μ(t) (all of them vertices: a small stand-in for the 279)."""
-    _, mu = R.mu_samples(R.pseudo_passive_step(), n=60)
+    _, mu = R.mu_samples(paper_ref, n=60)
     return polytopes.hull(mu), mu
 
 

@@ -6,13 +6,13 @@ import pytest
 from table1_gains import GAINS, PAPER_PRISM_GAINS
 
 from jaxacro import designs as D
-from jaxacro import lmi, polytopes, reference
+from jaxacro import lmi, polytopes
 from jaxacro.errors import InputError
 
 
 @pytest.fixture(scope="module")
-def mu():
-    return reference.mu_samples(reference.pseudo_passive_step(), D.N_SAMPLES)[1]
+def mu(paper_mu):
+    return paper_mu  # μ(t) of the default step at D.N_SAMPLES samples (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import pytest
 from table1_gains import GAINS
 
 from jaxacro import coords
-from jaxacro import reference as R
 from jaxacro import rollout as RO
 
 K = np.array(GAINS["h2-sampling"])
@@ -15,8 +14,8 @@ N = 1024  # RK4 steps of every rollout here (one compilation)
 
 
 @pytest.fixture(scope="module")
-def ref():
-    return R.pseudo_passive_step(n_steps=1024)
+def ref(ref_1024):
+    return ref_1024  # R.pseudo_passive_step(n_steps=1024) (tests/conftest.py)
 
 
 def _trajectory(ref, x0, n_steps, s_min=0.1):

@@ -17,13 +17,14 @@ N_STEPS = 256
 
 
 @pytest.fixture(scope="module")
-def gait():
-    return G.solve_gait(n_steps=N_STEPS)
+def gait(gait_256):
+    assert gait_256.n_step == N_STEPS
+    return gait_256  # G.solve_gait(n_steps=N_STEPS) (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")
-def gain(gait):
-    _, mu = G.mu_samples(gait, 100)
+def gain(gait, gait_mu):
+    mu = gait_mu  # G.mu_samples(gait, 100)[1]
     res = lmi.h2(polytopes.box(mu).vertices)
     assert res.ok
     return res.K

@@ -25,8 +25,8 @@ DEV_PER_DELTA = 0.06
 
 
 @pytest.fixture(scope="module")
-def setup():
-    ref = R.pseudo_passive_step()
+def setup(paper_ref):
+    ref = paper_ref  # R.pseudo_passive_step() (tests/conftest.py)
     # an LQR gain of the error system frozen at μ(T/2): stabilising, independent of the LMI layer
     _, mu = R.mu_samples(ref, 3)
     A = errordyn.error_matrices(mu[1])

@@ -5,16 +5,15 @@ import numpy as np
 import pytest
 from table1_gains import GAINS
 
-from jaxacro import lmi, polytopes, reference
+from jaxacro import lmi, polytopes
 from jaxacro.errordyn import controllability, error_matrices
 
 pytestmark = pytest.mark.filterwarnings("ignore:Solution may be inaccurate")
 
 
 @pytest.fixture(scope="module")
-def mu():
-    ref = reference.pseudo_passive_step()
-    return reference.mu_samples(ref, n=279)[1]
+def mu(paper_mu):
+    return paper_mu  # μ(t) of the default step at 279 samples (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")

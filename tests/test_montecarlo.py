@@ -19,8 +19,8 @@ CFG = ro.MONTE_CARLO.replace(n_steps=N_STEPS)  # the sweeps' settings on a short
 
 
 @pytest.fixture(scope="module")
-def ref():
-    return R.pseudo_passive_step(n_steps=1024)
+def ref(ref_1024):
+    return ref_1024  # R.pseudo_passive_step(n_steps=1024) (tests/conftest.py)
 
 
 def test_draw_is_deterministic_within_spans_and_independent_of_options():

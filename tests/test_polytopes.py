@@ -3,13 +3,12 @@
 import numpy as np
 import pytest
 
-from jaxacro import polytopes, reference
+from jaxacro import polytopes
 
 
 @pytest.fixture(scope="module")
-def mu():
-    ref = reference.pseudo_passive_step()
-    return reference.mu_samples(ref, n=279)[1]
+def mu(paper_mu):
+    return paper_mu  # μ(t) of the default step at 279 samples (tests/conftest.py)
 
 
 def test_box_has_8_vertices_and_contains_samples(mu):

@@ -11,8 +11,8 @@ from jaxacro.model import DEFAULT_PARAMS, Params
 
 
 @pytest.fixture(scope="module")
-def ref():
-    return R.pseudo_passive_step()
+def ref(paper_ref):
+    return paper_ref  # R.pseudo_passive_step(), built once per session (tests/conftest.py)
 
 
 def test_xi4_constant_and_xi3_linear(ref):

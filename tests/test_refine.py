@@ -20,8 +20,8 @@ MARGIN_SLACK = 5e-5
 
 
 @pytest.fixture(scope="module")
-def setup():
-    ref = R.pseudo_passive_step(n_steps=1024)
+def setup(ref_1024):
+    ref = ref_1024  # R.pseudo_passive_step(n_steps=1024) (tests/conftest.py)
     _, mus = R.mu_samples(ref, 60)
     hull = polytopes.hull(mus)
     res = lmi.h2(hull.vertices).require()

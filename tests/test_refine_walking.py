@@ -26,8 +26,8 @@ DELTAS = np.array([[0.04, -0.03], [0.05, 0.03], [-0.03, 0.05]])
 
 
 @pytest.fixture(scope="module")
-def setup():
-    g = G.solve_gait(n_steps=256)
+def setup(gait_256):
+    g = gait_256  # G.solve_gait(n_steps=256) (tests/conftest.py)
     b = W.gait_builds(g, ("h2-sampling",))["h2-sampling"]
     _, mu = G.mu_samples(g, W.GAIT_N_MU)
     x0s = jnp.asarray(W.initial_states(g, DELTAS))

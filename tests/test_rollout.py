@@ -23,8 +23,8 @@ C512 = RO.RolloutConfig(n_steps=512)
 
 
 @pytest.fixture(scope="module")
-def ref():
-    return R.pseudo_passive_step()
+def ref(paper_ref):
+    return paper_ref  # R.pseudo_passive_step(), built once per session (tests/conftest.py)
 
 
 def _solve_ivp(ref, K, x0, u_max, w_ref=None):

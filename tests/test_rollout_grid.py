@@ -8,15 +8,14 @@ import pytest
 import jaxacro  # noqa: F401  (float64)
 from experiments import benchmark as bm
 from jaxacro import model
-from jaxacro import reference as R
 from jaxacro import rollout as ro
 from jaxacro.errors import InputError
 from jaxacro.integrators import DOPRI5, TSIT5, erk_step
 
 
 @pytest.fixture(scope="module")
-def ref():
-    return R.pseudo_passive_step(model.DEFAULT_PARAMS)
+def ref(paper_ref):
+    return paper_ref  # R.pseudo_passive_step(model.DEFAULT_PARAMS) (tests/conftest.py)
 
 
 def test_node_times_uniform_and_graded():

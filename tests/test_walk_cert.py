@@ -18,9 +18,8 @@ CORNERS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
 
 
 @pytest.fixture(scope="module")
-def setup():
-    g = G.solve_gait(n_steps=256)  # the grid of tests/test_gait.py: compiled once per suite
-    _, mu = G.mu_samples(g, 100)
+def setup(gait_256, gait_mu):
+    g, mu = gait_256, gait_mu  # solve_gait(n_steps=256), its 100 μ samples (tests/conftest.py)
     polys: dict = {}
     K = {n: np.asarray(designs.build(n, mu, polys).K) for n in ("box", "h2-box")}
     wm = satcert.walking_model(g, U_MAX)

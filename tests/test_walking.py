@@ -9,7 +9,6 @@ import walker_physics as wp
 from scipy.integrate import solve_ivp
 
 from jaxacro import coords, lmi, polytopes
-from jaxacro import gait as G
 from jaxacro import walking as Wk
 
 N_STEPS = 5
@@ -17,9 +16,8 @@ CFG = Wk.WalkConfig(n_per_step=256, max_steps=N_STEPS)
 
 
 @pytest.fixture(scope="module")
-def setup():
-    g = G.solve_gait(n_steps=256)
-    _, mu = G.mu_samples(g, 100)
+def setup(gait_256, gait_mu):
+    g, mu = gait_256, gait_mu  # solve_gait(n_steps=256), its 100 μ samples (tests/conftest.py)
     K = lmi.h2(polytopes.box(mu).vertices).require().K
     return g, K
 
