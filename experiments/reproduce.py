@@ -41,6 +41,7 @@ from experiments.common import walk as WALK
 from jaxacro import refine as RF
 
 QUICK_REFINE = RF.STUDY_QUICK._replace(n_train=8, n_heldout=32, steps=5)
+QUICK_N_STEPS = 2048  # RK4 steps of the quick simulations and saturation study (published: 4096)
 QUICK_MC = dict(n=64, n_steps=1024, chunk=64)  # the published sweep: n=2048, 2048 steps
 
 
@@ -249,7 +250,7 @@ def main(argv: list[str] | None = None) -> dict:
     _done(t0, timings, "table1")
 
     t0 = _step("simulations of every design, unsaturated and ±10 Nm", 3, n)
-    n_steps = 2048 if args.quick else C.SIM_N_STEPS
+    n_steps = QUICK_N_STEPS if args.quick else C.SIM_N_STEPS
     sims = {}
     for name in C.DESIGNS:
         sims[name] = TR.simulate_design(params, name, C.PAPER_DELTA, C.PAPER_UMAX, out, n_steps)

@@ -10,11 +10,15 @@ from run_cli import run_command
 from table1_gains import GAINS
 
 from experiments import common as C
-from experiments import simulate
+from experiments import reproduce, simulate
 from experiments.benchmark import NumpyClosedLoop
 from experiments.common import tracking
 from jaxacro import reference as R
 from jaxacro.model import DEFAULT_PARAMS, Params
+
+# RK4 steps of the simulations here: those of the quick main job (test_reproduce_quick), so that
+# the rollouts of this file share one compiled program per saturation setting
+N_QUICK = reproduce.QUICK_N_STEPS
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +55,7 @@ def test_simulate_json_reintegrates(out, umax):
             "--u-max" if umax == "10" else "--umax",
             umax,
             "--n-steps",
-            "1024",
+            str(N_QUICK),
             "--out",
             str(out),
             *figs,
@@ -62,7 +66,8 @@ def test_simulate_json_reintegrates(out, umax):
         assert key in on_disk
     assert on_disk["umax"] == (None if umax == "none" else 10.0)
     x, x_ref = np.asarray(on_disk["x"]), np.asarray(on_disk["x_ref"])
-    assert x.shape == (1025, 4) and x_ref.shape == (1025, 4) and len(on_disk["t"]) == 1025
+    n1 = N_QUICK + 1
+    assert x.shape == (n1, 4) and x_ref.shape == (n1, 4) and len(on_disk["t"]) == n1
     assert on_disk["final_error"] == pytest.approx(np.max(np.abs(x[-1] - x_ref[-1])), abs=1e-12)
     np.testing.assert_allclose(x[0, 2:], x_ref[0, 2:] * 1.2, rtol=1e-12)
     np.testing.assert_allclose(x[0, :2], x_ref[0, :2], rtol=1e-12)
@@ -107,15 +112,15 @@ def test_lowest_level_search():
 
 
 def test_figures(out):
-    paths = tracking.make_figures(DEFAULT_PARAMS, "h2-sampling", out=out, n_frames=4, n_steps=256)
+    paths = tracking.make_figures(
+        DEFAULT_PARAMS, "h2-sampling", out=out, n_frames=4, n_steps=N_QUICK
+    )
     assert all(p.stat().st_size > 10_000 for p in paths)
     assert paths[1].suffix == ".gif"
 
 
 @pytest.mark.slow
 def test_reproduce_quick(tmp_path):
-    from experiments import reproduce
-
     res = reproduce.main(["--quick", "--out", str(tmp_path)])
     readme = (tmp_path / "README.md").read_text()
     for name in C.DESIGNS:
