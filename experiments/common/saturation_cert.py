@@ -65,7 +65,7 @@ WALK_QUICK = dict(
     n_per_step=128,
     scales=(),
     lambdas=(),
-    segments=32,
+    segments=8,  # the scheduled SDP, the quick job's largest solve: 8 segments (full: 32)
 )
 
 
