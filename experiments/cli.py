@@ -64,7 +64,7 @@ EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
 MANIFEST = "run.json"
 INCOMPLETE = "INCOMPLETE"  # present while the folder holds files of a run that did not complete
-SUMMARIES = ("README.md",)  # written last by the main job; deleted when a run starts
+SUMMARIES = ("README.md",)  # written last by the main job; deleted with a run's first file
 MANIFEST_FORMAT = "jaxacro-results/1"
 MAX_PARAMS_BYTES = 1 << 20
 MAX_INT = 2**31 - 1  # integer options (counts, seeds) above this are not meant
@@ -498,14 +498,7 @@ def out_dir(
         with contextlib.suppress(InputError):
             manifest = _read_manifest(out, option)
         if manifest is not None:
-            live = [r for r in manifest["runs"].values() if isinstance(r, dict)]
-            for rec in live:
-                if rec.get("status") == "running" and _pid_alive(rec.get("pid")):
-                    if rec.get("pid") != os.getpid():
-                        raise InputError(
-                            f"{option} {out}: another run (pid {rec.get('pid')}, "
-                            f"{rec.get('command')}) is writing into it"
-                        )
+            _refuse_live_writer(manifest, out, option)
             if manifest["files"]:
                 _write_marker(out, record, "deleting the results of the earlier runs")
             for name in manifest["files"]:
@@ -516,15 +509,10 @@ def out_dir(
         manifest = None
     if manifest is not None:
         owners = {e.get("run") for e in manifest["files"].values() if isinstance(e, dict)}
+        _refuse_live_writer(manifest, out, option)
         for rid, rec in manifest["runs"].items():
             if not isinstance(rec, dict):
                 continue
-            if rec.get("status") == "running" and _pid_alive(rec.get("pid")):
-                if rec.get("pid") != os.getpid():
-                    raise InputError(
-                        f"{option} {out}: another run (pid {rec.get('pid')}, "
-                        f"{rec.get('command')}) is writing into it"
-                    )
             mine = _config(record)
             theirs = _config(rec)
             if rid in owners and theirs != mine:
@@ -571,6 +559,17 @@ def out_dir(
     _FOLDERS[key] = folder
     _write_manifest(folder)
     return out
+
+
+def _refuse_live_writer(manifest: dict, out: Path, option: str) -> None:
+    """InputError if another live process is writing into ``out`` (its record says running)."""
+    for rec in manifest["runs"].values():
+        if isinstance(rec, dict) and rec.get("status") == "running":
+            if rec.get("pid") != os.getpid() and _pid_alive(rec.get("pid")):
+                raise InputError(
+                    f"{option} {out}: another run (pid {rec.get('pid')}, "
+                    f"{rec.get('command')}) is writing into it"
+                )
 
 
 _TMP_NAME = re.compile(r"^\..+\.tmp(\d+)")  # the temporaries of atomic() and write_text()
