@@ -109,7 +109,8 @@ def write_gains(out: Path, params: Params, gains: dict) -> None:
 def _built(params_items: tuple, names: tuple) -> dict:
     mu = R.mu_samples(reference(Params(**dict(params_items))), D.N_SAMPLES)[1]
     out = {}
-    for n, b in D.build_all(names, mu).items():
+    for n in names:
+        b = build_on(n, mu)  # shared with Table 1 and the refinement
         K = None if b.K is None else [float(k) for k in b.K]
         out[n] = {
             "K": K,

@@ -235,7 +235,7 @@ def run_start(
     """Design, refine and evaluate one start; returns its JSON record and the plotting data.
     ``saturation`` (a :class:`SaturationSetting`): every iterate also keeps the sector
     certificate of the δ-box (docs/saturation.md §9)."""
-    res = D.build(name, mus).result.require()
+    res = C.build_on(name, mus).result.require()  # D.build; Table 1 built it in the main job
     Q0, Y0, keep = res.Q, res.Y, None
     if saturation is not None:
         sec, keep, Q0, Y0 = _saturation_start(name, res, poly, mus, saturation, log)

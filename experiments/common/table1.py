@@ -67,7 +67,7 @@ def run(params: Params, n_samples: int, polish: bool = False) -> tuple[dict, dic
     polys = {k: D.polytope(k, mu) for k in ("box", "prism", "hull", "prism-paper")}
     designs, extra, results = {}, {}, {}
     for name in D.names():
-        b = D.build(name, mu, polys)
+        b = C.build_on(name, mu)  # D.build, once per process (the refinement reuses it)
         res, v = b.result, b.polytope.vertices
         entry = _design_entry(res, b.certificate)
         if name in PAPER_PRISM:
