@@ -235,7 +235,7 @@ def run_start(
     """Design, refine and evaluate one start; returns its JSON record and the plotting data.
     ``saturation`` (a :class:`SaturationSetting`): every iterate also keeps the sector
     certificate of the δ-box (docs/saturation.md §9)."""
-    res = D.build(name, mus).result.require()
+    res = C.build_on(name, mus).result.require()  # D.build; Table 1 built it in the main job
     Q0, Y0, keep = res.Q, res.Y, None
     if saturation is not None:
         sec, keep, Q0, Y0 = _saturation_start(name, res, poly, mus, saturation, log)
@@ -478,7 +478,7 @@ def study(
     at ±U Nm (or the start's largest radius where R exceeds it; docs/saturation.md §9)."""
     out = Path(out)
     t_all = time.perf_counter()
-    ref = R.pseudo_passive_step(plant)
+    ref = C.reference(plant)  # R.pseudo_passive_step(plant), once per process
     _, mus = R.mu_samples(ref, 279)
     hull = polytopes.hull(mus)
     poly = D.polytope(st.polytope, mus)
