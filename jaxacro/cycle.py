@@ -96,6 +96,7 @@ EVALUATIONS = 40  # P-steps of the gain search of build_cycle
 SEARCH_STEP = 0.3  # initial Nelder–Mead steps in log-gain (≈ 30% changes of each entry)
 EPS_DECAY = 1e-7  # decay margin of (D), relative to max ‖Ã_cl‖ in the scaled basis
 EPS_REL = 1e-6  # relative margin of (U) and (J) below their bounds
+MARGINS = (1.0, 10.0, 100.0)  # decay margins (× EPS_DECAY) tried until the numpy check passes
 RADIUS_SHRINK = 1e-9  # the reported radius is (1 − RADIUS_SHRINK)·(largest radius for P_0)
 
 _CORNERS = np.array([[1.0, 1.0], [1.0, -1.0]])  # E symmetric: two δ-box corners suffice
@@ -283,11 +284,10 @@ def _basis(M, lam: float) -> np.ndarray:
     """d (4,): the scales of the discrete Lyapunov function of M/λ (Q = Σ (M/λ)ⁱ(M/λ)ⁱᵀ),
     P̃ = DPD with D = diag(1/sqrt(diag P)) ~ diag(sqrt(diag Q))."""
     try:
-        Q = sla.solve_discrete_lyapunov(M / lam, np.eye(4))
-        d = np.sqrt(np.diag(Q))
-        if not np.all(np.isfinite(d) & (d > 0)):
+        q = np.diag(sla.solve_discrete_lyapunov(M / lam, np.eye(4)))
+        if not np.all(np.isfinite(q) & (q > 0)):
             raise ValueError
-        return d
+        return np.sqrt(q)
     except (ValueError, np.linalg.LinAlgError):
         return np.ones(4)
 
@@ -296,9 +296,10 @@ def _eps(At) -> float:
     return EPS_DECAY * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
 
 
-def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None):
+def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None, margin: float = 1.0):
     """The P-step: for a fixed gain, the P_j (N+1, 4, 4) of (D), (U), (J) with the largest
-    δ-box in R (minimise s, (Jc)ᵀP_0(Jc) ≤ s); (status, P or None, message)."""
+    δ-box in R (minimise s, (Jc)ᵀP_0(Jc) ≤ s), the decay margin of (D) ``margin`` × the default;
+    (status, P or None, message)."""
     K = np.asarray(K, dtype=np.float64)
     wm, N = prob.wm, prob.N
     n = wm.t.shape[0] - 1
@@ -313,7 +314,7 @@ def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None):
     par["lam2"].value = prob.lam**2 * (1 - EPS_REL)
     v = Di @ (wm.J @ _CORNERS.T)
     par["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
-    par["eps"].value = _eps(At)
+    par["eps"].value = margin * _eps(At)
     status, msg = _solve(sdp, solver_opts)
     if not status.ok or s.value is None or any(p.value is None for p in Ps):
         return status, None, msg
@@ -385,19 +386,21 @@ def _outcome(status) -> str:
 
 def _certified_point(g, K, prob, d, solver_opts):
     """P-step for K, the node check with the shrink, the radius; (P, radius, check, M) or
-    (None, status, message, M)."""
+    (None, status, message, M). A point the check rejects (an inaccurate solve leaves (D) a few
+    margins short) is solved again with the decay margin ×10, ×100."""
     M = prob.wm.Xi @ step_transitions(g, K)[-1]
-    status, P, msg = solve_p(K, prob, d, solver_opts)
-    if P is None:
-        return None, status, msg, M
-    chk = check_cycle(P, K, prob, M, 0.0, d)
-    if np.isfinite(chk.torque) and chk.torque > 1:  # rounding at the nodes: shrink R to pass
-        P = P * chk.torque * (1 + EPS_REL)
-    radius = (1 - RADIUS_SHRINK) * box_radius(P[0], prob.wm.J)
-    chk = check_cycle(P, K, prob, M, radius, d)
-    if not chk.certified:
-        return None, "check_failed", f"numpy re-check failed: {chk}", M
-    return P, radius, chk, M
+    for margin in MARGINS:
+        status, P, msg = solve_p(K, prob, d, solver_opts, margin)
+        if P is None:
+            return None, status, msg, M
+        chk = check_cycle(P, K, prob, M, 0.0, d)
+        if np.isfinite(chk.torque) and chk.torque > 1:  # rounding at the nodes: shrink R
+            P = P * chk.torque * (1 + EPS_REL)
+        radius = (1 - RADIUS_SHRINK) * box_radius(P[0], prob.wm.J)
+        chk = check_cycle(P, K, prob, M, radius, d)
+        if chk.certified:
+            return P, radius, chk, M
+    return None, "check_failed", f"numpy re-check failed: {chk}", M
 
 
 def build_cycle(

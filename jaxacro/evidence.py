@@ -108,7 +108,7 @@ def _walker(n_steps: int, n_per_step: int):
     @jax.jit
     def run(g, K, x0s, u_max):
         r = wk.walk_batch(g, K, x0s, u_max, cfg)
-        err = jnp.linalg.norm(r.x_plus - g.x0, axis=-1)
+        err = jnp.linalg.norm(r.x_plus - g.x0[None, None, :], axis=-1)
         flagged = jnp.any(jnp.stack(r.flags, axis=-1) >= 0, axis=-1)
         ok = (r.steps_survived == n_steps) & ~flagged & (err[:, -1] <= WALK_TOL * err[:, 0])
         return ok, r.steps_survived, err[:, -1] / err[:, 0]

@@ -14,7 +14,9 @@ from jaxacro import poincare
 from jaxacro.errors import InputError
 
 U_MAX = 10.0
-N_PER_STEP = 64  # coarse RK4 for speed; the tests compare walks with walks on the same grid
+N_PER_STEP = 128  # the walk study's grid: at 64 the integrator's fixed point is ~1e-5 off x*, which
+# fails WALK_TOL (relative to the start's error) for starts below ~1% error
+STEPS = 20  # enough steps for a walk to converge to WALK_TOL (about 0.4–0.6 per step)
 
 
 def test_clopper_pearson_against_the_binomial_tail():
@@ -109,21 +111,21 @@ def setup():
 def test_walk_success_matches_the_walk_study_definition(setup):
     g, K, P = setup
     x0 = np.asarray(g.x0)
-    starts = np.stack([x0 + np.r_[0, 0, 0.005 * x0[2], 0.005 * x0[3]], x0 + np.r_[0, 0, 5, -5]])
-    ok = ev.walk_success(g, K, starts, U_MAX, 8, n_per_step=N_PER_STEP, chunk=8)
+    starts = np.stack([x0 + np.r_[0, 0, 0.01 * x0[2], 0.01 * x0[3]], x0 + np.r_[0, 0, 5, -5]])
+    ok = ev.walk_success(g, K, starts, U_MAX, STEPS, n_per_step=N_PER_STEP, chunk=8)
     assert ok.tolist() == [True, False]
 
 
 def test_falsification_finds_a_failure_in_a_huge_region_and_none_in_a_tiny_one(setup):
     g, K, P = setup
-    kw = dict(n_starts=8, iterations=3, k_steps=2, n_random=8, n_validate=8, n_steps=6,
+    kw = dict(n_starts=8, iterations=3, k_steps=2, n_random=8, n_validate=8, n_steps=STEPS,
               n_per_step=N_PER_STEP, seed=0)
     big = ev.falsify(g, K, P, U_MAX, scale=3.0, **kw)  # |δ| up to 300%
     assert big.found_failure and big.failures >= 1
     e = big.worst_start - np.asarray(g.x0)
     assert e @ P @ e <= 9.0 * (1 + 1e-9)
-    assert not ev.walk_success(g, K, big.worst_start[None], U_MAX, 6, N_PER_STEP, 8)[0]
-    tiny = ev.falsify(g, K, P, U_MAX, scale=0.002, **kw)  # |δ| ≤ 0.2%
+    assert not ev.walk_success(g, K, big.worst_start[None], U_MAX, STEPS, N_PER_STEP, 8)[0]
+    tiny = ev.falsify(g, K, P, U_MAX, scale=0.01, **kw)  # |δ| ≤ 1%
     assert not tiny.found_failure and tiny.n_validated == 8
     assert tiny.worst_margin < 0  # the contraction claim holds there
     assert set(tiny.to_json()) == {
