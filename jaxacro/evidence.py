@@ -232,8 +232,10 @@ def probabilistic_certificate(
     if not (0 < shrink < 1):
         raise InputError(f"shrink must be in (0, 1), got {shrink!r}")
     if not (int(n) >= 1 and int(n_boundary) >= 0 and int(n_steps) >= 1 and int(max_rounds) >= 1):
-        raise InputError(f"need n ≥ 1, n_boundary ≥ 0, n_steps ≥ 1, max_rounds ≥ 1; got {n}, "
-                         f"{n_boundary}, {n_steps}, {max_rounds}")
+        raise InputError(
+            f"need n ≥ 1, n_boundary ≥ 0, n_steps ≥ 1, max_rounds ≥ 1; got {n}, {n_boundary}, "
+            f"{n_steps}, {max_rounds}"
+        )
     if walk is None:
         walk = functools.partial(walk_success, n_per_step=n_per_step)
     x0 = np.asarray(g.x0, dtype=np.float64)
@@ -305,23 +307,41 @@ def _measure_fns(k_steps: int, n_per_step: int, mode: str):
     return batch, value
 
 
-def measure_and_grad(g: Gait, K, P, u_max, z, lam, k_steps: int, n_per_step: int = N_PER_STEP,
-                     scale: float = 1.0, mode: str = GRAD_MODE):
+def _args(g: Gait, K, P, u_max, lam, scale):
+    """The traced arguments of the measure: (g, K, Lt = s·L⁻ᵀ, P, u_max, λ)."""
+    P = _metric(P)
+    Lt = float(scale) * np.linalg.inv(np.linalg.cholesky(P).T)
+    K = jnp.asarray(K, dtype=g.x0.dtype)
+    return g, K, jnp.asarray(Lt), jnp.asarray(P), float(u_max), float(lam)
+
+
+def measure_and_grad(
+    g: Gait,
+    K,
+    P,
+    u_max,
+    z,
+    lam,
+    k_steps: int,
+    n_per_step: int = N_PER_STEP,
+    scale: float = 1.0,
+    mode: str = GRAD_MODE,
+):
     """(m, ∂m/∂z) for starts e0 = s·L⁻ᵀz (P = LLᵀ, |z| ≤ 1 ⇔ e0 ∈ sR), z (B, 4): the one place
     the falsification differentiates the walk (``gradient.value_and_grad``, mode ``mode``:
     forward today, 4 tangents; reverse once the walk's reverse pass is NaN-free)."""
     batch, _ = _measure_fns(int(k_steps), int(n_per_step), mode)
-    Lt = float(scale) * np.linalg.inv(np.linalg.cholesky(_metric(P)).T)
-    m, gz = batch(jnp.asarray(z), g, jnp.asarray(K, dtype=g.x0.dtype), jnp.asarray(Lt),
-                  jnp.asarray(_metric(P)), float(u_max), float(lam))
+    m, gz = batch(jnp.asarray(z), *_args(g, K, P, u_max, lam, scale))
     return np.asarray(m), np.asarray(gz)
 
 
-def _measure(g, K, P, u_max, z, lam, k_steps, n_per_step, scale):
+def _measure(g, K, P, u_max, z, lam, k_steps, n_per_step, scale) -> np.ndarray:
+    """m at starts z (B, 4), no gradient (B = 0: empty)."""
+    z = np.asarray(z, dtype=np.float64).reshape(-1, 4)
+    if z.shape[0] == 0:
+        return np.zeros(0)
     _, value = _measure_fns(int(k_steps), int(n_per_step), GRAD_MODE)
-    Lt = float(scale) * np.linalg.inv(np.linalg.cholesky(_metric(P)).T)
-    return np.asarray(value(jnp.asarray(z), g, jnp.asarray(K, dtype=g.x0.dtype), jnp.asarray(Lt),
-                            jnp.asarray(_metric(P)), float(u_max), float(lam)))
+    return np.asarray(value(jnp.asarray(z), *_args(g, K, P, u_max, lam, scale)))
 
 
 class Falsification(NamedTuple):
@@ -419,18 +439,22 @@ def falsify(
     cand_m.append(np.where(np.isfinite(m), m, np.inf))
     grad_z, grad_m = np.concatenate(cand_z), np.concatenate(cand_m)
     nr = 4 * int(n_starts) if n_random is None else int(n_random)
-    zr = np.concatenate([
-        sample_ellipsoid(np.eye(4), nr - nr // 2, (seed, 1)),
-        sample_ellipsoid(np.eye(4), nr // 2, (seed, 2), boundary=True),
-    ]) if nr > 0 else np.zeros((0, 4))
-    mr = _measure(g, K, P, u_max, zr, lam, k_steps, n_per_step, scale) if nr > 0 else np.zeros(0)
+    zr = np.concatenate(
+        [
+            sample_ellipsoid(np.eye(4), nr - nr // 2, (seed, 1)),
+            sample_ellipsoid(np.eye(4), nr // 2, (seed, 2), boundary=True),
+        ]
+    )
+    mr = _measure(g, K, P, u_max, zr, lam, k_steps, n_per_step, scale)
     mr = np.where(np.isfinite(mr), mr, np.inf)
     all_z, all_m = np.concatenate([grad_z, zr]), np.concatenate([grad_m, mr])
     top = np.argsort(-all_m, kind="stable")[: int(n_validate)]
     Lt = float(scale) * np.linalg.inv(np.linalg.cholesky(P).T)
     x0 = np.asarray(g.x0, dtype=np.float64)
     starts = x0 + all_z[top] @ Lt.T
-    ok = np.asarray(walk(g, K, starts, u_max, n_steps), dtype=bool) if top.size else np.ones(0, bool)
+    ok = np.ones(0, bool)
+    if top.size:
+        ok = np.asarray(walk(g, K, starts, u_max, n_steps), dtype=bool)
     found = bool(np.any(~ok))
     i = int(np.flatnonzero(~ok)[0]) if found else 0
     return Falsification(
