@@ -96,7 +96,7 @@ EVALUATIONS = 40  # P-steps of the gain search of build_cycle
 SEARCH_STEP = 0.3  # initial Nelder–Mead steps in log-gain (≈ 30% changes of each entry)
 EPS_DECAY = 1e-7  # decay margin of (D), relative to max ‖Ã_cl‖ in the scaled basis
 EPS_REL = 1e-6  # relative margin of (U) and (J) below their bounds
-MARGINS = (1.0, 10.0, 100.0)  # decay margins (× EPS_DECAY) tried until the numpy check passes
+MARGINS = (1.0, 10.0, 100.0, 1000.0)  # margin factors tried until the numpy check passes
 RADIUS_SHRINK = 1e-9  # the reported radius is (1 − RADIUS_SHRINK)·(largest radius for P_0)
 
 _CORNERS = np.array([[1.0, 1.0], [1.0, -1.0]])  # E symmetric: two δ-box corners suffice
@@ -299,8 +299,8 @@ def _eps(At) -> float:
 
 def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None, margin: float = 1.0):
     """The P-step: for a fixed gain, the P_j (N+1, 4, 4) of (D), (U), (J) with the largest
-    δ-box in R (minimise s, (Jc)ᵀP_0(Jc) ≤ s), the decay margin of (D) ``margin`` × the default;
-    (status, P or None, message)."""
+    δ-box in R (minimise s, (Jc)ᵀP_0(Jc) ≤ s), the margins of (D), (U) and (J) ``margin`` × the
+    defaults; (status, P or None, message)."""
     K = np.asarray(K, dtype=np.float64)
     wm, N = prob.wm, prob.N
     n = wm.t.shape[0] - 1
@@ -310,9 +310,9 @@ def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None, margin: f
     par["At"].value = At.reshape(-1, 4)
     par["inv_dt"].value = N / wm.T
     par["H"].value = _rows(K, wm) * d[None]
-    par["ub2"].value = wm.limits**2 * (1 - EPS_REL)
+    par["ub2"].value = wm.limits**2 * (1 - margin * EPS_REL)
     par["Xt"].value = Di @ wm.Xi @ D
-    par["lam2"].value = prob.lam**2 * (1 - EPS_REL)
+    par["lam2"].value = prob.lam**2 * (1 - margin * EPS_REL)
     v = Di @ (wm.J @ _CORNERS.T)
     par["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
     par["eps"].value = margin * _eps(At)
@@ -387,8 +387,8 @@ def _outcome(status) -> str:
 
 def _certified_point(g, K, prob, d, solver_opts):
     """P-step for K, the node check with the shrink, the radius; (P, radius, check, M) or
-    (None, status, message, M). A point the check rejects (an inaccurate solve leaves (D) a few
-    margins short) is solved again with the decay margin ×10, ×100."""
+    (None, status, message, M). A point the check rejects (an inaccurate solve leaves (D) or (J)
+    a few margins short) is solved again with the margins ×10, ×100, ×1000."""
     M = prob.wm.Xi @ step_transitions(g, K)[-1]
     for margin in MARGINS:
         status, P, msg = solve_p(K, prob, d, solver_opts, margin)
