@@ -34,8 +34,8 @@ from typing import NamedTuple
 import numpy as np
 
 from . import lmi, polytopes
-from . import validate as V
 from . import reference as R
+from . import validate as V
 from .errors import InputError
 from .model import Params
 

@@ -43,8 +43,8 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg as sla
 
-from .errordyn import B_ERR, error_matrices
 from . import validate as V
+from .errordyn import B_ERR, error_matrices
 from .errors import InputError, LMIError, LMIInfeasibleError, LMISolverError, SolverError, Status
 
 __all__ = [

@@ -38,9 +38,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import coords, errordyn, impact, integrators
-from .gait import Gait, gait_state, reference_field, reference_torque_of, step_index, w_ref
 from . import validate as V
 from .errors import SolverError
+from .gait import Gait, gait_state, reference_field, reference_torque_of, step_index, w_ref
 from .model import dynamics
 
 __all__ = [

@@ -54,9 +54,9 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import coords, integrators, poincare
-from . import validate as vd
 from . import montecarlo as mc
 from . import rollout as ro
+from . import validate as vd
 from . import walking as wk
 from .errordyn import B_ERR, error_matrices
 from .errordyn import mu as mu_of

@@ -27,12 +27,13 @@ parameters.
 from __future__ import annotations
 
 import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import InputError
 from . import validate
+from .errors import InputError
 from .model import PARAM_RANGE, Theta, numbers_from_dict
 
 __all__ = [

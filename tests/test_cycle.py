@@ -4,11 +4,10 @@ independently of the SDP and of check_cycle's own discretisation."""
 import numpy as np
 import pytest
 
-from jaxacro import cycle
+from jaxacro import cycle, poincare, satcert
 from jaxacro import designs as D
 from jaxacro import evidence as ev
 from jaxacro import gait as G
-from jaxacro import poincare, satcert
 from jaxacro.errordyn import B_ERR, error_matrices
 from jaxacro.errordyn import mu as mu_of
 from jaxacro.gait import gait_state

@@ -82,7 +82,15 @@ def test_probabilistic_shrinks_below_every_failing_start():
         e = Jx @ (r * np.array(corner))
         assert e @ P @ e == pytest.approx(c.scale**2, rel=1e-9)
     assert set(c.to_json()) == {
-        "P", "scale", "radius_delta", "n", "n_boundary", "n_steps", "failures", "epsilon", "beta",
+        "P",
+        "scale",
+        "radius_delta",
+        "n",
+        "n_boundary",
+        "n_steps",
+        "failures",
+        "epsilon",
+        "beta",
     }
 
 
@@ -118,8 +126,16 @@ def test_walk_success_matches_the_walk_study_definition(setup):
 
 def test_falsification_finds_a_failure_in_a_huge_region_and_none_in_a_tiny_one(setup):
     g, K, P = setup
-    kw = dict(n_starts=8, iterations=3, k_steps=2, n_random=8, n_validate=8, n_steps=STEPS,
-              n_per_step=N_PER_STEP, seed=0)
+    kw = dict(
+        n_starts=8,
+        iterations=3,
+        k_steps=2,
+        n_random=8,
+        n_validate=8,
+        n_steps=STEPS,
+        n_per_step=N_PER_STEP,
+        seed=0,
+    )
     big = ev.falsify(g, K, P, U_MAX, scale=3.0, **kw)  # |δ| up to 300%
     assert big.found_failure and big.failures >= 1
     e = big.worst_start - np.asarray(g.x0)
@@ -129,7 +145,12 @@ def test_falsification_finds_a_failure_in_a_huge_region_and_none_in_a_tiny_one(s
     assert not tiny.found_failure and tiny.n_validated == 8
     assert tiny.worst_margin < 0  # the contraction claim holds there
     assert set(tiny.to_json()) == {
-        "n_starts", "iterations", "against", "found_failure", "worst_start", "worst_margin",
+        "n_starts",
+        "iterations",
+        "against",
+        "found_failure",
+        "worst_start",
+        "worst_margin",
     }
 
 
