@@ -288,7 +288,8 @@ class ActiveSetResult(NamedTuple):
       active: indices of the final working set (sorted).
       rounds: number of scaled solves (passes) of the loop.
       history: (working-set size, number of violated vertices) per round.
-      max_residual: max_i r_i over all vertices at the answer (≤ tol).
+      max_residual: max_i r_i over all vertices at the answer: ≤ tol outside the working set,
+        the solver's own residual (about 1e-7) on the working set's vertices.
       wall_s: wall time of the whole loop [s] (solves plus checks).
     """
 

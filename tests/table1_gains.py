@@ -1,7 +1,6 @@
 """Gains shared by the tests (no test here)."""
 
-# The Table 1 gains at the default parameters (u = K e), as table1.json writes them (CLARABEL,
-# fixed solver version), so that the rollout and Monte-Carlo tests do not depend on the LMI layer;
+# The Table 1 gains at the default parameters (u = K e), as table1.json writes them (CLARABEL), so that the rollout and Monte-Carlo tests do not depend on the LMI layer;
 # tests/test_designs.py checks that the design registry reproduces them. Box and prism come from
 # quadratic stabilisation (feasibility), the H2 designs from box, prism and hull. The box gain is
 # the highest (‖K‖ ≈ 1.07e5).
@@ -33,3 +32,18 @@ PAPER_PRISM_GAINS = {
         -25.381226755697462,
     ],
 }
+
+# How closely a fresh build reproduces these gains, by LMI kind. An H2 design is the unique
+# optimum of its SDP: builds agree to 2e-7 relative (the solver's tolerance). Quadratic
+# stabilisation is a feasibility problem: any point of the LMI set is an answer, and which one the
+# interior-point method returns depends on the build (clarabel 0.11.1 / cvxpy 1.9.4 / numpy 2.4
+# moved box by 1.8e-5 and prism by 1.05e-3 relative against the builds that wrote the table); the
+# tests check those by their certificate too. A wrong polytope, LMI or margin moves gains by O(1).
+GAIN_RTOL = {"quadratic": 3e-3, "h2": 1e-6}
+
+
+def gain_rtol(name: str) -> float:
+    """The reproduction tolerance of a design's gain (by its LMI kind)."""
+    from jaxacro import designs
+
+    return GAIN_RTOL[designs.get(name).lmi]

@@ -3,7 +3,7 @@ five reproduce the shared table of gains, and the paper's hand-sized prism."""
 
 import numpy as np
 import pytest
-from table1_gains import GAINS, PAPER_PRISM_GAINS
+from table1_gains import GAINS, PAPER_PRISM_GAINS, gain_rtol
 
 from jaxacro import designs as D
 from jaxacro import lmi, polytopes
@@ -38,7 +38,9 @@ def test_every_row_builds_and_is_certified(built, mu, name):
 
 @pytest.mark.parametrize("name", D.PAPER_DESIGNS + tuple(PAPER_PRISM_GAINS))
 def test_registry_reproduces_the_table_of_gains(built, name):
-    np.testing.assert_allclose(built[name].K, (GAINS | PAPER_PRISM_GAINS)[name], rtol=1e-9, atol=0)
+    want = (GAINS | PAPER_PRISM_GAINS)[name]
+    np.testing.assert_allclose(built[name].K, want, rtol=gain_rtol(name), atol=0)
+    assert built[name].certificate.certified
 
 
 def test_registry_names_and_errors():
