@@ -138,7 +138,7 @@ class HybridConfig:
     reference_sub: DOP853 steps of the reference table (:class:`ReferenceTable`) per grid step.
     """
 
-    n_steps: int = 40
+    n_steps: int = 80
     max_steps: int = 10
     t_max: float = 1.5
     s_min: float = 1e-3

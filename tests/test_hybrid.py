@@ -1,0 +1,142 @@
+"""The fast walking kernel (``jaxacro.hybrid``) against an independent hybrid integrator (scipy
+solve_ivp, DOP853 at rtol 1e-12, event location on the SPEC §11 guard, hand-derived dynamics, the
+conservation-law impact map: tests/hybrid_reference.py) over 10 steps, unsaturated and at ±10 Nm;
+against ``walking.walk`` at fine RK4; its reverse-mode gradient against central differences and
+forward mode (finite with failing trajectories in the batch); ``walk`` against ``walk_batch``."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hybrid_reference import scipy_walk
+
+from jaxacro import gait as G
+from jaxacro import hybrid as H
+from jaxacro import lmi, polytopes
+from jaxacro import walking as Wk
+from jaxacro.errors import InputError
+
+N_STEPS = 10
+CFG = H.HybridConfig(max_steps=N_STEPS)
+# nominal and perturbed post-impact velocities (δ up to ±20%), one batch shape for every call
+DELTAS = ((0.0, 0.0), (-0.2, -0.2), (-0.2, 0.2), (0.05, 0.2))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    g = G.solve_gait(n_steps=256)
+    _, mu = G.mu_samples(g, 100)
+    K = np.asarray(lmi.h2(polytopes.box(mu).vertices).require().K)
+    return g, K
+
+
+def _starts(g, deltas):
+    x0 = np.asarray(g.x0)
+    d = np.asarray(deltas, dtype=float)
+    return np.concatenate([np.broadcast_to(x0[:2], d.shape), x0[2:] * (1 + d)], axis=1)
+
+
+@pytest.mark.parametrize("u_max", [None, 10.0])
+def test_walk_matches_scipy_with_events_over_ten_steps(setup, u_max):
+    g, K = setup
+    x0s = _starts(g, DELTAS)
+    r = H.walk_batch(g, K, jnp.asarray(x0s), u_max, CFG)
+    assert np.all(np.asarray(r.steps_survived) == N_STEPS)
+    for i, x0 in enumerate(x0s):
+        want_x, want_t = scipy_walk(g, K, x0, u_max, N_STEPS)
+        np.testing.assert_allclose(np.asarray(r.t_touchdown[i]), want_t, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(r.x_plus[i]), want_x, rtol=0, atol=1e-6)
+    if u_max is not None:  # the limit was reached: the saturated method was exercised
+        assert float(np.max(np.asarray(r.peak_tau))) == pytest.approx(u_max)
+
+
+def test_walk_agrees_with_fine_rk4_walk(setup):
+    """Where the guards agree (touchdown well past step_min), today's RK4 walk at T/1024 and the
+    DOP853 kernel give the same steps (the RK4 walk tracks the gait's Hermite grid, the kernel
+    the gait's ODE: they differ at the 1e-8 level, amplified over the steps)."""
+    g, K = setup
+    x0s = jnp.asarray(_starts(g, DELTAS))
+    r = H.walk_batch(g, K, x0s, None, CFG)
+    cfg = Wk.WalkConfig(n_per_step=1024, max_steps=N_STEPS)
+    ref = Wk.walk_batch(g, K, x0s, None, cfg)
+    np.testing.assert_array_equal(np.asarray(r.steps_survived), np.asarray(ref.steps_survived))
+    np.testing.assert_allclose(np.asarray(r.t_touchdown), np.asarray(ref.t_touchdown), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.x_plus), np.asarray(ref.x_plus), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(r.impulse), np.asarray(ref.impulse), atol=1e-4)
+
+
+def test_walk_is_walk_batch_of_one(setup):
+    g, K = setup
+    x0s = jnp.asarray(_starts(g, DELTAS))
+    rb = H.walk_batch(g, K, x0s, None, CFG)
+    r1 = H.walk(g, K, x0s[1], None, CFG)
+    for a, b in zip(jax.tree_util.tree_leaves(r1), jax.tree_util.tree_leaves(rb)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b[1]), rtol=1e-12, atol=1e-12)
+
+
+def test_failures_are_flagged_and_finite(setup):
+    g, K = setup
+    x0s = jnp.asarray(_starts(g, ((0.0, 0.0), (0.4, 0.4), (-0.6, -0.6), (2.0, 2.0))))
+    r = H.walk_batch(g, K, x0s, None, CFG)
+    for leaf in jax.tree_util.tree_leaves(r):
+        assert np.all(np.isfinite(np.asarray(leaf, dtype=float)))
+    assert int(r.steps_survived[0]) == N_STEPS
+    failed = np.stack([np.asarray(f) for f in r.flags], axis=1)  # (B, 5)
+    assert np.all(failed[0] == -1)
+    for b in range(1, 4):
+        s = int(r.steps_survived[b])
+        assert s < N_STEPS  # these starts do not walk
+        assert np.min(failed[b][failed[b] >= 0]) == s  # flagged at the step it happened
+        assert not np.any(np.asarray(r.completed[b, s:]))
+
+
+GRAD_CFG = H.HybridConfig(max_steps=3, record_nodes=True)
+
+
+def _loss(g, x0s, u_max):
+    def loss(K):
+        r = H.walk_batch(g, K, x0s, u_max, GRAD_CFG)
+        on = r.nodes.active & r.completed[..., None]
+        e = jnp.sum((r.x_plus[:, -1] - g.x0) ** 2, axis=-1)
+        peak = jnp.sum(jnp.where(on, r.nodes.tau**2, 0.0)) / jnp.maximum(jnp.sum(on), 1)
+        return jnp.mean(jnp.where(r.completed[:, -1], e, 1.0)) + 1e-3 * peak + jnp.mean(
+            r.t_touchdown
+        )
+
+    return loss
+
+
+@pytest.mark.parametrize("u_max", [None, 10.0])
+def test_reverse_gradient_matches_central_differences_and_forward_mode(setup, u_max):
+    g, K = setup
+    x0s = jnp.asarray(_starts(g, ((-0.1, -0.1), (-0.15, 0.1))))
+    loss = _loss(g, x0s, u_max)
+    K = jnp.asarray(K)
+    rev = np.asarray(jax.jit(jax.grad(loss))(K))
+    fwd = np.asarray(jax.jit(jax.jacfwd(loss))(K))
+    np.testing.assert_allclose(rev, fwd, rtol=1e-9, atol=0)
+    f = jax.jit(loss)
+    for i in range(4):
+        dk = 1e-4 * abs(float(K[i]))
+        e = jnp.zeros(4).at[i].set(dk)
+        cd = (float(f(K + e)) - float(f(K - e))) / (2 * dk)
+        assert rev[i] == pytest.approx(cd, rel=1e-5)
+
+
+def test_reverse_gradient_is_finite_with_failing_trajectories(setup):
+    g, K = setup
+    x0s = jnp.asarray(_starts(g, ((0.0, 0.0), (0.4, 0.4), (-0.6, -0.6), (2.0, 2.0))))
+
+    def loss(K):
+        r = H.walk_batch(g, K, x0s, None, GRAD_CFG.replace(record_nodes=False))
+        return jnp.sum(r.x_plus**2) + jnp.sum(r.t_touchdown) + jnp.sum(r.peak_tau)
+
+    grad = np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(K)))
+    assert np.all(np.isfinite(grad))
+
+
+def test_config_is_checked():
+    with pytest.raises(InputError, match="multiple of chunk"):
+        H.HybridConfig(n_steps=30, chunk=4)
+    with pytest.raises(InputError, match="t_max"):
+        H.HybridConfig(t_max=1.0)
