@@ -36,8 +36,10 @@ def _starts(g, deltas):
     return np.concatenate([np.broadcast_to(x0[:2], d.shape), x0[2:] * (1 + d)], axis=1)
 
 
-@pytest.mark.parametrize("u_max", [None, 10.0])
-def test_walk_matches_scipy_with_events_over_ten_steps(setup, u_max):
+@pytest.mark.parametrize("u_max, saturates", [(None, False), (10.0, False), (4.0, True)])
+def test_walk_matches_scipy_with_events_over_ten_steps(setup, u_max, saturates):
+    """Unsaturated, at the paper's ±10 Nm (which these starts do not reach with this gain) and at
+    ±4 Nm (reached: the located saturation switches are exercised)."""
     g, K = setup
     x0s = _starts(g, DELTAS)
     r = H.walk_batch(g, K, jnp.asarray(x0s), u_max, CFG)
@@ -46,7 +48,7 @@ def test_walk_matches_scipy_with_events_over_ten_steps(setup, u_max):
         want_x, want_t = scipy_walk(g, K, x0, u_max, N_STEPS)
         np.testing.assert_allclose(np.asarray(r.t_touchdown[i]), want_t, rtol=0, atol=1e-7)
         np.testing.assert_allclose(np.asarray(r.x_plus[i]), want_x, rtol=0, atol=1e-6)
-    if u_max is not None:  # the limit was reached: the saturated method was exercised
+    if saturates:  # the limit was reached: the saturated method was exercised
         assert float(np.max(np.asarray(r.peak_tau))) == pytest.approx(u_max)
 
 
