@@ -42,8 +42,10 @@ alive), so the continuation past the batch's last touchdown costs nothing.
 Gradients: trajectories that have landed, failed or died are integrated from the gait's own
 state x_ref(t_k) instead of their frozen state (the inputs are masked before the step, not only
 the outputs: the double-``where``), the touchdown of a trajectory without one is located on the
-gait's own landing step, and Newton's divisions are guarded; so reverse-mode gradients are
-finite. Each grid step is recomputed from its carry in the backward pass (``jax.checkpoint``).
+gait's own landing step, and Newton's divisions are guarded. Each grid step is recomputed from
+its carry in the backward pass (``jax.checkpoint``). Not yet covered: a trajectory whose state
+blows up inside an active grid step (near s = 0) is masked only after the step, and its 0 · ∞
+makes a reverse-mode gradient NaN (docs/performance.md §5).
 
 Not done here: the guard of ``jaxacro.impact`` (written in parallel, merged by the lead) has the
 same semantics as ``_guard_branches``.
