@@ -286,11 +286,9 @@ def _basis(M, lam: float) -> np.ndarray:
     P̃ = DPD with D = diag(1/sqrt(diag P)) ~ diag(sqrt(diag Q))."""
     try:
         q = np.diag(sla.solve_discrete_lyapunov(M / lam, np.eye(4)))
-        if not np.all(np.isfinite(q) & (q > 0)):
-            raise ValueError
-        return np.sqrt(q)
     except (ValueError, np.linalg.LinAlgError):
         return np.ones(4)
+    return np.sqrt(q) if np.all(np.isfinite(q) & (q > 0)) else np.ones(4)
 
 
 def _eps(At) -> float:

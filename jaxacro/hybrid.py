@@ -153,16 +153,20 @@ class HybridConfig:
     reference_sub: int = 4
 
     def __post_init__(self):
-        for name in ("n_steps", "max_steps", "chunk", "switch_iters", "newton_iters",
-                     "reference_sub"):
+        for name in (
+            "n_steps",
+            "max_steps",
+            "chunk",
+            "switch_iters",
+            "newton_iters",
+            "reference_sub",
+        ):
             v = getattr(self, name)
             low = 0 if name == "switch_iters" else 1
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise InputError(f"{name} must be an integer ≥ {low}, got {v!r}")
         if self.n_steps % self.chunk:
-            raise InputError(
-                f"n_steps = {self.n_steps} must be a multiple of chunk = {self.chunk}"
-            )
+            raise InputError(f"n_steps = {self.n_steps} must be a multiple of chunk = {self.chunk}")
         if not (math.isfinite(float(self.t_max)) and float(self.t_max) > 1.0):
             raise InputError(f"t_max must be a finite number > 1, got {self.t_max!r}")
         if not (float(self.s_min) > 0):
@@ -406,9 +410,7 @@ def _grid_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, carry, inp):
             xs, st, _, _ = _split(fld, drive, x_in, ev_in, t0b, hb, fr)
             return _where(switch, (xs, st[-1], _min_abs_s(st)), (x1, ev_new, abs_s))
 
-        x1, ev_new, abs_s = jax.lax.cond(
-            jnp.any(switch), split, lambda: (x1, ev_new, abs_s)
-        )
+        x1, ev_new, abs_s = jax.lax.cond(jnp.any(switch), split, lambda: (x1, ev_new, abs_s))
     finite = jnp.isfinite(x1[0] + x1[1] + x1[2] + x1[3])
     x1 = tuple(jnp.where(finite, a, b) for a, b in zip(x1, x_in))
     ev_new = _where(finite, ev_new, ev_in)
@@ -486,9 +488,11 @@ def _locate(fld, drive, ctx: _Ctx, cfg: HybridConfig, land_k, land_x, landed):
     db = jax.lax.stop_gradient(jnp.where(jnp.abs(db) > 1e-300, db, 1.0))
     th_c = th - b / db  # implicit function theorem: dθ = −∂b/∂p / ḃ
     x_minus = state(th_c)
-    return t0 + h * th_c, jnp.stack(x_minus, axis=-1), _guard_branches(
-        ctx.l, ctx.step_min, x_minus[0], x_minus[1]
-    )[0]
+    return (
+        t0 + h * th_c,
+        jnp.stack(x_minus, axis=-1),
+        _guard_branches(ctx.l, ctx.step_min, x_minus[0], x_minus[1])[0],
+    )
 
 
 def _walk_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, impact_fn, x_plus, alive):
@@ -526,9 +530,7 @@ def _walk_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, impact_fn, x_plus, aliv
         jax.tree_util.tree_map(lambda v: v[:-1], ctx.ev_ref),
     )
     chunks = jax.tree_util.tree_map(lambda v: v.reshape((n // c, c) + v.shape[1:]), inputs)
-    body = jax.checkpoint(
-        functools.partial(_grid_step, fld, drive, ctx, cfg), prevent_cse=False
-    )
+    body = jax.checkpoint(functools.partial(_grid_step, fld, drive, ctx, cfg), prevent_cse=False)
     rec_zero = (
         (jnp.zeros((c, B)), jnp.zeros((c, B), bool), jnp.zeros((c, B)))
         if cfg.record_nodes
@@ -556,7 +558,7 @@ def _walk_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, impact_fn, x_plus, aliv
         [bad, jnp.stack([alive & ~landed & ~anybad, bad_impact & alive])], axis=0
     )
     peak = jnp.where(landed, jnp.maximum(peak, jnp.abs(tau_minus)), peak)
-    scuff = jnp.where(landed, jnp.maximum(scuff, -h_minus), scuff)
+    landing = jnp.where(ok, jnp.maximum(-h_minus, 0.0), 0.0)  # below the ground at step_min
     x_next = jnp.where(ok[:, None], r.x_plus, x_plus)
     nodes = None
     if cfg.record_nodes:
@@ -572,6 +574,7 @@ def _walk_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, impact_fn, x_plus, aliv
         jnp.where(ok, t_c, 0.0),
         jnp.where(alive, peak, 0.0),
         jnp.where(alive, scuff, 0.0),
+        landing,
         jnp.where(ok[:, None], r.impulse, 0.0),
         ok,
         status,
@@ -605,7 +608,9 @@ def _walk_impl(g: Gait, K, x0s, u_max, cfg: HybridConfig, plant) -> WalkResult:
     B = x0s.shape[0]
     th_p = None if plant is None else theta(plant)
     plant = g.walker if plant is None else plant
-    fld = _keep_stage_states(closed_loop(theta(g.walker), K, th_plant=th_p, u_max=u, s_min=cfg.s_min))
+    fld = _keep_stage_states(
+        closed_loop(theta(g.walker), K, th_plant=th_p, u_max=u, s_min=cfg.s_min)
+    )
     table = reference_table(g, cfg.t_max * g.T, cfg.n_steps * cfg.reference_sub)
     drive = table.drive
     ctx = _context(g, fld, table, cfg, plant, u)
@@ -615,16 +620,16 @@ def _walk_impl(g: Gait, K, x0s, u_max, cfg: HybridConfig, plant) -> WalkResult:
 
     def step(c, i):
         x, alive, first = c
-        x_next, t_c, peak, scuff, F, ok, status, nodes = _walk_step(
+        x_next, t_c, peak, scuff, land, F, ok, status, nodes = _walk_step(
             fld, drive, ctx, cfg, impact_fn, x, alive
         )
         first = jnp.where((first < 0) & status, i, first)
         if nodes is not None:
             nodes = nodes._replace(active=nodes.active & alive[:, None])
-        return (x_next, ok, first), (x_next, t_c, peak, scuff, F, ok, nodes)
+        return (x_next, ok, first), (x_next, t_c, peak, scuff, land, F, ok, nodes)
 
     c0 = (x0s, jnp.ones((B,), bool), jnp.full((5, B), -1, dtype=jnp.int32))
-    (_, _, first), (xs, tcs, peaks, scuffs, Fs, oks, nodes) = jax.lax.scan(
+    (_, _, first), (xs, tcs, peaks, scuffs, lands, Fs, oks, nodes) = jax.lax.scan(
         step, c0, jnp.arange(cfg.max_steps, dtype=jnp.int32)
     )
     sw = lambda v: jnp.swapaxes(v, 0, 1)  # noqa: E731  (steps, B, ...) -> (B, steps, ...)
@@ -633,6 +638,7 @@ def _walk_impl(g: Gait, K, x0s, u_max, cfg: HybridConfig, plant) -> WalkResult:
         t_touchdown=sw(tcs),
         peak_tau=sw(peaks),
         scuff=sw(scuffs),
+        landing_depth=sw(lands),
         impulse=sw(Fs),
         completed=sw(oks),
         steps_survived=jnp.sum(oks.astype(jnp.int32), axis=0),
