@@ -68,8 +68,15 @@ from .fastmath import kernel_jit, sincos
 from .gait import Gait, w_ref
 from .integrators import DOP853, _combine, erk_step, linear_crossing
 from .model import theta
-from .rollout import Drive, _check_density, _keep_stage_states, _min_abs_s, _mode, closed_loop
-from .rollout import equidistribute
+from .rollout import (
+    Drive,
+    _check_density,
+    _keep_stage_states,
+    _min_abs_s,
+    _mode,
+    closed_loop,
+    equidistribute,
+)
 from .walker import Walker
 from .walking import Flags, StepNodes, WalkResult
 

@@ -16,8 +16,8 @@ from jaxacro import coords
 def scipy_walk(g, K, x0, u_max, n_steps, step_min=None, rtol=1e-12, atol=1e-12):
     """Post-impact states (n+1, 4) and touchdown times (n,) of the walk from x0 (all steps must
     land). The controller tracks ξ_ref = T(x_ref) of the gait's reference ODE, integrated
-    alongside on a clock restarted at every impact; τ = clip(τ_for_w(x, w_ref(t) + K e), ±u_max); touchdown is the first downward zero of
-    max(h, step_min − x_sw) (terminal event)."""
+    alongside on a clock restarted at every impact; τ = clip(τ_for_w(x, w_ref(t) + K e), ±u_max);
+    touchdown is the first downward zero of max(h, step_min − x_sw) (terminal event)."""
     w, c = g.walker, np.asarray(g.w_coeffs)
     K = np.asarray(K, dtype=float)
     l = float(w.l)

@@ -1433,18 +1433,11 @@ def test_valid_inputs_of_every_kind_give_the_same_result(c):
 def test_public_entries_under_jit_vmap_and_grad(c):
     """Each checked entry point runs with traced arguments (jit, vmap, grad) and agrees with the
     eager call."""
+
     # rollout: grad with respect to K and u_max
-    f = lambda K, u: (
-        rollout.rollout(
-            c.p,
-            c.ref,
-            K,
-            c.x0,
-            cfg=c.cfg,
-            u_max=u,  # noqa: E731
-            save="summary",
-        ).peak_tau
-    )
+    def f(K, u):
+        return rollout.rollout(c.p, c.ref, K, c.x0, cfg=c.cfg, u_max=u, save="summary").peak_tau
+
     g_K, g_u = jax.grad(f, argnums=(0, 1))(jnp.asarray(c.K), 1e3)
     assert np.all(np.isfinite(np.asarray(g_K))) and np.isfinite(float(g_u))
     # walk under vmap (traced x0), walk_batch under jit
