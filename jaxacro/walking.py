@@ -260,11 +260,7 @@ def _check(g, K, x0, u_max, cfg, plant, batched: bool = False):
     K = V.vector("K", K, 4)
     x0 = V.batch("x0s", x0) if batched else V.vector("x0", x0, 4)
     _check_step_min(g, cfg)
-    u_max = V.number(
-        "u_max", u_max, positive=True, finite=False, none=True,
-        what="a positive number [Nm] (inf: no limit)",
-    )  # fmt: skip
-    return K, x0, u_max
+    return K, x0, V.number("u_max", u_max, positive=True, none=True)
 
 
 def walk(
@@ -274,7 +270,7 @@ def walk(
 
     Args:
       g: the gait; K: gain (4,), u = K e; x0: initial state (4,) at the start of a step.
-      u_max: torque limit [Nm] > 0, or None or inf (no saturation).
+      u_max: torque limit [Nm] > 0, or None (no saturation).
       cfg: static settings (:class:`WalkConfig`).
       plant: the walker that is simulated (dynamics, guard, impact) when it differs from the
         controller's model ``g.walker`` (model mismatch); None: ``g.walker``.

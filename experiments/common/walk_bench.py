@@ -61,10 +61,10 @@ def jaxacro_walk(g, K, x0s, u_max, n_steps: int):
     """jaxacro's batched walk: (x_plus (B, N+1, 4), t_touchdown (B, N)) as JAX arrays, NaN
     after a failure (the peers' convention); ``walking.walk_batch`` with T/N_PER_STEP RK4 steps.
 
-    u_max: a float (``math.inf`` for none: one compiled program serves both levels).
+    u_max: a float (``math.inf`` for none, passed to the walk as None).
     """
     cfg = Wk.WalkConfig(n_per_step=N_PER_STEP, max_steps=n_steps)
-    r = Wk.walk_batch(g, K, x0s, jnp.asarray(u_max, dtype=jnp.float64), cfg)
+    r = Wk.walk_batch(g, K, x0s, None if math.isinf(u_max) else float(u_max), cfg)
     done = r.completed
     x_plus = r.x_plus.at[:, 1:].set(jnp.where(done[..., None], r.x_plus[:, 1:], jnp.nan))
     return x_plus, jnp.where(done, r.t_touchdown, jnp.nan)
