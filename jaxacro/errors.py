@@ -68,7 +68,11 @@ class LMISolverError(LMIError):
 
 
 class Status(enum.StrEnum):
-    """Outcome of a solve (an LMI design, a projection, a Lyapunov search).
+    """Outcome of a solve (an LMI design, a projection, a Lyapunov search) or of a certificate.
+
+    Solves end ``optimal``, ``optimal_inaccurate``, ``infeasible`` or ``solver_error``;
+    certificates end ``certified``, ``infeasible``, ``solver_error`` or ``check_failed`` (the
+    solver returned a point that the independent numpy check refused).
 
     A ``str``: ``Status.OPTIMAL == "optimal"``, ``json.dumps`` writes the value. ``.ok`` says
     whether the solver returned a usable point, ``.message`` what to do when it did not, and
@@ -79,11 +83,13 @@ class Status(enum.StrEnum):
     OPTIMAL_INACCURATE = "optimal_inaccurate"
     INFEASIBLE = "infeasible"
     SOLVER_ERROR = "solver_error"
+    CERTIFIED = "certified"
+    CHECK_FAILED = "check_failed"
 
     @property
     def ok(self) -> bool:
-        """The solver returned a point (the independent certificate still decides)."""
-        return self in (Status.OPTIMAL, Status.OPTIMAL_INACCURATE)
+        """The solver returned a point, or a certificate holds (the independent check decides)."""
+        return self in (Status.OPTIMAL, Status.OPTIMAL_INACCURATE, Status.CERTIFIED)
 
     @property
     def message(self) -> str:
@@ -94,6 +100,12 @@ class Status(enum.StrEnum):
     def error(self) -> type[LMIError]:
         """The exception for this outcome (``LMIInfeasibleError`` or ``LMISolverError``)."""
         return LMIInfeasibleError if self is Status.INFEASIBLE else LMISolverError
+
+    @classmethod
+    def of_outcome(cls, status: Status) -> Status:
+        """The certificate status of a failed solve: ``infeasible`` stays, anything else is
+        ``solver_error``."""
+        return cls.INFEASIBLE if status is cls.INFEASIBLE else cls.SOLVER_ERROR
 
     def raise_for(self, what: str, detail: str = "") -> None:
         """Raise :attr:`error` with "WHAT: status. detail message" unless :attr:`ok`."""
@@ -117,5 +129,10 @@ _STATUS_MESSAGES = {
         "The SDP solver failed or returned nothing usable: try increasing max_iter in "
         "solver_opts (lmi.CLARABEL_OPTS), loosening tol_feas / tol_gap_*, or rescaling the "
         "problem (a reference solution closer to the answer)."
+    ),
+    Status.CERTIFIED: "The certificate holds: the independent numpy check confirmed it.",
+    Status.CHECK_FAILED: (
+        "The solver returned a point but the independent numpy check refused it: the point "
+        "sits at the edge of the LMI set; try a small margin or a tighter solver tolerance."
     ),
 }
