@@ -17,6 +17,9 @@ exception hierarchy) and ``fastmath`` (vectorisable float64 sin/cos/arctan).
 Importing jaxacro turns on float64 in JAX (gains reach 1e5 and LMI margins are small).
 """
 
+import importlib as _importlib
+import sys as _sys
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -28,19 +31,15 @@ from . import distributed as distributed  # noqa: E402
 from . import errordyn as errordyn  # noqa: E402
 from . import errors as errors  # noqa: E402
 from . import fastmath as fastmath  # noqa: E402
-from . import gait as gait  # noqa: E402
-from . import impact as impact  # noqa: E402
 from . import integrators as integrators  # noqa: E402
 from . import lmi as lmi  # noqa: E402
 from . import model as model  # noqa: E402
 from . import montecarlo as montecarlo  # noqa: E402
-from . import poincare as poincare  # noqa: E402
 from . import polytopes as polytopes  # noqa: E402
 from . import reference as reference  # noqa: E402
 from . import refine as refine  # noqa: E402
 from . import rollout as rollout  # noqa: E402
 from . import satcert as satcert  # noqa: E402
-from . import walker as walker  # noqa: E402
 from . import walking as walking  # noqa: E402
 from .errors import JaxacroError as JaxacroError  # noqa: E402
 from .lmi import Certificate as Certificate  # noqa: E402
@@ -52,6 +51,28 @@ from .reference import Reference as Reference  # noqa: E402
 from .reference import pseudo_passive_step as pseudo_passive_step  # noqa: E402
 from .rollout import Trajectory as Trajectory  # noqa: E402
 from .rollout import rollout_batch as rollout_batch  # noqa: E402
+from .walking import gait as gait  # noqa: E402
+from .walking import impact as impact  # noqa: E402
+from .walking import poincare as poincare  # noqa: E402
+from .walking import walker as walker  # noqa: E402
+
+# The walking modules moved into jaxacro.walking; for a release their old paths name the same
+# module objects (``from jaxacro import gait``, ``import jaxacro.hybrid``, privates included).
+_MOVED = {
+    "cycle": "cycle",
+    "disturbances": "disturbances",
+    "evidence": "evidence",
+    "gait": "gait",
+    "hybrid": "kernel",
+    "impact": "impact",
+    "poincare": "poincare",
+    "sampled": "sampled",
+    "walker": "walker",
+}
+for _old, _new in _MOVED.items():
+    _m = _importlib.import_module(f"{__name__}.walking.{_new}")
+    _sys.modules[f"{__name__}.{_old}"] = globals()[_old] = _m
+del _old, _new, _m
 
 __version__ = "0.1.0"
 

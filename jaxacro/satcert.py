@@ -53,18 +53,19 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sla
 
-from . import coords, integrators, poincare
+from . import coords, integrators
 from . import montecarlo as mc
 from . import rollout as ro
 from . import validate as vd
-from . import walking as wk
 from .errordyn import B_ERR, error_matrices
 from .errordyn import mu as mu_of
 from .errors import InputError, LMIInfeasibleError, LMISolverError, Status
-from .gait import Gait, gait_state, mu_samples, reference_torque_of, step_index, w_ref
 from .lmi import _solve, lqr, whitened_max_eig
 from .model import Params
 from .reference import Reference, pseudo_passive_torque, reference_state
+from .walking import hybrid as wk
+from .walking import poincare
+from .walking.gait import Gait, gait_state, mu_samples, reference_torque_of, step_index, w_ref
 
 __all__ = [
     "DEFAULT_RATE",

@@ -57,12 +57,10 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.optimize as opt
 
-from . import poincare
-from .errordyn import B_ERR, error_matrices
-from .errors import InputError, Status
-from .gait import Gait, mu_samples, step_index
-from .lmi import _solve, whitened_max_eig
-from .satcert import (
+from ..errordyn import B_ERR, error_matrices
+from ..errors import InputError, Status
+from ..lmi import _solve, whitened_max_eig
+from ..satcert import (
     STEP_LAMBDA,
     WalkingModel,
     box_radius,
@@ -70,6 +68,8 @@ from .satcert import (
     step_transitions,
     walking_model,
 )
+from . import poincare
+from .gait import Gait, mu_samples, step_index
 
 __all__ = [
     "SEGMENTS",

@@ -34,11 +34,11 @@ import numpy as np
 import optax
 import scipy.stats
 
-from . import gradient
-from . import walking as wk
-from .errors import InputError
+from .. import gradient
+from ..errors import InputError
+from ..satcert import WALK_TOL, box_radius
+from . import hybrid as wk
 from .gait import Gait
-from .satcert import WALK_TOL, box_radius
 
 __all__ = [
     "N_PER_STEP",

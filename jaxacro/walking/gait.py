@@ -30,11 +30,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import coords, impact, integrators
-from . import validate as V
-from .errors import ReferenceStepError, SolverError
-from .model import dynamics
-from .reference import mu_along, node_fields, pseudo_passive_step, step_args
+from .. import coords, integrators
+from .. import validate as V
+from ..errors import ReferenceStepError, SolverError
+from ..model import dynamics
+from ..reference import mu_along, node_fields, pseudo_passive_step, step_args
+from . import impact
 from .walker import DEFAULT_WALKER, Walker
 
 DEFAULT_GAIT_A = 0.2  # half inter-leg angle [rad], docs/walking.md §5
@@ -329,7 +330,7 @@ def diagnostics(g: Gait, step_min=None) -> dict:
     swing_foot_speed_down (−dy_sw/dt at T, > 0). step_min [m]: None for the gait's default
     0.1 · 2 l sin a (``impact.default_step_min``).
     """
-    from .model import energy
+    from ..model import energy
 
     V.instance("g", g, Gait)
     w = g.walker

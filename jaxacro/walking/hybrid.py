@@ -32,12 +32,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import coords, impact, integrators
-from . import validate as V
-from .errors import InputError
-from .fastmath import kernel_jit
+from .. import coords, integrators
+from .. import validate as V
+from ..errors import InputError
+from ..fastmath import kernel_jit
+from ..model import dynamics
+from . import impact
 from .gait import Gait, gait_state, gait_xi, reference_torque_of, w_ref
-from .model import dynamics
 from .walker import Walker
 
 __all__ = [
@@ -64,7 +65,7 @@ class GaitSignal(NamedTuple):
         return self.gait.T
 
     def drive(self, t):
-        from .rollout import Drive
+        from ..rollout import Drive
 
         return Drive(gait_xi(self.gait, t), w_ref(self.gait.w_coeffs, t))
 

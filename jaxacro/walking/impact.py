@@ -34,9 +34,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import integrators
-from . import validate as V
-from .errors import InputError
+from .. import integrators
+from .. import validate as V
+from ..errors import InputError
 from .walker import Walker, positions
 
 __all__ = [

@@ -62,13 +62,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import impact
-from .errors import InputError
-from .fastmath import kernel_jit, sincos
-from .gait import Gait, w_ref
-from .integrators import DOP853, _combine, erk_step, linear_crossing
-from .model import theta
-from .rollout import (
+from ..errors import InputError
+from ..fastmath import kernel_jit, sincos
+from ..integrators import DOP853, _combine, erk_step, linear_crossing
+from ..model import theta
+from ..rollout import (
     Drive,
     _check_density,
     _keep_stage_states,
@@ -77,8 +75,10 @@ from .rollout import (
     closed_loop,
     equidistribute,
 )
+from . import impact
+from .gait import Gait, w_ref
+from .hybrid import Flags, StepNodes, WalkResult
 from .walker import Walker
-from .walking import Flags, StepNodes, WalkResult
 
 __all__ = [
     "HybridConfig",

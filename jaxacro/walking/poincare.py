@@ -37,11 +37,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import coords, errordyn, impact, integrators
-from . import validate as V
-from .errors import SolverError
+from .. import coords, errordyn, integrators
+from .. import validate as V
+from ..errors import SolverError
+from ..model import dynamics
+from . import impact
 from .gait import Gait, gait_state, reference_field, reference_torque_of, step_index, w_ref
-from .model import dynamics
 
 __all__ = [
     "PoincareResult",

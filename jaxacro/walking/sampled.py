@@ -36,14 +36,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import impact, integrators
+from .. import integrators
+from ..errors import InputError
+from ..fastmath import kernel_jit, sincos
+from ..rollout import Drive, _consts, closed_loop, plant_accel
+from . import impact
 from .disturbances import Disturbance, sample_noise, step_key
-from .errors import InputError
-from .fastmath import kernel_jit, sincos
 from .gait import Gait, gait_torque, gait_xi, w_ref
-from .rollout import Drive, _consts, closed_loop, plant_accel
+from .hybrid import Flags
 from .walker import Walker
-from .walking import Flags
 
 __all__ = ["SampledConfig", "SampledResult", "walk_sampled", "walk_sampled_batch", "push_jump"]
 

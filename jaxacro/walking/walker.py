@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import validate
-from .errors import InputError
-from .model import PARAM_RANGE, Theta, numbers_from_dict
+from .. import validate
+from ..errors import InputError
+from ..model import PARAM_RANGE, Theta, numbers_from_dict
 
 __all__ = [
     "Walker",
