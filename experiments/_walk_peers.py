@@ -515,9 +515,9 @@ def diffrax_walker(g, K, n_steps: int, step_min: float, max_steps: int = 4096):
     import jax.numpy as jnp
     import optimistix as optx
 
-    from jaxacro import impact as I
     from jaxacro import walking as Wk
     from jaxacro.model import dynamics
+    from jaxacro.walking import impact as I
 
     w = g.walker
     Kj = jnp.asarray(K, dtype=jnp.float64)

@@ -16,9 +16,9 @@ from pathlib import Path
 
 from experiments import cli
 from experiments.common import gait as GS
-from jaxacro import gait as G
 from jaxacro.errors import SolverError
-from jaxacro.walker import DEFAULT_WALKER, Walker
+from jaxacro.walking import gait as G
+from jaxacro.walking.walker import DEFAULT_WALKER, Walker
 
 
 def _walker(path: str | None) -> Walker:

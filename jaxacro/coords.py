@@ -28,6 +28,7 @@ __all__ = [
     "alpha",
     "beta",
     "alpha_beta",
+    "torque_for",
     "singularity",
     "in_lemma_region",
     "a_bounds",
@@ -188,6 +189,13 @@ def alpha(p: Params, x):
 def beta(p: Params, x):
     """β(x), the drift of dξ4/dt, paper (19)."""
     return alpha_beta(p, x)[1]
+
+
+def torque_for(p: Params, x, w):
+    """τ2 = (w − β(x))/α(x): the hip torque that makes dξ4/dt = w, paper (19) solved for τ2
+    (the walking gait's reference torque; w = 0 gives the pseudo-passive torque −β/α)."""
+    al, be = alpha_beta(p, x)
+    return (w - be) / al
 
 
 def xi_dot(p: Params, xi, w):

@@ -32,12 +32,8 @@ radius is recomputed from P and shrunk by 1e-9 relative so the corners lie stric
 switches) from initial errors inside the certified δ-ellipse and reports what succeeds and why
 the rest fails.
 
-Walking (docs/saturation.md §10), on a periodic gait of ``jaxacro.gait`` with e⁺ = Ξ e(T) across
-the impact (:func:`impact_jacobian`): :func:`certify_across_impact` (one ellipsoid, in-step
-sector decay and Ξ Q Ξᵀ ⪯ exp(rate·T) Q, or the least V factor per step when none exists),
-:func:`certify_scheduled` (E(t) = {eᵀP(t)e ≤ 1}, P piecewise linear on the step's clock,
-ΞᵀP(0)Ξ ⪯ P(T)), :func:`certify_step_map` (first order: M Q Mᵀ ⪯ λ²Q, M = Ξ Φ(T, 0), the
-torque unsaturated on Φ(t_k, 0)E), and :func:`walk_check` (``walking.walk_batch`` from inside).
+The walking certificates (docs/saturation.md §10) are in :mod:`jaxacro.walking.certify`; they
+pass a gait's step here as a :class:`Track` (``walking.certify.gait_track``).
 """
 
 from __future__ import annotations
@@ -53,19 +49,15 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sla
 
-from . import coords, integrators
+from . import coords
 from . import montecarlo as mc
 from . import rollout as ro
 from . import validate as vd
 from .errordyn import B_ERR, error_matrices
-from .errordyn import mu as mu_of
 from .errors import InputError, LMIInfeasibleError, LMISolverError, Status
 from .lmi import _solve, lqr, whitened_max_eig
 from .model import Params
 from .reference import Reference, pseudo_passive_torque, reference_state
-from .walking import hybrid as wk
-from .walking import poincare
-from .walking.gait import Gait, gait_state, mu_samples, reference_torque_of, step_index, w_ref
 
 __all__ = [
     "DEFAULT_RATE",
@@ -86,28 +78,10 @@ __all__ = [
     "sample_ellipse",
     "plant_check",
     "region_constraints",
-    "STEP_LAMBDA",
-    "WALK_TOL",
-    "impact_jacobian",
-    "step_transitions",
     "impact_growth",
-    "WalkingModel",
-    "walking_model",
-    "max_common_rate",
-    "min_impact_growth",
-    "AcrossImpact",
-    "certify_across_impact",
-    "StepMapCheck",
-    "StepMapCertificate",
-    "step_rows",
-    "check_step_map",
-    "certify_step_map",
-    "WalkCheck",
-    "walk_check",
-    "ScheduledCertificate",
-    "check_scheduled",
-    "certify_scheduled",
-]
+    "Track",
+    "track",
+]  # and the building blocks of walking.certify: CORNERS, SDP, certify_ellipsoid, delta_starts, ...
 
 # Default decay rate of V [1/s]. The common quadratic Lyapunov functions of the Table 1 gains
 # decay slowly on the hull (largest rates ≈ 0.07 /s for H2-sampling, 0.6–1.6 /s for the others;
@@ -121,7 +95,7 @@ RADIUS_SHRINK = 1e-9  # the reported radius is (1 − RADIUS_SHRINK)·(largest r
 KINDS = ("linear", "sector")
 
 # The two δ-box corners that matter (E is symmetric: −c is in E iff c is).
-_CORNERS = np.array([[1.0, 1.0], [1.0, -1.0]])
+CORNERS = np.array([[1.0, 1.0], [1.0, -1.0]])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -161,36 +135,38 @@ def _alphas(p: Params, xs):
     return jax.vmap(lambda x: coords.alpha(p, x))(xs)
 
 
-class _Track(NamedTuple):
-    """What the saturation model needs of a reference step or a gait's step: the model, the
-    nodes t (n,), x (n, 4), τ_ref (n,) and w_ref (n,) over [0, T]."""
+class Track(NamedTuple):
+    """What the saturation model needs of a step: the model, the nodes t (n,), x (n, 4) and
+    τ_ref (n,) over [0, T], and w_ref (n,) there, None for the pseudo-passive reference step
+    (w_ref = 0; a gait's step: ``walking.certify.gait_track``, docs/saturation.md §10)."""
 
     params: Params
     t: np.ndarray
     x: np.ndarray
     tau: np.ndarray
-    w: np.ndarray
+    w: np.ndarray | None = None
 
 
-def _track(ref) -> _Track:
-    """The reference step (w_ref = 0) or the step of a :class:`jaxacro.gait.Gait` (nodes up to
-    T; w_ref the gait's polynomial)."""
-    vd.instance("ref", ref, (Reference, Gait), "a reference.Reference or a gait.Gait")
-    if isinstance(ref, Gait):
-        n = step_index(ref) + 1
-        t = ref.t[:n]
-        return _Track(ref.walker, t, ref.x[:n], ref.tau[:n], w_ref(ref.w_coeffs, t))
-    return _Track(ref.params, ref.t, ref.x, ref.tau, jnp.zeros_like(ref.t))
+def track(ref) -> Track:
+    """The :class:`Track` of a reference step (a :class:`Track` is returned as it is)."""
+    vd.instance("ref", ref, (Reference, Track), "a reference.Reference or a satcert.Track")
+    if isinstance(ref, Track):
+        return ref
+    return Track(ref.params, ref.t, ref.x, ref.tau)
+
+
+def _sat(sat) -> SaturationModel:
+    return vd.instance("sat", sat, SaturationModel, "a SaturationModel (see saturation_model)")
 
 
 def saturation_model(
-    ref: Reference, u_max: float, model: str = "frozen", every: int = 32
+    ref: Reference | Track, u_max: float, model: str = "frozen", every: int = 32
 ) -> SaturationModel:
     """ū = min over the reference nodes of |α_ref(t)| (u_max − |τ_ref(t)|); docs/saturation.md §2.
 
     Args:
       ref: the reference step (nodes every T/n; the minimum is taken over all of them), or a
-        :class:`jaxacro.gait.Gait` (its step's nodes; docs/saturation.md §10).
+        :class:`Track` (a gait's step: ``walking.certify.gait_track``; docs/saturation.md §10).
       u_max: torque limit [Nm]; must exceed max_t |τ_ref(t)| (else the reference itself
         saturates and no error is certifiable).
       model: "frozen" (the default, α and β at the reference) or "first_order" (the first-order
@@ -203,7 +179,7 @@ def saturation_model(
     u = vd.number("u_max", u_max, positive=True, what="a positive finite torque limit [Nm]")
     vd.choice("model", model, ("frozen", "first_order"))
     every = vd.count("every", every)
-    tr = _track(ref)
+    tr = track(ref)
     alpha = np.asarray(_alphas(tr.params, tr.x))
     tau = np.asarray(tr.tau)
     tmax = float(np.max(np.abs(tau)))
@@ -225,14 +201,14 @@ def saturation_model(
     return SaturationModel(u, float(wl[i]), float(t[i]), t, alpha, tau, model, offsets, limits)
 
 
-def initial_error_map(ref: Reference) -> np.ndarray:
+def initial_error_map(ref: Reference | Track) -> np.ndarray:
     """J (4, 2) with e(0) = ξ(x(0)) − ξ_ref(0) = J δ for x(0) = (q_ref(0), dq_ref(0)·(1 + δ)).
 
     ξ1, ξ3 depend on q only, and (ξ2, ξ4) = Φ2(q) dq (docs/saturation.md §3), so e(0) is exactly
     linear in δ: rows 2 and 4 of J are Φ2(q_ref(0)) diag(dq_ref(0)), rows 1 and 3 are zero.
-    ``ref``: the reference step or a :class:`jaxacro.gait.Gait` (x_ref(0) its post-impact state).
+    ``ref``: the reference step or a :class:`Track` (a gait's: x_ref(0) its post-impact state).
     """
-    tr = _track(ref)
+    tr = track(ref)
     x0 = np.asarray(tr.x[0], dtype=np.float64)
     m = np.asarray(coords.phi2(tr.params, jnp.asarray(x0[:2])))
     J = np.zeros((4, 2))
@@ -241,18 +217,19 @@ def initial_error_map(ref: Reference) -> np.ndarray:
     return J
 
 
-def torque_sensitivity(ref: Reference, every: int = 16) -> np.ndarray:
+def torque_sensitivity(ref: Reference | Track, every: int = 16) -> np.ndarray:
     """c(t) = ∂τ_pp/∂e at the reference, τ_pp(x) = −β(x)/α(x): the first-order change of the
     pseudo-passive torque with the error, which the saturation model neglects (α, β frozen at
     x_ref; docs/saturation.md §2). c = (∂ξ/∂x)⁻ᵀ ∇_x τ_pp at every ``every``-th reference node.
-    On a :class:`jaxacro.gait.Gait`, τ_pp(x) = (w_ref(t) − β(x))/α(x) (docs/saturation.md §10).
+    On a :class:`Track` with w_ref (a gait's step), τ_pp(x) = (w_ref(t) − β(x))/α(x)
+    (docs/saturation.md §10).
 
     Returns:
       c, shape (n, 4) [Nm per unit of e].
     """
-    tr = _track(ref)
+    tr = track(ref)
     k = slice(None, None, max(1, int(every)))
-    if isinstance(ref, Gait):
+    if tr.w is not None:
         return np.asarray(_sensitivities_w(tr.params, tr.x[k], tr.w[k]))
     return np.asarray(_sensitivities(tr.params, tr.x[k]))
 
@@ -266,7 +243,7 @@ def _xi_solve(p, x, grad):
 @jax.jit
 def _sensitivities_w(p, xs, ws):
     def one(x, w):
-        return _xi_solve(p, x, jax.grad(lambda y: reference_torque_of(p, y, w))(x))
+        return _xi_solve(p, x, jax.grad(lambda y: coords.torque_for(p, y, w))(x))
 
     return jax.vmap(one)(xs, ws)
 
@@ -282,56 +259,11 @@ def _sensitivities(p: Params, xs):
 def neglected_torque(P, c) -> float:
     """max over t and over E = {eᵀPe ≤ 1} of |c(t) e| = max_t sqrt(c(t) P⁻¹ c(t)ᵀ) [Nm]: the
     largest first-order torque change on E that the frozen-α, β model leaves out."""
-    t, Pt = _unit_diag(_pd("P", P))
+    t, Pt = unit_diag(vd.pd_matrix("P", P))
     c = np.asarray(vd.batch("c", c, 4))
     L = np.linalg.cholesky(Pt)
     z = np.linalg.solve(L, (np.asarray(c) * t[None]).T)
     return float(np.max(np.linalg.norm(z, axis=0)))
-
-
-# ----------------------------------------------------------------------------------------------
-# Input checks
-
-
-def _gain(K) -> np.ndarray:
-    if np.shape(K) == (1, 4) and not isinstance(K, str):
-        K = np.asarray(K)[0]  # a row gain
-    return np.asarray(vd.vector("K", K, 4, what="4 finite numbers (u = K e)"))
-
-
-def _vertices(vertices, name="vertices") -> np.ndarray:
-    what = "a finite (m, 3) array of (μ1, μ2, μ3)"
-    v = np.asarray(vd.array(name, vertices, what=what))
-    if v.ndim == 1:
-        v = v[None]
-    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 1:
-        raise InputError(f"{name} must be {what}, got {vd.show(vertices)}")
-    return v
-
-
-def _jmap(J) -> np.ndarray:
-    what = "a finite rank-2 (4, 2) matrix"
-    j = np.asarray(vd.array("J", J, (4, 2), what=what))
-    if np.linalg.matrix_rank(j) < 2:
-        raise InputError(f"J must be {what}, got {vd.show(J)}")
-    return j
-
-
-def _rate(rate) -> float:
-    return vd.number("the decay rate", rate, nonneg=True)
-
-
-def _sat(sat) -> SaturationModel:
-    return vd.instance("sat", sat, SaturationModel, "a SaturationModel (see saturation_model)")
-
-
-def _pd(name: str, P) -> np.ndarray:
-    """A symmetric positive definite 4×4 matrix (an ellipsoid's P), InputError otherwise."""
-    return np.asarray(vd.matrix(name, P, 4, symmetric_pd=True))
-
-
-def _radius(radius) -> float:
-    return vd.number("radius", radius, positive=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -363,18 +295,18 @@ class Check(NamedTuple):
     n_checked: int
 
 
-def _unit_diag(P):
+def unit_diag(P):
     """(t, P̃) with P̃ = diag(t) P diag(t) of unit diagonal (t = 1/sqrt(diag P))."""
     t = 1.0 / np.sqrt(np.abs(np.diag(P)))
     Pt = P * np.outer(t, t)
     return t, 0.5 * (Pt + Pt.T)
 
 
-def _decay_rates(P, Acl, G=None, T=None) -> np.ndarray:
+def decay_rates(P, Acl, G=None, T=None) -> np.ndarray:
     """Achieved decay rate of each closed-loop matrix (see :class:`Check`), in the unit-diagonal
     basis of P (a congruence: Sylvester's law keeps the signs, and the eigenvalues are accurate
     although P spans decades)."""
-    t, Pt = _unit_diag(P)
+    t, Pt = unit_diag(P)
     At = Acl * (t[None, :] / t[:, None])[None]  # diag(t)⁻¹ Acl diag(t)
     Mt = np.swapaxes(At, -1, -2) @ Pt + Pt @ At
     if G is not None:
@@ -383,17 +315,26 @@ def _decay_rates(P, Acl, G=None, T=None) -> np.ndarray:
     return -whitened_max_eig(Mt, Pt)
 
 
+def impact_growth(P, Xi) -> float:
+    """λmax(ΞᵀPΞ, P): the largest factor by which the impact Ξ multiplies V = eᵀPe
+    (docs/saturation.md §10)."""
+    t, Pt = unit_diag(vd.pd_matrix("P", P))
+    Xi = np.asarray(vd.matrix("Xi", Xi, 4))
+    Xt = np.asarray(Xi) * (t[None, :] / t[:, None])  # diag(t)⁻¹ Ξ diag(t)
+    return float(whitened_max_eig(Xt.T @ Pt @ Xt, Pt))
+
+
 def box_radius(P, J) -> float:
     """Largest r with J·[−r, r]² ⊂ {eᵀPe ≤ 1}: 1 / max over the corners c of sqrt((Jc)ᵀP(Jc))."""
     Pd = delta_section(P, J)
-    q = np.einsum("ci,ij,cj->c", _CORNERS, Pd, _CORNERS)
+    q = np.einsum("ci,ij,cj->c", CORNERS, Pd, CORNERS)
     return float(1.0 / np.sqrt(np.max(q)))
 
 
 def delta_section(P, J) -> np.ndarray:
     """P_δ = JᵀPJ (2, 2): the δ with J δ ∈ E form the ellipse δᵀP_δδ ≤ 1 (E's section)."""
-    P = _pd("P", P)
-    J = _jmap(J)
+    P = vd.pd_matrix("P", P)
+    J = vd.error_map(J)
     Pd = J.T @ P @ J
     return 0.5 * (Pd + Pd.T)
 
@@ -425,33 +366,31 @@ def check(
     Returns:
       :class:`Check`.
     """
-    K = _gain(K)
-    J = _jmap(J)
+    K = vd.gain(K)
+    J = vd.error_map(J)
     sat = _sat(sat)
-    rate = _rate(rate)
+    rate = vd.decay_rate(rate)
     P = np.asarray(vd.matrix("P", P, 4))
     radius = vd.number("radius", radius, nonneg=True)
     P = 0.5 * (P + P.T)
     sector = G is not None
     if sector:
-        G = _gain(G)
+        G = vd.gain(G)
         T = vd.number("T", T)
-    sets = [_vertices(vertices)]
+    sets = [vd.mu_vertices(vertices)]
     if samples is not None:
-        sets.append(_vertices(samples, "samples"))
-    t, Pt = _unit_diag(P)
+        sets.append(vd.mu_vertices(samples, "samples"))
+    t, Pt = unit_diag(P)
     p_min = float(np.min(np.linalg.eigvalsh(Pt)))
     n = sum(s.shape[0] for s in sets)
     if not (p_min > 0 and np.all(np.diag(P) > 0)) or (sector and not T > 0):
         return Check(False, p_min, -np.inf, -np.inf, np.inf, np.inf, n)
-    rates = [
-        float(np.min(_decay_rates(P, error_matrices(s) + B_ERR @ K[None], G, T))) for s in sets
-    ]
+    rates = [float(np.min(decay_rates(P, error_matrices(s) + B_ERR @ K[None], G, T))) for s in sets]
     h = K[None] + sat.offsets - (G[None] if sector else 0.0)  # (n_k, 4)
     Lp = np.linalg.cholesky(Pt)
     inc = float(np.max(np.linalg.norm(np.linalg.solve(Lp, (h * t).T), axis=0) / sat.limits))
     cor = float(radius) ** 2 * float(
-        np.max(np.einsum("ci,ij,cj->c", _CORNERS, J.T @ P @ J, _CORNERS))
+        np.max(np.einsum("ci,ij,cj->c", CORNERS, J.T @ P @ J, CORNERS))
     )
     ok = (
         all(r > rate for r in rates)
@@ -520,7 +459,7 @@ class EllipsoidCertificate:
         return self
 
 
-def _outcome(status: Status) -> str:
+def outcome(status: Status) -> str:
     """A certificate's status when nothing passed the numpy check: the solver said infeasible,
     or it returned a point that failed the check, or it failed."""
     if status is Status.INFEASIBLE:
@@ -528,12 +467,12 @@ def _outcome(status: Status) -> str:
     return "check_failed" if status.ok else "solver_error"
 
 
-def _neg(M, eps):
+def neg_def(M, eps):
     """M ⪯ −eps·I for a (symmetric) cvxpy block, symmetrised explicitly (eps a Parameter)."""
     return 0.5 * (M + M.T) << -eps * np.eye(M.shape[0])
 
 
-class _SDP(NamedTuple):
+class SDP(NamedTuple):
     """A compiled scaled SDP (DPP: new data only set Parameters, nothing is recompiled)."""
 
     problem: cp.Problem
@@ -542,7 +481,7 @@ class _SDP(NamedTuple):
 
 
 @functools.lru_cache(maxsize=16)
-def _sdp(m: int, kind: str, synth: bool, nk: int, impact: bool = False) -> _SDP:
+def _sdp(m: int, kind: str, synth: bool, nk: int, impact: bool = False) -> SDP:
     """The scaled SDP for m vertices and nk inclusion rows (docs/saturation.md §4–§5), built once
     per (m, kind, synth, nk).
 
@@ -587,9 +526,9 @@ def _sdp(m: int, kind: str, synth: bool, nk: int, impact: bool = False) -> _SDP:
         if sector:
             off = var["wh"].T - var["sh"] * e4
             corner = cp.reshape(-2.0 * par["d4_ub"] * var["sh"], (1, 1), order="C")
-            cons.append(_neg(cp.bmat([[top, off], [off.T, corner]]), par["eps"]))
+            cons.append(neg_def(cp.bmat([[top, off], [off.T, corner]]), par["eps"]))
         else:
-            cons.append(_neg(top, par["eps"]))
+            cons.append(neg_def(top, par["eps"]))
     one = np.array([[1.0 - EPS_BOUND]])
     for k in range(nk):
         h = par["rows"][k : k + 1, :] @ Qt
@@ -607,7 +546,7 @@ def _sdp(m: int, kind: str, synth: bool, nk: int, impact: bool = False) -> _SDP:
         XQ = par["Xi"] @ Qt
         cons.append(cp.bmat([[par["gamma"] * Qt, XQ], [XQ.T, Qt]]) >> 0)
     prob = cp.Problem(cp.Maximize(r), cons)
-    return _SDP(prob, par, var)
+    return SDP(prob, par, var)
 
 
 def _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts, impact=None):
@@ -624,7 +563,7 @@ def _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts, impact=None):
     p["At"].value = At.reshape(-1, 4)
     p["rate"].value = rate
     p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
-    p["v"].value = Di @ (J @ _CORNERS.T)
+    p["v"].value = Di @ (J @ CORNERS.T)
     sk = ub / np.asarray(sat.limits)
     p["sk"].value = sk
     p["rows"].value = sk[:, None] * ((0.0 if synth else K[None]) + sat.offsets) * d[None] / ub
@@ -655,7 +594,7 @@ def _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts, impact=None):
     return status, msg, (Q, 0.5 * (P + P.T), np.asarray(Kn, dtype=np.float64), G, T)
 
 
-def _start_scaling(A_all, K, ub, rate) -> np.ndarray:
+def start_scaling(A_all, K, ub, rate) -> np.ndarray:
     """d = sqrt(diag Q0): Q0 solves (A + BK + rate/2)Q0 + Q0(·)ᵀ = −I at the mean vertex (for
     the synthesis K is the LQR gain there), scaled so that K Q0 Kᵀ = ū² (E touches the region)."""
     A0 = A_all.mean(axis=0)
@@ -673,7 +612,7 @@ def _start_scaling(A_all, K, ub, rate) -> np.ndarray:
     return np.sqrt(np.diag(Q0)) * c
 
 
-def _run(
+def certify_ellipsoid(
     kind,
     K,
     vertices,
@@ -691,18 +630,18 @@ def _run(
     t0 = time.perf_counter()
     if kind not in KINDS:
         raise InputError(f"kind must be one of {KINDS}, got {kind!r}")
-    K = None if K is None else _gain(K)
-    V = _vertices(vertices)
-    J = _jmap(J)
+    K = None if K is None else vd.gain(K)
+    V = vd.mu_vertices(vertices)
+    J = vd.error_map(J)
     sat = _sat(sat)
-    rate = _rate(rate)
+    rate = vd.decay_rate(rate)
     if samples is not None:
-        samples = _vertices(samples, "samples")
+        samples = vd.mu_vertices(samples, "samples")
     if not (isinstance(max_passes, int) and max_passes >= 1):
         raise InputError(f"max_passes must be a positive integer, got {max_passes!r}")
     A_all = error_matrices(V)
     ub = sat.w_limit
-    d = _start_scaling(A_all, K, ub, rate)
+    d = start_scaling(A_all, K, ub, rate)
     if impact is not None:
         impact = (np.asarray(impact[0], dtype=np.float64), float(impact[1]))
     best, status, msg, n = None, Status.SOLVER_ERROR, "", 0
@@ -738,7 +677,7 @@ def _run(
     elapsed = time.perf_counter() - t0
     Kout = np.zeros(4) if K is None and best is None else (best[2] if best else K)
     if best is None:
-        st = _outcome(status)
+        st = outcome(status)
         if st == "infeasible":
             msg = f"no ellipsoid satisfies the {kind} conditions at rate {rate:g}/s {msg}"
         elif not msg:
@@ -813,7 +752,7 @@ def certify_linear(
     Raises:
       InputError: malformed K, vertices, J, rate or sat.
     """
-    return _run("linear", K, vertices, J, sat, rate, samples, max_passes, solver_opts)
+    return certify_ellipsoid("linear", K, vertices, J, sat, rate, samples, max_passes, solver_opts)
 
 
 def certify_sector(K, vertices, J, sat: SaturationModel, rate=DEFAULT_RATE, **options):
@@ -825,7 +764,7 @@ def certify_sector(K, vertices, J, sat: SaturationModel, rate=DEFAULT_RATE, **op
     with P = Q⁻¹, G = W Q⁻¹ and the multiplier T = S⁻¹. Args (``options``: samples,
     max_passes, solver_opts) and Returns as :func:`certify_linear`.
     """
-    return _run("sector", K, vertices, J, sat, rate, **options)
+    return certify_ellipsoid("sector", K, vertices, J, sat, rate, **options)
 
 
 def design(vertices, J, sat: SaturationModel, rate=DEFAULT_RATE, kind="sector", **options):
@@ -837,7 +776,7 @@ def design(vertices, J, sat: SaturationModel, rate=DEFAULT_RATE, kind="sector", 
     design itself (K in ``.K``); re-certify K with :func:`certify_sector` on another polytope.
     ``options``: samples, max_passes, solver_opts as :func:`certify_linear`.
     """
-    return _run(kind, None, vertices, J, sat, rate, **options)
+    return certify_ellipsoid(kind, None, vertices, J, sat, rate, **options)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -865,7 +804,7 @@ def sample_ellipse(P_delta, n: int, seed: int, boundary_fraction: float = 0.25) 
     return np.linalg.solve(L.T, u.T).T
 
 
-def _starts(P_delta, radius, n, seed, boundary_fraction) -> np.ndarray:
+def delta_starts(P_delta, radius, n, seed, boundary_fraction) -> np.ndarray:
     """The four δ-box corners radius·(±1, ±1), then n − 4 points of the ellipse (n, 2)."""
     corners = radius * np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
     rest = sample_ellipse(P_delta, n - 4, seed, boundary_fraction) if n > 4 else []
@@ -954,7 +893,7 @@ def plant_check(
     rho, tol = vd.number("rho", rho, nonneg=True), vd.number("tol", tol, nonneg=True)
     unsaturated = vd.flag("unsaturated", unsaturated)
     r = cert.radius
-    delta = _starts(cert.P_delta, r, n, seed, boundary_fraction)
+    delta = delta_starts(cert.P_delta, r, n, seed, boundary_fraction)
     x0 = np.asarray(ro.initial_state(ref, delta))
     x_ref = (np.asarray(reference_state(ref, 0.0)), np.asarray(reference_state(ref, ref.T)))
 
@@ -1020,10 +959,10 @@ def region_constraints(vertices, J, sat: SaturationModel, region: float, rate=DE
     Returns:
       the hook (constants only, so the projection SDP stays DPP).
     """
-    V = _vertices(vertices)
-    J = _jmap(J)
+    V = vd.mu_vertices(vertices)
+    J = vd.error_map(J)
     sat = _sat(sat)
-    rate = _rate(rate)
+    rate = vd.decay_rate(rate)
     if not (np.isfinite(region) and region > 0):
         raise InputError(f"the region radius must be positive, got {region}")
     A_all = error_matrices(V)
@@ -1042,868 +981,15 @@ def region_constraints(vertices, J, sat: SaturationModel, region: float, rate=DE
             top = C + C.T + rate * Qt
             off = wh.T - sh * e4
             corner = cp.reshape(-2.0 * (d[3] / ub) * sh, (1, 1), order="C")
-            cons.append(_neg(cp.bmat([[top, off], [off.T, corner]]), eps))
+            cons.append(neg_def(cp.bmat([[top, off], [off.T, corner]]), eps))
         one = np.array([[1.0 - EPS_BOUND]])
         sk = ub / np.asarray(sat.limits)
         for k in range(sat.offsets.shape[0]):
             h = sk[k] * ((r / ub) * Yh - wh) + ((sk[k] * sat.offsets[k] * d / ub)[None]) @ Qt
             cons.append(cp.bmat([[Qt, h.T], [h, one]]) >> 0)
-        for c in _CORNERS:
+        for c in CORNERS:
             v = (region * (J @ c) / d)[:, None]
             cons.append(cp.bmat([[one, v.T], [v, Qt]]) >> 0)
         return cons
 
     return extra
-
-
-# ----------------------------------------------------------------------------------------------
-# Walking: certified errors across the impact (docs/saturation.md §10)
-
-STEP_LAMBDA = 0.9  # default contraction of √V per step that the step-map certificate states
-WALK_TOL = 1e-3  # a walk converges when ‖x⁺_N − x_ref(0)‖₂ ≤ WALK_TOL · ‖x⁺_0 − x_ref(0)‖₂
-GROWTH_RTOL = 0.02  # relative bracket of the bisection on the impact growth γ
-GROWTH_MAX = 1e4  # the bisection on γ gives up above it ("at least GROWTH_MAX")
-
-
-def impact_jacobian(g: Gait) -> np.ndarray:
-    """Ξ (4, 4): the error after the impact, e⁺ = Ξ e(T) to first order, in ξ-error coordinates
-    (the impact Jacobian times the saltation factor, docs/walking.md §6). It is the return-map
-    Jacobian M = Ξ Φ(T, 0) of ``poincare.jacobian_linear`` over an empty step (Φ = I)."""
-    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
-    return poincare.jacobian_linear(g, np.zeros(4), n_steps=0)
-
-
-@jax.jit
-def _transitions(g: Gait, K):
-    n = step_index(g)
-    h = g.T / n
-    BK = jnp.asarray(B_ERR) @ K[None, :]
-
-    def field(Phi, t):
-        return (error_matrices(mu_of(g.walker, gait_state(g, t))) + BK) @ Phi
-
-    step = integrators.rk4(field, h)
-
-    def body(Phi, k):
-        nxt = step(Phi, k * h)
-        return nxt, nxt
-
-    eye = jnp.eye(4, dtype=g.x0.dtype)
-    _, Phis = jax.lax.scan(body, eye, jnp.arange(n, dtype=g.x0.dtype))
-    return jnp.concatenate([eye[None], Phis])
-
-
-def step_transitions(g: Gait, K) -> np.ndarray:
-    """Φ(t_k, 0) at the step's nodes t_k = k T/n, k = 0 … n, shape (n+1, 4, 4): RK4 on
-    dΦ/dt = (A(μ(t)) + BK) Φ on the gait's grid (the integration of ``poincare.jacobian_linear``,
-    so that Ξ Φ(T, 0) is its M)."""
-    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
-    return np.asarray(_transitions(g, jnp.asarray(_gain(K), dtype=g.x0.dtype)))
-
-
-def impact_growth(P, Xi) -> float:
-    """λmax(ΞᵀPΞ, P): the largest factor by which the impact Ξ multiplies V = eᵀPe."""
-    t, Pt = _unit_diag(_pd("P", P))
-    Xi = np.asarray(vd.matrix("Xi", Xi, 4))
-    Xt = np.asarray(Xi) * (t[None, :] / t[:, None])  # diag(t)⁻¹ Ξ diag(t)
-    return float(whitened_max_eig(Xt.T @ Pt @ Xt, Pt))
-
-
-class WalkingModel(NamedTuple):
-    """What the walking certificates need of a gait at a torque limit (docs/saturation.md §10).
-
-    Fields: T [s]; J (4, 2), e(0) = J δ at the start of a step; Xi (4, 4), :func:`impact_jacobian`;
-    t (n+1,) the step's nodes; alpha, tau (n+1,) α_ref and τ_ref there; c (n+1, 4) the
-    first-order torque change c(t) = ∂τ/∂e (:func:`torque_sensitivity`); limits (n+1,)
-    ū(t) = |α_ref|(u_max − |τ_ref|); u_max [Nm]; sat: the frozen :class:`SaturationModel`
-    (ū = min_t ū(t)) of the in-step certificates.
-    """
-
-    T: float
-    J: np.ndarray
-    Xi: np.ndarray
-    t: np.ndarray
-    alpha: np.ndarray
-    tau: np.ndarray
-    c: np.ndarray
-    limits: np.ndarray
-    u_max: float
-    sat: SaturationModel
-
-
-def walking_model(g: Gait, u_max: float) -> WalkingModel:
-    """The :class:`WalkingModel` of gait g at ±u_max (InputError if u_max ≤ max |τ_ref|)."""
-    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
-    sat = saturation_model(g, u_max)
-    c = torque_sensitivity(g, every=1)
-    limits = np.abs(sat.alpha_ref) * (sat.u_max - np.abs(sat.tau_ref))
-    return WalkingModel(
-        float(g.T),
-        initial_error_map(g),
-        impact_jacobian(g),
-        sat.t,
-        sat.alpha_ref,
-        sat.tau_ref,
-        c,
-        limits,
-        sat.u_max,
-        sat,
-    )
-
-
-# --- (1) one ellipsoid, in-step decay and the impact ------------------------------------------
-
-
-class _Gevp(NamedTuple):
-    problem: cp.Problem
-    par: dict
-    Qt: cp.Variable
-
-
-@functools.lru_cache(maxsize=8)
-def _gevp_sdp(m: int, impact: bool) -> _Gevp:
-    """Feasibility of Q̃ ⪰ I, Ã_iQ̃ + Q̃Ã_iᵀ + rate·Q̃ ⪯ −ε I (every vertex) and, with
-    ``impact``, [[γQ̃, Ξ̃Q̃], [Q̃Ξ̃ᵀ, Q̃]] ⪰ 0, in the scaled basis Q = DQ̃D (DPP)."""
-    par = {
-        "At": cp.Parameter((4 * m, 4), name="At"),
-        "rate": cp.Parameter(nonneg=True, name="rate"),
-        "eps": cp.Parameter(nonneg=True, name="eps"),
-    }
-    Qt = cp.Variable((4, 4), symmetric=True, name="Qt")
-    cons = [Qt >> np.eye(4)]
-    for i in range(m):
-        C = par["At"][4 * i : 4 * i + 4, :] @ Qt
-        cons.append(_neg(C + C.T + par["rate"] * Qt, par["eps"]))
-    if impact:
-        par["Xi"] = cp.Parameter((4, 4), name="Xi")
-        par["gamma"] = cp.Parameter(nonneg=True, name="gamma")
-        XQ = par["Xi"] @ Qt
-        cons.append(cp.bmat([[par["gamma"] * Qt, XQ], [XQ.T, Qt]]) >> 0)
-    return _Gevp(cp.Problem(cp.Minimize(cp.trace(Qt)), cons), par, Qt)
-
-
-def _gevp_feasible(Acl, d, rate, Xi=None, gamma=None, solver_opts=None):
-    """P of a feasible point of :func:`_gevp_sdp`, or None."""
-    Di, D = np.diag(1.0 / d), np.diag(d)
-    sdp = _gevp_sdp(Acl.shape[0], Xi is not None)
-    At = np.einsum("ij,njk,kl->nil", Di, Acl, D)
-    sdp.par["At"].value = At.reshape(-1, 4)
-    sdp.par["rate"].value = rate
-    sdp.par["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
-    if Xi is not None:
-        sdp.par["Xi"].value = Di @ Xi @ D
-        sdp.par["gamma"].value = gamma
-    status, _ = _solve(sdp.problem, solver_opts)
-    if not status.ok or sdp.Qt.value is None:
-        return None
-    try:
-        P = Di @ np.linalg.inv(0.5 * (sdp.Qt.value + sdp.Qt.value.T)) @ Di
-    except np.linalg.LinAlgError:
-        return None
-    P = 0.5 * (P + P.T)
-    return P if np.all(np.isfinite(P)) else None
-
-
-def max_common_rate(K, vertices, iters: int = 10, solver_opts=None) -> float:
-    """The largest rate ρ (bisection, ``iters`` halvings) for which one P gives V̇ ≤ −ρV at every
-    vertex of the unsaturated loop, re-checked with numpy; 0 if none decays (ρ ≤ 0)."""
-    K, V = _gain(K), _vertices(vertices)
-    iters = vd.count("iters", iters)
-    A_all = error_matrices(V)
-    Acl = A_all + B_ERR @ K[None]
-    hi = -2.0 * float(np.max(np.real(np.linalg.eigvals(Acl))))
-    if not hi > 0:
-        return 0.0
-    d = _start_scaling(A_all, K, 1.0, 0.0)
-    lo = 0.0
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        P = _gevp_feasible(Acl, d, mid, solver_opts=solver_opts)
-        if P is not None and np.min(_decay_rates(P, Acl)) > mid:
-            lo = mid
-        else:
-            hi = mid
-    return lo
-
-
-def min_impact_growth(K, vertices, Xi, rate: float, solver_opts=None):
-    """(γ*, P): the smallest impact growth λmax(ΞᵀPΞ, P) (:func:`impact_growth`) over the P
-    whose V decays at ``rate`` at every vertex of the unsaturated loop — a generalised
-    eigenvalue problem, by bisection on γ to GROWTH_RTOL; γ* and P are the best feasible
-    point found, re-checked with numpy (γ* = impact_growth(P)); (inf, None) if none below
-    GROWTH_MAX or no P decays at ``rate``."""
-    K, V = _gain(K), _vertices(vertices)
-    Xi = np.asarray(vd.matrix("Xi", Xi, 4))
-    rate = _rate(rate)
-    A_all = error_matrices(V)
-    Acl = A_all + B_ERR @ K[None]
-    d = _start_scaling(A_all, K, 1.0, rate)
-    lo = max(float(np.max(np.abs(np.linalg.eigvals(Xi)))) ** 2, 1e-12)  # γ ≥ ρ(Ξ)²
-    hi, best = GROWTH_MAX, None
-    P = _gevp_feasible(Acl, d, rate, Xi, hi, solver_opts)
-    if P is None or not np.min(_decay_rates(P, Acl)) > rate:
-        return np.inf, None
-    best = (impact_growth(P, Xi), P)
-    hi = min(hi, best[0])
-    while hi > lo * (1 + GROWTH_RTOL):
-        mid = np.sqrt(lo * hi)
-        P = _gevp_feasible(Acl, d, rate, Xi, mid, solver_opts)
-        if P is not None and np.min(_decay_rates(P, Acl)) > rate:
-            g_ = impact_growth(P, Xi)
-            if g_ < best[0]:
-                best = (g_, P)
-            hi = min(mid, g_)
-        else:
-            lo = mid
-    return best
-
-
-class AcrossImpact(NamedTuple):
-    """An ellipsoid certified across the impact (docs/saturation.md §10, (1)), or why none is.
-
-    Fields:
-      status: "certified" or "infeasible"; feasible: status == "certified".
-      kind: the in-step certificate ("sector" or "linear", :func:`certify_sector`).
-      P (4, 4) or None; rate [1/s]; radius (δ-box, 0 unless certified); P_delta (2, 2) or None.
-      impact_growth: λmax(ΞᵀPΞ, P) of the certified P (else of the best P found).
-      step_factor: impact_growth·exp(−rate·T), V's factor over one step and impact (< 1).
-      best_step_factor, best_rate: min over the rates tried of γ*(rate)·exp(−rate·T)
-        (:func:`min_impact_growth`, unsaturated loop: a lower bound for any in-step
-        certificate of that rate) and where it is attained.
-      max_rate: :func:`max_common_rate` (nan if not computed); rates: the rates tried.
-      certificate: the in-step :class:`EllipsoidCertificate` (with the impact constraint) or None.
-      message: why nothing is certified.
-    """
-
-    status: str
-    feasible: bool
-    kind: str
-    P: np.ndarray | None
-    rate: float
-    radius: float
-    P_delta: np.ndarray | None
-    impact_growth: float
-    step_factor: float
-    best_step_factor: float
-    best_rate: float
-    max_rate: float
-    rates: tuple
-    certificate: EllipsoidCertificate | None
-    message: str
-
-    @property
-    def certified(self) -> bool:
-        return self.feasible
-
-
-def certify_across_impact(
-    K,
-    vertices,
-    wm: WalkingModel,
-    kind: str = "sector",
-    rates=None,
-    samples=None,
-    solver_opts: dict | None = None,
-) -> AcrossImpact:
-    """One ellipsoid E = {eᵀPe ≤ 1} at the start of a step that the in-step certificate of
-    ``kind`` shrinks to {V ≤ exp(−rate·T)} by t = T and the impact maps back into E:
-
-        in-step LMIs of :func:`certify_sector` at ``rate``,   Ξ Q Ξᵀ ⪯ exp(rate·T) Q,
-
-    maximising the δ-box radius (docs/saturation.md §10, (1)). For each rate tried, first the
-    least impact growth γ*(rate) of the unsaturated loop (:func:`min_impact_growth`); only where
-    γ*(rate)·exp(−rate·T) < 1 is the radius SDP solved. Default rates: max_common_rate ×
-    (0, 0.25, 0.5, 0.75, 0.95).
-
-    Returns:
-      :class:`AcrossImpact` (status "certified" only after the numpy checks).
-    """
-    if kind not in KINDS:
-        raise InputError(f"kind must be one of {KINDS}, got {kind!r}")
-    K, V = _gain(K), _vertices(vertices)
-    r_max = float("nan")
-    if rates is None:
-        r_max = max_common_rate(K, V, solver_opts=solver_opts)
-        rates = tuple(r_max * f for f in (0.0, 0.25, 0.5, 0.75, 0.95))
-    rates = tuple(_rate(r) for r in rates)
-    best = (np.inf, float("nan"), None)  # (factor, rate, P)
-    feasible_rates = []
-    for r in rates:
-        gam, P = min_impact_growth(K, V, wm.Xi, r, solver_opts)
-        fac = gam * np.exp(-r * wm.T)
-        if fac < best[0]:
-            best = (fac, r, P)
-        if fac < 1:
-            feasible_rates.append(r)
-    cert = None
-    for r in feasible_rates:
-        c = _run(
-            kind, K, V, wm.J, wm.sat, r, samples, 3, solver_opts, impact=(wm.Xi, np.exp(r * wm.T))
-        )
-        if c.certified and (cert is None or c.radius > cert.radius):
-            cert = c
-    if cert is None:
-        growth = impact_growth(best[2], wm.Xi) if best[2] is not None else float("inf")
-        msg = (
-            f"no P makes V decay in the step and the impact map E into E: the least V factor per "
-            f"step is {best[0]:.4g} (rate {best[1]:.3g}/s, impact growth {growth:.4g})"
-            if not feasible_rates
-            else "the in-step certificate with the impact constraint was not certified"
-        )
-        return AcrossImpact(
-            "infeasible",
-            False,
-            kind,
-            None,
-            float(best[1]),
-            0.0,
-            None,
-            growth,
-            float(best[0]),
-            float(best[0]),
-            float(best[1]),
-            r_max,
-            rates,
-            None,
-            msg,
-        )
-    growth = impact_growth(cert.P, wm.Xi)
-    return AcrossImpact(
-        "certified",
-        True,
-        kind,
-        cert.P,
-        cert.rate,
-        cert.radius,
-        cert.P_delta,
-        growth,
-        growth * float(np.exp(-cert.rate * wm.T)),
-        float(best[0]),
-        float(best[1]),
-        r_max,
-        rates,
-        cert,
-        "",
-    )
-
-
-# --- (2) the step map, first order ----------------------------------------------------------
-
-
-class StepMapCheck(NamedTuple):
-    """The numpy re-check of a step-map certificate (no solver).
-
-    Fields: certified (all below hold); p_min: λmin of P in its unit-diagonal basis (> 0);
-    lam: √λmax(MᵀPM, P), the achieved contraction of √V per step (≤ the stated λ < 1);
-    torque: max over every node t_k of the step of max_E |v_k e| / ū(t_k) (≤ 1), v_k =
-    (K + α_ref c(t_k)) Φ(t_k, 0); corners: r² max_c (Jc)ᵀP(Jc) (≤ 1).
-    """
-
-    certified: bool
-    p_min: float
-    lam: float
-    torque: float
-    corners: float
-
-
-class StepMapCertificate(NamedTuple):
-    """A first-order certificate of the step map (docs/saturation.md §10, (2)).
-
-    Fields: status ("certified", "infeasible", "solver_error", "check_failed"); P (4, 4) or None;
-    lam: the stated contraction of √V per step; radius: the δ-box radius (0 unless certified);
-    M (4, 4) = Ξ Φ(T, 0); rho: its spectral radius; P_delta (2, 2) or None; check:
-    :class:`StepMapCheck` or None; n_rows: torque rows in the SDP; solve_s; message.
-    """
-
-    status: str
-    P: np.ndarray | None
-    lam: float
-    radius: float
-    M: np.ndarray
-    rho: float
-    P_delta: np.ndarray | None
-    check: StepMapCheck | None
-    n_rows: int
-    solve_s: float
-    message: str
-
-    @property
-    def certified(self) -> bool:
-        return self.status == "certified"
-
-
-def step_rows(K, Phis, wm: WalkingModel) -> np.ndarray:
-    """v_k = (K + α_ref(t_k) c(t_k)) Φ(t_k, 0) / ū(t_k), shape (n+1, 4): the torque stays
-    unsaturated at t_k, to first order, iff |v_k e(0)| ≤ 1."""
-    vd.instance("wm", wm, WalkingModel, "a WalkingModel (see walking_model)")
-    Phis = np.asarray(vd.array("Phis", Phis))
-    if Phis.ndim != 3 or Phis.shape[1:] != (4, 4) or Phis.shape[0] != wm.c.shape[0]:
-        raise InputError(f"Phis must have shape ({wm.c.shape[0]}, 4, 4), got {vd.show(Phis)}")
-    h = _gain(K)[None] + wm.alpha[:, None] * wm.c
-    return np.einsum("ki,kij->kj", h, Phis) / wm.limits[:, None]
-
-
-def check_step_map(P, M, rows, J, lam: float, radius: float) -> StepMapCheck:
-    """Re-check a step-map certificate with numpy: P ≻ 0, √λmax(MᵀPM, P) ≤ lam < 1,
-    rows_k P⁻¹ rows_kᵀ ≤ 1 at every node (rows from :func:`step_rows`), r²(Jc)ᵀP(Jc) ≤ 1."""
-    P = np.asarray(vd.matrix("P", P, 4, finite=False))
-    M, J = np.asarray(vd.matrix("M", M, 4)), _jmap(J)
-    rows = np.asarray(vd.batch("rows", rows, 4))
-    lam = vd.number("lam", lam, lo=0.0, hi=1.0, open_lo=True, open_hi=True)
-    radius = vd.number("radius", radius, nonneg=True)
-    if not np.all(np.isfinite(P)):
-        return StepMapCheck(False, -np.inf, np.inf, np.inf, np.inf)
-    P = 0.5 * (P + P.T)
-    t, Pt = _unit_diag(P)
-    p_min = float(np.min(np.linalg.eigvalsh(Pt))) if np.all(np.diag(P) > 0) else -np.inf
-    if not p_min > 0:
-        return StepMapCheck(False, p_min, np.inf, np.inf, np.inf)
-    lam_a = float(np.sqrt(max(impact_growth(P, M), 0.0)))
-    Lp = np.linalg.cholesky(Pt)
-    tq = float(np.max(np.linalg.norm(np.linalg.solve(Lp, (np.asarray(rows) * t).T), axis=0)))
-    cor = float(radius) ** 2 * float(
-        np.max(np.einsum("ci,ij,cj->c", _CORNERS, J.T @ P @ J, _CORNERS))
-    )
-    ok = lam_a <= lam < 1 and tq <= 1.0 and cor <= 1.0 and radius >= 0
-    return StepMapCheck(bool(ok), p_min, lam_a, tq, cor)
-
-
-@functools.lru_cache(maxsize=8)
-def _step_sdp(nk: int) -> _SDP:
-    """max r s.t. Q̃ ⪰ εI, [[λ²Q̃, M̃Q̃], [Q̃M̃ᵀ, Q̃]] ⪰ 0, ṽ_kQ̃ṽ_kᵀ ≤ 1 − ε' (as L vec Q̃, L_k =
-    ṽ_k ⊗ ṽ_k), the corner LMIs; scaled basis Q = DQ̃D, M̃ = D⁻¹MD, ṽ_k = v_kD (DPP)."""
-    par = {
-        "Mt": cp.Parameter((4, 4), name="Mt"),
-        "lam2": cp.Parameter(nonneg=True, name="lam2"),
-        "L": cp.Parameter((nk, 16), name="L"),
-        "v": cp.Parameter((4, 2), name="v"),
-    }
-    Qt = cp.Variable((4, 4), symmetric=True, name="Qt")
-    r = cp.Variable(name="r")
-    MQ = par["Mt"] @ Qt
-    one = np.array([[1.0 - EPS_BOUND]])
-    cons = [
-        Qt >> EPS_LMI * np.eye(4),
-        cp.bmat([[par["lam2"] * Qt, MQ], [MQ.T, Qt]]) >> 0,
-        par["L"] @ cp.reshape(Qt, (16,), order="C") <= 1.0 - EPS_BOUND,
-    ]
-    for j in range(2):
-        v = cp.reshape(par["v"][:, j], (4, 1), order="C")
-        cons.append(cp.bmat([[one, r * v.T], [r * v, Qt]]) >> 0)
-    return _SDP(cp.Problem(cp.Maximize(r), cons), par, {"Qt": Qt, "r": r})
-
-
-def certify_step_map(
-    g: Gait,
-    K,
-    wm: WalkingModel,
-    lam: float = STEP_LAMBDA,
-    every: int = 1,
-    max_passes: int = 3,
-    solver_opts: dict | None = None,
-) -> StepMapCertificate:
-    """The largest δ-box whose errors converge to the gait, step by step, without saturating —
-    to first order in e (docs/saturation.md §10, (2)):
-
-        maximise r  s.t.  Q ≻ 0,  M Q Mᵀ ⪯ λ² Q  (M = Ξ Φ(T, 0)),
-                          v_k Q v_kᵀ ≤ 1 at every ``every``-th node t_k (:func:`step_rows`),
-                          [[1, r cᵀJᵀ], [r Jc, Q]] ⪰ 0 at the δ-box corners;   P = Q⁻¹.
-
-    Then e₀ ∈ E gives e_n = Mⁿe₀ ∈ λⁿE, and the torque stays below ±u_max at the nodes of every
-    step. :func:`check_step_map` re-checks at every node; if only the nodes left out of the SDP
-    fail, E is shrunk to pass (P scaled by the worst ratio²).
-
-    Args:
-      g: the gait; K: gain (4,); wm: :func:`walking_model`; lam: the stated λ, 0 < λ < 1
-        (infeasible if λ < ρ(M)); every: node stride of the torque rows in the SDP.
-    Returns:
-      :class:`StepMapCertificate`.
-    """
-    t0 = time.perf_counter()
-    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
-    vd.instance("wm", wm, WalkingModel, "a WalkingModel (see walking_model)")
-    K = _gain(K)
-    lam = vd.number("the step contraction λ", lam, lo=0.0, hi=1.0, open_lo=True, open_hi=True)
-    every, max_passes = vd.count("every", every), vd.count("max_passes", max_passes)
-    Phis = step_transitions(g, K)
-    M = wm.Xi @ Phis[-1]
-    rho = float(np.max(np.abs(np.linalg.eigvals(M))))
-    rows = step_rows(K, Phis, wm)
-    sub = rows[::every]
-    if not rho < lam:  # an eigenvector w of Mᵀ gives |z|² w*Qw ≤ λ² w*Qw: no Q can exist
-        msg = f"λ = {lam:g} is not above ρ(M) = {rho:.6g}: no Q ≻ 0 has MQMᵀ ⪯ λ²Q"
-        elapsed = time.perf_counter() - t0
-        return StepMapCertificate(
-            "infeasible", None, lam, 0.0, M, rho, None, None, sub.shape[0], elapsed, msg
-        )
-    sdp = _step_sdp(sub.shape[0])
-    try:
-        Q0 = sla.solve_discrete_lyapunov(M / lam, np.eye(4))
-        if not (np.all(np.isfinite(Q0)) and np.min(np.linalg.eigvalsh(Q0)) > 0):
-            raise np.linalg.LinAlgError("not positive definite")
-    except (ValueError, np.linalg.LinAlgError):
-        Q0 = np.eye(4)
-    s0 = float(np.max(np.einsum("ki,ij,kj->k", rows, Q0, rows)))
-    d = np.sqrt(np.diag(Q0) / s0)
-    best, status, msg, n = None, Status.SOLVER_ERROR, "", 0
-    for n in range(1, max_passes + 1):
-        Di, D = np.diag(1.0 / d), np.diag(d)
-        vt = sub * d[None]
-        p = sdp.par
-        p["Mt"].value = Di @ M @ D
-        p["lam2"].value = lam**2 * (1.0 - EPS_BOUND)
-        p["L"].value = np.einsum("ki,kj->kij", vt, vt).reshape(-1, 16)
-        p["v"].value = Di @ (wm.J @ _CORNERS.T)
-        status, msg = _solve(sdp.problem, solver_opts)
-        Qv = sdp.var["Qt"].value
-        if not status.ok or Qv is None:
-            break
-        Qs = 0.5 * (Qv + Qv.T)
-        try:
-            P = Di @ np.linalg.inv(Qs) @ Di
-        except np.linalg.LinAlgError:
-            status, msg = Status.SOLVER_ERROR, "singular Q"
-            break
-        P = 0.5 * (P + P.T)
-        if not np.all(np.isfinite(P)) or not np.all(np.diag(P) > 0):
-            status, msg = Status.SOLVER_ERROR, "non-finite or indefinite P"
-            break
-        chk = check_step_map(P, M, rows, wm.J, lam, 0.0)
-        if chk.lam <= lam and np.isfinite(chk.torque) and chk.torque > 1.0:
-            P = P * chk.torque**2  # the nodes between the SDP's rows: shrink E to pass
-        radius = (1.0 - RADIUS_SHRINK) * box_radius(P, wm.J)
-        chk = check_step_map(P, M, rows, wm.J, lam, radius)
-        if chk.certified and (best is None or radius > best[1]):
-            best = (P, radius, chk)
-        elif not chk.certified and best is None:
-            msg = (
-                f"numpy re-check failed (λ {chk.lam:.6g} vs {lam:g}, torque {chk.torque:.6f}, "
-                f"corners {chk.corners:.6f})"
-            )
-        if np.all(np.diag(Qs) > 0):
-            d = d * np.sqrt(np.diag(Qs))
-    elapsed = time.perf_counter() - t0
-    if best is None:
-        st = _outcome(status)
-        if st == "infeasible":
-            msg = (
-                f"no Q has M Q Mᵀ ⪯ λ²Q with the torque rows (λ = {lam:g}, ρ(M) = {rho:.4g}) {msg}"
-            )
-        return StepMapCertificate(
-            st, None, lam, 0.0, M, rho, None, None, sub.shape[0], elapsed, msg
-        )
-    P, radius, chk = best
-    return StepMapCertificate(
-        "certified",
-        P,
-        lam,
-        float(radius),
-        M,
-        rho,
-        delta_section(P, wm.J),
-        chk,
-        sub.shape[0],
-        elapsed,
-        "",
-    )
-
-
-# --- the honesty check on the walker ----------------------------------------------------------
-
-
-class WalkCheck(NamedTuple):
-    """Walks of the saturated walker from errors inside a certified region (arrays (n,)).
-
-    Fields: n, success_rate (walks: every step completed, no flag, and ‖x⁺_N − x_ref(0)‖₂ ≤
-    WALK_TOL·‖x⁺_0 − x_ref(0)‖₂); steps; delta (n, 2); success; flagged (any walking flag);
-    steps_survived; error_ratio (‖x⁺_N − x_ref(0)‖₂ / ‖x⁺_0 − x_ref(0)‖₂); saturated (the torque
-    reached ±u_max on some step); v_max: max over the post-impact errors e_n of V(e_n) (≤ 1:
-    stayed in E); contraction: max_n (V(e_n)/V(e_0))^{1/2n}, the observed √V factor per step;
-    reasons: counts of why walks fail ("flag: NAME" or "slow").
-    """
-
-    n: int
-    success_rate: float
-    steps: int
-    delta: np.ndarray
-    success: np.ndarray
-    flagged: np.ndarray
-    steps_survived: np.ndarray
-    error_ratio: np.ndarray
-    saturated: np.ndarray
-    v_max: np.ndarray
-    contraction: np.ndarray
-    reasons: dict
-
-
-@jax.jit
-def _xi_errors(w, xs, x0):
-    return jax.vmap(lambda x: coords.to_xi(w, x))(xs) - coords.to_xi(w, x0)[None, :]
-
-
-def walk_check(
-    g: Gait,
-    K,
-    P,
-    radius: float,
-    u_max: float,
-    n: int = 32,
-    seed: int = 0,
-    steps: int = 20,
-    n_per_step: int = 128,
-    boundary_fraction: float = 0.25,
-    step_min: float | None = None,
-) -> WalkCheck:
-    """Walk the saturated walker (``walking.walk_batch``, ±u_max, RK4 with n_per_step steps per
-    T, the guard of docs/walking.md §3 with step_min [m], None: the gait's default) for
-    ``steps`` steps from x0 = (q_ref(0), dq_ref(0)·(1 + δ)): the four corners of the
-    certified δ-box, then n − 4 points of E's δ-section (:func:`sample_ellipse`, a quarter on
-    its boundary); docs/saturation.md §10.
-
-    Returns:
-      :class:`WalkCheck`.
-    """
-    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
-    n = vd.count("n (initial errors: the 4 box corners and more)", n, lo=4)
-    seed, steps = vd.count("seed", seed, lo=0), vd.count("steps", steps)
-    n_per_step = vd.count("n_per_step", n_per_step)
-    boundary_fraction = vd.number("boundary_fraction", boundary_fraction, lo=0.0, hi=1.0)
-    radius = _radius(radius)
-    u_max = vd.number("u_max", u_max, positive=True)
-    K = _gain(K)
-    P = _pd("P", P)
-    J = initial_error_map(g)
-    delta = _starts(delta_section(P, J), radius, n, seed, boundary_fraction)
-    x0 = np.asarray(g.x0)
-    x0s = np.concatenate([np.broadcast_to(x0[:2], delta.shape), x0[2:] * (1 + delta)], axis=1)
-    cfg = wk.WalkConfig(n_per_step=int(n_per_step), max_steps=int(steps), step_min=step_min)
-    res = wk.walk_batch(g, jnp.asarray(K), jnp.asarray(x0s), float(u_max), cfg)
-    xp = np.asarray(res.x_plus)  # (n, N+1, 4)
-    err = np.linalg.norm(xp - x0, axis=-1)
-    flags = np.stack([np.asarray(f) for f in res.flags], axis=1)  # (n, 5)
-    flagged = np.any(flags >= 0, axis=1)
-    survived = np.asarray(res.steps_survived)
-    ratio = err[:, -1] / err[:, 0]
-    success = (survived == steps) & ~flagged & (ratio <= WALK_TOL)
-    e = np.asarray(_xi_errors(g.walker, jnp.asarray(xp.reshape(-1, 4)), g.x0)).reshape(xp.shape)
-    V = np.einsum("bni,ij,bnj->bn", e, P, e)
-    k = np.arange(1, steps + 1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        contraction = np.max((V[:, 1:] / V[:, :1]) ** (0.5 / k), axis=1)
-    saturated = np.max(np.asarray(res.peak_tau), axis=1) >= u_max * (1 - 1e-12)
-    reasons: dict = {}
-    for i in np.flatnonzero(~success):
-        if flagged[i]:
-            name = wk.Flags._fields[int(np.argmax(np.where(flags[i] >= 0, -flags[i], -np.inf)))]
-            key = f"flag: {name}"
-        else:
-            key = "slow"
-        reasons[key] = reasons.get(key, 0) + 1
-    return WalkCheck(
-        int(delta.shape[0]),
-        float(np.mean(success)),
-        int(steps),
-        delta,
-        success,
-        flagged,
-        survived,
-        ratio,
-        saturated,
-        np.max(V, axis=1),
-        contraction,
-        reasons,
-    )
-
-
-# --- (1′) a clock-scheduled ellipsoid across the impact ---------------------------------------
-
-
-class ScheduledCertificate(NamedTuple):
-    """E(t) = {eᵀP(t)e ≤ 1}, P piecewise linear in the step's clock, certified across the impact
-    (docs/saturation.md §10, (1′)).
-
-    Fields: status ("certified", "infeasible", "solver_error", "check_failed"); P (N+1, 4, 4)
-    at the segment ends t_j = jT/N, or None; radius (δ-box in E(0)); P_delta (2, 2) of E(0) or
-    None; step_factor: λmax(MᵀP(0)M, P(0)), V(0)'s factor over one linearised step (< 1);
-    decay: max over segments, vertices and ends of the scaled decay LMI's largest eigenvalue
-    (< 0); inclusion: max_j max over the ends of K P⁻¹ Kᵀ / ū_j² (≤ 1); impact:
-    λmax(ΞᵀP(0)Ξ, P(T)) (≤ 1); segments; solve_s; message.
-    """
-
-    status: str
-    P: np.ndarray | None
-    radius: float
-    P_delta: np.ndarray | None
-    step_factor: float
-    decay: float
-    inclusion: float
-    impact: float
-    segments: int
-    solve_s: float
-    message: str
-
-    @property
-    def certified(self) -> bool:
-        return self.status == "certified"
-
-
-def _segment_data(g: Gait, K, wm: WalkingModel, segments: int, dense: int = 4):
-    """Per segment j of [jT/N, (j+1)T/N]: the closed-loop matrices at the 8 vertices of the box of
-    μ(t) over it (from ``dense``× the gait's nodes, both ends included), (N, 8, 4, 4), and the
-    least threshold ū over its nodes, (N,)."""
-    n = step_index(g)
-    if not (isinstance(segments, (int, np.integer)) and segments >= 1 and n % segments == 0):
-        raise InputError(f"segments must divide the gait's {n} steps, got {segments!r}")
-    _, mu = mu_samples(g, dense * n + 1)
-    per = dense * n // segments
-    Acl, ub = [], []
-    for j in range(segments):
-        seg = mu[j * per : (j + 1) * per + 1]
-        lo, hi = seg.min(axis=0), seg.max(axis=0)
-        V = np.array(
-            [[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])]
-        )
-        Acl.append(error_matrices(V) + B_ERR @ K[None])
-        k = n // segments
-        ub.append(float(np.min(wm.limits[j * k : (j + 1) * k + 1])))
-    return np.stack(Acl), np.array(ub)
-
-
-def check_scheduled(P, Acl, ub, K, M, Xi, J, T: float, radius: float, d) -> tuple:
-    """Numpy re-check of :class:`ScheduledCertificate` conditions, in the diagonal basis d
-    (P̃ = D P D, a congruence): (decay, inclusion, impact, step_factor, corners) — see its
-    fields; corners = r² max_c (Jc)ᵀP(0)(Jc)."""
-    N = P.shape[0] - 1
-    D = np.diag(d)
-    Pt = np.einsum("ij,njk,kl->nil", D, P, D)
-    decay = -np.inf
-    for j in range(N):
-        Pdot = (Pt[j + 1] - Pt[j]) / (T / N)
-        At = np.einsum("ij,njk,kl->nil", np.diag(1 / d), Acl[j], D)
-        for Pe in (Pt[j], Pt[j + 1]):
-            Mx = Pdot + np.swapaxes(At, -1, -2) @ Pe + Pe @ At
-            decay = max(
-                decay, float(np.max(np.linalg.eigvalsh(0.5 * (Mx + np.swapaxes(Mx, -1, -2)))))
-            )
-    kd = K * d
-    inc = max(
-        float(kd @ np.linalg.solve(Pt[j + e], kd)) / ub[j] ** 2 for j in range(N) for e in (0, 1)
-    )
-    Xt = np.diag(1 / d) @ Xi @ D
-    impact = float(whitened_max_eig(Xt.T @ Pt[0] @ Xt, Pt[N]))
-    step = impact_growth(P[0], M)
-    cor = float(radius) ** 2 * float(
-        np.max(np.einsum("ci,ij,cj->c", _CORNERS, J.T @ P[0] @ J, _CORNERS))
-    )
-    return decay, inc, impact, step, cor
-
-
-@functools.lru_cache(maxsize=4)
-def _scheduled_sdp(N: int) -> _SDP:
-    """The SDP of :func:`certify_scheduled` for N segments in the scaled basis P̃ = DPD (DPP:
-    At (N·8·4, 4) the scaled closed-loop vertex matrices, inv_dt = N/T, ub2 (N,) = ū_j², kd = KD,
-    Xt = D⁻¹ΞD, L (2, 16) the corner rows ṽ ⊗ ṽ, eps the decay margin)."""
-    par = {
-        "At": cp.Parameter((N * 8 * 4, 4), name="At"),
-        "inv_dt": cp.Parameter(nonneg=True, name="inv_dt"),
-        "ub2": cp.Parameter(N, nonneg=True, name="ub2"),
-        "kd": cp.Parameter((1, 4), name="kd"),
-        "Xt": cp.Parameter((4, 4), name="Xt"),
-        "L": cp.Parameter((2, 16), name="L"),
-        "eps": cp.Parameter(nonneg=True, name="eps"),
-    }
-    Ps = [cp.Variable((4, 4), symmetric=True, name=f"P{j}") for j in range(N + 1)]
-    s = cp.Variable(name="s")
-    cons = [P >> EPS_LMI * np.eye(4) for P in Ps]
-    kd = par["kd"]
-    for j in range(N):
-        Pdot = par["inv_dt"] * (Ps[j + 1] - Ps[j])
-        for Pe in (Ps[j], Ps[j + 1]):
-            for i in range(8):
-                r0 = 4 * (8 * j + i)
-                Ai = par["At"][r0 : r0 + 4, :]
-                cons.append(_neg(Pdot + Ai.T @ Pe + Pe @ Ai, par["eps"]))
-            corner = cp.reshape(par["ub2"][j], (1, 1), order="C")
-            cons.append(cp.bmat([[Pe, kd.T], [kd, corner]]) >> 0)
-    XP = Ps[0] @ par["Xt"]
-    # ΞᵀP_0Ξ ⪯ (1 − ε')P_N (Schur, P_0 ≻ 0)
-    cons.append(cp.bmat([[(1.0 - EPS_BOUND) * Ps[N], XP.T], [XP, Ps[0]]]) >> 0)
-    cons.append(par["L"] @ cp.reshape(Ps[0], (16,), order="C") <= s)
-    return _SDP(cp.Problem(cp.Minimize(s), cons), par, {"P": Ps, "s": s})
-
-
-def certify_scheduled(
-    g: Gait, K, wm: WalkingModel, segments: int = 32, solver_opts: dict | None = None
-) -> ScheduledCertificate:
-    """The largest δ-box in E(0) of a clock-scheduled ellipsoid E(t) = {eᵀP(t)e ≤ 1} across the
-    impact, P linear on each of N segments of the step (docs/saturation.md §10, (1′)):
-
-        minimise s  s.t.  (P_{j+1} − P_j)/Δt + A_clᵀP + PA_cl ⪯ −εI for P ∈ {P_j, P_{j+1}} and
-                          the 8 vertices A_cl of the box of μ(t) over segment j,
-                          [[P, Kᵀ], [K, ū_j²]] ⪰ 0 at both ends (ū_j = min ū on the segment),
-                          Ξᵀ P_0 Ξ ⪯ P_N,   (Jc)ᵀ P_0 (Jc) ≤ s at the δ-box corners;   r = 1/√s.
-
-    The decay expression is affine in P(t) and in A(μ), so the vertex-end pairs cover the whole
-    segment; V(t, e(t)) is non-increasing, so E(t) holds the error, the torque stays unsaturated
-    (frozen α, β: first order without c(t)), and V(0, ·) does not grow across the impact.
-
-    Returns:
-      :class:`ScheduledCertificate` (status "certified" only after :func:`check_scheduled`).
-    """
-    t0 = time.perf_counter()
-    vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
-    vd.instance("wm", wm, WalkingModel, "a WalkingModel (see walking_model)")
-    segments = vd.count("segments", segments)
-    K = _gain(K)
-    Acl, ub = _segment_data(g, K, wm, segments)
-    N = segments
-    M = wm.Xi @ step_transitions(g, K)[-1]
-    try:
-        Q0 = sla.solve_discrete_lyapunov(M / STEP_LAMBDA, np.eye(4))
-        d = np.sqrt(np.diag(Q0))
-        if not np.all(np.isfinite(d) & (d > 0)):
-            raise np.linalg.LinAlgError("not positive definite")
-    except (ValueError, np.linalg.LinAlgError):
-        d = np.ones(4)
-    D, Di = np.diag(d), np.diag(1 / d)
-    sdp = _scheduled_sdp(N)
-    p = sdp.par
-    At = np.einsum("ij,nmjk,kl->nmil", Di, Acl, D)  # (N, 8, 4, 4)
-    p["At"].value = At.reshape(-1, 4)
-    p["inv_dt"].value = N / wm.T
-    p["ub2"].value = ub**2 * (1 - EPS_BOUND)
-    p["kd"].value = (K * d)[None]
-    p["Xt"].value = Di @ wm.Xi @ D
-    v = Di @ (wm.J @ _CORNERS[:2].T)  # (4, 2)
-    p["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
-    p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
-    prob, Ps, s = sdp.problem, sdp.var["P"], sdp.var["s"]
-    status, msg = _solve(prob, solver_opts)
-    bad = (None, 0.0, None, np.nan, np.nan, np.nan, np.nan, N)
-    if not status.ok or s.value is None:
-        st = "infeasible" if status is Status.INFEASIBLE else "solver_error"
-        return ScheduledCertificate(st, *bad, time.perf_counter() - t0, f"{st} {msg}")
-    P = np.stack([Di @ (0.5 * (p.value + p.value.T)) @ Di for p in Ps])
-    if not np.all(np.isfinite(P)) or not all(np.min(np.linalg.eigvalsh(D @ p @ D)) > 0 for p in P):
-        return ScheduledCertificate("solver_error", *bad, time.perf_counter() - t0, "P not ≻ 0")
-    radius = (1.0 - RADIUS_SHRINK) * box_radius(P[0], wm.J)
-    decay, inc, imp, step, cor = check_scheduled(P, Acl, ub, K, M, wm.Xi, wm.J, wm.T, radius, d)
-    ok = decay < 0 and inc <= 1 and imp <= 1 and step < 1 and cor <= 1
-    msg = (
-        ""
-        if ok
-        else f"numpy re-check failed (decay {decay:.3g}, inclusion {inc:.6f}, impact {imp:.6f})"
-    )
-    return ScheduledCertificate(
-        "certified" if ok else "check_failed",
-        P if ok else None,
-        float(radius) if ok else 0.0,
-        delta_section(P[0], wm.J) if ok else None,
-        step,
-        decay,
-        inc,
-        imp,
-        N,
-        time.perf_counter() - t0,
-        msg,
-    )

@@ -9,6 +9,8 @@ before any compiled kernel runs (docs/errors.md):
     vector(name, v, n) / batch(name, v, last=4) / matrix(name, v, n)
     instance(name, v, cls)            the right kind of object (a Walker, not a Params)
     choice(name, v, options) / flag(name, v)
+    gain(K) / mu_vertices(v) / error_map(J) / pd_matrix(name, P) / decay_rate(r) / region_radius(r)
+                                      the certificates' arguments (lmi, satcert, walking.certify)
 
 Rules, the same everywhere:
 
@@ -46,6 +48,12 @@ __all__ = [
     "instance",
     "choice",
     "flag",
+    "gain",
+    "mu_vertices",
+    "error_map",
+    "pd_matrix",
+    "decay_rate",
+    "region_radius",
 ]
 
 _SCALAR_TYPES = (int, float, np.integer, np.floating)
@@ -311,3 +319,45 @@ def flag(name: str, v):
     if not isinstance(v, (bool, np.bool_)):
         _refuse(name, v, "True or False")
     return bool(v)
+
+
+def gain(K) -> np.ndarray:
+    """A gain K (4,), u = K e (a (1, 4) row gain is accepted), as a float64 numpy vector."""
+    if np.shape(K) == (1, 4) and not isinstance(K, str):
+        K = np.asarray(K)[0]  # a row gain
+    return np.asarray(vector("K", K, 4, what="4 finite numbers (u = K e)"))
+
+
+def mu_vertices(vertices, name="vertices") -> np.ndarray:
+    """Vertices (μ1, μ2, μ3) of a polytope, (m, 3) with m ≥ 1 (one (3,) vertex is accepted)."""
+    what = "a finite (m, 3) array of (μ1, μ2, μ3)"
+    v = np.asarray(array(name, vertices, what=what))
+    if v.ndim == 1:
+        v = v[None]
+    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 1:
+        raise InputError(f"{name} must be {what}, got {show(vertices)}")
+    return v
+
+
+def error_map(J) -> np.ndarray:
+    """The initial error map J (4, 2) of rank 2 (e(0) = J δ, ``satcert.initial_error_map``)."""
+    what = "a finite rank-2 (4, 2) matrix"
+    j = np.asarray(array("J", J, (4, 2), what=what))
+    if np.linalg.matrix_rank(j) < 2:
+        raise InputError(f"J must be {what}, got {show(J)}")
+    return j
+
+
+def pd_matrix(name: str, P) -> np.ndarray:
+    """A symmetric positive definite 4×4 matrix (an ellipsoid's P), InputError otherwise."""
+    return np.asarray(matrix(name, P, 4, symmetric_pd=True))
+
+
+def decay_rate(rate) -> float:
+    """A decay rate [1/s] ≥ 0 (finite)."""
+    return number("the decay rate", rate, nonneg=True)
+
+
+def region_radius(radius) -> float:
+    """A certified region's radius > 0 (finite)."""
+    return number("radius", radius, positive=True)

@@ -68,6 +68,6 @@ def gait_256():
 @pytest.fixture(scope="session")
 def gait_mu(gait_256):
     """μ(t) of the 256-step gait at 100 samples, shape (100, 3)."""
-    from jaxacro import gait
+    from jaxacro.walking import gait
 
     return gait.mu_samples(gait_256, 100)[1]

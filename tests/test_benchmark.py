@@ -84,8 +84,8 @@ def test_walking_peers_record_keys():
     import math
 
     from experiments.common import walk_bench as WB
-    from jaxacro import gait as G
     from jaxacro import lmi, polytopes
+    from jaxacro.walking import gait as G
 
     g = G.solve_gait(n_steps=256)
     _, mu = G.mu_samples(g, 100)

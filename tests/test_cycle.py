@@ -4,13 +4,13 @@ independently of the SDP and of check_cycle's own discretisation."""
 import numpy as np
 import pytest
 
-from jaxacro import cycle, poincare, satcert
 from jaxacro import designs as D
-from jaxacro import evidence as ev
-from jaxacro import gait as G
 from jaxacro.errordyn import B_ERR, error_matrices
 from jaxacro.errordyn import mu as mu_of
-from jaxacro.gait import gait_state
+from jaxacro.walking import certify, cycle, poincare
+from jaxacro.walking import evidence as ev
+from jaxacro.walking import gait as G
+from jaxacro.walking.gait import gait_state
 
 U_MAX = 10.0
 
@@ -64,9 +64,9 @@ def test_torque_stays_inside_the_limit_along_the_linearised_step(setup):
     """From e(0) on ∂R, e(t_k) = Φ(t_k, 0) e(0): the first-order torque excursion
     |(K + α_ref c) e(t_k)| stays below ū(t_k) at every node (from V non-increasing and (U))."""
     g, _, c = setup
-    wm = satcert.walking_model(g, U_MAX)
-    Phis = satcert.step_transitions(g, c.K)
-    rows = satcert.step_rows(c.K, Phis, wm)  # (K + α c(t_k)) Φ(t_k, 0) / ū(t_k)
+    wm = certify.walking_model(g, U_MAX)
+    Phis = certify.step_transitions(g, c.K)
+    rows = certify.step_rows(c.K, Phis, wm)  # (K + α c(t_k)) Φ(t_k, 0) / ū(t_k)
     e = ev.sample_ellipsoid(c.P[0], 4000, 6, boundary=True)
     assert np.max(np.abs(e @ rows.T)) <= 1 + 1e-6
     # and the δ-box corners lie in R
@@ -85,7 +85,7 @@ def test_search_does_not_lose_the_start_gain_and_a_planted_error_fails_the_check
     prob = cycle.cycle_problem(g, U_MAX, c.segments, c.lam)
     r0 = max(h[-1] for h in c.history[:1])
     assert c.radius_delta >= r0 > 0
-    M = prob.wm.Xi @ satcert.step_transitions(g, c.K)[-1]
+    M = prob.wm.Xi @ certify.step_transitions(g, c.K)[-1]
     ok = cycle.check_cycle(c.P, c.K, prob, M, c.radius_delta)
     assert ok.certified
     # a larger region (P halved) saturates the torque; a claimed λ below ρ fails the impact

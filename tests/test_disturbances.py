@@ -13,10 +13,10 @@ import walker_physics as wp
 from scipy.integrate import solve_ivp
 
 from jaxacro import coords, lmi, polytopes
-from jaxacro import disturbances as Dist
-from jaxacro import gait as G
-from jaxacro import sampled as S
 from jaxacro import walking as Wk
+from jaxacro.walking import disturbances as Dist
+from jaxacro.walking import gait as G
+from jaxacro.walking import sampled as S
 
 U_MAX = 10.0
 N = 3

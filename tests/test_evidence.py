@@ -8,10 +8,10 @@ import scipy.linalg
 import scipy.stats
 
 from jaxacro import designs as D
-from jaxacro import evidence as ev
-from jaxacro import gait as G
-from jaxacro import poincare
 from jaxacro.errors import InputError
+from jaxacro.walking import evidence as ev
+from jaxacro.walking import gait as G
+from jaxacro.walking import poincare
 
 U_MAX = 10.0
 N_PER_STEP = 128  # the walk study's grid: at 64 the integrator's fixed point is ~1e-5 off x*, which

@@ -10,7 +10,7 @@ from scipy.integrate import solve_ivp
 
 from experiments import gait as exp
 from experiments.common import gait as GS
-from jaxacro.walker import Walker
+from jaxacro.walking.walker import Walker
 
 
 @pytest.mark.slow

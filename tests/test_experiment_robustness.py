@@ -13,7 +13,7 @@ from test_disturbances import _replay
 from experiments import robustness as exp
 from experiments.common import robustness as R
 from experiments.common import walk as W
-from jaxacro.walker import Walker
+from jaxacro.walking.walker import Walker
 
 CRITS = ["mismatch_mH", "delay", "push_backward", "terrain"]
 N_STEPS = 3

@@ -14,8 +14,10 @@ from run_cli import run_command
 from experiments import walk as exp
 from experiments.common import walk as W
 from jaxacro import coords
-from jaxacro import gait as G
-from jaxacro.walker import Walker
+from jaxacro import distributed as dist
+from jaxacro.walking import gait as G
+from jaxacro.walking import sweep as SW
+from jaxacro.walking.walker import Walker
 
 N_STEPS = 5
 MC_N = 16
@@ -159,8 +161,8 @@ def test_montecarlo_statistics_reproducible_for_a_seed(run):
     other = W.MC.draw(MC_N, SEED + 1, dq_span=W.MC_SPAN)
     assert not np.allclose(sample.delta_dq, other.delta_dq)
     nps = d["config"]["n_per_step"]
-    res = W._mc(g, K, sample, sample.plant_rel[:, :5], 0.0, None, N_STEPS, nps, MC_N)
-    stats, _ = W.mc_statistics(g, res, N_STEPS)
+    res = SW.walk_sweep(g, K, sample.delta_dq, None, N_STEPS, nps, MC_N)
+    stats, _ = SW.mc_statistics(g, res, N_STEPS)
     assert stats == rec["montecarlo"]["by_u_max"]["none"]
 
 
@@ -193,11 +195,10 @@ def test_walking_sweep_split_over_processes_is_that_of_one(run, monkeypatch):
     K = np.asarray(d["designs"]["h2-box"]["K"])
     n, chunk = 13, 16  # odd n: the second block is padded; chunk 16 as in the fixture's sweep
     sample = W.MC.draw(n, SEED, dq_span=W.MC_SPAN, mismatch=0.0)
-    rel = sample.plant_rel[:, : len(W.PLANT_FIELDS)]
-    args = (g, K, sample, rel, 0.0, 10.0, N_STEPS, d["config"]["n_per_step"], chunk)
-    one = W._mc(*args)
-    monkeypatch.setattr(W.dist, "map_sharded", _as_two_processes)
-    two = W._mc(*args)
+    args = (g, K, sample.delta_dq, 10.0, N_STEPS, d["config"]["n_per_step"], chunk)
+    one = SW.walk_sweep(*args)
+    monkeypatch.setattr(dist, "map_sharded", _as_two_processes)
+    two = SW.walk_sweep(*args)
     assert sorted(two) == sorted(one)
     for k in ("steps_survived", "completed", "flags"):
         np.testing.assert_array_equal(two[k], one[k], err_msg=k)

@@ -9,9 +9,9 @@ import walker_physics as wp
 from scipy.integrate import simpson, solve_ivp
 
 from jaxacro import coords, errordyn, lmi, polytopes
-from jaxacro import gait as G
-from jaxacro import poincare as P
 from jaxacro.errors import ReferenceStepError
+from jaxacro.walking import gait as G
+from jaxacro.walking import poincare as P
 
 N_STEPS = 256
 

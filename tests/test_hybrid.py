@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from hybrid_reference import scipy_walk
 
-from jaxacro import hybrid as H
 from jaxacro import lmi, polytopes
 from jaxacro import walking as Wk
 from jaxacro.errors import InputError
+from jaxacro.walking import kernel as H
 
 N_STEPS = 10
 CFG = H.HybridConfig(max_steps=N_STEPS)

@@ -54,7 +54,8 @@ from jaxacro.errors import (
     SolverError,
 )
 from jaxacro.model import DEFAULT_PARAMS, Params
-from jaxacro.walker import DEFAULT_WALKER, Walker
+from jaxacro.walking import certify
+from jaxacro.walking.walker import DEFAULT_WALKER, Walker
 
 NAN, INF = math.nan, math.inf
 K_H2 = np.asarray(GAINS["h2-box"])
@@ -1102,92 +1103,92 @@ ROWS += [
         InputError,
         "sat",
     ),
-    row("impact_jacobian-g", lambda c: satcert.impact_jacobian(c.ref), InputError, "Gait"),
-    row("step_transitions-g", lambda c: satcert.step_transitions(c.ref, c.Kw), InputError, "Gait"),
-    row("step_transitions-K", lambda c: satcert.step_transitions(c.g, [1.0]), InputError, "K"),
+    row("impact_jacobian-g", lambda c: certify.impact_jacobian(c.ref), InputError, "Gait"),
+    row("step_transitions-g", lambda c: certify.step_transitions(c.ref, c.Kw), InputError, "Gait"),
+    row("step_transitions-K", lambda c: certify.step_transitions(c.g, [1.0]), InputError, "K"),
     row("impact_growth-P", lambda c: satcert.impact_growth(NOT_PD, I4), InputError, "P"),
     row("impact_growth-Xi", lambda c: satcert.impact_growth(I4, np.eye(3)), InputError, "Xi"),
-    row("walking_model-g", lambda c: satcert.walking_model(c.ref, 10.0), InputError, "Gait"),
-    row("walking_model-u_max", lambda c: satcert.walking_model(c.g, -1.0), InputError, "u_max"),
-    row("max_common_rate-K", lambda c: satcert.max_common_rate(c.K[:3], c.v), InputError, "K"),
+    row("walking_model-g", lambda c: certify.walking_model(c.ref, 10.0), InputError, "Gait"),
+    row("walking_model-u_max", lambda c: certify.walking_model(c.g, -1.0), InputError, "u_max"),
+    row("max_common_rate-K", lambda c: certify.max_common_rate(c.K[:3], c.v), InputError, "K"),
     row(
         "max_common_rate-iters",
-        lambda c: satcert.max_common_rate(c.K, c.v, iters=0),
+        lambda c: certify.max_common_rate(c.K, c.v, iters=0),
         InputError,
         "iters",
     ),
     row(
         "min_impact_growth-Xi",
-        lambda c: satcert.min_impact_growth(c.K, c.v, np.eye(3), 0.1),
+        lambda c: certify.min_impact_growth(c.K, c.v, np.eye(3), 0.1),
         InputError,
         "Xi",
     ),
     row(
         "min_impact_growth-rate",
-        lambda c: satcert.min_impact_growth(c.K, c.v, I4, -1.0),
+        lambda c: certify.min_impact_growth(c.K, c.v, I4, -1.0),
         InputError,
         "rate",
     ),
     row(
         "certify_across_impact-kind",
-        lambda c: satcert.certify_across_impact(c.K, c.v, None, kind="x"),
+        lambda c: certify.certify_across_impact(c.K, c.v, None, kind="x"),
         InputError,
         "kind",
     ),
     row(
         "step_rows-wm",
-        lambda c: satcert.step_rows(c.K, np.zeros((3, 4, 4)), "wm"),
+        lambda c: certify.step_rows(c.K, np.zeros((3, 4, 4)), "wm"),
         InputError,
         "WalkingModel",
     ),
     row(
         "check_step_map-lam",
-        lambda c: satcert.check_step_map(I4, I4, np.ones((2, 4)), c.J, 1.5, 0.1),
+        lambda c: certify.check_step_map(I4, I4, np.ones((2, 4)), c.J, 1.5, 0.1),
         InputError,
         "lam",
     ),
     row(
         "check_step_map-M",
-        lambda c: satcert.check_step_map(I4, np.eye(3), np.ones((2, 4)), c.J, 0.5, 0.1),
+        lambda c: certify.check_step_map(I4, np.eye(3), np.ones((2, 4)), c.J, 0.5, 0.1),
         InputError,
         "M",
     ),
     row(
         "certify_step_map-g",
-        lambda c: satcert.certify_step_map(c.ref, c.Kw, None),
+        lambda c: certify.certify_step_map(c.ref, c.Kw, None),
         InputError,
         "Gait",
     ),
     row(
         "certify_step_map-wm",
-        lambda c: satcert.certify_step_map(c.g, c.Kw, "wm"),
+        lambda c: certify.certify_step_map(c.g, c.Kw, "wm"),
         InputError,
         "WalkingModel",
     ),
     row(
         "walk_check-radius",
-        lambda c: satcert.walk_check(c.g, c.Kw, I4, -0.1, 10.0),
+        lambda c: certify.walk_check(c.g, c.Kw, I4, -0.1, 10.0),
         InputError,
         "radius",
     ),
     row(
         "walk_check-u_max",
-        lambda c: satcert.walk_check(c.g, c.Kw, I4, 0.1, NAN),
+        lambda c: certify.walk_check(c.g, c.Kw, I4, 0.1, NAN),
         InputError,
         "u_max",
     ),
     row(
-        "walk_check-n", lambda c: satcert.walk_check(c.g, c.Kw, I4, 0.1, 10.0, n=2), InputError, "n"
+        "walk_check-n", lambda c: certify.walk_check(c.g, c.Kw, I4, 0.1, 10.0, n=2), InputError, "n"
     ),
     row(
-        "walk_check-g", lambda c: satcert.walk_check(c.ref, c.Kw, I4, 0.1, 10.0), InputError, "Gait"
+        "walk_check-g", lambda c: certify.walk_check(c.ref, c.Kw, I4, 0.1, 10.0), InputError, "Gait"
     ),
     row(
-        "walk_check-P", lambda c: satcert.walk_check(c.g, c.Kw, NOT_PD, 0.1, 10.0), InputError, "P"
+        "walk_check-P", lambda c: certify.walk_check(c.g, c.Kw, NOT_PD, 0.1, 10.0), InputError, "P"
     ),
     row(
         "certify_scheduled-wm",
-        lambda c: satcert.certify_scheduled(c.g, c.Kw, "wm"),
+        lambda c: certify.certify_scheduled(c.g, c.Kw, "wm"),
         InputError,
         "WalkingModel",
     ),

@@ -90,8 +90,8 @@ def test_diffrax_solvers_agree_with_our_rollout(setup):
 
 @pytest.fixture(scope="module")
 def walk_setup():
-    from jaxacro import gait as G
     from jaxacro import lmi, polytopes
+    from jaxacro.walking import gait as G
 
     g = G.solve_gait(n_steps=256)  # the grid of tests/test_walking.py
     _, mu = G.mu_samples(g, 100)
@@ -119,9 +119,9 @@ def test_walk_kernels_are_jaxacro_closed_loop(walk_setup):
     import jax.numpy as jnp
 
     from experiments import _walk_peers as wp
-    from jaxacro import impact as I
     from jaxacro import walking as Wk
     from jaxacro.model import dynamics
+    from jaxacro.walking import impact as I
 
     g, K, _ = walk_setup
     k = wp.python_kernels()

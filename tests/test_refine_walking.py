@@ -13,10 +13,11 @@ import optax
 import pytest
 
 from experiments.common import walk as W
-from jaxacro import gait as G
 from jaxacro import lmi
 from jaxacro import refine as RF
 from jaxacro import walking as Wk
+from jaxacro.walking import gait as G
+from jaxacro.walking import sweep as SW
 
 K_STEPS = 2
 WCFG = Wk.WalkConfig(n_per_step=64, max_steps=K_STEPS, record_nodes=True)
@@ -30,7 +31,7 @@ def setup(gait_256):
     g = gait_256  # G.solve_gait(n_steps=256) (tests/conftest.py)
     b = W.gait_builds(g, ("h2-sampling",))["h2-sampling"]
     _, mu = G.mu_samples(g, W.GAIT_N_MU)
-    x0s = jnp.asarray(W.initial_states(g, DELTAS))
+    x0s = jnp.asarray(SW.initial_states(g, DELTAS))
     # plain gradient descent: θ' = θ − LR ∇L, so the step returns the gradient; the refinement
     # test passes the same optimizer to refine, which then runs this same compiled step
     step = RF.make_step(SGD, CFG, RF.walk_loss, forward_mode=True)

@@ -1,5 +1,6 @@
-"""Walking certificates across the impact (jaxacro.satcert, docs/saturation.md §10), re-checked
-with numpy, scipy and finite differences, independently of the SDPs that produced them."""
+"""Walking certificates across the impact (jaxacro.walking.certify, docs/saturation.md §10),
+re-checked with numpy, scipy and finite differences, independently of the SDPs that produced
+them."""
 
 import jax
 import numpy as np
@@ -9,9 +10,10 @@ import scipy.linalg as sla
 
 import jaxacro  # noqa: F401  (float64)
 from jaxacro import coords, designs, errordyn, polytopes, satcert
-from jaxacro import gait as G
-from jaxacro import poincare as Pc
 from jaxacro.errors import InputError
+from jaxacro.walking import certify
+from jaxacro.walking import gait as G
+from jaxacro.walking import poincare as Pc
 
 U_MAX = 10.0
 CORNERS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
@@ -22,8 +24,8 @@ def setup(gait_256, gait_mu):
     g, mu = gait_256, gait_mu  # solve_gait(n_steps=256), its 100 μ samples (tests/conftest.py)
     polys: dict = {}
     K = {n: np.asarray(designs.build(n, mu, polys).K) for n in ("box", "h2-box")}
-    wm = satcert.walking_model(g, U_MAX)
-    sm = {n: satcert.certify_step_map(g, k, wm) for n, k in K.items()}
+    wm = certify.walking_model(g, U_MAX)
+    sm = {n: certify.certify_step_map(g, k, wm) for n, k in K.items()}
     return {"g": g, "mu": mu, "K": K, "wm": wm, "sm": sm, "box": polys["box"].vertices}
 
 
@@ -37,7 +39,7 @@ def test_step_map_matrix_is_the_poincare_jacobian(setup):
     M_fd = DT @ Pc.jacobian_fd(g, K) @ np.linalg.inv(DT)
     np.testing.assert_allclose(M, M_fd, rtol=0, atol=2e-5 * np.max(np.abs(M)))
     # the transition matrix at mid-step against scipy (RK45 at tight tolerance)
-    Phis = satcert.step_transitions(g, K)
+    Phis = certify.step_transitions(g, K)
     n = g.n_step
     BK = errordyn.B_ERR @ K[None]
 
@@ -85,7 +87,7 @@ def test_step_map_certificate_rechecked_with_numpy(setup, name):
     ev = sla.eigh(M.T @ P @ M, P, eigvals_only=True)
     assert ev.max() <= lam**2 * (1 + 1e-9) and lam < 1
     assert sm.rho < lam
-    Phis = satcert.step_transitions(g, K)
+    Phis = certify.step_transitions(g, K)
     h = K[None] + wm.alpha[:, None] * wm.c  # (n+1, 4)
     v = np.einsum("ki,kij->kj", h, Phis)
     lim = np.abs(wm.alpha) * (U_MAX - np.abs(wm.tau))
@@ -103,7 +105,7 @@ def test_step_map_certificate_rechecked_with_numpy(setup, name):
             e = M @ e
             assert e @ P @ e <= lam ** (2 * n) * (1 + 1e-8)
     # and the reported numbers are the numpy check's
-    chk = satcert.check_step_map(P, M, satcert.step_rows(K, Phis, wm), wm.J, lam, r)
+    chk = certify.check_step_map(P, M, certify.step_rows(K, Phis, wm), wm.J, lam, r)
     assert chk.certified and abs(chk.lam - np.sqrt(ev.max())) < 1e-9
 
 
@@ -111,11 +113,11 @@ def test_infeasible_step_map_is_reported_not_a_garbage_p(setup):
     """λ below ρ(M): no Q can exist; the certificate says so (no P, radius 0)."""
     g, wm, K = setup["g"], setup["wm"], setup["K"]["box"]
     rho = setup["sm"]["box"].rho
-    bad = satcert.certify_step_map(g, K, wm, lam=0.9 * rho)
+    bad = certify.certify_step_map(g, K, wm, lam=0.9 * rho)
     assert bad.status == "infeasible" and bad.P is None and bad.radius == 0.0
     assert not bad.certified and "ρ(M)" in bad.message
     # just above ρ(M) a certificate exists again (feasibility is decided by the spectrum)
-    ok = satcert.certify_step_map(g, K, wm, lam=min(0.99, 1.05 * rho))
+    ok = certify.certify_step_map(g, K, wm, lam=min(0.99, 1.05 * rho))
     assert ok.certified and ok.radius > 0
 
 
@@ -123,7 +125,7 @@ def test_across_impact_infeasible_for_the_real_impact(setup):
     """The impact Ξ has |eigenvalue| 1, so λmax(ΞᵀPΞ, P) ≥ 1 for every P; the least V factor
     per step the certificate reports is at least that, and nothing is certified."""
     wm, K = setup["wm"], setup["K"]["box"]
-    ai = satcert.certify_across_impact(K, setup["box"], wm, rates=(0.0,))
+    ai = certify.certify_across_impact(K, setup["box"], wm, rates=(0.0,))
     rho_xi = np.max(np.abs(np.linalg.eigvals(wm.Xi)))
     assert abs(rho_xi - 1) < 1e-9
     assert not ai.feasible and ai.status == "infeasible" and ai.P is None and ai.radius == 0
@@ -136,7 +138,7 @@ def test_across_impact_feasible_for_a_contracting_impact(setup):
     LMIs at every vertex, the impact growth ≤ exp(rate·T), the inclusion, and the corners."""
     wm, K, V = setup["wm"], setup["K"]["box"], setup["box"]
     wm2 = wm._replace(Xi=0.2 * wm.Xi)
-    ai = satcert.certify_across_impact(K, V, wm2, rates=(0.0, 0.1))
+    ai = certify.certify_across_impact(K, V, wm2, rates=(0.0, 0.1))
     assert ai.feasible, ai.message
     P, c = ai.P, ai.certificate
     G_, T_ = c.G, c.T
@@ -166,11 +168,11 @@ def test_across_impact_feasible_for_a_contracting_impact(setup):
 def test_bad_walking_input_is_one_line_input_error(setup):
     g, wm, K = setup["g"], setup["wm"], setup["K"]["box"]
     with pytest.raises(InputError) as e1:
-        satcert.certify_step_map(g, K, wm, lam=1.5)
+        certify.certify_step_map(g, K, wm, lam=1.5)
     with pytest.raises(InputError) as e2:
-        satcert.walking_model(g, 0.5)  # below the gait's peak |τ_ref| ≈ 1.26 Nm
+        certify.walking_model(g, 0.5)  # below the gait's peak |τ_ref| ≈ 1.26 Nm
     with pytest.raises(InputError) as e3:
-        satcert.walk_check(g, K, setup["sm"]["box"].P, 0.01, U_MAX, n=2)
+        certify.walk_check(g, K, setup["sm"]["box"].P, 0.01, U_MAX, n=2)
     for e in (e1, e2, e3):
         assert "\n" not in str(e.value)
     assert polytopes.box(setup["mu"]).vertices.shape == (8, 3)
@@ -182,7 +184,7 @@ def test_scheduled_certificate_rechecked_with_numpy(setup):
     torque row stays inside ū; ΞᵀP(0)Ξ ⪯ P(T) by generalised eigenvalues; the V factor per
     linearised step λmax(MᵀP(0)M, P(0)) < 1; the corners lie in E(0)."""
     g, wm, K = setup["g"], setup["wm"], setup["K"]["box"]
-    c = satcert.certify_scheduled(g, K, wm, segments=32)
+    c = certify.certify_scheduled(g, K, wm, segments=32)
     assert c.certified, c.message
     P, N = c.P, c.segments
     dt = wm.T / N
@@ -206,4 +208,4 @@ def test_scheduled_certificate_rechecked_with_numpy(setup):
     q = max((c.radius * wm.J @ cc) @ P[0] @ (c.radius * wm.J @ cc) for cc in CORNERS)
     assert 1 - 1e-6 < q <= 1
     with pytest.raises(InputError):
-        satcert.certify_scheduled(g, K, wm, segments=7)  # must divide the 256 steps
+        certify.certify_scheduled(g, K, wm, segments=7)  # must divide the 256 steps

@@ -9,7 +9,7 @@ import walker_physics as wp
 
 from jaxacro import coords, model
 from jaxacro.errors import InputError
-from jaxacro.walker import DEFAULT_WALKER, Walker, positions
+from jaxacro.walking.walker import DEFAULT_WALKER, Walker, positions
 
 WALKERS = [
     DEFAULT_WALKER,

@@ -8,8 +8,9 @@ import pytest
 import walker_physics as wp
 from scipy.integrate import solve_ivp
 
-from jaxacro import coords, impact, lmi, polytopes
+from jaxacro import coords, lmi, polytopes
 from jaxacro import walking as Wk
+from jaxacro.walking import impact
 
 N_STEPS = 5
 CFG = Wk.WalkConfig(n_per_step=256, max_steps=N_STEPS)

@@ -25,12 +25,12 @@ import numpy as np
 
 from experiments import cli
 from jaxacro import designs as D
-from jaxacro import gait as G
 from jaxacro import reference as R
 from jaxacro import rollout as RO
 from jaxacro.errors import PolytopeError
 from jaxacro.model import Params
-from jaxacro.walker import DEFAULT_WALKER, Walker
+from jaxacro.walking import gait as G
+from jaxacro.walking.walker import DEFAULT_WALKER, Walker
 
 DESIGNS = D.PAPER_DESIGNS  # the paper's five, the default of every study
 PAPER_UMAX = 10.0  # Nm, the paper's saturation level

@@ -20,10 +20,10 @@ from scipy.spatial import ConvexHull  # noqa: E402
 from experiments import cli  # noqa: E402
 from experiments import common as C  # noqa: E402
 from jaxacro import designs  # noqa: E402
-from jaxacro import gait as G  # noqa: E402
-from jaxacro import poincare as P  # noqa: E402
 from jaxacro.errors import PolytopeError  # noqa: E402
-from jaxacro.walker import DEFAULT_WALKER, Walker  # noqa: E402
+from jaxacro.walking import gait as G  # noqa: E402
+from jaxacro.walking import poincare as P  # noqa: E402
+from jaxacro.walking.walker import DEFAULT_WALKER, Walker  # noqa: E402
 
 DESIGNS = designs.PAPER_DESIGNS
 

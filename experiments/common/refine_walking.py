@@ -22,11 +22,12 @@ from experiments import cli  # noqa: E402
 from experiments.common import refine as RFS  # noqa: E402
 from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
-from jaxacro import gait as G  # noqa: E402
 from jaxacro import lmi  # noqa: E402
 from jaxacro import refine as RF  # noqa: E402
 from jaxacro import walking as Wk  # noqa: E402
 from jaxacro.errors import InputError  # noqa: E402
+from jaxacro.walking import gait as G  # noqa: E402
+from jaxacro.walking import sweep as SW  # noqa: E402
 
 WALK_STEPS = 4  # k: steps in the loss
 EVAL_STEPS = {False: W.FULL["steps"], True: W.QUICK["steps"]}  # held-out steps N (quick: True)
@@ -63,11 +64,11 @@ def evaluate(g, K, x0s, u_max, n_steps: int, k: int, step_min=None) -> dict:
     complete step n of that step's peak |τ|, n = 1 … N; reach_k: the share that completes k
     steps; err_ratio_k_median / _p95: ‖x⁺_k − x_ref(0)‖ / ‖x⁺_0 − x_ref(0)‖ over those.
     """
-    res = W.walk_many(g, K, x0s, u_max, n_steps, W.FULL["n_per_step"], step_min=step_min)
-    stats, _ = W.mc_statistics(g, res, n_steps)
+    res = SW.walk_many(g, K, x0s, u_max, n_steps, W.FULL["n_per_step"], step_min=step_min)
+    stats, _ = SW.mc_statistics(g, res, n_steps)
     done = res["completed"]
     peaks = [res["peak_tau"][done[:, n], n] for n in range(n_steps)]
-    err = W.errors(g, res["x_plus"])
+    err = SW.walk_errors(g, res["x_plus"])
     reach = res["steps_survived"] >= k
     ratio = err[reach, k] / err[reach, 0]
     return {
@@ -161,8 +162,8 @@ def study(
         raise InputError(f"none of {', '.join(st.starts)} has a gain on the gait")
     _, mu = G.mu_samples(g, W.GAIT_N_MU)
     poly = D.polytope(st.polytope, mu)
-    x_train = W.initial_states(g, RF.sample_deltas(st.n_train, st.seed, st.delta_bound))
-    x_held = W.initial_states(g, RF.sample_deltas(st.n_heldout, st.seed + 1, st.delta_bound))
+    x_train = SW.initial_states(g, RF.sample_deltas(st.n_train, st.seed, st.delta_bound))
+    x_held = SW.initial_states(g, RF.sample_deltas(st.n_heldout, st.seed + 1, st.delta_bound))
     records = {}
     for name, b in builds.items():
         records[name] = run_start(
@@ -199,7 +200,7 @@ def study(
             "seed_train": st.seed,
             "seed_heldout": st.seed + 1,
             "delta_bound": st.delta_bound,
-            "walk_tol": W.WALK_TOL,
+            "walk_tol": SW.WALK_TOL,
             "quick": quick,
         },
         "objective": (

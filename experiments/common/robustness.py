@@ -33,10 +33,11 @@ from experiments import cli  # noqa: E402
 from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
 from jaxacro import distributed as dist  # noqa: E402
-from jaxacro import disturbances as Dist  # noqa: E402
-from jaxacro import sampled as S  # noqa: E402
 from jaxacro.errors import InputError  # noqa: E402
-from jaxacro.walker import Walker  # noqa: E402
+from jaxacro.walking import disturbances as Dist  # noqa: E402
+from jaxacro.walking import sampled as S  # noqa: E402
+from jaxacro.walking import sweep as SW  # noqa: E402
+from jaxacro.walking.walker import Walker  # noqa: E402
 
 U_MAX = 10.0  # Nm
 N_STEPS = 30
@@ -145,7 +146,7 @@ def level_json(v):
 def starts(g, n: int, seed: int) -> np.ndarray:
     """x⁺₀ = (q*, dq*·(1 + δ)), δ uniform in ±START_SPREAD, shape (n, 4)."""
     delta = np.random.default_rng(seed).uniform(-START_SPREAD, START_SPREAD, (n, 2))
-    return W.initial_states(g, delta)
+    return SW.initial_states(g, delta)
 
 
 def _plant(w: Walker, crit: str, level: float) -> Walker | None:

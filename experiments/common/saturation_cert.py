@@ -17,12 +17,14 @@ from experiments import cli  # noqa: E402
 from experiments import common as C  # noqa: E402
 from experiments.common import gait as GAIT  # noqa: E402
 from jaxacro import designs as designs_  # noqa: E402
-from jaxacro import gait as G  # noqa: E402
 from jaxacro import lmi, polytopes  # noqa: E402
 from jaxacro import montecarlo as mc  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro import rollout as ro  # noqa: E402
 from jaxacro import satcert as S  # noqa: E402
+from jaxacro.walking import certify as WC  # noqa: E402
+from jaxacro.walking import gait as G  # noqa: E402
+from jaxacro.walking import sweep as SW  # noqa: E402
 
 SYNTH = {"sat-box": "box", "sat-hull": "hull"}
 DESIGNS = designs_.PAPER_DESIGNS + tuple(SYNTH)
@@ -445,7 +447,7 @@ def write(out, params, walking: bool = True, step_min=None, **kw) -> tuple[dict,
 # Walking: certified errors across the impact (docs/saturation.md §10)
 
 
-def _walk_pc(wc: S.WalkCheck) -> dict:
+def _walk_pc(wc: WC.WalkCheck) -> dict:
     return {
         "n": wc.n,
         "success_rate": wc.success_rate,
@@ -460,10 +462,10 @@ def _walk_pc(wc: S.WalkCheck) -> dict:
     }
 
 
-def _walk_check(g, K, P, radius, u_max, sz, seed, step_min) -> S.WalkCheck:
-    """``satcert.walk_check`` with the study's sizes sz (n_check, steps, n_per_step)."""
+def _walk_check(g, K, P, radius, u_max, sz, seed, step_min) -> WC.WalkCheck:
+    """``walking.certify.walk_check`` with the study's sizes sz (n_check, steps, n_per_step)."""
     n, steps, nps = sz["n_check"], sz["steps"], sz["n_per_step"]
-    return S.walk_check(g, K, P, radius, u_max, n, seed, steps, nps, step_min=step_min)
+    return WC.walk_check(g, K, P, radius, u_max, n, seed, steps, nps, step_min=step_min)
 
 
 def _validated(g, K, P, radius, u_max, sz, seed, step_min=None):
@@ -475,7 +477,7 @@ def _validated(g, K, P, radius, u_max, sz, seed, step_min=None):
     return {"scale": 0.0, "radius": 0.0, "n": sz["n_check"], "steps": sz["steps"]}
 
 
-def _scheduled_entry(c: S.ScheduledCertificate) -> dict:
+def _scheduled_entry(c: WC.ScheduledCertificate) -> dict:
     return {
         "feasible": c.certified,
         "status": c.status,
@@ -492,7 +494,7 @@ def _scheduled_entry(c: S.ScheduledCertificate) -> dict:
     }
 
 
-def _across_entry(ai: S.AcrossImpact) -> dict:
+def _across_entry(ai: WC.AcrossImpact) -> dict:
     return {
         "feasible": ai.feasible,
         "status": ai.status,
@@ -511,7 +513,7 @@ def _across_entry(ai: S.AcrossImpact) -> dict:
     }
 
 
-def _step_entry(sm: S.StepMapCertificate) -> dict:
+def _step_entry(sm: WC.StepMapCertificate) -> dict:
     d = {
         "status": sm.status,
         "certified": sm.certified,
@@ -548,7 +550,7 @@ def walking_study(
     built = GAIT.build_designs(mu)
     _, mu_h = G.mu_samples(g, sz["hull_samples"])
     V = polytopes.hull(mu_h).vertices
-    wm = S.walking_model(g, u_max)
+    wm = WC.walking_model(g, u_max)
     tm["model"] = time.perf_counter() - t0 - tm["gait"]
     designs, figs = {}, []
     for name, b in built.items():
@@ -561,12 +563,12 @@ def walking_study(
             continue
         K = np.asarray(b.K, dtype=float)
         t1 = time.perf_counter()
-        sm = S.certify_step_map(g, K, wm)
-        lam_radii = {f"{v:g}": S.certify_step_map(g, K, wm, v).radius for v in sz["lambdas"]}
+        sm = WC.certify_step_map(g, K, wm)
+        lam_radii = {f"{v:g}": WC.certify_step_map(g, K, wm, v).radius for v in sz["lambdas"]}
         t2 = time.perf_counter()
-        ai = S.certify_across_impact(K, V, wm, rates=sz["rates"], samples=mu_h)
+        ai = WC.certify_across_impact(K, V, wm, rates=sz["rates"], samples=mu_h)
         t3 = time.perf_counter()
-        sc = S.certify_scheduled(g, K, wm, sz["segments"])
+        sc = WC.certify_scheduled(g, K, wm, sz["segments"])
         t4 = time.perf_counter()
         tm["step_map"] += t2 - t1
         tm["across_impact"] += t3 - t2
@@ -622,11 +624,11 @@ def walking_study(
         "Xi_eigenvalues_abs": np.sort(np.abs(np.linalg.eigvals(wm.Xi)))[::-1],
         "w_limit_range": [float(wm.limits.min()), float(wm.limits.max())],
         "polytope": {"kind": "hull", "n_samples": sz["hull_samples"], "n_vertices": V.shape[0]},
-        "step_lambda": S.STEP_LAMBDA,
+        "step_lambda": WC.STEP_LAMBDA,
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in sz.items()},
         "criterion": (
             f"all {sz['steps']} steps completed, no flag, and ||x_plus_N - x_ref(0)||_2 <= "
-            f"{S.WALK_TOL:g} * ||x_plus_0 - x_ref(0)||_2"
+            f"{SW.WALK_TOL:g} * ||x_plus_0 - x_ref(0)||_2"
         ),
         "convention": (
             "e = xi - xi_ref at the start of a step, V = e^T P e, E = {V <= 1}; e(0) = J delta; "

@@ -4,7 +4,9 @@
 The study behind ``python -m experiments.walk``: the default gait and its designs, the nominal
 drift over 50 steps, the recorded cases (δ = (0.2, 0.2) and (0, 0.2), unsaturated and at ±10 Nm),
 the Monte-Carlo sweep of steps survived, and the figures (error decay, histogram, success map,
-GIF).
+GIF). The sweep itself (starts from δ, perturbed walkers, the chunked and distributed drivers,
+``walks``) is the library's ``jaxacro.walking.sweep``; this module holds the presets, records,
+figures and printing.
 
 Conventions (written into walk.md):
   error at impact n: ‖x⁺ₙ − x_ref(0)‖₂, n = 0 the initial state (before any impact);
@@ -42,23 +44,21 @@ from experiments import cli  # noqa: E402
 from experiments import common as C  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
 from jaxacro import distributed as dist
-from jaxacro import gait as G
-from jaxacro import impact
 from jaxacro import montecarlo as MC
-from jaxacro import poincare as P
 from jaxacro import walking as Wk
 from jaxacro.errors import InputError, PolytopeError, SolverError
 from jaxacro.integrators import rk4
 from jaxacro.model import dynamics
-from jaxacro.walker import DEFAULT_WALKER, Walker, positions
+from jaxacro.walking import gait as G
+from jaxacro.walking import impact
+from jaxacro.walking import poincare as P
+from jaxacro.walking import sweep as SW
+from jaxacro.walking.walker import DEFAULT_WALKER, positions
 
 CASE_DELTAS = ((0.2, 0.2), (0.0, 0.2))
 U_MAX = 10.0  # Nm
 MC_SPAN = 0.2  # δ uniform in ±20%
-WALK_TOL = 1e-3  # walks: err_N ≤ WALK_TOL · err_0
 NOMINAL_STEPS = 50
-CHUNK_STEPS = 10  # steps per compiled multi-step rollout; longer runs chain these
-PLANT_FIELDS = ("m", "l", "b", "I_c", "m_H")  # perturbed by --mismatch (g is not)
 MAX_MISMATCH = 30.0  # percent; keeps b ≤ l for every draw
 N_STARTS = 64  # Monte-Carlo starts recorded per design and torque limit (walk.json "starts")
 
@@ -120,70 +120,10 @@ def rho(g: G.Gait, K) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(P.jacobian_autodiff(g, K)))))
 
 
-def initial_states(g: G.Gait, deltas) -> np.ndarray:
-    """x0 = (q_ref(0), dq_ref(0)·(1 + δ)), shape (B, 4)."""
-    x0 = np.asarray(g.x0)
-    d = np.asarray(deltas, dtype=float).reshape(-1, 2)
-    return np.concatenate([np.broadcast_to(x0[:2], d.shape), x0[2:] * (1 + d)], axis=1)
-
-
-def perturbed_plants(w: Walker, rel: np.ndarray) -> Walker:
-    """One Walker with leaves of shape (B,): (m, l, b, I_c, m_H) · (1 + rel), rel (B, 5)."""
-    vals = {f: getattr(w, f) * (1.0 + rel[:, i]) for i, f in enumerate(PLANT_FIELDS)}
-    return Walker(**vals, g=np.full(rel.shape[0], w.g))
-
-
-def walk_many(g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None, step_min=None) -> dict:
-    """``walking.walk_batch`` over n_steps steps, chained in compiled chunks of CHUNK_STEPS,
-    with the guard's step_min [m] (None: the gait's default).
-
-    Returns numpy arrays: x_plus (B, n+1, 4), peak_tau (B, n), t_touchdown (B, n),
-    scuff (B, n), landing_depth (B, n), completed (B, n), steps_survived (B,), flags (B, 5)
-    (step or −1).
-    """
-    cfg = Wk.WalkConfig(n_per_step=n_per_step, max_steps=CHUNK_STEPS, step_min=step_min)
-    x = jnp.asarray(x0s)
-    B = x.shape[0]
-    alive = np.ones(B, bool)
-    flags = np.full((B, 5), -1, dtype=int)
-    xs, peaks, tcs, oks, scuffs, lands = [np.asarray(x0s)[:, None]], [], [], [], [], []
-    u = None if u_max is None else float(u_max)
-    for c in range(-(-n_steps // CHUNK_STEPS)):
-        r = Wk.walk_batch(g, jnp.asarray(K), x, u, cfg, plants)
-        ok = np.asarray(r.completed) & alive[:, None]
-        f = np.stack([np.asarray(v) for v in r.flags], axis=1)
-        new = alive[:, None] & (f >= 0) & (flags < 0)
-        flags = np.where(new, f + c * CHUNK_STEPS, flags)
-        xs.append(np.where(alive[:, None, None], np.asarray(r.x_plus[:, 1:]), xs[-1][:, -1:]))
-        peaks.append(np.where(alive[:, None], np.asarray(r.peak_tau), 0.0))
-        tcs.append(np.where(ok, np.asarray(r.t_touchdown), 0.0))
-        scuffs.append(np.where(alive[:, None], np.asarray(r.scuff), 0.0))
-        lands.append(np.where(ok, np.asarray(r.landing_depth), 0.0))
-        oks.append(ok)
-        alive = alive & ok.all(axis=1)
-        x = jnp.asarray(xs[-1][:, -1])
-    ok = np.concatenate(oks, axis=1)[:, :n_steps]
-    return {
-        "x_plus": np.concatenate(xs, axis=1)[:, : n_steps + 1],
-        "peak_tau": np.concatenate(peaks, axis=1)[:, :n_steps],
-        "t_touchdown": np.concatenate(tcs, axis=1)[:, :n_steps],
-        "scuff": np.concatenate(scuffs, axis=1)[:, :n_steps],
-        "landing_depth": np.concatenate(lands, axis=1)[:, :n_steps],
-        "completed": ok,
-        "steps_survived": ok.sum(axis=1),
-        "flags": np.where(flags < n_steps, flags, -1),  # the last chunk may run past N
-    }
-
-
-def errors(g: G.Gait, x_plus) -> np.ndarray:
-    """‖x⁺ₙ − x_ref(0)‖₂ for every recorded n, shape (..., n+1)."""
-    return np.linalg.norm(np.asarray(x_plus) - np.asarray(g.x0), axis=-1)
-
-
 def _case_record(g, res, i, delta, u_max) -> dict:
     s = int(res["steps_survived"][i])
     n = res["completed"].shape[1]
-    err = errors(g, res["x_plus"][i, : s + 1])
+    err = SW.walk_errors(g, res["x_plus"][i, : s + 1])
     tried = min(s + 1, n)
     return {
         "delta": [float(v) for v in delta],
@@ -196,15 +136,6 @@ def _case_record(g, res, i, delta, u_max) -> dict:
             for name, v in zip(Wk.Flags._fields, res["flags"][i], strict=True)
         },
     }
-
-
-def first_flag(flags) -> str:
-    """The name of the flag that tripped first (the earliest step; ties in ``Flags`` order),
-    or "ok"."""
-    f = np.asarray(flags)
-    if not np.any(f >= 0):
-        return "ok"
-    return Wk.Flags._fields[int(np.argmin(np.where(f >= 0, f, np.iinfo(np.int64).max)))]
 
 
 def start_records(name, K, u_max, res, walks, n: int = N_STARTS) -> list:
@@ -220,27 +151,11 @@ def start_records(name, K, u_max, res, walks, n: int = N_STARTS) -> list:
                 "x0": res["x_plus"][i, 0].tolist(),
                 "steps_survived": s,
                 "walks": bool(walks[i]),
-                "status": first_flag(res["flags"][i]),
+                "status": SW.first_flag(res["flags"][i]),
                 "x_plus": res["x_plus"][i, : s + 1].tolist(),
             }
         )
     return out
-
-
-def mc_statistics(g, res, n_steps: int) -> dict:
-    """walk_rate, steps_hist (counts of 0 … N steps survived), and the median and 95th
-    percentile over the trajectories that walk of their peak |τ| over the N steps (None when
-    none walks: the torque of a falling walker says nothing about what walking takes)."""
-    s = res["steps_survived"]
-    err = errors(g, res["x_plus"])
-    walks = (s == n_steps) & (err[:, n_steps] <= WALK_TOL * err[:, 0])
-    peak = res["peak_tau"].max(axis=1)[walks]
-    return {
-        "walk_rate": float(np.mean(walks)),
-        "steps_hist": np.bincount(s, minlength=n_steps + 1).tolist(),
-        "peak_tau_median": float(np.median(peak)) if peak.size else None,
-        "peak_tau_p95": float(np.percentile(peak, 95)) if peak.size else None,
-    }, walks
 
 
 def run(
@@ -278,10 +193,10 @@ def run(
     first = next(iter(gains.values()))
     t1 = time.perf_counter()
     progress(f"[2/4] nominal gait over {NOMINAL_STEPS} steps")
-    nom = walk_many(
-        g, first, initial_states(g, [(0.0, 0.0)] * 2), None, NOMINAL_STEPS, nps, step_min=sm
+    nom = SW.walk_many(
+        g, first, SW.initial_states(g, [(0.0, 0.0)] * 2), None, NOMINAL_STEPS, nps, step_min=sm
     )
-    e_nom = errors(g, nom["x_plus"][0])
+    e_nom = SW.walk_errors(g, nom["x_plus"][0])
     drift = float(e_nom[-1] / NOMINAL_STEPS)
     nominal = {
         "drift_per_step": drift,
@@ -292,7 +207,7 @@ def run(
     timings["nominal"] = time.perf_counter() - t1
     progress(f"      steps survived {nominal['steps_survived']}, drift {drift:.3g} per step")
     sample = MC.draw(sz["mc_n"], seed, dq_span=MC_SPAN, mismatch=mismatch / 100)
-    rel = sample.plant_rel[:, : len(PLANT_FIELDS)]
+    rel = sample.plant_rel[:, : len(SW.PLANT_FIELDS)]
     out, internals = {}, {"gait": g, "mc": {}, "cases": {}, "delta": sample.delta_dq}
     starts = []
     for name, K in gains.items():
@@ -301,7 +216,7 @@ def run(
         progress(f"[3/4] {name}: ρ = {r:.4f}; cases over {N} steps")
         cases = []
         for u in (None, U_MAX):
-            res = walk_many(g, K, initial_states(g, CASE_DELTAS), u, N, nps, step_min=sm)
+            res = SW.walk_many(g, K, SW.initial_states(g, CASE_DELTAS), u, N, nps, step_min=sm)
             internals["cases"][(name, umax_key(u))] = res
             for i, d in enumerate(CASE_DELTAS):
                 cases.append(_case_record(g, res, i, d, u))
@@ -312,8 +227,9 @@ def run(
         progress(f"[4/4] {name}: Monte-Carlo, {sz['mc_n']} starts, mismatch {mismatch:g}%")
         by_u = {}
         for u in (None, U_MAX):
-            res = _mc(g, K, sample, rel, mismatch, u, N, nps, sz["mc_chunk"], step_min=sm)
-            by_u[umax_key(u)], walks = mc_statistics(g, res, N)
+            mis = rel if mismatch > 0 else None  # perturbed walkers only with --mismatch
+            res = SW.walk_sweep(g, K, sample.delta_dq, u, N, nps, sz["mc_chunk"], mis, sm)
+            by_u[umax_key(u)], walks = SW.mc_statistics(g, res, N)
             starts += start_records(name, K, u, res, walks)
             internals["mc"][(name, umax_key(u))] = (res["steps_survived"], walks)
             progress(f"      u_max = {u}: walk rate {by_u[umax_key(u)]['walk_rate']:.3f}")
@@ -342,9 +258,9 @@ def run(
             **sz,
             "seed": seed,
             "u_max_levels": [None, U_MAX],
-            "walk_tol": WALK_TOL,
+            "walk_tol": SW.WALK_TOL,
             "mc_span": MC_SPAN,
-            "mismatch_fields": list(PLANT_FIELDS),
+            "mismatch_fields": list(SW.PLANT_FIELDS),
             "error": "||x_plus_n - x_ref(0)||_2, n = 0 the initial state",
             "by_u_max_keys": "'none' = unsaturated, else the level in Nm (%g)",
             "quick": bool(quick),
@@ -352,26 +268,6 @@ def run(
         "timings_s": timings,
     }
     return record, internals
-
-
-def _mc(g, K, sample, rel, mismatch, u, N, nps, chunk, step_min=None) -> dict:
-    """The sweep in fixed-size chunks (the last one padded): one compiled shape.
-
-    The rows are split over all processes (``jaxacro.distributed.map_sharded``, docs/
-    distributed.md §1): each process walks its block in the same chunks; the merged per-start
-    outcomes, on every process, are those of one process (floats to rounding).
-    """
-    x0s = initial_states(g, sample.delta_dq)
-
-    def block(rows):
-        parts = []
-        for s0 in range(0, rows.size, chunk):
-            idx = rows[np.arange(s0, s0 + chunk) % rows.size]
-            plants = perturbed_plants(g.walker, rel[idx]) if mismatch > 0 else None
-            parts.append(walk_many(g, K, x0s[idx], u, N, nps, plants, step_min))
-        return {k: np.concatenate([p[k] for p in parts])[: rows.size] for k in parts[0]}
-
-    return dist.map_sharded(block, x0s.shape[0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -404,7 +300,8 @@ FRAMES = 8  # animation frames per step
 
 def walking_path(g, K, res: dict, i: int, u_max, n_steps: int) -> dict:
     """World positions of the walker over the first n_steps steps of trajectory i of ``res``
-    (a :func:`walk_many` result): frames of (stance foot, hip, swing foot), torque, step."""
+    (a ``jaxacro.walking.sweep.walk_many`` result): frames of (stance foot, hip, swing foot),
+    torque, step."""
     u = jnp.asarray(np.inf if u_max is None else u_max)
     foot = np.zeros(2)
     frames = []
@@ -627,15 +524,15 @@ def write(
     if pick is not None:
         name, c = pick
         K = np.asarray(rec["designs"][name]["K"])
-        res = walk_many(
-            g, K, initial_states(g, [c["delta"]] * 2), c["u_max"], GIF_STEPS, nps, step_min=sm
+        res = SW.walk_many(
+            g, K, SW.initial_states(g, [c["delta"]] * 2), c["u_max"], GIF_STEPS, nps, step_min=sm
         )
         title = f"{name}, δ = {tuple(c['delta'])}, u_max = {c['u_max'] or 'none'}"
     else:
         name = rec["nominal"]["design"]
         K = np.asarray(rec["designs"][name]["K"])
-        res = walk_many(
-            g, K, initial_states(g, [(0.0, 0.0)] * 2), None, GIF_STEPS, nps, step_min=sm
+        res = SW.walk_many(
+            g, K, SW.initial_states(g, [(0.0, 0.0)] * 2), None, GIF_STEPS, nps, step_min=sm
         )
         title = f"{name}, nominal start (no recorded case walks {GIF_STEPS} steps)"
     u = None if pick is None else pick[1]["u_max"]
@@ -700,7 +597,7 @@ def throughput(
     K = jnp.asarray(gains[design])
     cfg = Wk.WalkConfig(n_per_step=nps, max_steps=N)
     x0_all = jnp.asarray(
-        initial_states(g, MC.draw(max(sz["batches"]), seed, dq_span=MC_SPAN).delta_dq)
+        SW.initial_states(g, MC.draw(max(sz["batches"]), seed, dq_span=MC_SPAN).delta_dq)
     )
     rows, ref = [], None
     for B in sz["batches"]:

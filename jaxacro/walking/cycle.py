@@ -6,7 +6,7 @@ rollout runs it) for the periodic hybrid error system of the walker in ξ-error 
 
     ė = (A(μ(t)) + B K) e  on the step's clock t ∈ [0, T],      e⁺ = Ξ e(T)  at the impact,
 
-(Ξ the saltation-corrected impact Jacobian, ``satcert.impact_jacobian``). A clock-scheduled
+(Ξ the saltation-corrected impact Jacobian, ``certify.impact_jacobian``). A clock-scheduled
 V(t, e) = eᵀP(t)e, P linear on each of N segments [t_j, t_{j+1}] of the step (P_j at the ends),
 certifies, to first order, that R = {eᵀP_0e ≤ 1} is mapped into λ²R by one step and impact with
 the torque inside ±u_max on the way, when
@@ -23,7 +23,7 @@ and the δ-box |δ|∞ ≤ r lies in R when r²(Jc)ᵀP_0(Jc) ≤ 1 at its corne
 ``satcert.initial_error_map``). (D) is affine in P for fixed A and in A for fixed P, so the
 2 × 8 end–vertex pairs cover every t in the segment and every μ in its box: V is
 non-increasing along the linearised loop; (U) is the first-order torque of SPEC §12 with the
-c(t) term of the step-map certificate (``satcert.step_rows``), checked at the nodes; (J) makes
+c(t) term of the step-map certificate (``certify.step_rows``), checked at the nodes; (J) makes
 the impact shrink V by λ².
 
 Synthesis (:func:`build_cycle`). With K fixed, (D), (U), (J) are LMIs in (P_0 … P_N) (the
@@ -36,7 +36,7 @@ is solved by cvxpy + CLARABEL in a diagonally scaled basis P̃ = D P D, D = diag
 start gain's discrete Lyapunov function, and nothing is called certified until
 :func:`check_cycle` — numpy only — has re-checked P_j ≻ 0, every (D) eigenvalue, (U) at every
 node, (J), the corners and the V factor λmax(MᵀP_0M, P_0) ≤ λ² of the return-map Jacobian
-M = Ξ Φ(T, 0) of the gain (``satcert.step_transitions``, integrated along μ(t) itself, not the
+M = Ξ Φ(T, 0) of the gain (``certify.step_transitions``, integrated along μ(t) itself, not the
 boxes).
 
 What this is: a *first-order* certificate (SPEC §14): the error dynamics, the impact and the
@@ -60,15 +60,9 @@ import scipy.optimize as opt
 from ..errordyn import B_ERR, error_matrices
 from ..errors import InputError, Status
 from ..lmi import _solve, whitened_max_eig
-from ..satcert import (
-    STEP_LAMBDA,
-    WalkingModel,
-    box_radius,
-    impact_growth,
-    step_transitions,
-    walking_model,
-)
+from ..satcert import box_radius, impact_growth
 from . import poincare
+from .certify import STEP_LAMBDA, WalkingModel, step_transitions, walking_model
 from .gait import Gait, mu_samples, step_index
 
 __all__ = [
@@ -105,7 +99,7 @@ _CORNERS = np.array([[1.0, 1.0], [1.0, -1.0]])  # E symmetric: two δ-box corner
 class CycleProblem(NamedTuple):
     """The data of the cycle LMIs for a gait at a torque limit (gain-free).
 
-    Fields: wm: :class:`satcert.WalkingModel` (J, Ξ, nodes t_k, α_ref, τ_ref, c, ū_k, u_max);
+    Fields: wm: :class:`certify.WalkingModel` (J, Ξ, nodes t_k, α_ref, τ_ref, c, ū_k, u_max);
     N: segments; A (N, 8, 4, 4): the open-loop A(μ) at the 8 vertices of each segment's μ-box;
     W (n+1, N+1): node weights, P(t_k) = Σ_j W[k, j] P_j; lam: the stated λ (√V factor per step).
     """

@@ -5,7 +5,7 @@ A region is R = {e : eᵀPe ≤ 1} of post-impact state errors e = x⁺ − x_re
 dq2), the gait's post-impact state x* = x_ref(0)); sR = {eᵀPe ≤ s²} is R scaled by s. A start
 *walks* when the saturated walker (``walking.walk_batch``, ±u_max, the nominal plant) completes
 every one of n_steps steps with no flag and ‖x⁺_N − x*‖₂ ≤ WALK_TOL·‖x⁺_0 − x*‖₂ — the walk
-study's definition (``experiments.walk``; WALK_TOL from ``satcert``, where the library keeps it).
+study's definition, ``walking.sweep.walks`` (one WALK_TOL, ``walking.sweep``).
 
 - :func:`probabilistic_certificate`: n i.i.d. starts uniform in sR plus n_boundary on its
   boundary, walked n_steps; if none of the n fails, with confidence 1 − β the probability that
@@ -36,9 +36,10 @@ import scipy.stats
 
 from .. import gradient
 from ..errors import InputError
-from ..satcert import WALK_TOL, box_radius
+from ..satcert import box_radius
 from . import hybrid as wk
 from .gait import Gait
+from .sweep import walk_errors, walks
 
 __all__ = [
     "N_PER_STEP",
@@ -108,9 +109,8 @@ def _walker(n_steps: int, n_per_step: int):
     @jax.jit
     def run(g, K, x0s, u_max):
         r = wk.walk_batch(g, K, x0s, u_max, cfg)
-        err = jnp.linalg.norm(r.x_plus - g.x0[None, None, :], axis=-1)
-        flagged = jnp.any(jnp.stack(r.flags, axis=-1) >= 0, axis=-1)
-        ok = (r.steps_survived == n_steps) & ~flagged & (err[:, -1] <= WALK_TOL * err[:, 0])
+        err = walk_errors(g, r.x_plus)
+        ok = walks(r.steps_survived, err, n_steps)  # completed steps carry no flag
         return ok, r.steps_survived, err[:, -1] / err[:, 0]
 
     return run

@@ -32,6 +32,7 @@ import numpy as np
 
 from .. import coords, integrators
 from .. import validate as V
+from ..coords import torque_for as reference_torque_of  # τ = (w − β(x))/α(x)
 from ..errors import ReferenceStepError, SolverError
 from ..model import dynamics
 from ..reference import mu_along, node_fields, pseudo_passive_step, step_args
@@ -100,12 +101,6 @@ def w_ref(w_coeffs, t):
     for c in w_coeffs[::-1]:
         acc = acc * t + c
     return acc
-
-
-def reference_torque_of(w: Walker, x, w_t):
-    """τ = (w − β(x))/α(x): the hip torque that makes dξ4/dt = w."""
-    al, be = coords.alpha_beta(w, x)
-    return (w_t - be) / al
 
 
 def reference_field(w: Walker, w_coeffs):

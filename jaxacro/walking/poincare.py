@@ -166,7 +166,7 @@ def xi_jacobian(g: Gait, x):
 def jacobian_linear(g: Gait, K, n_steps: int | None = None):
     """M = Ξ Φ(T, 0) in ξ-error coordinates (docs/walking.md §6), shape (4, 4); see ``_linear``.
 
-    n_steps = 0 gives Ξ alone (Φ = I: ``satcert.impact_jacobian``)."""
+    n_steps = 0 gives Ξ alone (Φ = I: ``certify.impact_jacobian``)."""
     n_steps = _check(g, K, n_steps, lo=0)
     return np.asarray(_linear(g, jnp.asarray(K, dtype=g.x0.dtype), n_steps))
 
