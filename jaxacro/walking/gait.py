@@ -36,6 +36,7 @@ from ..coords import torque_for as reference_torque_of  # τ = (w − β(x))/α(
 from ..errors import ReferenceStepError, SolverError
 from ..model import dynamics
 from ..reference import mu_along, node_fields, pseudo_passive_step, step_args
+from ..rollout import Drive
 from . import impact
 from .walker import DEFAULT_WALKER, Walker
 
@@ -93,6 +94,19 @@ class Gait:
     dxi: jax.Array
     tau: jax.Array
     n_step: int
+
+    # the reference protocol of the rollout (``rollout.ReferenceSignal``, shared with the
+    # pseudo-passive step): T (a field), drive(t), state(t); so ``rollout.rollout(g.walker, g,
+    # K, x0)`` tracks the gait's step without a wrapper
+
+    def drive(self, t) -> Drive:
+        """The reference at time t: ``rollout.Drive`` (ξ_ref(t), w_ref(t)), :func:`gait_xi` and
+        :func:`w_ref`."""
+        return Drive(gait_xi(self, t), w_ref(self.w_coeffs, t))
+
+    def state(self, t) -> jax.Array:
+        """x_ref(t), :func:`gait_state`."""
+        return gait_state(self, t)
 
 
 def w_ref(w_coeffs, t):
