@@ -9,9 +9,10 @@ Modules, one idea each (the method: docs/method.md, docs/walking.md, docs/satura
 (the design registry), ``activeset`` (vertex LMIs by working set), ``satcert`` (certificates under
 the torque limit), ``integrators`` and ``rollout`` (the batched closed loop), ``montecarlo``
 (robustness sweeps), ``distributed`` (sweeps over processes), ``refine`` (certified gradient
-refinement), ``walker``, ``impact``, ``gait``, ``poincare`` and ``walking`` (the two-leg walker,
-its heel-strike, the periodic gait, its return map and the multi-step rollout), ``errors`` (the
-exception hierarchy) and ``fastmath`` (vectorisable float64 sin/cos/arctan).
+refinement), ``walking`` (the two-leg walker, a subpackage: its parameters, heel-strike,
+periodic gait, return map, the multi-step rollout, the walking study's sweep and its
+certificates), ``errors`` (the exception hierarchy) and ``fastmath`` (vectorisable float64
+sin/cos/arctan).
 ``jaxacro.plotting`` (matplotlib) is not imported here.
 
 Importing jaxacro turns on float64 in JAX (gains reach 1e5 and LMI margins are small).

@@ -1514,10 +1514,10 @@ def test_no_bare_builtin_raise_in_the_package():
     """Every error jaxacro raises on purpose is a JaxacroError: no ``raise ValueError`` etc."""
     root = Path(__file__).resolve().parents[1] / "jaxacro"
     bad = []
-    for path in sorted(root.glob("*.py")):
+    for path in sorted(root.rglob("*.py")):  # the subpackages too (jaxacro/walking)
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Raise) and node.exc is not None:
                 exc = node.exc.func if isinstance(node.exc, ast.Call) else node.exc
                 if isinstance(exc, ast.Name) and exc.id in _BARE:
-                    bad.append(f"{path.name}:{node.lineno} raise {exc.id}")
+                    bad.append(f"{path.relative_to(root)}:{node.lineno} raise {exc.id}")
     assert not bad, bad
