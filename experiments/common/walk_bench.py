@@ -37,6 +37,7 @@ from experiments import _peers as pe
 from experiments import _walk_peers as wp
 from jaxacro import walking as Wk
 from jaxacro.errors import SolverError
+from jaxacro.walking import sweep as SW
 
 ACC_DELTAS = ((0.0, 0.0), (0.05, -0.03), (-0.1, 0.1))
 ACC_STEPS = 10
@@ -156,9 +157,9 @@ def walking_peers(
     B, reps, B_dfx = sz["batch"], sz["repeats"], sz["batch_diffrax"]
     Kj = jnp.asarray(K, dtype=jnp.float64)
     levels = (None, U_MAX)
-    x_acc = WALK.initial_states(g, ACC_DELTAS)
+    x_acc = SW.initial_states(g, ACC_DELTAS)
     n_acc = len(x_acc)
-    x_mc = WALK.initial_states(g, MC.draw(3 * B, seed, dq_span=WALK.MC_SPAN).delta_dq)
+    x_mc = SW.initial_states(g, MC.draw(3 * B, seed, dq_span=WALK.MC_SPAN).delta_dq)
     data = {u: wp.WalkData(g, K, u) for u in levels}
     skipped = []
     use_numba = with_peers and pe.available("numba")
