@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import scipy.stats
 
 from .. import gradient
 from ..errors import InputError
@@ -141,6 +140,8 @@ def clopper_pearson_upper(k: int, n: int, beta: float) -> float:
         raise InputError(f"need 0 < beta < 1 and 0 ≤ k ≤ n, n ≥ 1; got k={k}, n={n}, beta={beta}")
     if k == n:
         return 1.0
+    import scipy.stats  # here: scipy.stats costs seconds, and `import jaxacro` imports this module
+
     return float(scipy.stats.beta.ppf(1.0 - beta, k + 1, n - k))
 
 
