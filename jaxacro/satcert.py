@@ -152,7 +152,7 @@ def track(ref) -> Track:
     vd.instance("ref", ref, (Reference, Track), "a reference.Reference or a satcert.Track")
     if isinstance(ref, Track):
         return ref
-    return Track(ref.params, ref.t, ref.x, ref.tau)
+    return Track(params=ref.params, t=ref.t, x=ref.x, tau=ref.tau)
 
 
 def _sat(sat) -> SaturationModel:

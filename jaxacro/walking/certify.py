@@ -99,7 +99,7 @@ def gait_track(g: Gait) -> Track:
     vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
     n = step_index(g) + 1
     t = g.t[:n]
-    return Track(g.walker, t, g.x[:n], g.tau[:n], w_ref(g.w_coeffs, t))
+    return Track(params=g.walker, t=t, x=g.x[:n], tau=g.tau[:n], w=w_ref(g.w_coeffs, t))
 
 
 def impact_jacobian(g: Gait) -> np.ndarray:

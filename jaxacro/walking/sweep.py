@@ -112,7 +112,8 @@ def walk_many(g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None, step
 def walk_errors(g: Gait, x_plus):
     """‖x⁺ₙ − x_ref(0)‖₂ for every recorded n, shape (..., n+1) (numpy, or jax under jit)."""
     if isinstance(x_plus, jax.Array):
-        return jnp.linalg.norm(x_plus - g.x0, axis=-1)
+        x0 = jnp.reshape(g.x0, (1,) * (x_plus.ndim - 1) + (4,))  # explicit rank (jax checks)
+        return jnp.linalg.norm(x_plus - x0, axis=-1)
     return np.linalg.norm(np.asarray(x_plus) - np.asarray(g.x0), axis=-1)
 
 
