@@ -168,16 +168,16 @@ def walking_model(g: Gait, u_max: float) -> WalkingModel:
     c = torque_sensitivity(tr, every=1)
     limits = np.abs(sat.alpha_ref) * (sat.u_max - np.abs(sat.tau_ref))
     return WalkingModel(
-        float(g.T),
-        initial_error_map(tr),
-        impact_jacobian(g),
-        sat.t,
-        sat.alpha_ref,
-        sat.tau_ref,
-        c,
-        limits,
-        sat.u_max,
-        sat,
+        T=float(g.T),
+        J=initial_error_map(tr),
+        Xi=impact_jacobian(g),
+        t=sat.t,
+        alpha=sat.alpha_ref,
+        tau=sat.tau_ref,
+        c=c,
+        limits=limits,
+        u_max=sat.u_max,
+        sat=sat,
     )
 
 
@@ -381,39 +381,39 @@ def certify_across_impact(
             else "the in-step certificate with the impact constraint was not certified"
         )
         return AcrossImpact(
-            "infeasible",
-            False,
-            kind,
-            None,
-            float(best[1]),
-            0.0,
-            None,
-            growth,
-            float(best[0]),
-            float(best[0]),
-            float(best[1]),
-            r_max,
-            rates,
-            None,
-            msg,
+            status="infeasible",
+            feasible=False,
+            kind=kind,
+            P=None,
+            rate=float(best[1]),
+            radius=0.0,
+            P_delta=None,
+            impact_growth=growth,
+            step_factor=float(best[0]),
+            best_step_factor=float(best[0]),
+            best_rate=float(best[1]),
+            max_rate=r_max,
+            rates=rates,
+            certificate=None,
+            message=msg,
         )
     growth = impact_growth(cert.P, wm.Xi)
     return AcrossImpact(
-        "certified",
-        True,
-        kind,
-        cert.P,
-        cert.rate,
-        cert.radius,
-        cert.P_delta,
-        growth,
-        growth * float(np.exp(-cert.rate * wm.T)),
-        float(best[0]),
-        float(best[1]),
-        r_max,
-        rates,
-        cert,
-        "",
+        status="certified",
+        feasible=True,
+        kind=kind,
+        P=cert.P,
+        rate=cert.rate,
+        radius=cert.radius,
+        P_delta=cert.P_delta,
+        impact_growth=growth,
+        step_factor=growth * float(np.exp(-cert.rate * wm.T)),
+        best_step_factor=float(best[0]),
+        best_rate=float(best[1]),
+        max_rate=r_max,
+        rates=rates,
+        certificate=cert,
+        message="",
     )
 
 
@@ -482,12 +482,14 @@ def check_step_map(P, M, rows, J, lam: float, radius: float) -> StepMapCheck:
     lam = vd.number("lam", lam, lo=0.0, hi=1.0, open_lo=True, open_hi=True)
     radius = vd.number("radius", radius, nonneg=True)
     if not np.all(np.isfinite(P)):
-        return StepMapCheck(False, -np.inf, np.inf, np.inf, np.inf)
+        return StepMapCheck(
+            certified=False, p_min=-np.inf, lam=np.inf, torque=np.inf, corners=np.inf
+        )
     P = 0.5 * (P + P.T)
     t, Pt = unit_diag(P)
     p_min = float(np.min(np.linalg.eigvalsh(Pt))) if np.all(np.diag(P) > 0) else -np.inf
     if not p_min > 0:
-        return StepMapCheck(False, p_min, np.inf, np.inf, np.inf)
+        return StepMapCheck(certified=False, p_min=p_min, lam=np.inf, torque=np.inf, corners=np.inf)
     lam_a = float(np.sqrt(max(impact_growth(P, M), 0.0)))
     Lp = np.linalg.cholesky(Pt)
     tq = float(np.max(np.linalg.norm(np.linalg.solve(Lp, (np.asarray(rows) * t).T), axis=0)))
@@ -495,7 +497,7 @@ def check_step_map(P, M, rows, J, lam: float, radius: float) -> StepMapCheck:
         np.max(np.einsum("ci,ij,cj->c", CORNERS, J.T @ P @ J, CORNERS))
     )
     ok = lam_a <= lam < 1 and tq <= 1.0 and cor <= 1.0 and radius >= 0
-    return StepMapCheck(bool(ok), p_min, lam_a, tq, cor)
+    return StepMapCheck(certified=bool(ok), p_min=p_min, lam=lam_a, torque=tq, corners=cor)
 
 
 @functools.lru_cache(maxsize=8)
@@ -564,7 +566,17 @@ def certify_step_map(
         msg = f"λ = {lam:g} is not above ρ(M) = {rho:.6g}: no Q ≻ 0 has MQMᵀ ⪯ λ²Q"
         elapsed = time.perf_counter() - t0
         return StepMapCertificate(
-            "infeasible", None, lam, 0.0, M, rho, None, None, sub.shape[0], elapsed, msg
+            status="infeasible",
+            P=None,
+            lam=lam,
+            radius=0.0,
+            M=M,
+            rho=rho,
+            P_delta=None,
+            check=None,
+            n_rows=sub.shape[0],
+            solve_s=elapsed,
+            message=msg,
         )
     sdp = _step_sdp(sub.shape[0])
     try:
@@ -620,21 +632,31 @@ def certify_step_map(
                 f"no Q has M Q Mᵀ ⪯ λ²Q with the torque rows (λ = {lam:g}, ρ(M) = {rho:.4g}) {msg}"
             )
         return StepMapCertificate(
-            st, None, lam, 0.0, M, rho, None, None, sub.shape[0], elapsed, msg
+            status=st,
+            P=None,
+            lam=lam,
+            radius=0.0,
+            M=M,
+            rho=rho,
+            P_delta=None,
+            check=None,
+            n_rows=sub.shape[0],
+            solve_s=elapsed,
+            message=msg,
         )
     P, radius, chk = best
     return StepMapCertificate(
-        "certified",
-        P,
-        lam,
-        float(radius),
-        M,
-        rho,
-        delta_section(P, wm.J),
-        chk,
-        sub.shape[0],
-        elapsed,
-        "",
+        status="certified",
+        P=P,
+        lam=lam,
+        radius=float(radius),
+        M=M,
+        rho=rho,
+        P_delta=delta_section(P, wm.J),
+        check=chk,
+        n_rows=sub.shape[0],
+        solve_s=elapsed,
+        message="",
     )
 
 
@@ -729,18 +751,18 @@ def walk_check(
             key = "slow"
         reasons[key] = reasons.get(key, 0) + 1
     return WalkCheck(
-        int(delta.shape[0]),
-        float(np.mean(success)),
-        int(steps),
-        delta,
-        success,
-        flagged,
-        survived,
-        ratio,
-        saturated,
-        np.max(V, axis=1),
-        contraction,
-        reasons,
+        n=int(delta.shape[0]),
+        success_rate=float(np.mean(success)),
+        steps=int(steps),
+        delta=delta,
+        success=success,
+        flagged=flagged,
+        steps_survived=survived,
+        error_ratio=ratio,
+        saturated=saturated,
+        v_max=np.max(V, axis=1),
+        contraction=contraction,
+        reasons=reasons,
     )
 
 
@@ -908,13 +930,17 @@ def certify_scheduled(
     p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
     prob, Ps, s = sdp.problem, sdp.var["P"], sdp.var["s"]
     status, msg = _solve(prob, solver_opts)
-    bad = (None, 0.0, None, np.nan, np.nan, np.nan, np.nan, N)
+    nan = np.nan
+    bad = dict(P=None, radius=0.0, P_delta=None, step_factor=nan, decay=nan, inclusion=nan)
+    bad.update(impact=nan, segments=N)
     if not status.ok or s.value is None:
         st = "infeasible" if status is Status.INFEASIBLE else "solver_error"
-        return ScheduledCertificate(st, *bad, time.perf_counter() - t0, f"{st} {msg}")
+        dt = time.perf_counter() - t0
+        return ScheduledCertificate(status=st, **bad, solve_s=dt, message=f"{st} {msg}")
     P = np.stack([Di @ (0.5 * (p.value + p.value.T)) @ Di for p in Ps])
     if not np.all(np.isfinite(P)) or not all(np.min(np.linalg.eigvalsh(D @ p @ D)) > 0 for p in P):
-        return ScheduledCertificate("solver_error", *bad, time.perf_counter() - t0, "P not ≻ 0")
+        dt = time.perf_counter() - t0
+        return ScheduledCertificate(status="solver_error", **bad, solve_s=dt, message="P not ≻ 0")
     radius = (1.0 - RADIUS_SHRINK) * box_radius(P[0], wm.J)
     decay, inc, imp, step, cor = check_scheduled(P, Acl, ub, K, M, wm.Xi, wm.J, wm.T, radius, d)
     ok = decay < 0 and inc <= 1 and imp <= 1 and step < 1 and cor <= 1
@@ -924,15 +950,15 @@ def certify_scheduled(
         else f"numpy re-check failed (decay {decay:.3g}, inclusion {inc:.6f}, impact {imp:.6f})"
     )
     return ScheduledCertificate(
-        "certified" if ok else "check_failed",
-        P if ok else None,
-        float(radius) if ok else 0.0,
-        delta_section(P[0], wm.J) if ok else None,
-        step,
-        decay,
-        inc,
-        imp,
-        N,
-        time.perf_counter() - t0,
-        msg,
+        status="certified" if ok else "check_failed",
+        P=P if ok else None,
+        radius=float(radius) if ok else 0.0,
+        P_delta=delta_section(P[0], wm.J) if ok else None,
+        step_factor=step,
+        decay=decay,
+        inclusion=inc,
+        impact=imp,
+        segments=N,
+        solve_s=time.perf_counter() - t0,
+        message=msg,
     )

@@ -148,7 +148,7 @@ def cycle_problem(
     wm = walking_model(g, u_max)
     A = segment_vertices(g, segments, dense)
     W = node_weights(step_index(g), segments)
-    return CycleProblem(wm, int(segments), A, W, float(lam))
+    return CycleProblem(wm=wm, N=int(segments), A=A, W=W, lam=float(lam))
 
 
 def state_metric(g: Gait, P) -> np.ndarray:
@@ -201,13 +201,31 @@ def check_cycle(P, K, prob: CycleProblem, M, radius: float, d=None) -> CycleChec
     K = np.asarray(K, dtype=np.float64)
     N, wm = prob.N, prob.wm
     if P.shape != (N + 1, 4, 4) or not np.all(np.isfinite(P)):
-        return CycleCheck(False, -np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, prob.lam)
+        return CycleCheck(
+            certified=False,
+            p_min=-np.inf,
+            decay=np.inf,
+            torque=np.inf,
+            impact=np.inf,
+            step_factor=np.inf,
+            corners=np.inf,
+            lam=prob.lam,
+        )
     d = 1.0 / np.sqrt(np.abs(np.diag(P[0]))) if d is None else np.asarray(d, dtype=np.float64)
     D, Di = np.diag(d), np.diag(1.0 / d)
     Pt = D @ (0.5 * (P + np.swapaxes(P, -1, -2))) @ D
     p_min = float(np.min(np.linalg.eigvalsh(Pt)))
     if not p_min > 0:
-        return CycleCheck(False, p_min, np.inf, np.inf, np.inf, np.inf, np.inf, prob.lam)
+        return CycleCheck(
+            certified=False,
+            p_min=p_min,
+            decay=np.inf,
+            torque=np.inf,
+            impact=np.inf,
+            step_factor=np.inf,
+            corners=np.inf,
+            lam=prob.lam,
+        )
     Acl = Di @ (prob.A + B_ERR @ K[None]) @ D  # (N, 8, 4, 4)
     dt = wm.T / N
     decay = -np.inf
@@ -229,7 +247,16 @@ def check_cycle(P, K, prob: CycleProblem, M, radius: float, d=None) -> CycleChec
     )
     lam2 = prob.lam**2
     ok = decay < 0 and torque <= 1 and impact <= lam2 and step <= lam2 and corners <= 1
-    return CycleCheck(bool(ok), p_min, decay, torque, impact, step, corners, prob.lam)
+    return CycleCheck(
+        certified=bool(ok),
+        p_min=p_min,
+        decay=decay,
+        torque=torque,
+        impact=impact,
+        step_factor=step,
+        corners=corners,
+        lam=prob.lam,
+    )
 
 
 # --- the two SDPs ------------------------------------------------------------------------------
@@ -441,23 +468,23 @@ def build_cycle(
     if first[0] is None:
         _, status, msg, M = first
         return CycleCertificate(
-            name,
-            _outcome(status),
-            None,
-            K0,
-            None,
-            None,
-            prob.lam,
-            np.nan,
-            0.0,
-            np.nan,
-            poincare.spectrum(M)[0],
-            (),
-            None,
-            prob.N,
-            float(u_max),
-            time.perf_counter() - t0,
-            f"no certificate for the start gain: {msg}",
+            name=name,
+            status=_outcome(status),
+            K=None,
+            K0=K0,
+            P=None,
+            P_state=None,
+            lam=prob.lam,
+            lambda_achieved=np.nan,
+            radius_delta=0.0,
+            rho=np.nan,
+            rho_linear=poincare.spectrum(M)[0],
+            history=(),
+            check=None,
+            segments=prob.N,
+            u_max=float(u_max),
+            seconds=time.perf_counter() - t0,
+            message=f"no certificate for the start gain: {msg}",
         )
     best = [(K0, *first)]
     history = [(0.0, 0.0, 0.0, 0.0, float(first[1]))]
@@ -482,21 +509,21 @@ def build_cycle(
     K, P, radius, chk, M = best[0]
     rho = float(np.max(np.abs(np.linalg.eigvals(poincare.jacobian_autodiff(g, K)))))
     return CycleCertificate(
-        name,
-        "certified",
-        K,
-        K0,
-        P,
-        state_metric(g, P[0]),
-        prob.lam,
-        float(np.sqrt(max(chk.step_factor, 0.0))),
-        float(radius),
-        rho,
-        poincare.spectrum(M)[0],
-        tuple(history),
-        chk,
-        prob.N,
-        float(u_max),
-        time.perf_counter() - t0,
-        "",
+        name=name,
+        status="certified",
+        K=K,
+        K0=K0,
+        P=P,
+        P_state=state_metric(g, P[0]),
+        lam=prob.lam,
+        lambda_achieved=float(np.sqrt(max(chk.step_factor, 0.0))),
+        radius_delta=float(radius),
+        rho=rho,
+        rho_linear=poincare.spectrum(M)[0],
+        history=tuple(history),
+        check=chk,
+        segments=prob.N,
+        u_max=float(u_max),
+        seconds=time.perf_counter() - t0,
+        message="",
     )

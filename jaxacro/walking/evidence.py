@@ -256,19 +256,19 @@ def probabilistic_certificate(
         s = shrink * float(np.min(_levels(P, e[~ok])))
     s, k_in, k_bd = rounds[-1]
     return ProbabilisticCertificate(
-        P,
-        float(s),
-        radius_delta(g, P, s),
-        int(n),
-        int(n_boundary),
-        int(n_steps),
-        k_in,
-        k_bd,
-        epsilon(k_in, int(n), float(beta)),
-        float(beta),
-        tuple(rounds),
-        int(seed),
-        float(u_max),
+        P=P,
+        scale=float(s),
+        radius_delta=radius_delta(g, P, s),
+        n=int(n),
+        n_boundary=int(n_boundary),
+        n_steps=int(n_steps),
+        failures=k_in,
+        boundary_failures=k_bd,
+        epsilon=epsilon(k_in, int(n), float(beta)),
+        beta=float(beta),
+        rounds=tuple(rounds),
+        seed=int(seed),
+        u_max=float(u_max),
     )
 
 
@@ -459,17 +459,17 @@ def falsify(
     found = bool(np.any(~ok))
     i = int(np.flatnonzero(~ok)[0]) if found else 0
     return Falsification(
-        int(n_starts),
-        int(iterations),
-        int(k_steps),
-        tuple(against),
-        found,
-        starts[i] if top.size else x0,
-        float(all_m[top[i]]) if top.size else float("nan"),
-        float(np.max(grad_m)) if grad_m.size else float("nan"),
-        float(np.max(mr)) if mr.size else float("nan"),
-        int(top.size),
-        int(np.sum(~ok)),
-        float(scale),
-        int(n_steps),
+        n_starts=int(n_starts),
+        iterations=int(iterations),
+        k_steps=int(k_steps),
+        against=tuple(against),
+        found_failure=found,
+        worst_start=starts[i] if top.size else x0,
+        worst_margin=float(all_m[top[i]]) if top.size else float("nan"),
+        best_gradient=float(np.max(grad_m)) if grad_m.size else float("nan"),
+        best_random=float(np.max(mr)) if mr.size else float("nan"),
+        n_validated=int(top.size),
+        failures=int(np.sum(~ok)),
+        scale=float(scale),
+        n_steps=int(n_steps),
     )

@@ -250,4 +250,12 @@ def poincare(g: Gait, K, n_steps: int | None = None, eps: float = 1e-6) -> Poinc
     Mf = finite("finite-difference", DT @ jacobian_fd(g, K, eps, n_steps) @ DTi)
     Ml = finite("linearised", jacobian_linear(g, K, n_steps))
     ra, ev = spectrum(Ma)
-    return PoincareResult(Ma, Mf, Ml, ra, spectrum(Mf)[0], spectrum(Ml)[0], ev)
+    return PoincareResult(
+        M_autodiff=Ma,
+        M_fd=Mf,
+        M_linear=Ml,
+        rho_autodiff=ra,
+        rho_fd=spectrum(Mf)[0],
+        rho_linear=spectrum(Ml)[0],
+        eigenvalues=ev,
+    )

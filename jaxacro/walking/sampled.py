@@ -337,7 +337,19 @@ def _walk(g: Gait, K, x0, d: Disturbance, u_max, step_min, cfg: SampledConfig) -
         n_max = jnp.ceil(cfg.t_max * g.T / h - 1e-9).astype(jnp.int32)
     ks = jnp.arange(cfg.delay_max + 1, dtype=jnp.float64)
     tau_pre = jax.vmap(lambda k: gait_torque(g, k * H))(ks) if cfg.delay_max else ks
-    c = _Ctx(g, d, ctrl, loop, _consts(th_p), f64(step_min), H, n_sub, h, n_max, tau_pre)
+    c = _Ctx(
+        g=g,
+        d=d,
+        ctrl=ctrl,
+        loop=loop,
+        cp=_consts(th_p),
+        step_min=f64(step_min),
+        H=H,
+        n_sub=n_sub,
+        h=h,
+        n_max=n_max,
+        tau_pre=tau_pre,
+    )
     buf0 = jnp.full(cfg.delay_max + 1, jnp.nan) if cfg.delay_max else jnp.zeros(0)
     ctl0 = (g.tau[0], buf0, (x0[2], x0[3]), jnp.int32(0))
 
