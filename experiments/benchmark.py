@@ -290,7 +290,7 @@ def _rk4_scan(field, x0s, n_steps, T, inputs):
 
 def _stripped_kernels(P, ref, K):
     """Named jitted functions x0s → x(T): subsets of the closed-loop work (see breakdown)."""
-    cc = ro._consts(model.theta(P))
+    cc = ro.consts(model.theta(P))
 
     def trig_only(x, xr):  # the four sin/cos of a stage and nothing else
         s1, c1 = sincos(x[0])

@@ -5,9 +5,11 @@ analysis and design for Acrobot walking", Int. J. Control 83(8), 2010.
 
 Modules, one idea each (the method: docs/method.md, docs/walking.md, docs/saturation.md):
 ``model`` (the Acrobot), ``coords`` (ξ = T(x), α, β), ``reference`` (the pseudo-passive step),
-``errordyn`` (μ(t), A(μ)), ``polytopes`` and ``lmi`` (LMI designs and certificates), ``designs``
-(the design registry), ``activeset`` (vertex LMIs by working set), ``satcert`` (certificates under
-the torque limit), ``integrators`` and ``rollout`` (the batched closed loop), ``montecarlo``
+``errordyn`` (μ(t), A(μ)), ``polytopes`` and ``lmi`` (LMI designs and certificates),
+``projection`` (the map back onto the certified set), ``designs`` (the design registry),
+``activeset`` (vertex LMIs by working set), ``satcert`` (certificates under the torque limit),
+``grids`` (node times, equidistribution), ``integrators`` and ``rollout`` (the batched closed
+loop), ``montecarlo``
 (robustness sweeps), ``distributed`` (sweeps over processes), ``refine`` (certified gradient
 refinement), ``walker``, ``impact``, ``gait``, ``poincare`` and ``walking`` (the two-leg walker,
 its heel-strike, the periodic gait, its return map and the multi-step rollout), ``errors`` (the
@@ -36,6 +38,7 @@ from . import model as model  # noqa: E402
 from . import montecarlo as montecarlo  # noqa: E402
 from . import poincare as poincare  # noqa: E402
 from . import polytopes as polytopes  # noqa: E402
+from . import projection as projection  # noqa: E402
 from . import reference as reference  # noqa: E402
 from . import refine as refine  # noqa: E402
 from . import rollout as rollout  # noqa: E402
@@ -79,6 +82,7 @@ __all__ = [
     "montecarlo",
     "poincare",
     "polytopes",
+    "projection",
     "pseudo_passive_step",
     "reference",
     "refine",

@@ -25,18 +25,22 @@ The sub-problems are handed to CLARABEL directly (``conic_solve``: each LMI an a
 F0 + Σ_k x_k F_k ⪰ 0 assembled in numpy, with CLARABEL's default tolerances of the LMI layer,
 ``lmi.CLARABEL_OPTS``): a new working set costs no modelling (cvxpy's canonicalisation of a
 design grows with the vertices and costs more than the solve itself). The full designs of
-``jaxacro.lmi`` are the references; ``h2(..., seed=all)`` and ``ActiveSetProjector(...,
-every_vertex=True)`` solve the full problems through this same path (for a fair comparison).
+``jaxacro.lmi`` are the references; ``h2(..., seed=all)`` and
+``projection.ActiveSetProjector(..., every_vertex=True)`` solve the full problems through this
+same path (for a fair comparison).
 
 Public API:
-  ``vertex_residuals``   r_i for all vertices (numpy)
+  ``vertex_residuals``   r_i for all vertices (numpy); ``matrix_residuals`` the same for the
+                         vertex matrices A(μ_i); ``vertex_array``, ``working_set`` checked inputs
   ``conic_solve``        minimise ½xᵀPx + cᵀx s.t. affine LMIs (and second-order cones), CLARABEL
   ``ConicSolution``      its answer
   ``ActiveSetResult``    the design, its working set and the rounds
   ``by_active_set``      the loop around a one-pass design
   ``h2``                 ``lmi.h2`` by working set
   ``quadratic_min_norm`` ``lmi.quadratic_stabilisation(objective="min_norm")`` by working set
-  ``ActiveSetProjector`` ``lmi.Projector`` by working set (one per target, warm started)
+  ``ActiveSetProjector`` ``projection.Projector`` by working set (one per target, warm
+                         started); it lives in ``jaxacro.projection`` with the projector (the
+                         map back onto the certified set) and is re-exported here
 
 Not for ``objective="feasibility"``: a pure feasibility design has no unique answer, so the
 relaxation's point differs from the full problem's (it is still certified by the check).
@@ -44,7 +48,6 @@ relaxation's point differs from the full problem's (it is still certified by the
 
 from __future__ import annotations
 
-import inspect
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -66,9 +69,11 @@ __all__ = [
     "ActiveSetResult",
     "by_active_set",
     "seed_vertices",
+    "vertex_array",
+    "working_set",
+    "matrix_residuals",
     "h2",
     "quadratic_min_norm",
-    "ActiveSetProjector",
 ]
 
 # Violation threshold on the scaled residual λmax(T⁻¹ L_i T⁻¹): CLARABEL's tolerances are 1e-9
@@ -76,14 +81,16 @@ __all__ = [
 DEFAULT_TOL = 1e-8
 
 
-def _vertices(vertices) -> np.ndarray:
+def vertex_array(vertices) -> np.ndarray:
+    """The μ-vertices checked: a finite float64 array (m, 3) of (μ1, μ2, μ3), else InputError."""
     return np.asarray(
         V.batch("vertices", vertices, 3, what="a finite (m, 3) array of (μ1, μ2, μ3)")
     )
 
 
-def _seed(seed, m: int) -> np.ndarray:
-    """Working-set indices: non-empty integers in [0, m)."""
+def working_set(seed, m: int) -> np.ndarray:
+    """A working set checked: the sorted unique indices of ``seed``, non-empty integers in
+    [0, m) (InputError otherwise)."""
     what = f"non-empty integer indices into the {m} vertices"
     a = V.array("seed", seed, what=what)
     if a.ndim != 1 or a.size == 0 or not np.all(a == np.round(a)) or a.min() < 0 or a.max() >= m:
@@ -91,8 +98,10 @@ def _seed(seed, m: int) -> np.ndarray:
     return np.unique(a.astype(int))
 
 
-def _residuals(Q, Y, A, rhs, decay) -> np.ndarray:
-    """``vertex_residuals`` for the vertex matrices A (m, 4, 4)."""
+def matrix_residuals(Q, Y, A, rhs, decay) -> np.ndarray:
+    """``vertex_residuals`` for the vertex matrices A (m, 4, 4) = A(μ_i) (``errordyn``), rhs and
+    decay already checked (floats or None): the numpy check shared by the working-set designs
+    and ``projection.ActiveSetProjector``."""
     Q = np.asarray(V.matrix("Q", Q, 4, symmetric_pd=True))
     Y = np.asarray(V.vector("Y", Y, 4))
     basis = lmi.Basis.of(Q, Y)
@@ -121,13 +130,13 @@ def vertex_residuals(Q, Y, vertices, rhs: float | None = 1.0, decay: float | Non
     """
     rhs = V.number("rhs", rhs, none=True)
     decay = V.number("decay", decay, none=True)
-    return _residuals(Q, Y, error_matrices(_vertices(vertices)), rhs, decay)
+    return matrix_residuals(Q, Y, error_matrices(vertex_array(vertices)), rhs, decay)
 
 
 def seed_vertices(vertices, n: int = 16) -> np.ndarray:
     """The starting working set: every ⌈m/n⌉-th vertex (the hull's vertices follow μ(t) in
     time order, so this samples the whole step) and those extreme in one of μ1, μ2, μ3."""
-    v = _vertices(vertices)
+    v = vertex_array(vertices)
     n = V.count("n", n)
     every = np.arange(0, v.shape[0], max(1, -(-v.shape[0] // n)))
     return np.unique(np.concatenate([every, np.argmin(v, axis=0), np.argmax(v, axis=0)]))
@@ -336,10 +345,10 @@ def by_active_set(
       on all vertices.
     """
     t0 = time.perf_counter()
-    v = _vertices(vertices)
+    v = vertex_array(vertices)
     add, max_rounds = V.count("add", add), V.count("max_rounds", max_rounds)
     tol, ktol = V.number("tol", tol, nonneg=True), V.number("ktol", ktol, positive=True)
-    W = seed_vertices(v) if seed is None else _seed(seed, v.shape[0])
+    W = seed_vertices(v) if seed is None else working_set(seed, v.shape[0])
     A = error_matrices(v)
     basis, s, prev_K, prev_W = lmi.Basis.of(*ref(A)), None, None, None
     setup = 0.0
@@ -355,7 +364,7 @@ def by_active_set(
             res = lmi.LMIResult(name, st, None, None, None, None, nv, setup, wall, rounds, 0, msg)
             return ActiveSetResult(res, W, rounds, tuple(history), float("nan"), wall)
         Q, Y, K = _unpack(sol.x, basis)
-        r = _residuals(Q, Y, A, rhs, None)
+        r = matrix_residuals(Q, Y, A, rhs, None)
         viol = np.flatnonzero(r > tol)
         viol = viol[~np.isin(viol, W)]
         history.append((int(W.size), int(viol.size)))
@@ -382,15 +391,15 @@ def h2(vertices, wx=None, wu: float = 1.0, solver_opts: dict | None = None, **kw
     Keyword arguments go to ``by_active_set`` (``seed=np.arange(m)``: the full problem on the
     same path). Returns ``ActiveSetResult``.
     """
-    wx, wu = lmi._h2_weights(wx, wu)
+    wx, wu = lmi.h2_weights(wx, wu)
 
     def step(A, basis, s):
         return _h2_pass(A, basis, s, wx, wu, solver_opts)
 
     def ref(A):
-        return lmi._initial_scaling(A, wx, wu)
+        return lmi.initial_scaling(A, wx, wu)
 
-    objective = lmi._h2_objective(wx, wu)
+    objective = lmi.h2_objective(wx, wu)
     return by_active_set(step, vertices, 1.0, objective, "h2", ref, **kw)
 
 
@@ -406,186 +415,18 @@ def quadratic_min_norm(
         return _min_norm_pass(A, basis, s, scale, margin, solver_opts)
 
     def ref(A):
-        return lmi._initial_scaling(A, None, 1.0)
+        return lmi.initial_scaling(A, None, 1.0)
 
     name = "quadratic-min_norm"
-    return by_active_set(step, vertices, margin, lmi._ynorm, name, ref, **kw)
+    return by_active_set(step, vertices, margin, lmi.y_norm, name, ref, **kw)
 
 
-class ActiveSetProjector:
-    """``lmi.Projector`` on a working set of vertices per target, grown until every vertex LMI
-    holds.
+def __getattr__(name: str):
+    """``ActiveSetProjector`` lives in :mod:`jaxacro.projection`; re-exported here (imported on
+    first use: the projection module builds on this one, so a module-level import would be a
+    cycle)."""
+    if name == "ActiveSetProjector":
+        from . import projection
 
-    Same interface as ``lmi.Projector`` (``project``, ``certify``, ``lmi_slack``, ``margin``,
-    ``build_s``, ``n_solves``), so it can stand in for it (e.g. in ``jaxacro.refine.refine``).
-    The problem is the projector's (same start (Q0, Y0), hence the same basis and metric),
-    in the coordinates x (13,) of its polish (``lmi._projection_blocks``: the trace of Q̃ fixed,
-    one 4×4 LMI block per vertex and Q̃ ⪰ q_min·I) and handed to CLARABEL directly
-    (``conic_solve``), with the blocks of the working set only. Each target starts from its own
-    working set: the ``n_seed`` vertices with the largest residual at (K_t, Q) for the last
-    answer's Q (the LMIs the target comes closest to breaking), the last answer's nearly
-    active vertices (r_i > −``near``) and those of the last answer that moved its target (on
-    the boundary of the feasible set, where the next moved target usually lands). Violated
-    vertices join it (the ``add`` worst per round) until the answer satisfies every vertex LMI
-    (numpy check, ``vertex_residuals``): then it is an optimum of the full projection (the same
-    one: the polished answers of the full and the working-set problems agree to ~1e-8 in K).
-
-    Args:
-      vertices, Q0, Y0: as ``lmi.Projector``; keywords margin, q_min, samples, solver_opts as
-        there; ``polish`` (default True): once W holds for CLARABEL's answer, it is refined to
-        the exact optimum on W (``lmi._polish_projection``, docs/method.md §9) and checked again,
-        so that the polished full projector's answer is reproduced far below CLARABEL's
-        accuracy in K. Targets moved by less than ``lmi.POLISH_BELOW`` are not polished.
-      seed: the first target's extra indices (default none); n_seed, near: see above.
-      add, tol: as ``by_active_set``.
-      every_vertex: solve on all vertices every time (the full projection on this same path,
-        the fair reference for the working set).
-    """
-
-    def __init__(
-        self,
-        vertices,
-        Q0,
-        Y0,
-        *,
-        margin: float | None = None,
-        q_min: float | None = None,
-        samples=None,
-        solver_opts: dict | None = None,
-        polish: bool = True,
-        seed=None,
-        n_seed: int = 12,
-        near: float = 1e-3,
-        add: int = 8,
-        tol: float = DEFAULT_TOL,
-        every_vertex: bool = False,
-    ):
-        t0 = time.perf_counter()
-        defaults = inspect.signature(lmi.Projector).parameters
-        margin = defaults["margin"].default if margin is None else margin
-        q_min = defaults["q_min"].default if q_min is None else q_min
-        self.margin = V.number("margin", margin, positive=True)
-        self.q_min = V.number("q_min", q_min, positive=True)
-        self.vertices = _vertices(vertices)
-        self.Q0 = np.asarray(V.matrix("Q0", Q0, 4))
-        self.Y0 = np.asarray(V.vector("Y0", Y0, 4))
-        self.samples, self._opts, self.polish = samples, solver_opts, V.flag("polish", polish)
-        self.n_seed, self.add = V.count("n_seed", n_seed), V.count("add", add)
-        self.near, self.tol = V.number("near", near, nonneg=True), V.number("tol", tol, nonneg=True)
-        self.every_vertex = V.flag("every_vertex", every_vertex)
-        self.basis = lmi.Basis.of(self.Q0, self.Y0)
-        d, r = self.basis
-        self.K0 = np.linalg.solve(self.Q0, self.Y0)
-        self._A = error_matrices(self.vertices)
-        self._F0, self._Fk = lmi._projection_blocks(
-            self.basis.similar(self._A), r * B_ERR[:, 0] / d, self.margin, self.q_min
-        )
-        Qt0, _ = self.basis.to_scaled(self.Q0, self.Y0)
-        N = np.linalg.inv(Qt0) @ np.diag(1.0 / (d * np.abs(self.K0))) * r
-        self._N, self._G, self._x0 = N, N @ N.T, lmi._coords(Qt0, self.Y0 / d / r)
-        m = self.vertices.shape[0]
-        if seed is None:
-            self.active = np.arange(m) if self.every_vertex else np.zeros(0, dtype=int)
-        else:
-            self.active = _seed(seed, m)
-        self._r_last = np.zeros(m)  # the seed counts as nearly active for the first target
-        self._Q_last = self.Q0
-        self._boundary = np.zeros(0, dtype=int)  # nearly active at the last moved answer
-        self.history: list = []
-        self.n_solves = 0
-        self.build_s = time.perf_counter() - t0
-
-    @property
-    def n_subprojectors(self) -> int:
-        """Compiled sub-problems: none (the blocks of each working set are assembled in numpy)."""
-        return 0
-
-    def residuals(self, K, Q) -> np.ndarray:
-        """``vertex_residuals`` of the projector's LMI at (Q, KQ), every vertex."""
-        K = np.asarray(V.vector("K", K, 4))
-        Q = np.asarray(V.matrix("Q", Q, 4))
-        return _residuals(Q, K @ Q, self._A, None, self.margin)
-
-    def objective(self, K_t, K, Q) -> float:
-        """The projection's objective ‖(Y − K_t Q) N‖²_F at (K, Q), Y = KQ, in the metric N of
-        ``lmi.Projector`` (N = Q̃₀⁻¹ diag(1/(d|K₀|)) r in its scaled basis): the quantity both
-        the full and the working-set projections minimise."""
-        b = self.basis
-        Qt, Yh = b.to_scaled(np.asarray(Q), np.asarray(K, dtype=np.float64).reshape(4) @ Q)
-        kt = np.asarray(K_t, dtype=np.float64).reshape(4) * b.d / b.r
-        e = Yh - kt @ Qt
-        return float(e @ self._G @ e)
-
-    def lmi_slack(self, K, Q) -> float:
-        """As ``lmi.Projector.lmi_slack`` over every vertex: ≥ 0 iff all vertex LMIs hold."""
-        return float(-np.max(self.residuals(K, Q)))
-
-    def certify(self, K, Q) -> lmi.Certificate:
-        """``lmi.certify`` of K with P = Q⁻¹ on every vertex and the samples."""
-        return lmi.certify(K, self.vertices, self.samples, Q=Q)
-
-    def _answer(self, K_t, x, status, solve_s: float = 0.0) -> lmi.Projection:
-        Q, Y = self.basis.from_scaled(np.eye(4) + np.tensordot(x[:9], lmi._S9, 1), x[9:])
-        K = np.linalg.solve(Q, Y)
-        dist = float(np.linalg.norm((K - K_t) / self.K0))
-        return lmi.Projection(K, Q, True, solve_s, dist, status, {})
-
-    def _seed(self, K_t) -> np.ndarray:
-        """The target's first working set (class docstring)."""
-        if self.every_vertex:
-            return np.arange(self.vertices.shape[0])
-        r = self.residuals(K_t, self._Q_last)
-        near = self.active[self._r_last[self.active] > -self.near]
-        seed = np.union1d(np.argsort(r)[::-1][: self.n_seed], near)
-        return np.union1d(seed, self._boundary).astype(int)
-
-    def project(self, K_t, Q=None, force_sdp: bool = False) -> lmi.Projection:
-        """``lmi.Projector.project`` for all vertices, solved on the working set; solve_s is
-        the wall time of the rounds (assembly, CLARABEL, checks, polish)."""
-        K_t = np.asarray(V.vector("K_t", K_t, 4))
-        if not np.all(np.isfinite(K_t)):
-            raise InputError("the target gain K_t must be finite")
-        if Q is not None and not force_sdp and self.lmi_slack(K_t, Q) > 0:
-            return lmi.Projection(
-                K_t, np.asarray(Q, dtype=np.float64), False, 0.0, 0.0, Status.OPTIMAL
-            )
-        t0 = time.perf_counter()
-        d, r = self.basis
-        J, e0 = lmi._projection_objective(K_t * d / r)
-        # f = uᵀu with u = Nᵀ(e0 + Jx) as 4 more variables (not expanded: its constant term
-        # dwarfs the optimum, and the solver's relative gap would be that of the constant)
-        P = np.diag(np.r_[np.zeros(13), 2.0 * np.ones(4)])
-        c, eq = np.zeros(17), (np.c_[-self._N.T @ J, np.eye(4)], self._N.T @ e0)
-        W = self._seed(K_t)
-        sizes = []
-        while True:
-            blocks = np.append(W, self._F0.shape[0] - 1)  # and the block Q̃ ⪰ q_min I
-            F0, Fk = self._F0[blocks], self._Fk[blocks]
-            sol = conic_solve(c, [(F0, Fk)], P=P, eq=eq, solver_opts=self._opts)
-            self.n_solves += 1
-            sizes.append(int(W.size))
-            if not sol.status.ok:
-                sol.status.raise_for("projection SDP", f"(CLARABEL: {sol.detail})")
-            res = self._answer(K_t, sol.x[:13], sol.status)
-            viol, rr = self._violated(res, W)
-            if viol.size == 0 and self.polish and res.distance > lmi.POLISH_BELOW:
-                x = lmi._polish_projection(F0, Fk, J, e0, self._G, sol.x[:13], self._x0)
-                if x is not None:
-                    res = self._answer(K_t, x, sol.status)
-                    viol, rr = self._violated(res, W)
-            if viol.size == 0:
-                break
-            W = np.union1d(W, viol[: self.add])
-        self.active, self._r_last, self._Q_last = W, rr, res.Q
-        if res.distance > lmi.POLISH_BELOW:
-            self._boundary = W[rr[W] > -self.near]
-        self.history.append(tuple(sizes))
-        return res._replace(solve_s=time.perf_counter() - t0)
-
-    def _violated(self, res: lmi.Projection, W) -> tuple[np.ndarray, np.ndarray]:
-        """The vertices outside W whose LMI the answer violates, the most violated first, and
-        the residuals of all vertices."""
-        r = self.residuals(res.K, res.Q)
-        viol = np.flatnonzero(r > self.tol)
-        viol = viol[~np.isin(viol, W)]
-        return viol[np.argsort(r[viol])[::-1]], r
+        return projection.ActiveSetProjector
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -61,7 +61,7 @@ from . import poincare
 from .errordyn import B_ERR, error_matrices
 from .errors import InputError, Status
 from .gait import Gait, mu_samples, step_index
-from .lmi import _solve, whitened_max_eig
+from .lmi import solve, whitened_max_eig
 from .satcert import (
     STEP_LAMBDA,
     WalkingModel,
@@ -314,7 +314,7 @@ def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None, margin: f
     v = Di @ (wm.J @ _CORNERS.T)
     par["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
     par["eps"].value = margin * _eps(At)
-    status, msg = _solve(sdp, solver_opts)
+    status, msg = solve(sdp, solver_opts)
     if not status.ok or s.value is None or any(p.value is None for p in Ps):
         return status, None, msg
     Pt = np.stack([0.5 * (p.value + p.value.T) for p in Ps])

@@ -66,17 +66,15 @@ from . import impact
 from .errors import InputError
 from .fastmath import kernel_jit, sincos
 from .gait import Gait, w_ref
-from .integrators import DOP853, _combine, erk_step, linear_crossing
+from .grids import check_density as _check_density
+from .grids import equidistribute
+from .integrators import DOP853, erk_step, linear_crossing
+from .integrators import combine as _combine
 from .model import theta
-from .rollout import (
-    Drive,
-    _check_density,
-    _keep_stage_states,
-    _min_abs_s,
-    _mode,
-    closed_loop,
-    equidistribute,
-)
+from .rollout import Drive, closed_loop
+from .rollout import keep_stage_states as _keep_stage_states
+from .rollout import min_abs_s as _min_abs_s
+from .rollout import saturation_mode as _mode
 from .walker import Walker
 from .walking import Flags, StepNodes, WalkResult
 

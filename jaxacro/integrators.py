@@ -307,8 +307,10 @@ TSIT5 = Tableau(
 TABLEAUX = {t.name: t for t in (RK4, DOPRI5, TSIT5, DOP853)}
 
 
-def _combine(x, dt, coeffs, ks):
-    """x + dt Σ_j coeffs_j k_j over the nonzero coefficients (pytrees)."""
+def combine(x, dt, coeffs, ks):
+    """A Runge–Kutta stage or update x + dt Σ_j coeffs_j k_j over the nonzero coefficients
+    (pytrees x and k_j alike; zero coefficients cost nothing): ``erk_step``'s and the hybrid
+    rollout's dense output."""
     terms = [(c, k) for c, k in zip(coeffs, ks) if c != 0.0]
 
     def one(xi, *kv):
@@ -334,10 +336,10 @@ def erk_step(tab: Tableau, field: Callable, x, ev1, dt, r_inner, r_end):
     at = dict(zip(tab.inner_nodes, r_inner))
     ks, evs = [ev1.dx], []
     for row, c in zip(tab.a, tab.c[1:]):
-        ev = field(_combine(x, dt, row, ks), r_end if c == 1.0 else at[c])
+        ev = field(combine(x, dt, row, ks), r_end if c == 1.0 else at[c])
         ks.append(ev.dx)
         evs.append(ev)
-    x_new = _combine(x, dt, tab.b, ks)
+    x_new = combine(x, dt, tab.b, ks)
     return x_new, tuple(evs) + (field(x_new, r_end),)
 
 

@@ -1,4 +1,4 @@
-"""LMI designs for the polytopic error dynamics, their independent certificate, and the projector.
+"""LMI designs for the polytopic error dynamics and their independent certificate.
 
 docs/method.md §6 (paper (48)–(54), §4.3). For the vertices A_i = A(μ_i) of a polytope in μ-space
 and B = (0, 0, 0, 1)ᵀ, with Q = P⁻¹ and Y = K Q (so u = K e):
@@ -11,8 +11,10 @@ and B = (0, 0, 0, 1)ᵀ, with Q = P⁻¹ and Y = K Q (so u = K e):
   A_iQ + BY + (A_iQ + BY)ᵀ + I ⪯ 0, with [C | D] = [[W_x^½, 0], [0, W_u^½]]. Since
   trace Z ≥ trace(W_x Q) + W_u Y Q⁻¹ Yᵀ with equality at the optimum, we solve the equivalent
   minimise trace(W_x Q) + W_u z s.t. [[z, Y], [Yᵀ, Q]] ⪰ 0 (a 5×5 instead of a 9×9 block);
-- :class:`Projector`: the nearest certified gain to a target gain (the map back of the gradient
-  refinement, docs/method.md §9).
+- the projector, the nearest certified gain to a target gain (the map back of the gradient
+  refinement, docs/method.md §9), is :mod:`jaxacro.projection`; ``lmi.Projector`` and
+  ``lmi.Projection`` remain as re-exported names (imported on first use: the projection builds
+  on this module).
 
 Every SDP here is posed in one diagonally scaled basis (:class:`Basis`): Q = T Q̃ T, Y = r Ŷ T,
 T = diag(d), with d = sqrt(diag Q) and r = max|Y/d| of a reference solution; the LMIs transform
@@ -24,8 +26,8 @@ solution gives the next basis, and two or three passes converge.
 Failure policy: a design never returns a gain it cannot stand behind. If the problem is
 infeasible or the solver fails, :class:`LMIResult` has ``status`` :class:`Status.INFEASIBLE` /
 :class:`Status.SOLVER_ERROR`, ``K = None`` and a ``message`` that says what to try;
-``result.require()`` raises :class:`LMIInfeasibleError` / :class:`LMISolverError`. The projector,
-whose callers loop, raises.
+``result.require()`` raises :class:`LMIInfeasibleError` / :class:`LMISolverError`. The projector
+(:mod:`jaxacro.projection`), whose callers loop, raises.
 
 The certificate (:func:`certify`) does not trust the solver: it recomputes the closed-loop
 Lyapunov inequalities from K and Q (or any P) with numpy at every vertex and every sample of μ(t).
@@ -36,7 +38,6 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
-from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import cvxpy as cp
@@ -58,14 +59,19 @@ __all__ = [
     "vertex_lmis",
     "whitened_max_eig",
     "Certificate",
-    "Projection",
-    "Projector",
     "quadratic_stabilisation",
     "h2",
     "polish_h2",
     "certify",
     "lyapunov_for_gain",
     "lqr",
+    "solve",
+    "vertex_matrices",
+    "real_array",
+    "h2_weights",
+    "h2_objective",
+    "initial_scaling",
+    "y_norm",
 ]
 
 # Explicit CLARABEL tolerances (its defaults are 1e-8); tighter makes the flat H2 problems
@@ -218,9 +224,13 @@ def whitened_max_eig(M, S) -> np.ndarray:
     return np.linalg.eigvalsh(0.5 * (G + np.swapaxes(G, -1, -2)))[..., -1]
 
 
-def _solve(problem: cp.Problem, solver_opts: dict | None) -> tuple[Status, str]:
-    """Solve with CLARABEL; (status, detail). cvxpy's "may be inaccurate" warning is silenced:
-    the status says so and the certificate decides."""
+def solve(problem: cp.Problem, solver_opts: dict | None) -> tuple[Status, str]:
+    """Solve a cvxpy problem with CLARABEL: (its :class:`Status`, a detail for messages).
+
+    ``solver_opts``: CLARABEL settings (None: :data:`CLARABEL_OPTS`). cvxpy's "may be
+    inaccurate" warning is silenced: the status says so and the certificate decides. The one
+    solve of every cvxpy SDP of the package (designs, projector, torque-limit and cycle
+    certificates)."""
     opts = CLARABEL_OPTS if solver_opts is None else solver_opts
     try:
         with warnings.catch_warnings():
@@ -231,7 +241,8 @@ def _solve(problem: cp.Problem, solver_opts: dict | None) -> tuple[Status, str]:
     return _CVXPY_STATUS.get(problem.status, Status.SOLVER_ERROR), f"(CLARABEL: {problem.status})"
 
 
-def _vertex_matrices(vertices) -> np.ndarray:
+def vertex_matrices(vertices) -> np.ndarray:
+    """A(μ_i) (m, 4, 4) of μ-vertices (m, 3) (or one vertex (3,)), checked (InputError)."""
     what = "a finite real array of shape (m, 3) of (μ1, μ2, μ3) (or one vertex (3,))"
     v = V.array("vertices", vertices, what=what)
     if v.ndim == 1:
@@ -248,7 +259,7 @@ def lqr(A, wx=None, wu=1.0):
     K = −W_u⁻¹ BᵀP with AᵀP + PA − P B W_u⁻¹ Bᵀ P + W_x = 0.
     """
     A = V.matrix("A", A, 4)
-    wx, wu = _h2_weights(wx, wu)
+    wx, wu = h2_weights(wx, wu)
     r = np.atleast_2d(wu)
     try:
         P = sla.solve_continuous_are(A, B_ERR, wx, r)
@@ -260,8 +271,9 @@ def lqr(A, wx=None, wu=1.0):
     return K[0], P
 
 
-def _initial_scaling(A_all, wx, wu):
-    """(Q, Y) of the LQR design at the mean vertex (the first scaled basis)."""
+def initial_scaling(A_all, wx, wu):
+    """(Q, Y) of the LQR design at the mean vertex of A_all (m, 4, 4): the first scaled basis
+    of the iterated designs (Q = I, Y = 1 if the LQR or its Lyapunov equation fails)."""
     try:
         K0, _ = lqr(A_all.mean(axis=0), wx, wu)
         Acl = A_all.mean(axis=0) + B_ERR @ K0[None]
@@ -289,7 +301,7 @@ def _design(
     ktol = V.number("ktol", ktol, positive=True)
     if solver_opts is not None and not isinstance(solver_opts, dict):
         V.instance("solver_opts", solver_opts, dict, "a dict of CLARABEL settings or None")
-    A_all = _vertex_matrices(vertices)
+    A_all = vertex_matrices(vertices)
     basis = Basis.of(*q_y_ref(A_all))
     s = None
     setup = 0.0
@@ -299,7 +311,7 @@ def _design(
         ts = time.perf_counter()
         prob, Qt, Yh, obj_of = build(A_all, basis, s)
         setup += time.perf_counter() - ts
-        status, msg = _solve(prob, solver_opts)
+        status, msg = solve(prob, solver_opts)
         iters = getattr(prob.solver_stats, "num_iters", 0) or 0
         if status is Status.INFEASIBLE:
             break  # infeasible at once (best is None), or a rescaled pass failed: keep best
@@ -366,7 +378,7 @@ def h2(
     Returns:
       :class:`LMIResult` (objective = trace(W_x Q) + W_u Y Q⁻¹ Yᵀ, the squared H2 norm bound).
     """
-    wx, wu = _h2_weights(wx, wu)
+    wx, wu = h2_weights(wx, wu)
 
     def build(A_all, basis, s):
         d, r = basis
@@ -378,16 +390,17 @@ def h2(
         cons = [cp.bmat([[z, Yh], [Yh.T, Qt]]) >> 0]
         cons += vertex_lmis(A_all, basis, Qt, Yh, rhs=np.eye(4))
         obj = (cp.trace((Tm @ wx @ Tm) @ Qt) + wu * r**2 * z[0, 0]) / scale
-        return cp.Problem(cp.Minimize(obj), cons), Qt, Yh, _h2_objective(wx, wu)
+        return cp.Problem(cp.Minimize(obj), cons), Qt, Yh, h2_objective(wx, wu)
 
     def ref(A_all):
-        return _initial_scaling(A_all, wx, wu)
+        return initial_scaling(A_all, wx, wu)
 
     return _design("h2", vertices, build, ref, max_passes, ktol, solver_opts)
 
 
-def _h2_weights(wx, wu) -> tuple[np.ndarray, float]:
-    """The H2 weights checked: W_x (default I4) symmetric positive semidefinite 4×4, W_u > 0."""
+def h2_weights(wx, wu) -> tuple[np.ndarray, float]:
+    """The H2 weights checked (InputError): W_x (default I4) symmetric positive semidefinite
+    4×4, W_u > 0."""
     what = "a symmetric positive semidefinite 4×4 matrix or None (I4)"
     wx = np.eye(4) if wx is None else np.asarray(V.matrix("wx", wx, 4, what=what))
     if not np.allclose(wx, wx.T) or np.min(np.linalg.eigvalsh(wx)) < 0:
@@ -395,7 +408,9 @@ def _h2_weights(wx, wu) -> tuple[np.ndarray, float]:
     return wx, V.number("wu", wu, positive=True)
 
 
-def _h2_objective(wx, wu):
+def h2_objective(wx, wu):
+    """(Q, Y) → trace(W_x Q) + W_u Y Q⁻¹ Yᵀ, the squared H2 norm of the design (§4.3)."""
+
     def f(Q, Y):
         return float(np.trace(wx @ Q) + wu * Y @ np.linalg.solve(Q, Y))
 
@@ -438,10 +453,10 @@ def quadratic_stabilisation(
             obj = cp.Minimize(r * cp.norm(Yh @ np.diag(d), 2) / sc)
         else:
             obj = cp.Minimize(0)
-        return cp.Problem(obj, cons), Qt, Yh, _ynorm
+        return cp.Problem(obj, cons), Qt, Yh, y_norm
 
     def ref(A_all):
-        Q0, Y0 = _initial_scaling(A_all, None, 1.0)
+        Q0, Y0 = initial_scaling(A_all, None, 1.0)
         return Q0, Y0
 
     # feasibility: the first successful scaled pass is the answer (rescaling would move it)
@@ -451,7 +466,8 @@ def quadratic_stabilisation(
     )
 
 
-def _ynorm(Q, Y):
+def y_norm(Q, Y):
+    """(Q, Y) → ‖Y‖₂, the objective of ``quadratic_stabilisation(objective="min_norm")``."""
     return float(np.linalg.norm(Y))
 
 
@@ -481,7 +497,9 @@ class Certificate(NamedTuple):
     n_checked: int
 
 
-def _real_array(name: str, v, shape: tuple) -> np.ndarray:
+def real_array(name: str, v, shape: tuple) -> np.ndarray:
+    """``v`` checked as a finite float64 array of ``shape`` (InputError naming ``name``); a row
+    gain (1, 4) is accepted for (4,) (u = K e)."""
     if shape == (4,) and np.shape(v) == (1, 4) and not isinstance(v, str):
         v = np.asarray(v)[0]  # a row gain u = K e
     return np.asarray(V.array(name, v, shape))
@@ -491,11 +509,11 @@ def _certify_inputs(K, Q, P):
     """K (4,) (or (1, 4)) and exactly one of Q, P (4, 4): finite, symmetric, positive diagonal."""
     if K is None:
         raise InputError("K is None (the design found no gain)")
-    K = _real_array("K", K, (4,))
+    K = real_array("K", K, (4,))
     if (Q is None) == (P is None):
         raise InputError("give exactly one of Q or P")
     name = "Q" if Q is not None else "P"
-    M = _real_array(name, Q if Q is not None else P, (4, 4))
+    M = real_array(name, Q if Q is not None else P, (4, 4))
     if np.max(np.abs(M - M.T)) > 1e-8 * np.max(np.abs(M)):
         raise InputError(f"{name} must be symmetric")
     if not np.all(np.diag(M) > 0):
@@ -526,9 +544,9 @@ def certify(K, vertices, samples=None, Q=None, P=None, rtol: float = 1e-10) -> C
     Pt = 0.5 * (Pt + Pt.T)
     P_full = Pt / np.outer(t, t)
     # shapes and finiteness checked with a clear error (a NaN could never pass, but should say so)
-    A_sets = [_vertex_matrices(vertices)]
+    A_sets = [vertex_matrices(vertices)]
     if samples is not None:
-        A_sets.append(_vertex_matrices(samples))
+        A_sets.append(vertex_matrices(samples))
     pmin = float(np.min(np.linalg.eigvalsh(Pt)))
     res = []
     raw = -np.inf
@@ -555,9 +573,9 @@ def lyapunov_for_gain(K, vertices, samples=None, max_passes: int = 4, solver_opt
     For checking a gain that came without a Q (e.g. a tuned one). The answer is returned only
     if :func:`certify` (which does not trust the solve) accepts it on the vertices (and samples).
     """
-    K = _real_array("K", K, (4,))
+    K = real_array("K", K, (4,))
     max_passes = V.count("max_passes", max_passes)
-    A_all = _vertex_matrices(vertices)
+    A_all = vertex_matrices(vertices)
     Acl = A_all + B_ERR @ K[None]
     basis = Basis.unit()
     Acl0 = Acl.mean(axis=0)
@@ -572,7 +590,7 @@ def lyapunov_for_gain(K, vertices, samples=None, max_passes: int = 4, solver_opt
         cons = [At @ Qt + Qt @ At.T + R << 0 for At in basis.similar(Acl)]
         sc = s if s is not None else float(np.sum(basis.d**2))
         prob = cp.Problem(cp.Minimize(cp.trace(np.diag(basis.d**2) @ Qt) / sc), cons)
-        status, _ = _solve(prob, solver_opts)
+        status, _ = solve(prob, solver_opts)
         if not status.ok or Qt.value is None:
             break
         Q, _ = basis.from_scaled(Qt.value, np.zeros(4))
@@ -603,10 +621,10 @@ def polish_h2(res: LMIResult, vertices, wx=None, wu: float = 1.0, gap_rel: float
 
     V.instance("res", res, LMIResult)
     res.require()
-    wx, wu = _h2_weights(wx, wu)
+    wx, wu = h2_weights(wx, wu)
     gap_rel = V.number("gap_rel", gap_rel, positive=True)
     t0 = time.perf_counter()
-    A_all = _vertex_matrices(vertices)
+    A_all = vertex_matrices(vertices)
     basis = Basis.of(res.Q, res.Y)
     d, r = basis
     At = jnp.asarray(basis.similar(A_all))
@@ -691,333 +709,20 @@ def polish_h2(res: LMIResult, vertices, wx=None, wu: float = 1.0, gap_rel: float
     Q, Y = basis.from_scaled(np.asarray(Qv), np.asarray(Yv))
     K = np.linalg.solve(Q, Y)
     elapsed = time.perf_counter() - t0
-    obj = _h2_objective(wx, wu)(Q, Y)
+    obj = h2_objective(wx, wu)(Q, Y)
     return LMIResult(
         "h2-polished", Status.OPTIMAL, K, Q, Y, obj, A_all.shape[0], 0.0, elapsed, 1, newton, ""
     )
 
 
-# ----------------------------------------------------------------------------------------------
-# The projector: nearest certified gain (docs/method.md §9)
+_MOVED = ("Projector", "Projection", "POLISH_BELOW", "ExtraConstraints")
 
 
-class Projection(NamedTuple):
-    """What :meth:`Projector.project` returns.
+def __getattr__(name: str):
+    """The projector's names, re-exported from :mod:`jaxacro.projection` (imported on first
+    use: the projection builds on this module, so a module-level import would be a cycle)."""
+    if name in _MOVED:
+        from . import projection
 
-    Fields: K (4,) the projected gain, Q (4, 4) its Lyapunov matrix (P = Q⁻¹ certifies K with
-    decay rate γ up to the solver's tolerance); sdp: whether the SDP ran (False: the target
-    already satisfied the LMIs with the given Q and is returned as it is); solve_s: SDP wall time
-    [s] (0 without SDP); distance: ‖(K − K_t) ⊘ K₀‖, the relative gain change made; status: a
-    :class:`Status` (OPTIMAL when no SDP ran); extra: the values of the extra constraints' own
-    variables at the solution, by cvxpy name (None when no SDP ran).
-    """
-
-    K: np.ndarray
-    Q: np.ndarray
-    sdp: bool
-    solve_s: float
-    distance: float
-    status: Status
-    extra: dict | None = None
-
-
-def _trace_free_basis() -> np.ndarray:
-    """(9, 4, 4) a basis of the symmetric 4×4 matrices with zero trace: E_ij + E_ji (i < j) and
-    E_kk − E_33 (k < 3). Q̃ = I + Σ_k x_k S_k has trace 4 for every x."""
-    S = []
-    for i, j in zip(*np.triu_indices(4, 1), strict=True):
-        E = np.zeros((4, 4))
-        E[i, j] = E[j, i] = 1.0
-        S.append(E)
-    for k in range(3):
-        E = np.zeros((4, 4))
-        E[k, k], E[3, 3] = 1.0, -1.0
-        S.append(E)
-    return np.array(S)
-
-
-_S9 = _trace_free_basis()
-
-
-def _coords(Qt, Yh) -> np.ndarray:
-    """(Q̃, Ŷ) → x (13,) with Q̃ = I + Σ_k x_k S_k (the trace-4 part of Q̃) and Ŷ = x[9:]."""
-    Qt = np.asarray(Qt, dtype=np.float64)
-    off = Qt[np.triu_indices(4, 1)]
-    return np.concatenate([off, np.diag(Qt)[:3] - 1.0, np.asarray(Yh, dtype=np.float64).ravel()])
-
-
-def _projection_blocks(At, Bt, margin: float, q_min: float):
-    """The projection's LMIs as F(x) = F0 + Σ_k x_k F_k ⪰ 0 in x (13,) of :func:`_coords`.
-
-    Blocks 0..m−1: F_i = −(Ã_iQ̃ + rB̃Ŷ + (·)ᵀ + γQ̃) for the vertices; block m: Q̃ − q_min I.
-    Args: At (m, 4, 4) = Ã_i; Bt (4,) = r·B̃; margin γ; q_min.
-    Returns: F0 (m + 1, 4, 4), Fk (m + 1, 13, 4, 4).
-    """
-    S = _S9
-    m = At.shape[0]
-    Fk = np.empty((m + 1, 13, 4, 4))
-    AS = At[:, None] @ S[None]  # (m, 9, 4, 4)
-    Fk[:m, :9] = -(AS + np.swapaxes(AS, -1, -2) + margin * S[None])
-    BE = Bt[None, :, None] * np.eye(4)[:, None, :]  # (4 [j], 4, 4): r B̃ e_jᵀ
-    Fk[:m, 9:] = -(BE + np.swapaxes(BE, -1, -2))[None]
-    Fk[m, :9], Fk[m, 9:] = S, 0.0
-    AI = At + np.swapaxes(At, -1, -2) + margin * np.eye(4)[None]
-    F0 = np.concatenate([-AI, ((1.0 - q_min) * np.eye(4))[None]])
-    return F0, Fk
-
-
-def _projection_objective(kt):
-    """f(x) = (e0 + J x) G (e0 + J x)ᵀ with e0 + J x = Ŷ − k_t Q̃: (J (4, 13), e0 (4,))."""
-    kt = np.asarray(kt, dtype=np.float64).reshape(4)
-    return np.concatenate([-(kt @ _S9).T, np.eye(4)], axis=1), -kt
-
-
-def _polish_projection(F0, Fk, J, e0, G, x_c, x_0, gap_rel: float = 1e-6, max_newton: int = 30):
-    """The projection's optimum to high accuracy: barrier path following, exact Newton steps.
-
-    In x (13,) of :func:`_coords` (the trace equality eliminated) the projection of
-    :class:`Projector` is: minimise f(x) = (Ŷ − k_t Q̃) G (Ŷ − k_t Q̃)ᵀ (G = N Nᵀ) subject to
-    F_i(x) ≻ 0 (:func:`_projection_blocks`, all affine in x). For t increasing tenfold, damped
-    Newton steps minimise t·f/f_c − Σ log det F(x), from the interior-point answer x_c (moved
-    towards the strictly feasible start x_0 if it is not strictly feasible), docs/method.md §9;
-    stops when the duality-gap bound ν/t (ν = 4 per block) is below ``gap_rel`` or at the
-    rounding floor. All in numpy: the gradient is −Σ tr(F⁻¹F_k), the Hessian
-    Σ tr(F⁻¹F_kF⁻¹F_l) (Cholesky-whitened).
-
-    Args: F0, Fk of :func:`_projection_blocks` (any subset of the blocks); J, e0 of
-      :func:`_projection_objective`; G (4, 4); x_c, x_0 (13,). Returns: x (13,), or None if
-      no strictly feasible start is found or the objective does not decrease (then the caller
-      keeps x_c).
-    """
-    m = F0.shape[0] - 1
-    H_f = 2.0 * J.T @ G @ J
-
-    def fval(x):
-        e = e0 + J @ x
-        return float(e @ G @ e)
-
-    def chol(x):
-        F = F0 + np.einsum("k,mkij->mij", x, Fk)
-        try:
-            return np.linalg.cholesky(F)
-        except np.linalg.LinAlgError:
-            return None
-
-    x = None
-    for lam in (0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 0.5):
-        xs = (1.0 - lam) * x_c + lam * x_0
-        if chol(xs) is not None:
-            x = xs
-            break
-    if x is None:
-        return None
-    fs = max(fval(x_c), 1e-300)
-    nu = 4.0 * (m + 1)
-
-    def newton(x, t):
-        """The Newton step of t·f/f_s + φ at x and its squared decrement (t None: the t of
-        the central point nearest x, least squares in the metric of φ's Hessian)."""
-        Li = np.linalg.inv(chol(x))
-        W = (Li[:, None] @ Fk @ np.swapaxes(Li, -1, -2)[:, None]).reshape(m + 1, 13, 16)
-        g_f, g_b = 2.0 * J.T @ G @ (e0 + J @ x) / fs, -np.einsum("mkii->k", W.reshape(-1, 13, 4, 4))
-        Wk = W.transpose(1, 0, 2).reshape(13, -1)
-        H_b = Wk @ Wk.T
-        if t is None:
-            u, w = np.linalg.solve(H_b, g_f), np.linalg.solve(H_b, g_b)
-            return max(-float(g_f @ w) / float(g_f @ u), nu)
-        g = t * g_f + g_b
-        dx = -np.linalg.solve(t * H_f / fs + H_b, g)
-        return dx, float(-g @ dx)
-
-    def path(x):
-        t = newton(x, None)
-        while True:
-            last = np.inf
-            for _ in range(max_newton):  # damped Newton: stays feasible (self-concordance)
-                dx, lam2 = newton(x, t)
-                if not np.isfinite(lam2):
-                    return x
-                if lam2 < 1e-8 or (lam2 < 1e-3 and lam2 >= last):  # centred, or rounding
-                    break
-                xn = x + dx / (1.0 + np.sqrt(lam2))
-                if chol(xn) is None:  # rounding at the boundary: keep the last iterate
-                    return x
-                x, last = xn, lam2
-            if nu / t < gap_rel:
-                return x
-            t *= 10.0
-
-    try:
-        x = path(x)
-    except np.linalg.LinAlgError:
-        return None
-    return x if fval(x) <= fs * (1.0 + 1e-6) else None
-
-
-POLISH_BELOW = 1e-6
-"""A projection that moves the target by less than this (‖(K − K_t) ⊘ K₀‖) is not polished: the
-target is then certified by some Q and is its own projection, which the SDP finds to ~1e-9."""
-
-ExtraConstraints = Callable[[cp.Variable, cp.Variable, Basis], Sequence[cp.Constraint]]
-
-
-class Projector:
-    """The nearest gain to a target K_t that the vertex LMIs certify with decay rate γ.
-
-    :meth:`project` solves, over Q (4, 4) symmetric and Y (1, 4),
-
-        argmin  ‖(Y − K_t Q) N‖²_F
-        s.t.    A_iQ + BY + (A_iQ + BY)ᵀ + γQ ⪯ 0      for every vertex i,
-                T⁻¹QT⁻¹ ⪰ q_min·I,   trace(T⁻¹QT⁻¹) = 4,
-                extra(Q̃, Ŷ, basis)                     (optional convex constraints),
-
-    and returns K = Y Q⁻¹. T = diag(d) and r are the scaled basis of the start (Q₀, Y₀)
-    (:class:`Basis`); the problem is posed in (Q̃, Ŷ) = (T⁻¹QT⁻¹, YT⁻¹/r). Since
-    Y − K_t Q = (K − K_t) Q, the objective is ‖K − K_t‖ in the fixed metric N = Q₀⁻¹ diag(1/|K₀|)
-    (exact at Q = Q₀): a target that some Q certifies is mapped to itself. The trace fixes the
-    homogeneity of the LMIs (K is invariant under (Q, Y) → c(Q, Y)); q_min keeps Q away from
-    singular. A_clQ + QA_clᵀ ⪯ −γQ is A_clᵀP + PA_cl ⪯ −γP with P = Q⁻¹, so γ is the quantity
-    :func:`certify` reports as ``margin`` (the decay rate of V = eᵀPe, 1/s), met up to the SDP
-    solver's tolerance.
-
-    The problem is built once, with K_t a cvxpy Parameter (DPP), and re-solved for every target.
-
-    Args:
-      vertices: (m, 3) μ-vertices of the polytope whose LMIs must hold.
-      Q0, Y0: a certified start (fixes the basis and the metric); Q0 (4, 4), Y0 (4,).
-      margin: γ > 0, the decay rate [1/s].
-      q_min: Q̃ ⪰ q_min·I.
-      samples: extra μ samples (n, 3) for :meth:`certify` (e.g. μ(t) of the step).
-      solver_opts: CLARABEL settings (default :data:`CLARABEL_OPTS`).
-      extra: a hook ``extra(Qt, Yh, basis) -> [constraints]`` adding convex constraints in the
-        scaled variables (they must be DPP; they may hold their own cvxpy Parameters).
-      polish: refine CLARABEL's answer to the exact optimum by barrier path following
-        (:func:`_polish_projection`, docs/method.md §9): the objective is flat in K, so the
-        interior-point answer fixes K only to ~1e-4 relative, the polished one to ~1e-8.
-        Targets moved by less than :data:`POLISH_BELOW` are not polished. Not with ``extra``.
-    """
-
-    def __init__(
-        self,
-        vertices,
-        Q0,
-        Y0,
-        margin: float = 2e-3,
-        q_min: float = 1e-4,
-        samples=None,
-        solver_opts: dict | None = None,
-        extra: ExtraConstraints | None = None,
-        polish: bool = False,
-    ):
-        A_all = _vertex_matrices(vertices)
-        self.vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-        margin = V.number("margin", margin, positive=True)
-        q_min = V.number("q_min", q_min, positive=True)
-        self.margin, self.q_min = float(margin), float(q_min)
-        self.samples = samples
-        self._opts = solver_opts
-        Q0 = np.asarray(V.matrix("Q0", Q0, 4))
-        Y0 = _real_array("Y0", Y0, (4,))
-        self.K0 = np.linalg.solve(Q0, Y0)
-        self.basis = Basis.of(Q0, Y0)
-        self._A = A_all
-        t0 = time.perf_counter()
-        d, r = self.basis
-        Qt = cp.Variable((4, 4), symmetric=True, name="Qt")
-        Yh = cp.Variable((1, 4), name="Yh")
-        kt = cp.Parameter((1, 4), name="kt")  # K_t T / r
-        cons = [Qt >> self.q_min * np.eye(4), cp.trace(Qt) == 4.0]
-        cons += vertex_lmis(A_all, self.basis, Qt, Yh, decay=self.margin)
-        self.has_extra = extra is not None
-        if polish and extra is not None:
-            raise InputError("polish is for the projection without extra constraints")
-        self.polish = bool(polish)
-        if extra is not None:
-            cons += list(extra(Qt, Yh, self.basis))
-        # (Y − K_t Q) N with Y − K_t Q = r (Ŷ − k_t Q̃) T and N = Q0⁻¹ diag(1/|K0|)
-        Qt0, _ = self.basis.to_scaled(Q0, Y0)
-        N = np.linalg.inv(Qt0) @ np.diag(1.0 / (d * np.abs(self.K0)))
-        N *= r
-        obj = cp.sum_squares((Yh - kt @ Qt) @ N)
-        self._G, self._x0 = N @ N.T, _coords(Qt0, Y0 / d / r)
-        At = self.basis.similar(A_all)
-        self._F0, self._Fk = _projection_blocks(At, r * B_ERR[:, 0] / d, self.margin, self.q_min)
-        self._Qt, self._Yh, self._kt = Qt, Yh, kt
-        self._prob = cp.Problem(cp.Minimize(obj), cons)
-        self._extra_vars = [v for v in self._prob.variables() if v.id not in (Qt.id, Yh.id)]
-        if not self._prob.is_dpp():
-            raise InputError("the projection SDP is not DPP (check the extra constraints)")
-        self.build_s = time.perf_counter() - t0
-        self.n_solves = 0
-
-    def lmi_slack(self, K, Q) -> float:
-        """−max_i λ_max(P^{-½}(A_clᵀP + PA_cl + γP)P^{-½}) with P = Q⁻¹ and A_cl = A_i + BK,
-        computed in the scaled basis: ≥ 0 iff (Q, KQ) satisfies the projection's vertex LMIs."""
-        K = _real_array("K", K, (4,))
-        Qt, _ = self.basis.to_scaled(Q, np.zeros(4))
-        At = self.basis.similar(self._A + B_ERR @ K[None])  # T⁻¹ A_cl T
-        L = At @ Qt
-        L = L + np.swapaxes(L, -1, -2) + self.margin * Qt
-        return float(-np.max(whitened_max_eig(L, Qt)))
-
-    def project(self, K_t, Q=None, force_sdp: bool = False) -> Projection:
-        """The argmin of the class docstring for the target gain K_t (4,).
-
-        If a current Q is given and (Q, K_t Q) already satisfies the vertex LMIs, K_t and Q are
-        returned without solving (unless ``force_sdp``). With extra constraints the SDP always
-        runs: they may hold where the vertex LMIs do not tell (their own variables, a fixed
-        scale of Q), so the vertex LMIs alone cannot vouch for the target. Raises
-        :class:`LMIInfeasibleError` / :class:`LMISolverError` if the SDP fails.
-        """
-        K_t = _real_array("K_t", K_t, (4,))
-        if not np.all(np.isfinite(K_t)):
-            raise InputError("the target gain K_t must be finite")
-        skip = Q is not None and not force_sdp and not self.has_extra
-        if skip and self.lmi_slack(K_t, Q) > 0:
-            Q = np.asarray(Q, dtype=np.float64)
-            return Projection(K_t, Q, False, 0.0, 0.0, Status.OPTIMAL)
-        t0 = time.perf_counter()
-        self._kt.value = (K_t * self.basis.d / self.basis.r)[None]
-        status, msg = _solve(self._prob, self._opts)
-        self.n_solves += 1
-        solve_s = time.perf_counter() - t0
-        if not status.ok or self._Qt.value is None:
-            bad = status if not status.ok else Status.SOLVER_ERROR
-            bad.raise_for("projection SDP", msg)
-        Qn, Yn = self.basis.from_scaled(self._Qt.value, self._Yh.value)
-        Kn = np.linalg.solve(Qn, Yn)
-        dist = float(np.linalg.norm((Kn - K_t) / self.K0))
-        extra = {v.name(): np.array(v.value, dtype=np.float64) for v in self._extra_vars}
-        res = Projection(Kn, Qn, True, solve_s, dist, status, extra)
-        if self.polish:
-            res = self.refine(K_t, res)
-            res = res._replace(solve_s=time.perf_counter() - t0)
-        return res
-
-    def refine(self, K_t, p: Projection) -> Projection:
-        """``p`` (an answer of this projector's SDP for the target K_t) refined to the exact
-        optimum by :func:`_polish_projection`; ``p`` itself if it moved the target by less
-        than :data:`POLISH_BELOW`, if no strictly feasible start is found or if the refinement
-        does not lower the objective. Not with extra constraints."""
-        if self.has_extra:
-            raise InputError("refine is for the projection without extra constraints")
-        K_t = _real_array("K_t", K_t, (4,))
-        if p.distance <= POLISH_BELOW:
-            return p
-        d, r = self.basis
-        J, e0 = _projection_objective(K_t * d / r)
-        x_c = _coords(*self.basis.to_scaled(p.Q, p.K @ p.Q))
-        x = _polish_projection(self._F0, self._Fk, J, e0, self._G, x_c, self._x0)
-        return p if x is None else self._answer(K_t, x, p.status, p.extra, p.solve_s)
-
-    def _answer(self, K_t, x, status: Status, extra=None, solve_s: float = 0.0) -> Projection:
-        """The :class:`Projection` of the point x (13,) of :func:`_coords`."""
-        Q, Y = self.basis.from_scaled(np.eye(4) + np.tensordot(x[:9], _S9, 1), x[9:])
-        K = np.linalg.solve(Q, Y)
-        dist = float(np.linalg.norm((K - K_t) / self.K0))
-        return Projection(K, Q, True, solve_s, dist, status, extra)
-
-    def certify(self, K, Q) -> Certificate:
-        """Independent certificate (numpy) of K with P = Q⁻¹: :func:`certify` on the vertices
-        and the samples."""
-        return certify(K, self.vertices, self.samples, Q=Q)
+        return getattr(projection, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -68,9 +68,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import grids
 from . import validate as V
 from .errors import InputError
 from .fastmath import arctan, kernel_jit, materialise, quotient, sincos
+from .grids import equidistribute, stage_times
 from .integrators import TABLEAUX, erk_split, erk_step, linear_crossing, rk4_fsal, rk4_split
 from .model import Params, Theta, theta
 from .reference import Reference, reference_state, reference_xi
@@ -101,6 +103,13 @@ __all__ = [
     "node_times",
     "equidistribute",
     "equidistributing_density",
+    "Consts",
+    "consts",
+    "plant_accel",
+    "check_model",
+    "keep_stage_states",
+    "saturation_mode",
+    "min_abs_s",
 ]
 
 
@@ -152,7 +161,7 @@ class RolloutConfig:
         uniform = "a finite number ≥ 1 (1: uniform)"
         set_("grading", V.number("grading", self.grading, lo=1.0, what=uniform))
         if self.density is not None:
-            set_("density", _check_density(self.density))
+            set_("density", grids.check_density(self.density))
             if self.grading != 1.0:
                 raise InputError("give either grading or density, not both")
 
@@ -306,8 +315,9 @@ def _signal(ref) -> ReferenceSignal:
 # The fused controller + dynamics kernel
 
 
-class _Consts(NamedTuple):
-    """Loop-invariant constants of one parameter set θ (computed once per call)."""
+class Consts(NamedTuple):
+    """Loop-invariant constants of one parameter set θ (computed once per call, :func:`consts`):
+    θ1, θ2, θ3, gθ4, gθ5 and c, k of p(q) (paper (12)); the kernel's and ``plant_accel``'s."""
 
     t1: jax.Array
     t2: jax.Array
@@ -318,11 +328,12 @@ class _Consts(NamedTuple):
     k: jax.Array
 
 
-def _consts(th: Theta) -> _Consts:
+def consts(th: Theta) -> Consts:
+    """The :class:`Consts` of the lumped parameters θ (paper (2))."""
     s = th.theta1 + th.theta2
     c = (th.theta2 - th.theta1) / jnp.sqrt(s**2 - 4 * th.theta3**2)
     k = jnp.sqrt((s - 2 * th.theta3) / (s + 2 * th.theta3))
-    return _Consts(th.theta1, th.theta2, th.theta3, th.g * th.theta4, th.g * th.theta5, c, k)
+    return Consts(th.theta1, th.theta2, th.theta3, th.g * th.theta4, th.g * th.theta5, c, k)
 
 
 # sin/cos and arctan: vectorisable float64 polynomials (jaxacro.fastmath). XLA:CPU's own float64
@@ -342,7 +353,7 @@ class FieldEval(NamedTuple):
     s: jax.Array
 
 
-def _kernel(cc: _Consts, cp: _Consts | None, x, r: Drive, K, u_max, s_min) -> FieldEval:
+def _kernel(cc: Consts, cp: Consts | None, x, r: Drive, K, u_max, s_min) -> FieldEval:
     """Controller (constants cc) and plant (cp; None = same as controller) at one state.
 
     Same formulas as ``coords.to_xi``, ``coords.alpha_beta`` and ``model.dynamics``, with the
@@ -402,10 +413,10 @@ def _kernel(cc: _Consts, cp: _Consts | None, x, r: Drive, K, u_max, s_min) -> Fi
     return FieldEval((dq1, dq2, ddq1, ddq2), tau, tau_u, e, s)
 
 
-def plant_accel(cp: _Consts, s1, s2, c2, s12, dq1, dq2, tau):
+def plant_accel(cp: Consts, s1, s2, c2, s12, dq1, dq2, tau):
     """ddq = D⁻¹ ((0, τ2) − C dq − G) in the plant's θ (paper (1)), component-wise.
 
-    Args: cp: ``_consts`` of the plant's θ; s1 = sin q1, s2, c2 = sin, cos q2,
+    Args: cp: ``consts`` of the plant's θ; s1 = sin q1, s2, c2 = sin, cos q2,
     s12 = sin(q1 + q2); dq1, dq2; tau: the applied τ2 (scalars, or arrays under ``vmap``).
     Returns: (ddq1, ddq2). Shared by the fused kernel and the held-torque plant of
     ``jaxacro.sampled``."""
@@ -438,8 +449,8 @@ def closed_loop(th_ctrl: Theta, K, *, th_plant: Theta | None = None, u_max=None,
     """
     u_max = V.number("u_max", u_max, positive=True, none=True)
     s_min = V.number("s_min", s_min, nonneg=True)
-    cc = _consts(th_ctrl)
-    cp = None if th_plant is None else _consts(th_plant)
+    cc = consts(th_ctrl)
+    cp = None if th_plant is None else consts(th_plant)
     return functools.partial(_field, cc, cp, K, u_max, s_min)
 
 
@@ -469,7 +480,7 @@ def control(ctrl: Params, x, xi_ref, K, u_max=None, w_ref=0.0):
     Returns:
       τ2 (scalar). Not guarded near s(q) = 0 (unlike the rollout kernel).
     """
-    _plant_kind("ctrl", ctrl)
+    check_model("ctrl", ctrl)
     x, xi_ref, K = V.vector("x", x, 4), V.vector("xi_ref", xi_ref, 4), V.vector("K", K, 4)
     u_max = V.number("u_max", u_max, positive=True, none=True)
     w_ref = V.number("w_ref", w_ref)
@@ -484,9 +495,9 @@ def closed_loop_field(
 
     Args/shapes as ``control``. Returns dx/dt, shape (4,).
     """
-    _plant_kind("plant", plant)
+    check_model("plant", plant)
     if ctrl is not None:
-        _plant_kind("ctrl", ctrl)
+        check_model("ctrl", ctrl)
     x, xi_ref, K = V.vector("x", x, 4), V.vector("xi_ref", xi_ref, 4), V.vector("K", K, 4)
     u_max = V.number("u_max", u_max, positive=True, none=True)
     w_ref = V.number("w_ref", w_ref)
@@ -500,65 +511,11 @@ def closed_loop_field(
 # The scan over the fixed grid
 
 
-def stage_times(ref, n_steps: int):
-    """The 2N+1 RK4 stage times t_k and t_k + h/2 on [0, T] (h = T/N), shape (2N+1,)."""
-    n_steps = V.count("n_steps", n_steps)
-    return jnp.linspace(0.0, V.number("ref.T", ref.T, positive=True), 2 * n_steps + 1)
-
-
 def node_times(T, cfg: RolloutConfig):
-    """The grid t_0 = 0 < t_1 < … < t_N = T of a rollout, shape (N+1,).
-
-    Uniform for ``cfg.grading`` = 1; otherwise the steps are proportional to the distance to
-    t* = T (1 + ε), the point beyond T towards which they shrink (a step size proportional to
-    the distance to a nearby singularity keeps every step's error alike):
-
-        t_k = t* (1 − (ε / (1 + ε))^(k/N)),   ε = 1 / (ρ − 1),   ρ = h_0 / h_{N−1} = cfg.grading.
-
-    With ``cfg.density`` the nodes equidistribute it instead (``equidistribute``).
-    """
+    """The grid t_0 = 0 < t_1 < … < t_N = T of a rollout with settings ``cfg``, shape (N+1,):
+    :func:`jaxacro.grids.node_times` with cfg's n_steps, grading and density."""
     V.instance("cfg", cfg, RolloutConfig)
-    T = V.number("T", T, positive=True)
-    n = cfg.n_steps
-    if cfg.density is not None:
-        return (T * jnp.asarray(equidistribute(cfg.density, n))).at[-1].set(T)
-    if cfg.grading == 1.0:
-        return jnp.linspace(0.0, T, n + 1)
-    eps = 1.0 / (cfg.grading ** (n / (n - 1)) - 1.0) if n > 1 else 1.0
-    # ρ = ((1 + ε)/ε)^((N−1)/N) between the first and the last step
-    u = jnp.arange(n + 1, dtype=jnp.float64) / n
-    t = T * (1.0 + eps) * (1.0 - (eps / (1.0 + eps)) ** u)
-    return t.at[-1].set(T)
-
-
-def _check_density(density) -> tuple:
-    """``RolloutConfig.density`` as a tuple of floats; InputError unless finite and positive."""
-    d = V.vector("density", density, what="a non-empty sequence of positive finite numbers")
-    if not np.all(d > 0):
-        raise InputError(
-            "density must be a non-empty sequence of positive finite numbers, got "
-            f"{V.show(density)}"
-        )
-    return tuple(float(v) for v in d)
-
-
-def equidistribute(density, n: int) -> np.ndarray:
-    """The n + 1 points 0 = s_0 < … < s_n = 1 that split ∫ g equally (numpy; trace time).
-
-        ∫_0^{s_k} g = (k/n) ∫_0^1 g,   g piecewise constant on M equal cells (``density``).
-
-    Args:
-      density: g on the cells, M positive numbers; n: number of intervals.
-    Returns:
-      s_k, shape (n + 1,) (docs/performance.md §1).
-    """
-    g = np.asarray(_check_density(density))
-    n = V.count("n", n)
-    edges = np.linspace(0.0, 1.0, g.size + 1)
-    cum = np.concatenate([[0.0], np.cumsum(g)]) / np.sum(g)
-    s = np.interp(np.arange(n + 1) / n, cum, edges)
-    s[0], s[-1] = 0.0, 1.0
-    return s
+    return grids.node_times(T, cfg.n_steps, grading=cfg.grading, density=cfg.density)
 
 
 @functools.partial(jax.jit, static_argnames=("method", "sub"))
@@ -574,7 +531,7 @@ def _local_errors(plant, K, signal, x0s, t, method: str, sub: int):
     tab = TABLEAUX[method]
     plain_field = closed_loop(theta(plant), K)
 
-    field = _keep_stage_states(plain_field)  # as in ``_scan``
+    field = keep_stage_states(plain_field)  # as in ``_scan``
 
     def step(x, t0, h):
         rs = [signal.drive(t0 + c * h) for c in tab.inner_nodes]
@@ -642,7 +599,7 @@ def equidistributing_density(
     sub = V.count("sub", sub, lo=2)
     x0s = jnp.asarray(V.batch("x0s", x0s))
     K = V.vector("K", K, 4)
-    _plant_kind("plant", plant)
+    check_model("plant", plant)
     plant, signal = _as_f64((plant, _signal(ref)))
     K = jnp.asarray(K, dtype=jnp.float64)
     T = float(signal.T)
@@ -661,7 +618,7 @@ def equidistributing_density(
     return tuple(float(v) for v in g)
 
 
-def _keep_stage_states(field):
+def keep_stage_states(field):
     """``field`` with its stage state kept in memory (``fastmath.materialise``), for the
     tableaux with many stages: a stage state x + h Σ a_ij k_j feeds the trigonometry, the errors,
     β and the plant, and XLA would re-derive the combination inside each of those fusions
@@ -676,19 +633,20 @@ def _keep_stage_states(field):
     return kept
 
 
-def _mode(tau_u, u_max):
+def saturation_mode(tau_u, u_max):
     """Saturation mode of the unsaturated torque: −1, 0 or +1."""
     return (tau_u > u_max).astype(jnp.int32) - (tau_u < -u_max).astype(jnp.int32)
 
 
-def _min_abs_s(stages):
+def min_abs_s(stages):
+    """min |s(q)| over the ``FieldEval`` stages of one step (the ``singular`` flag's quantity)."""
     return functools.reduce(jnp.minimum, [jnp.abs(ev.s) for ev in stages])
 
 
 def _switch_fraction(ev1, ev_end, u_max):
     """Where in a step the clip switches: the crossing of τ_unsat − (±u_max), linearly
     interpolated between the step's ends; ½ for a double switch (the same mode at both ends)."""
-    m0, m1 = _mode(ev1.tau_u, u_max), _mode(ev_end.tau_u, u_max)
+    m0, m1 = saturation_mode(ev1.tau_u, u_max), saturation_mode(ev_end.tau_u, u_max)
     thr = jnp.where(m0 != 0, m0, m1) * u_max
     frac = linear_crossing(ev1.tau_u - thr, ev_end.tau_u - thr)
     return jnp.where((m0 != m1) & (frac > 0) & (frac < 1), frac, 0.5)
@@ -726,7 +684,7 @@ def _scan(field, signal: ReferenceSignal, x0, u_max, cfg: RolloutConfig, store: 
     else:
         tab = TABLEAUX[cfg.method]
         nodes = jnp.asarray(tab.inner_nodes)
-        field = _keep_stage_states(field)
+        field = keep_stage_states(field)
 
         at_nodes = jax.vmap(signal.drive)(t_nodes)
         at_inner = jax.vmap(jax.vmap(signal.drive))(t_nodes[:-1, None] + nodes[None] * hs[:, None])
@@ -744,17 +702,17 @@ def _scan(field, signal: ReferenceSignal, x0, u_max, cfg: RolloutConfig, store: 
         x, ev1, flags, peak, min_s = carry
         t0, h, r_inner, r1 = inputs
         x_new, stages = advance(x, ev1, r_inner, r1, h)
-        ev_new, abs_s = stages[-1], _min_abs_s(stages)
+        ev_new, abs_s = stages[-1], min_abs_s(stages)
         if locate:
-            m0 = _mode(ev1.tau_u, u_max)
+            m0 = saturation_mode(ev1.tau_u, u_max)
             switch = functools.reduce(
-                jnp.logical_or, [_mode(ev.tau_u, u_max) != m0 for ev in stages]
+                jnp.logical_or, [saturation_mode(ev.tau_u, u_max) != m0 for ev in stages]
             )
 
             def split():
                 frac = _switch_fraction(ev1, ev_new, u_max)
                 xs, st = redo_split(x, ev1, t0, frac, h)
-                return xs, st[-1], _min_abs_s(st)
+                return xs, st[-1], min_abs_s(st)
 
             x_new, ev_new, abs_s = jax.lax.cond(switch, split, lambda: (x_new, ev_new, abs_s))
         finite = jnp.isfinite(x_new[0] + x_new[1] + x_new[2] + x_new[3])
@@ -843,8 +801,9 @@ def _rollout_batch_jit(plant, ctrl, signal, K, x0s, u_max, cfg, save, batch_plan
     return jax.lax.map(fn, args, batch_size=chunk)
 
 
-def _plant_kind(name: str, p) -> None:
-    """InputError unless p is a model of the model layer (``Params``, ``Walker``, ``Theta``)."""
+def check_model(name: str, p) -> None:
+    """InputError naming ``name`` unless p is a model of the model layer (``Params``, a
+    ``Walker`` or anything with ``to_theta``, ``Theta``): the plant check of every rollout."""
     if not (isinstance(p, (Params, Theta)) or hasattr(p, "to_theta")):
         V.instance(name, p, Params, "a model.Params (or a walker.Walker)")
 
@@ -855,9 +814,9 @@ def _prepare(plant, ref, K, x0, ctrl, u_max, cfg, save, batched=False, batch_pla
     # checked when concrete (u_max may be traced, e.g. under jax.grad)
     u_max = V.number("u_max", u_max, positive=True, none=True)
     V.flag("batch_plant", batch_plant)
-    _plant_kind("plant", plant)
+    check_model("plant", plant)
     if ctrl is not None:
-        _plant_kind("ctrl", ctrl)
+        check_model("ctrl", ctrl)
     if batch_plant and ctrl is None:
         raise InputError("batch_plant=True needs the controller's nominal model as ctrl")
     if not isinstance(ref, (Reference,)) and not hasattr(ref, "drive"):

@@ -41,7 +41,8 @@ from .disturbances import Disturbance, sample_noise, step_key
 from .errors import InputError
 from .fastmath import kernel_jit, sincos
 from .gait import Gait, gait_torque, gait_xi, w_ref
-from .rollout import Drive, _consts, closed_loop, plant_accel
+from .rollout import Drive, closed_loop, plant_accel
+from .rollout import consts as _consts
 from .walker import Walker
 from .walking import Flags
 

@@ -62,7 +62,7 @@ from .errordyn import B_ERR, error_matrices
 from .errordyn import mu as mu_of
 from .errors import InputError, LMIInfeasibleError, LMISolverError, Status
 from .gait import Gait, gait_state, mu_samples, reference_torque_of, step_index, w_ref
-from .lmi import _solve, lqr, whitened_max_eig
+from .lmi import lqr, solve, whitened_max_eig
 from .model import Params
 from .reference import Reference, pseudo_passive_torque, reference_state
 
@@ -634,7 +634,7 @@ def _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts, impact=None):
     if impact is not None:
         p["Xi"].value = Di @ impact[0] @ D
         p["gamma"].value = impact[1] * (1.0 - EPS_BOUND)
-    status, msg = _solve(sdp.problem, solver_opts)
+    status, msg = solve(sdp.problem, solver_opts)
     v = sdp.var
     if not status.ok or v["Qt"].value is None:
         return status, msg, None
@@ -943,7 +943,7 @@ def plant_check(
     Returns:
       :class:`PlantCheck`.
     """
-    ro._plant_kind("plant", plant)
+    ro.check_model("plant", plant)
     vd.instance("ref", ref, Reference)
     vd.instance("cert", cert, EllipsoidCertificate)
     vd.instance("cfg", cfg, ro.RolloutConfig)
@@ -1192,7 +1192,7 @@ def _gevp_feasible(Acl, d, rate, Xi=None, gamma=None, solver_opts=None):
     if Xi is not None:
         sdp.par["Xi"].value = Di @ Xi @ D
         sdp.par["gamma"].value = gamma
-    status, _ = _solve(sdp.problem, solver_opts)
+    status, _ = solve(sdp.problem, solver_opts)
     if not status.ok or sdp.Qt.value is None:
         return None
     try:
@@ -1553,7 +1553,7 @@ def certify_step_map(
         p["lam2"].value = lam**2 * (1.0 - EPS_BOUND)
         p["L"].value = np.einsum("ki,kj->kij", vt, vt).reshape(-1, 16)
         p["v"].value = Di @ (wm.J @ _CORNERS.T)
-        status, msg = _solve(sdp.problem, solver_opts)
+        status, msg = solve(sdp.problem, solver_opts)
         Qv = sdp.var["Qt"].value
         if not status.ok or Qv is None:
             break
@@ -1877,7 +1877,7 @@ def certify_scheduled(
     p["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
     p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
     prob, Ps, s = sdp.problem, sdp.var["P"], sdp.var["s"]
-    status, msg = _solve(prob, solver_opts)
+    status, msg = solve(prob, solver_opts)
     bad = (None, 0.0, None, np.nan, np.nan, np.nan, np.nan, N)
     if not status.ok or s.value is None:
         st = "infeasible" if status is Status.INFEASIBLE else "solver_error"
