@@ -11,12 +11,12 @@ rollout, every iterate certified on the vertices of ``--polytope``. Start and tu
 then compared on a separate held-out batch (another seed, the same distribution: velocity errors
 δ ~ U[±20%]²), unsaturated and with ±u_max (10 Nm) saturation. Default: all three starts, 60
 iterations, 64 training and 256 held-out cases (about 3 min on 2 cores); ``--quick``:
-h2-sampling only, 30 iterations, 32 and 128 cases (about 45 s). Every default is the library's
-(``jaxacro.refine.STUDY``, ``STUDY_QUICK``, ``RefineConfig``, ``LossConfig``), the settings of
-the published comparison. ``--steps`` and ``--umax`` are older spellings of ``--iterations`` and
-``--u-max``. Writes DIR/refine.json (``start``, ``tuned``, ``history`` of the main start;
-``starts`` with the same for every start) and DIR/refine.md with the comparison tables and
-figures.
+h2-sampling only, 30 iterations, 32 and 128 cases (about 45 s). Every default is a preset
+(``experiments.common.refine.STUDY``, ``STUDY_QUICK``; the library's ``RefineConfig``,
+``LossConfig``), the settings of the published comparison. ``--steps`` and ``--umax`` are older
+spellings of ``--iterations`` and ``--u-max``. Writes DIR/refine.json (``start``, ``tuned``,
+``history`` of the main start; ``starts`` with the same for every start) and DIR/refine.md with
+the comparison tables and figures.
 
 With ``--certify-saturation U`` every iterate also keeps a saturation certificate
 (docs/saturation.md §9): the projection SDP gets the constraints that the δ-box |δ|∞ ≤ R
@@ -34,8 +34,9 @@ are refined by projected Adam through the multi-step hybrid rollout (peak torque
 gait's ``--polytope``; start and tuned gain are compared on held-out walking starts (δ ~ U[±20%]²,
 seed + 1), unsaturated and at ±u_max: steps survived, walk rate, peak torque per step, error
 after k steps, Poincaré ρ. New key ``walking`` in refine.json (every other key kept) and a section
-of refine.md. Sizes: ``jaxacro.refine.WALK_STUDY`` (``WALK_STUDY_QUICK`` with ``--quick``);
-``--iterations``, ``--train``, ``--heldout`` and ``--start`` apply to both objectives when given.
+of refine.md. Sizes: ``experiments.common.refine.WALK_STUDY`` (``WALK_STUDY_QUICK`` with
+``--quick``); ``--iterations``, ``--train``, ``--heldout`` and ``--start`` apply to both
+objectives when given.
 
 Success criterion (docs/method.md §7): no failure flag (singular, non-finite, fell) and
 ‖x(T) − x_ref(T)‖∞ ≤ ρ‖x(0) − x_ref(0)‖∞, ρ = 1 (``--rho``). The peak torque of a case is
@@ -54,8 +55,8 @@ from experiments.common import refine as RFS
 from experiments.common import refine_walking as RFW
 from jaxacro import refine as RF
 
-STARTS = RF.STUDY.starts
-_CFG, _LOSS, _ST, _QUICK = RF.RefineConfig(), RF.LossConfig(), RF.STUDY, RF.STUDY_QUICK
+STARTS = RFS.STUDY.starts
+_CFG, _LOSS, _ST, _QUICK = RF.RefineConfig(), RF.LossConfig(), RFS.STUDY, RFS.STUDY_QUICK
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -174,7 +175,7 @@ def parse_args(argv=None) -> argparse.Namespace:
             f"--walk-steps {args.walk_steps} exceeds the {RFW.EVAL_STEPS[args.quick]} held-out "
             "steps"
         )
-    wbase = RF.WALK_STUDY_QUICK if args.quick else RF.WALK_STUDY
+    wbase = RFS.WALK_STUDY_QUICK if args.quick else RFS.WALK_STUDY
     args.walk = wbase._replace(
         starts=(
             wbase.starts
@@ -209,7 +210,7 @@ def main(argv=None):
         )
     starts = STARTS if args.start == "all" else (args.start,)
     starts = tuple(sorted(starts, key=lambda n: n != "h2-sampling"))  # the main start first
-    st = RF.StudyConfig(
+    st = RFS.StudyConfig(
         starts=starts,
         polytope=args.polytope,
         margin=args.margin,

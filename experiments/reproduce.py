@@ -16,8 +16,8 @@ table with links to every figure. Without --quick every study runs at its publis
 --quick (for CI) uses 2048 RK4 steps (instead of 4096) for the simulations and the saturation
 study, a coarser saturation grid, a shorter animation, a 64-case Monte-Carlo sweep (QUICK_MC), a
 short refinement of the H2-sampling gain only (QUICK_REFINE; walking:
-``refine.WALK_STUDY_QUICK``), and the quick presets of the torque-limit certificates, the gait
-and the walk.
+``experiments.common.refine.WALK_STUDY_QUICK``), and the quick presets of the torque-limit
+certificates, the gait and the walk.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from experiments.common import tracking as TR
 from experiments.common import walk as WALK
 from jaxacro import refine as RF
 
-QUICK_REFINE = RF.STUDY_QUICK._replace(n_train=8, n_heldout=32, steps=5)
+QUICK_REFINE = RFS.STUDY_QUICK._replace(n_train=8, n_heldout=32, steps=5)
 QUICK_N_STEPS = 2048  # RK4 steps of the quick simulations and saturation study (published: 4096)
 QUICK_MC = dict(n=64, n_steps=1024, chunk=64)  # the published sweep: n=2048, 2048 steps
 
@@ -301,7 +301,7 @@ def main(argv: list[str] | None = None) -> dict:
     _done(t0, timings, "montecarlo")
 
     t0 = _step("certified vs tuned gains (projected Adam through the rollout)", 7, n)
-    st = QUICK_REFINE if args.quick else RF.STUDY
+    st = QUICK_REFINE if args.quick else RFS.STUDY
     cfg = RF.RefineConfig(steps=st.steps)
     refined = RFS.study(
         out, params, st, cfg, quick=args.quick, log=lambda m: print("    " + m, flush=True)
@@ -321,7 +321,7 @@ def main(argv: list[str] | None = None) -> dict:
     _done(t0, timings, "walk")
 
     t0 = _step("certified vs tuned with the walking objective (docs/walking.md §10)", 11, n)
-    wst = RF.WALK_STUDY_QUICK if args.quick else RF.WALK_STUDY
+    wst = RFS.WALK_STUDY_QUICK if args.quick else RFS.WALK_STUDY
     wdoc, wlines = RFW.study(
         out,
         wst,

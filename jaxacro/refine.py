@@ -13,7 +13,7 @@ then reduced by projected gradient descent through the vmapped closed-loop rollo
 * **Variables and step** (:func:`make_step`): the relative gain change θ, K = K₀ ⊙ (1 + θ)
   (the gains span 24 … 3·10³, so a unit step in θ means the same for every entry);
   ``optax.chain(clip_by_global_norm, adam)``; one jitted pure function compiled once.
-* **Map back** (:class:`jaxacro.lmi.Projector`): after every step the target gain K_t is
+* **Map back** (:class:`jaxacro.projection.Projector`): after every step the target gain K_t is
   replaced by the nearest gain (in a fixed metric in gain space) that the vertex LMIs certify with
   decay rate γ; a target the current Q already certifies is kept without solving.
 
@@ -31,12 +31,14 @@ certificate for the box of radius R.
 
 The walking objective (docs/walking.md §10, :func:`walk_loss`): the smooth peak torque over
 the first k steps of the multi-step rollout (:func:`jaxacro.walking.walk_batch`) plus the error
-after them, differentiated in forward mode; the same loop and projection (``loss_fn``,
-``forward_mode`` of :func:`refine`), the start designed on the gait's μ(t).
+after them, differentiated in forward mode; the same loop and projection
+(:meth:`Objective.walking`), the start designed on the gait's μ(t).
 
-The defaults of :class:`LossConfig`, :class:`RefineConfig` and :data:`STUDY` are the settings of
-the published comparison (README, "Certified vs tuned"); ``experiments.refine`` takes its
-command-line defaults from them.
+What is minimised is an :class:`Objective` (the loss, its model and reference, its settings and
+its differentiation): :meth:`Objective.one_step` or :meth:`Objective.walking`. The defaults of
+:class:`LossConfig` and :class:`RefineConfig` are the settings of the published comparison
+(README, "Certified vs tuned"); the study's own presets (starts, batch sizes, seeds) are those of
+``experiments/common/refine.py``. :func:`refine` prints nothing unless given ``log``.
 """
 
 from __future__ import annotations
@@ -52,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import gradient, lmi, montecarlo, rollout, satcert, walking
+from . import gradient, lmi, montecarlo, projection, rollout, satcert, walking
 from . import validate as V
 from .errors import InputError, LMIError
 from .model import Params, theta
@@ -62,11 +64,6 @@ __all__ = [
     "LossConfig",
     "LossAux",
     "RefineConfig",
-    "StudyConfig",
-    "STUDY",
-    "STUDY_QUICK",
-    "WALK_STUDY",
-    "WALK_STUDY_QUICK",
     "StepInfo",
     "RefineResult",
     "smooth_max",
@@ -76,6 +73,7 @@ __all__ = [
     "walk_loss",
     "make_optimizer",
     "make_step",
+    "Objective",
     "refine",
     "SectorRegion",
     "sample_deltas",
@@ -197,12 +195,12 @@ def loss(K, plant: Params, ref: Reference, x0s, cfg: LossConfig):
     value = peak_s / cfg.tau_scale + cfg.w_track * track + cfg.w_sing * barrier
     peaks = jnp.max(jnp.abs(tr.tau) * alive, axis=1)
     aux = LossAux(
-        peak_s,
-        jnp.max(peaks),
-        jnp.mean(peaks),
-        track,
-        jnp.mean(failed.astype(jnp.float64)),
-        jnp.min(min_s),
+        peak_smooth=peak_s,
+        peak_max=jnp.max(peaks),
+        peak_mean=jnp.mean(peaks),
+        track=track,
+        failed=jnp.mean(failed.astype(jnp.float64)),
+        min_s=jnp.min(min_s),
     )
     return value, aux
 
@@ -263,7 +261,15 @@ def walk_loss(K, plant, g, x0s, cfg: WalkLossConfig):
     peaks = jnp.max(jnp.abs(r.nodes.tau) * on, axis=(1, 2))
     min_s = jnp.min(jnp.where(on, r.nodes.abs_s, jnp.inf))
     failed = jnp.mean((~walked).astype(jnp.float64))
-    return value, LossAux(peak_s, jnp.max(peaks), jnp.mean(peaks), track, failed, min_s)
+    aux = LossAux(
+        peak_smooth=peak_s,
+        peak_max=jnp.max(peaks),
+        peak_mean=jnp.mean(peaks),
+        track=track,
+        failed=failed,
+        min_s=min_s,
+    )
+    return value, aux
 
 
 # ----------------------------------------------------------------------------------------------
@@ -321,43 +327,6 @@ class RefineConfig(NamedTuple):
     lr: float = 0.03
     clip: float = 1.0
     print_every: int = 5
-
-
-class StudyConfig(NamedTuple):
-    """The certified-vs-tuned comparison around :func:`refine` (docs/method.md §9).
-
-    starts: the H2 designs refined (names of :mod:`jaxacro.designs`), the first is the main one;
-    polytope: whose vertex LMIs every iterate satisfies; margin: the decay rate γ [1/s];
-    n_train, n_heldout: training and held-out batches; seed: training seed (held-out: seed + 1);
-    delta_bound: δ ~ U[−bound, bound]²; u_max: the saturation level of the saturated
-    evaluation [Nm]; rho: the success criterion's ρ (docs/method.md §7);
-    steps: iterations.
-    """
-
-    starts: tuple = ("h2-sampling", "h2-prism", "h2-box")
-    polytope: str = "hull"
-    margin: float = 2e-3
-    n_train: int = 64
-    n_heldout: int = 256
-    seed: int = 0
-    delta_bound: float = 0.2
-    u_max: float = 10.0
-    rho: float = 1.0
-    steps: int = RefineConfig().steps
-
-
-STUDY = StudyConfig()
-"""The published comparison (README "Certified vs tuned")."""
-
-STUDY_QUICK = StudyConfig(starts=("h2-sampling",), n_train=32, n_heldout=128, steps=30)
-"""The small version (``--quick``)."""
-
-WALK_STUDY = StudyConfig(starts=("h2-sampling", "h2-box"), n_train=32, steps=30)
-"""The walking objective's comparison (docs/walking.md §10): starts designed on the gait's μ(t),
-training and held-out initial errors at the start of a step (δ on the gait's velocities)."""
-
-WALK_STUDY_QUICK = StudyConfig(starts=("h2-sampling",), n_train=16, n_heldout=64, steps=10)
-"""The small version of :data:`WALK_STUDY` (``--quick``, the main job's quick run)."""
 
 
 class StepInfo(NamedTuple):
@@ -435,21 +404,21 @@ class SectorRegion:
         V.instance("cert", cert, satcert.EllipsoidCertificate)
         cert.require()
         return cls(
-            np.asarray(vertices),
-            np.asarray(J),
-            sat,
-            float(region),
-            cert.rate,
-            cert.G,
-            cert.T,
-            samples,
+            vertices=np.asarray(vertices),
+            J=np.asarray(J),
+            sat=sat,
+            region=float(region),
+            rate=cert.rate,
+            G0=cert.G,
+            T0=cert.T,
+            samples=samples,
         )
 
-    def constraints(self) -> lmi.ExtraConstraints:
-        """The ``extra`` hook of :class:`jaxacro.lmi.Projector`."""
+    def constraints(self) -> projection.ExtraConstraints:
+        """The ``extra`` hook of :class:`jaxacro.projection.Projector`."""
         return satcert.region_constraints(self.vertices, self.J, self.sat, self.region, self.rate)
 
-    def multiplier(self, proj: lmi.Projection, basis: lmi.Basis):
+    def multiplier(self, proj: projection.Projection, basis: lmi.Basis):
         """(G (4,), T) of a projection: G = ū ŵ Q̃⁻¹ T⁻¹, T = 1/(ū d4 ŝ) from the hook's own
         variables (W = G Q = ū ŵ diag(d), S = T⁻¹ = ū d4 ŝ; docs/saturation.md §5)."""
         ub, d = self.sat.w_limit, np.asarray(basis.d)
@@ -499,57 +468,103 @@ class RefineResult:
     projector_build_s: float
 
 
+class Objective(NamedTuple):
+    """What :func:`refine` minimises: ``loss_fn(K, plant, ref, x0s, cfg) -> (L, LossAux)``.
+
+    Fields: plant (the simulated model), ref (its reference: a ``reference.Reference``, a
+    ``Gait``), cfg (the loss's settings, closed over by the jitted step), loss_fn,
+    forward_mode (differentiate in forward mode, :func:`make_step`). Build it with
+    :meth:`one_step` (docs/method.md §9) or :meth:`walking` (docs/walking.md §10).
+    """
+
+    plant: object
+    ref: object
+    cfg: LossConfig | WalkLossConfig
+    loss_fn: Callable = loss
+    forward_mode: bool = False
+
+    @classmethod
+    def one_step(cls, plant: Params, ref: Reference, cfg: LossConfig = LossConfig()) -> Objective:
+        """:func:`loss` on the reference step ``ref`` of ``plant`` (reverse mode)."""
+        V.instance("cfg", cfg, LossConfig)
+        return cls(plant=plant, ref=ref, cfg=cfg, loss_fn=loss, forward_mode=False)
+
+    @classmethod
+    def walking(cls, walker, gait, cfg: WalkLossConfig = WalkLossConfig()) -> Objective:
+        """:func:`walk_loss` over the first k steps of ``gait`` walked by ``walker`` (the
+        simulated walker; the controller uses ``gait.walker``), in forward mode."""
+        V.instance("cfg", cfg, WalkLossConfig)
+        return cls(plant=walker, ref=gait, cfg=cfg, loss_fn=walk_loss, forward_mode=True)
+
+
+def _start(start) -> tuple[np.ndarray, np.ndarray]:
+    """(Q0, Y0) of a start: an object with ``Q`` and ``Y`` (an ``lmi.LMIResult``) or a pair."""
+    if hasattr(start, "Q") and hasattr(start, "Y"):
+        Q0, Y0 = start.Q, start.Y
+    elif isinstance(start, tuple | list) and len(start) == 2:
+        Q0, Y0 = start
+    else:
+        raise InputError(
+            f"start must be an lmi.LMIResult (Q, Y) or a pair (Q0, Y0), got {V.show(start)}"
+        )
+    Q = np.asarray(V.matrix("Q0", Q0, 4, symmetric_pd=True))
+    return Q, np.asarray(V.vector("Y0", Y0, 4))
+
+
 def refine(
-    plant: Params,
-    ref: Reference,
-    Q0,
-    Y0,
+    start,
     x0s,
-    cset: lmi.Projector,
+    projector: projection.Projector,
+    *,
+    objective: Objective,
     cfg: RefineConfig = RefineConfig(),
-    loss_cfg: LossConfig | WalkLossConfig = LossConfig(),
-    log: Callable[[str], None] | None = print,
     keep: SectorRegion | None = None,
-    loss_fn: Callable = loss,
-    forward_mode: bool = False,
     optimizer: optax.GradientTransformation | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> RefineResult:
     """Projected Adam from the certified start K0 = Y0 Q0⁻¹; every iterate certified.
 
     Each iteration: loss and gradient at the current (certified) iterate, an Adam step in θ, the
-    map back onto ``cset``, the independent certificate. Returns the certified iterate with the
-    lowest training loss (the start included), so the result is never worse on the training batch
-    than the start.
+    map back onto the certified set (``projector``), the independent certificate. Returns the
+    certified iterate with the lowest training loss (the start included), so the result is never
+    worse on the training batch than the start.
 
     Args:
-      plant, ref: model and reference step; Q0, Y0: the start; x0s: training initial states
-      (B, 4); cset: the projector onto the certified set (built from the same start);
-      cfg, loss_cfg: settings; log: printer (None: silent); keep: a saturation certificate
-      every iterate must also carry (``cset`` built with ``extra=keep.constraints()`` from
-      Q0 = P⁻¹ of the start's sector certificate); each iterate's :func:`satcert.check` is
-      recorded in ``StepInfo.region``.
-      loss_fn, forward_mode: the objective and its differentiation (:func:`make_step`); with
-      :func:`walk_loss`, plant is the simulated walker, ref the gait and loss_cfg a
-      :class:`WalkLossConfig` (docs/walking.md §10).
+      start: the certified start, an ``lmi.LMIResult`` (its Q, Y) or a pair (Q0, Y0).
+      x0s: training initial states (B, 4).
+      projector: the map back (``projection.Projector`` or ``projection.ActiveSetProjector``,
+        built from the same start).
+      objective: an :class:`Objective` (:meth:`Objective.one_step`, :meth:`Objective.walking`).
+      cfg: :class:`RefineConfig`.
+      keep: a saturation certificate every iterate must also carry (``projector`` built with
+        ``extra=keep.constraints()`` from Q0 = P⁻¹ of the start's sector certificate); each
+        iterate's :func:`satcert.check` is recorded in ``StepInfo.region``.
       optimizer: None: :func:`make_optimizer` (cfg.lr, cfg.clip).
+      log: a printer for the progress lines every ``cfg.print_every`` iterations (None: silent).
     Raises:
-      InputError: if the start is not certified or does not satisfy the projector's LMIs.
+      InputError: bad arguments, or a start that is not certified or does not satisfy the
+        projector's LMIs.
     """
     V.instance("cfg", cfg, RefineConfig)
     V.count("cfg.steps", cfg.steps, lo=0)
     V.number("cfg.lr", cfg.lr, positive=True)
     V.number("cfg.clip", cfg.clip, positive=True)
     V.count("cfg.print_every", cfg.print_every, lo=0)
-    V.instance("loss_cfg", loss_cfg, (LossConfig, WalkLossConfig))
-    if not (hasattr(cset, "certify") and hasattr(cset, "project")):
-        V.instance("cset", cset, lmi.Projector, "an lmi.Projector or activeset.ActiveSetProjector")
+    V.instance("objective", objective, Objective, "a refine.Objective")
+    V.instance("objective.cfg", objective.cfg, (LossConfig, WalkLossConfig))
+    if not callable(objective.loss_fn):
+        raise InputError(f"objective.loss_fn must be callable, got {V.show(objective.loss_fn)}")
+    if not (hasattr(projector, "certify") and hasattr(projector, "project")):
+        V.instance("projector", projector, projection.Projector, "a projection.Projector")
     if keep is not None:
         V.instance("keep", keep, SectorRegion)
-    if not callable(loss_fn):
-        raise InputError(f"loss_fn must be callable, got {V.show(loss_fn)}")
+    if log is not None and not callable(log):
+        raise InputError(f"log must be callable or None, got {V.show(log)}")
     x0s = V.batch("x0s", x0s)
-    Q = np.asarray(V.matrix("Q0", Q0, 4, symmetric_pd=True))
-    K0 = np.linalg.solve(Q, np.asarray(V.vector("Y0", Y0, 4)))
+    Q, Y0 = _start(start)
+    K0 = np.linalg.solve(Q, Y0)
+    cset = projector
+    plant, ref = objective.plant, objective.ref
     cert0 = cset.certify(K0, Q)
     if not cert0.certified or cset.lmi_slack(K0, Q) < 0:
         raise InputError(
@@ -569,7 +584,7 @@ def refine(
                 f"{reg.inclusion:.6f}, rate {reg.rate_vertices:.3g})"
             )
     opt = make_optimizer(cfg.lr, cfg.clip) if optimizer is None else optimizer
-    step = make_step(opt, loss_cfg, loss_fn, forward_mode)
+    step = make_step(opt, objective.cfg, objective.loss_fn, objective.forward_mode)
     K0j = jnp.asarray(K0)
     th = jnp.zeros(4)
     opt_state = opt.init(th)
@@ -616,25 +631,25 @@ def refine(
             opt_state = opt_state_new
         project_s = time.perf_counter() - t1
         rec = StepInfo(
-            it,
-            value,
-            float(aux.peak_smooth),
-            float(aux.peak_max),
-            float(aux.peak_mean),
-            float(aux.track),
-            float(aux.failed),
-            float(aux.min_s),
-            float(rec_margin),
-            tuple(map(float, rec_K)),
-            rec_Q,
-            float(gn),
-            step_s,
-            project_s,
-            sdp,
-            sdp_s,
-            accepted,
-            rec_reg,
-            rec_mult,
+            it=it,
+            loss=value,
+            peak_smooth=float(aux.peak_smooth),
+            peak_max=float(aux.peak_max),
+            peak_mean=float(aux.peak_mean),
+            track=float(aux.track),
+            failed=float(aux.failed),
+            min_s=float(aux.min_s),
+            margin=float(rec_margin),
+            K=tuple(map(float, rec_K)),
+            Q=rec_Q,
+            grad_norm=float(gn),
+            step_s=step_s,
+            project_s=project_s,
+            sdp=sdp,
+            sdp_s=sdp_s,
+            accepted=accepted,
+            region=rec_reg,
+            sector=rec_mult,
         )
         history.append(rec)
         if log is not None and cfg.print_every and (it % cfg.print_every == 0 or it == cfg.steps):
@@ -647,7 +662,15 @@ def refine(
             )
     _, Kb, Qb, certb, best_it = best
     return RefineResult(
-        K0, np.asarray(Kb), Qb, certb, cert0, history, best_it, compile_s, cset.build_s
+        K0=K0,
+        K=np.asarray(Kb),
+        Q=Qb,
+        certificate=certb,
+        start_certificate=cert0,
+        history=history,
+        best_it=best_it,
+        compile_s=compile_s,
+        projector_build_s=cset.build_s,
     )
 
 
@@ -655,8 +678,9 @@ def refine(
 # Initial errors
 
 
-def sample_deltas(n: int, seed: int, bound: float = STUDY.delta_bound) -> np.ndarray:
-    """n relative velocity errors δ ~ U[−bound, bound]², seeded; dq(0) = dq_ref(0)·(1 + δ).
+def sample_deltas(n: int, seed: int, bound: float = 0.2) -> np.ndarray:
+    """n relative velocity errors δ ~ U[−bound, bound]², seeded; dq(0) = dq_ref(0)·(1 + δ)
+    (bound: the paper's 20%, ``montecarlo.draw``'s default).
 
     The sampling of the Monte-Carlo sweeps (``montecarlo.draw(n, seed).delta_dq``), so a
     held-out batch of seed s is the first n cases of the sweep of seed s.

@@ -89,6 +89,8 @@ def c():
         sample=montecarlo.draw(4, 0),
         cfg=rollout.RolloutConfig(n_steps=32),
         wcfg=walking.WalkConfig(n_per_step=32, max_steps=1),
+        objective=refine.Objective.one_step(DEFAULT_PARAMS, ref, refine.LossConfig(n_steps=16)),
+        projector=types.SimpleNamespace(certify=None, project=None),  # passes the duck check
     )
 
 
@@ -1232,30 +1234,54 @@ ROWS += [
     row("make_optimizer-lr", lambda c: refine.make_optimizer(lr=0.0), InputError, "lr"),
     row("make_optimizer-clip", lambda c: refine.make_optimizer(clip="1"), InputError, "clip"),
     row(
-        "refine-Q0",
-        lambda c: refine.refine(c.p, c.ref, NOT_PD, np.ones(4), c.x0s, None),
+        "refine-projector",
+        lambda c: refine.refine((NOT_PD, np.ones(4)), c.x0s, None, objective=c.objective),
         InputError,
-        "cset",
+        "projector",
+    ),
+    row(
+        "refine-Q0",
+        lambda c: refine.refine((NOT_PD, np.ones(4)), c.x0s, c.projector, objective=c.objective),
+        InputError,
+        "Q0",
+    ),
+    row(
+        "refine-start",
+        lambda c: refine.refine("start", c.x0s, c.projector, objective=c.objective),
+        InputError,
+        "start",
     ),
     row(
         "refine-cfg",
-        lambda c: refine.refine(c.p, c.ref, I4, np.ones(4), c.x0s, None, cfg="c"),
+        lambda c: refine.refine((I4, np.ones(4)), c.x0s, None, objective=c.objective, cfg="c"),
         InputError,
         "cfg",
     ),
     row(
         "refine-cfg-steps",
         lambda c: refine.refine(
-            c.p, c.ref, I4, np.ones(4), c.x0s, None, cfg=refine.RefineConfig(steps=-1)
+            (I4, np.ones(4)), c.x0s, None, objective=c.objective, cfg=refine.RefineConfig(steps=-1)
         ),
         InputError,
         "steps",
     ),
     row(
-        "refine-loss_cfg",
-        lambda c: refine.refine(c.p, c.ref, I4, np.ones(4), c.x0s, None, loss_cfg=3),
+        "refine-objective",
+        lambda c: refine.refine((I4, np.ones(4)), c.x0s, None, objective=3),
         InputError,
-        "loss_cfg",
+        "objective",
+    ),
+    row(
+        "refine-objective-cfg",
+        lambda c: refine.Objective.one_step(c.p, c.ref, cfg=refine.WalkLossConfig()),
+        InputError,
+        "cfg",
+    ),
+    row(
+        "refine-log",
+        lambda c: refine.refine((I4, np.ones(4)), c.x0s, c.projector, objective=c.objective, log=3),
+        InputError,
+        "log",
     ),
     row("sample_deltas-n", lambda c: refine.sample_deltas(0, 1), InputError, "n"),
     row(

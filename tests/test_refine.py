@@ -176,7 +176,8 @@ def _refine(setup, n_train: int, seed: int, steps: int):
     x0s = rollout.initial_state(ref, RF.sample_deltas(n_train, seed))
     cfg = RF.RefineConfig(steps=steps, lr=0.05, print_every=0)
     loss = RF.LossConfig(n_steps=N_STEPS)
-    return RF.refine(ref.params, ref, res.Q, res.Y, x0s, cset, cfg, loss, log=None)
+    objective = RF.Objective.one_step(ref.params, ref, loss)
+    return RF.refine(res, x0s, cset, objective=objective, cfg=cfg)
 
 
 def test_every_iterate_is_certified(setup):
@@ -218,13 +219,15 @@ def test_published_defaults_are_the_library_defaults():
     """The README's comparison ran with lr 0.03, w_track 0.1, γ = 2e-3, 60 steps, 64/256 cases;
     the experiment's command-line defaults are read from the library (one table)."""
     assert RF.RefineConfig().lr == 0.03 and RF.LossConfig().w_track == 0.1
-    assert (RF.STUDY.margin, RF.STUDY.steps, RF.STUDY.n_train, RF.STUDY.n_heldout) == (
+    from experiments import refine as E
+    from experiments.common import refine as RFS
+
+    assert (RFS.STUDY.margin, RFS.STUDY.steps, RFS.STUDY.n_train, RFS.STUDY.n_heldout) == (
         2e-3,
         60,
         64,
         256,
     )
-    from experiments import refine as E
 
     args = E.parse_args(["--out", "x"])
     assert (args.lr, args.w_track, args.margin, args.iterations) == (0.03, 0.1, 2e-3, 60)

@@ -113,18 +113,10 @@ def test_short_refinement_keeps_the_box_at_every_iterate(setup):
     s = setup
     ref = s["ref"]
     x0s = rollout.initial_state(ref, RF.sample_deltas(4, 3))
-    out = RF.refine(
-        ref.params,
-        ref,
-        s["Q0"],
-        s["K0"] @ s["Q0"],
-        x0s,
-        s["cset"],
-        RF.RefineConfig(steps=3, lr=0.05, print_every=0),
-        RF.LossConfig(n_steps=N_STEPS),
-        log=None,
-        keep=s["keep"],
-    )
+    objective = RF.Objective.one_step(ref.params, ref, RF.LossConfig(n_steps=N_STEPS))
+    start = (s["Q0"], s["K0"] @ s["Q0"])
+    cfg = RF.RefineConfig(steps=3, lr=0.05, print_every=0)
+    out = RF.refine(start, x0s, s["cset"], objective=objective, cfg=cfg, keep=s["keep"])
     assert len(out.history) == 4 and all(h.sdp for h in out.history[:-1])
     assert sum(h.accepted for h in out.history[:-1]) >= 1
     for h in out.history:
@@ -137,7 +129,7 @@ def test_short_refinement_keeps_the_box_at_every_iterate(setup):
     # a projector without the constraints cannot keep the box
     plain = lmi.Projector(s["prism"], s["Q0"], s["K0"] @ s["Q0"])
     with pytest.raises(InputError, match="extra"):
-        RF.refine(ref.params, ref, s["Q0"], s["K0"] @ s["Q0"], x0s, plain, log=None, keep=s["keep"])
+        RF.refine(start, x0s, plain, objective=objective, keep=s["keep"])
 
 
 @pytest.mark.parametrize(

@@ -92,20 +92,9 @@ def test_every_walking_iterate_is_certified_on_the_gait(setup):
     g, b, mu, x0s, _ = setup
     poly = b.polytope  # h2-sampling: the hull of the gait's μ(t)
     cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=2e-3, samples=mu)
-    out = RF.refine(
-        g.walker,
-        g,
-        b.result.Q,
-        b.result.Y,
-        x0s,
-        cset,
-        RF.RefineConfig(steps=2, print_every=0),
-        CFG,
-        log=None,
-        loss_fn=RF.walk_loss,
-        forward_mode=True,
-        optimizer=SGD,
-    )
+    objective = RF.Objective.walking(g.walker, g, CFG)
+    cfg = RF.RefineConfig(steps=2, print_every=0)
+    out = RF.refine(b.result, x0s, cset, objective=objective, cfg=cfg, optimizer=SGD)
     step = RF.make_step(SGD, CFG, RF.walk_loss, forward_mode=True)
     assert step is setup[4] and step._cache_size() == 1  # one compiled loss and gradient
     assert len(out.history) == 3
@@ -143,11 +132,12 @@ def test_walk_loss_needs_the_node_record(setup):
 
 def test_experiment_flags():
     from experiments import refine as E
+    from experiments.common import refine as RFS
 
     args = E.parse_args(["--out", "x"])
     assert args.objective == "step" and args.walk_steps == 4
     w = E.parse_args(["--objective", "walking", "--walk-steps", "3", "--quick", "--out", "x"])
-    assert w.walk_steps == 3 and w.walk == RF.WALK_STUDY_QUICK
+    assert w.walk_steps == 3 and w.walk == RFS.WALK_STUDY_QUICK
     for bad in (["--objective", "run"], ["--walk-steps", "0"], ["--quick", "--walk-steps", "11"]):
         with pytest.raises(SystemExit):
             E.parse_args([*bad, "--out", "x"])

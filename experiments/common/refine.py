@@ -21,6 +21,46 @@ from jaxacro import lmi, polytopes, rollout, satcert  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro import refine as RF  # noqa: E402
 
+# ----------------------------------------------------------------------------------------------
+# The study's presets
+
+
+class StudyConfig(NamedTuple):
+    """The certified-vs-tuned comparison around :func:`jaxacro.refine.refine` (docs/method.md §9).
+
+    starts: the H2 designs refined (names of :mod:`jaxacro.designs`), the first is the main one;
+    polytope: whose vertex LMIs every iterate satisfies; margin: the decay rate γ [1/s];
+    n_train, n_heldout: training and held-out batches; seed: training seed (held-out: seed + 1);
+    delta_bound: δ ~ U[−bound, bound]²; u_max: the saturation level of the saturated
+    evaluation [Nm]; rho: the success criterion's ρ (docs/method.md §7);
+    steps: iterations.
+    """
+
+    starts: tuple = ("h2-sampling", "h2-prism", "h2-box")
+    polytope: str = "hull"
+    margin: float = 2e-3
+    n_train: int = 64
+    n_heldout: int = 256
+    seed: int = 0
+    delta_bound: float = 0.2
+    u_max: float = 10.0
+    rho: float = 1.0
+    steps: int = RF.RefineConfig().steps
+
+
+STUDY = StudyConfig()
+"""The published comparison (README "Certified vs tuned")."""
+
+STUDY_QUICK = StudyConfig(starts=("h2-sampling",), n_train=32, n_heldout=128, steps=30)
+"""The small version (``--quick``)."""
+
+WALK_STUDY = StudyConfig(starts=("h2-sampling", "h2-box"), n_train=32, steps=30)
+"""The walking objective's comparison (docs/walking.md §10): starts designed on the gait's μ(t),
+training and held-out initial errors at the start of a step (δ on the gait's velocities)."""
+
+WALK_STUDY_QUICK = StudyConfig(starts=("h2-sampling",), n_train=16, n_heldout=64, steps=10)
+"""The small version of :data:`WALK_STUDY` (``--quick``, the main job's quick run)."""
+
 
 def evaluate(plant, ref, K, x0s, u_max=None, rho=C.RHO):
     """Per-case peak |τ2| (up to a failure), success (docs/method.md §7) and the final error
@@ -246,7 +286,8 @@ def run_start(
         f"{poly.name} LMIs ({poly.n_vertices} vertices), margin γ = {st.margin}"
     )
     t0 = time.perf_counter()
-    out = RF.refine(plant, ref, Q0, Y0, x_train, cset, cfg, loss_cfg, log=log, keep=keep)
+    objective = RF.Objective.one_step(plant, ref, loss_cfg)
+    out = RF.refine((Q0, Y0), x_train, cset, objective=objective, cfg=cfg, keep=keep, log=log)
     rec = run_record(name, out, time.perf_counter() - t0)
     if keep is not None:
         rec["saturation_certificate"] = _saturation_record(
@@ -466,7 +507,7 @@ def _saturation_md(records, ss: SaturationSetting) -> list:
 def study(
     out: Path,
     plant,
-    st: RF.StudyConfig = RF.STUDY,
+    st: StudyConfig = STUDY,
     cfg: RF.RefineConfig = RF.RefineConfig(),
     loss_cfg: RF.LossConfig = RF.LossConfig(),
     quick: bool = False,

@@ -94,19 +94,8 @@ def run_start(name, b, g, poly, mu, st, cfg, loss_cfg, x_train, x_held, n_eval, 
         f"loss over {loss_cfg.walk.max_steps} steps"
     )
     t0 = time.perf_counter()
-    out = RF.refine(
-        g.walker,
-        g,
-        res.Q,
-        res.Y,
-        x_train,
-        cset,
-        cfg,
-        loss_cfg,
-        log=log,
-        loss_fn=RF.walk_loss,
-        forward_mode=True,
-    )
+    objective = RF.Objective.walking(g.walker, g, loss_cfg)
+    out = RF.refine(res, x_train, cset, objective=objective, cfg=cfg, log=log)
     rec = RFS.run_record(name, out, time.perf_counter() - t0)
     k = loss_cfg.walk.max_steps
     for key, K, Q in (("start", out.K0, res.Q), ("tuned", out.K, out.Q)):
@@ -138,8 +127,8 @@ def _g(v, f="{:.3g}"):
 
 def study(
     out: Path,
-    st: RF.StudyConfig = RF.WALK_STUDY,
-    cfg: RF.RefineConfig = RF.RefineConfig(steps=RF.WALK_STUDY.steps),
+    st: RFS.StudyConfig = RFS.WALK_STUDY,
+    cfg: RF.RefineConfig = RF.RefineConfig(steps=RFS.WALK_STUDY.steps),
     loss_cfg: RF.WalkLossConfig | None = None,
     quick: bool = False,
     log=print,
