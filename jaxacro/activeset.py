@@ -229,7 +229,14 @@ def conic_solve(
     t2 = time.perf_counter()
     status = _STATUS.get(str(sol.status), Status.SOLVER_ERROR)
     x = np.asarray(sol.x, dtype=np.float64) if status.ok else None
-    return ConicSolution(status, x, int(sol.iterations), t1 - t0, t2 - t1, str(sol.status))
+    return ConicSolution(
+        status=status,
+        x=x,
+        iterations=int(sol.iterations),
+        setup_s=t1 - t0,
+        solve_s=t2 - t1,
+        detail=str(sol.status),
+    )
 
 
 def _vertex_blocks(A_all, basis: lmi.Basis, rhs: float, n: int):
@@ -309,6 +316,21 @@ class ActiveSetResult(NamedTuple):
     max_residual: float
     wall_s: float
 
+    @property
+    def status(self) -> Status:
+        """The design's :class:`Status` (``result.status``)."""
+        return self.result.status
+
+    @property
+    def certified(self) -> bool:
+        """A gain was found that satisfies every vertex LMI (numpy check, ``result.certified``)."""
+        return self.result.certified
+
+    def require(self) -> ActiveSetResult:
+        """Return self if a gain was found, else raise the design's error (``result.require``)."""
+        self.result.require()
+        return self
+
 
 def by_active_set(
     step: Callable,
@@ -358,11 +380,31 @@ def by_active_set(
         setup += sol.setup_s
         if not sol.status.ok:
             history.append((int(W.size), -1))
-            st = Status.INFEASIBLE if sol.status is Status.INFEASIBLE else Status.SOLVER_ERROR
+            st = Status.of_outcome(sol.status)
             msg = f"no gain on {W.size} of the vertices (CLARABEL: {sol.detail}). {st.message}"
             nv, wall = v.shape[0], time.perf_counter() - t0
-            res = lmi.LMIResult(name, st, None, None, None, None, nv, setup, wall, rounds, 0, msg)
-            return ActiveSetResult(res, W, rounds, tuple(history), float("nan"), wall)
+            res = lmi.LMIResult(
+                design=name,
+                status=st,
+                K=None,
+                Q=None,
+                Y=None,
+                objective=None,
+                n_vertices=nv,
+                setup_s=setup,
+                solve_s=wall,
+                n_passes=rounds,
+                iterations=0,
+                message=msg,
+            )
+            return ActiveSetResult(
+                result=res,
+                active=W,
+                rounds=rounds,
+                history=tuple(history),
+                max_residual=float("nan"),
+                wall_s=wall,
+            )
         Q, Y, K = _unpack(sol.x, basis)
         r = matrix_residuals(Q, Y, A, rhs, None)
         viol = np.flatnonzero(r > tol)
@@ -379,10 +421,26 @@ def by_active_set(
         raise LMISolverError(f"working set did not settle in {max_rounds} rounds ({history})")
     wall = time.perf_counter() - t0
     res = lmi.LMIResult(
-        name, sol.status, K, Q, Y, objective(Q, Y), v.shape[0], setup, wall, rounds,
-        sol.iterations,
-    )  # fmt: skip
-    return ActiveSetResult(res, W, rounds, tuple(history), float(np.max(r)), wall)
+        design=name,
+        status=sol.status,
+        K=K,
+        Q=Q,
+        Y=Y,
+        objective=objective(Q, Y),
+        n_vertices=v.shape[0],
+        setup_s=setup,
+        solve_s=wall,
+        n_passes=rounds,
+        iterations=sol.iterations,
+    )
+    return ActiveSetResult(
+        result=res,
+        active=W,
+        rounds=rounds,
+        history=tuple(history),
+        max_residual=float(np.max(r)),
+        wall_s=wall,
+    )
 
 
 def h2(vertices, wx=None, wu: float = 1.0, solver_opts: dict | None = None, **kw):

@@ -36,7 +36,7 @@ import numpy as np
 from . import lmi, polytopes
 from . import reference as R
 from . import validate as V
-from .errors import InputError
+from .errors import InputError, Status
 from .model import Params
 
 __all__ = [
@@ -97,22 +97,73 @@ _MIN_NORM = (("objective", "min_norm"),)
 REGISTRY: dict[str, Design] = {
     d.name: d
     for d in (
-        Design("box", "box", "quadratic", _FEAS, True, "quadratic stabilisation on the box"),
-        Design("prism", "prism", "quadratic", _FEAS, True, "quadratic stabilisation, prism"),
-        Design("h2-box", "box", "h2", (), True, "H2 on the box"),
-        Design("h2-prism", "prism", "h2", (), True, "H2 on the prism"),
-        Design("h2-sampling", "hull", "h2", (), True, "H2 on the hull of the samples"),
-        Design("box-min-norm", "box", "quadratic", _MIN_NORM, False, "min ‖Y‖ on the box"),
-        Design("prism-min-norm", "prism", "quadratic", _MIN_NORM, False, "min ‖Y‖, prism"),
         Design(
-            "prism-paper",
-            "prism-paper",
-            "quadratic",
-            _FEAS,
-            False,
-            "quadratic stabilisation on the paper's hand-sized prism",
+            name="box",
+            polytope="box",
+            lmi="quadratic",
+            options=_FEAS,
+            paper=True,
+            summary="quadratic stabilisation on the box",
         ),
-        Design("h2-prism-paper", "prism-paper", "h2", (), False, "H2 on the paper's prism"),
+        Design(
+            name="prism",
+            polytope="prism",
+            lmi="quadratic",
+            options=_FEAS,
+            paper=True,
+            summary="quadratic stabilisation, prism",
+        ),
+        Design(
+            name="h2-box", polytope="box", lmi="h2", options=(), paper=True, summary="H2 on the box"
+        ),
+        Design(
+            name="h2-prism",
+            polytope="prism",
+            lmi="h2",
+            options=(),
+            paper=True,
+            summary="H2 on the prism",
+        ),
+        Design(
+            name="h2-sampling",
+            polytope="hull",
+            lmi="h2",
+            options=(),
+            paper=True,
+            summary="H2 on the hull of the samples",
+        ),
+        Design(
+            name="box-min-norm",
+            polytope="box",
+            lmi="quadratic",
+            options=_MIN_NORM,
+            paper=False,
+            summary="min ‖Y‖ on the box",
+        ),
+        Design(
+            name="prism-min-norm",
+            polytope="prism",
+            lmi="quadratic",
+            options=_MIN_NORM,
+            paper=False,
+            summary="min ‖Y‖, prism",
+        ),
+        Design(
+            name="prism-paper",
+            polytope="prism-paper",
+            lmi="quadratic",
+            options=_FEAS,
+            paper=False,
+            summary="quadratic stabilisation on the paper's hand-sized prism",
+        ),
+        Design(
+            name="h2-prism-paper",
+            polytope="prism-paper",
+            lmi="h2",
+            options=(),
+            paper=False,
+            summary="H2 on the paper's prism",
+        ),
     )
 }
 """Every design by name, in table order."""
@@ -137,6 +188,24 @@ class Built(NamedTuple):
     @property
     def K(self) -> np.ndarray | None:
         return self.result.K
+
+    @property
+    def status(self) -> Status:
+        """``CERTIFIED`` if the independent certificate holds, ``CHECK_FAILED`` if a gain failed
+        it, else the design's (infeasible or solver_error)."""
+        if self.certificate is None:
+            return Status.of_outcome(self.result.status)
+        return self.certificate.status
+
+    @property
+    def certified(self) -> bool:
+        """A gain was found and :func:`jaxacro.lmi.certify` confirms it."""
+        return self.status is Status.CERTIFIED
+
+    def require(self) -> Built:
+        """Return self if certified, else raise the status's error."""
+        self.status.raise_for(f"design {self.design.name}", self.result.message)
+        return self
 
 
 def names(paper_only: bool = False) -> tuple[str, ...]:

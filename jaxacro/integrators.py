@@ -154,19 +154,19 @@ class Tableau(NamedTuple):
 
 
 RK4 = Tableau(
-    "rk4",
-    4,
-    ((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)),
-    (1 / 6, 1 / 3, 1 / 3, 1 / 6),
-    (0.0, 0.5, 0.5, 1.0),
+    name="rk4",
+    order=4,
+    a=((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)),
+    b=(1 / 6, 1 / 3, 1 / 3, 1 / 6),
+    c=(0.0, 0.5, 0.5, 1.0),
 )
 
 # Dormand & Prince's 8th-order method (Hairer, Nørsett & Wanner, Solving ODEs I, §II.10; the
 # 12-stage formula of DOP853 without its error estimators): the float64 values of its coefficients.
 DOP853 = Tableau(
-    "dop853",
-    8,
-    (
+    name="dop853",
+    order=8,
+    a=(
         (0.05260015195876773,),
         (0.0197250569845379, 0.0591751709536137),
         (0.02958758547680685, 0.0, 0.08876275643042054),
@@ -229,7 +229,7 @@ DOP853 = Tableau(
             0.6433927460157636,
         ),
     ),
-    (
+    b=(
         0.054293734116568765,
         0.0,
         0.0,
@@ -243,7 +243,7 @@ DOP853 = Tableau(
         0.20136540080403034,
         0.04471061572777259,
     ),
-    (
+    c=(
         0.0,
         0.05260015195876773,
         0.0789002279381516,
@@ -262,25 +262,25 @@ DOP853 = Tableau(
 # Dormand & Prince's 5th-order method (the solution weights of DOPRI5 / scipy's RK45, Hairer,
 # Nørsett & Wanner, Solving ODEs I, §II.5): 6 stages, its 7th stage is the end evaluation.
 DOPRI5 = Tableau(
-    "dopri5",
-    5,
-    (
+    name="dopri5",
+    order=5,
+    a=(
         (1 / 5,),
         (3 / 40, 9 / 40),
         (44 / 45, -56 / 15, 32 / 9),
         (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
         (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
     ),
-    (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
-    (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0),
+    b=(35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
+    c=(0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0),
 )
 
 # Tsitouras' 5th-order method (Ch. Tsitouras, Comput. Math. Appl. 62 (2011) 770–775; the
 # solution weights of Tsit5): 6 stages, the 7th is the end evaluation.
 TSIT5 = Tableau(
-    "tsit5",
-    5,
-    (
+    name="tsit5",
+    order=5,
+    a=(
         (0.161,),
         (-0.008480655492356989, 0.335480655492357),
         (2.8971530571054935, -6.359448489975075, 4.3622954328695815),
@@ -293,7 +293,7 @@ TSIT5 = Tableau(
             -0.028269050394068383,
         ),
     ),
-    (
+    b=(
         0.09646076681806523,
         0.01,
         0.4798896504144996,
@@ -301,7 +301,7 @@ TSIT5 = Tableau(
         -3.290069515436081,
         2.324710524099774,
     ),
-    (0.0, 0.161, 0.327, 0.9, 0.9800255409045097, 1.0),
+    c=(0.0, 0.161, 0.327, 0.9, 0.9800255409045097, 1.0),
 )
 
 TABLEAUX = {t.name: t for t in (RK4, DOPRI5, TSIT5, DOP853)}

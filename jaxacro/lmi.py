@@ -123,7 +123,14 @@ class LMIResult:
 
     @property
     def ok(self) -> bool:
+        """A gain was found (``status`` optimal or optimal_inaccurate)."""
         return self.K is not None
+
+    @property
+    def certified(self) -> bool:
+        """The design stands behind its gain: one was found (the independent check of the gain
+        on the vertices and samples is :func:`certify`)."""
+        return self.ok
 
     def require(self) -> LMIResult:
         """Return self if a gain was found, else raise LMIInfeasibleError / LMISolverError."""
@@ -344,16 +351,42 @@ def _design(
     elapsed = time.perf_counter() - t0
     nv = A_all.shape[0]
     if best is None:
-        st = Status.INFEASIBLE if status is Status.INFEASIBLE else Status.SOLVER_ERROR
+        st = Status.of_outcome(status)
         what = (
             "no Q ≻ 0, Y satisfy the vertex LMIs (paper (51)) with the requested margin"
             if st is Status.INFEASIBLE
             else "no usable solution"
         )
         message = f"{what} {msg}. {st.message}"
-        return LMIResult(name, st, None, None, None, None, nv, setup, elapsed, n, iters, message)
+        return LMIResult(
+            design=name,
+            status=st,
+            K=None,
+            Q=None,
+            Y=None,
+            objective=None,
+            n_vertices=nv,
+            setup_s=setup,
+            solve_s=elapsed,
+            n_passes=n,
+            iterations=iters,
+            message=message,
+        )
     st, Qb, Yb, Kb, ob, it = best
-    return LMIResult(name, st, Kb, Qb, Yb, ob, nv, setup, elapsed, n, it, "")
+    return LMIResult(
+        design=name,
+        status=st,
+        K=Kb,
+        Q=Qb,
+        Y=Yb,
+        objective=ob,
+        n_vertices=nv,
+        setup_s=setup,
+        solve_s=elapsed,
+        n_passes=n,
+        iterations=it,
+        message="",
+    )
 
 
 def h2(
@@ -496,6 +529,17 @@ class Certificate(NamedTuple):
     worst_sample: float
     n_checked: int
 
+    @property
+    def status(self) -> Status:
+        """:class:`Status` ``CERTIFIED`` or ``CHECK_FAILED`` (no solver is involved)."""
+        return Status.CERTIFIED if self.certified else Status.CHECK_FAILED
+
+    def require(self) -> Certificate:
+        """Return self if certified, else raise :class:`LMISolverError` (check_failed)."""
+        if not self.certified:
+            self.status.raise_for("lmi.certify", f"(margin {self.margin:.3g})")
+        return self
+
 
 def real_array(name: str, v, shape: tuple) -> np.ndarray:
     """``v`` checked as a finite float64 array of ``shape`` (InputError naming ``name``); a row
@@ -562,7 +606,14 @@ def certify(K, vertices, samples=None, Q=None, P=None, rtol: float = 1e-10) -> C
     margin = min(res)
     ok = bool(pmin > 0 and np.isfinite(margin) and margin > rtol * max(scale, 1.0))
     n = sum(A.shape[0] for A in A_sets)
-    return Certificate(ok, margin, raw, res[0], res[1] if len(res) > 1 else float("nan"), n)
+    return Certificate(
+        certified=ok,
+        margin=margin,
+        max_eig=raw,
+        worst_vertex=res[0],
+        worst_sample=res[1] if len(res) > 1 else float("nan"),
+        n_checked=n,
+    )
 
 
 def lyapunov_for_gain(K, vertices, samples=None, max_passes: int = 4, solver_opts=None):
@@ -711,7 +762,18 @@ def polish_h2(res: LMIResult, vertices, wx=None, wu: float = 1.0, gap_rel: float
     elapsed = time.perf_counter() - t0
     obj = h2_objective(wx, wu)(Q, Y)
     return LMIResult(
-        "h2-polished", Status.OPTIMAL, K, Q, Y, obj, A_all.shape[0], 0.0, elapsed, 1, newton, ""
+        design="h2-polished",
+        status=Status.OPTIMAL,
+        K=K,
+        Q=Q,
+        Y=Y,
+        objective=obj,
+        n_vertices=A_all.shape[0],
+        setup_s=0.0,
+        solve_s=elapsed,
+        n_passes=1,
+        iterations=newton,
+        message="",
     )
 
 

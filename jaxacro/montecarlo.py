@@ -248,7 +248,18 @@ def evaluate(
             progress(start + m, N)
     peak, fin, ini, e0, ef, sat, sg, nf, fl = (np.concatenate(p) for p in zip(*parts))
     success = np.asarray(ro.tracks(sg | nf | fl, fin, ini, rho, tol))
-    return Outcome(peak, fin, ini, e0, ef, sat, sg, nf, fl, success)
+    return Outcome(
+        peak_tau=peak,
+        final_error=fin,
+        x0_error=ini,
+        e0=e0,
+        e_final=ef,
+        sat_fraction=sat,
+        singular=sg,
+        nonfinite=nf,
+        fell=fl,
+        success=success,
+    )
 
 
 class Stats(NamedTuple):

@@ -119,7 +119,7 @@ def box(mu_samples) -> Polytope:
     if np.any(hi - lo <= 0):
         raise PolytopeError("samples are degenerate (zero extent along some μ axis)")
     v = np.array([[b[i] for i, b in enumerate(c)] for c in itertools.product((lo, hi), repeat=3)])
-    return Polytope("box", v, 6, None, m.shape[0])
+    return Polytope(name="box", vertices=v, n_facets=6, half_width=None, n_samples=m.shape[0])
 
 
 def _prism_vertices(m: np.ndarray, h: float, normalised: bool) -> np.ndarray:
@@ -175,7 +175,9 @@ def prism(
             n_facets = _n_facets(ConvexHull(v))
         except QhullError as err:
             raise PolytopeError(f"degenerate prism: {err}") from None
-        return Polytope("prism", v, n_facets, h, m.shape[0])
+        return Polytope(
+            name="prism", vertices=v, n_facets=n_facets, half_width=h, n_samples=m.shape[0]
+        )
     span = 1.0 if normalised else float(np.max(m.max(axis=0) - m.min(axis=0)))
 
     def ok(h):
@@ -199,7 +201,13 @@ def prism(
         else:
             lo = mid
     v = _prism_vertices(m, hi, normalised)
-    return Polytope("prism", v, _n_facets(ConvexHull(v)), float(hi), m.shape[0])
+    return Polytope(
+        name="prism",
+        vertices=v,
+        n_facets=_n_facets(ConvexHull(v)),
+        half_width=float(hi),
+        n_samples=m.shape[0],
+    )
 
 
 def hull(mu_samples) -> Polytope:
@@ -210,4 +218,10 @@ def hull(mu_samples) -> Polytope:
         h = ConvexHull(m)
     except QhullError as err:
         raise PolytopeError(f"convex hull failed: {err}") from None
-    return Polytope("hull", m[np.sort(h.vertices)], _n_facets(h), None, m.shape[0])
+    return Polytope(
+        name="hull",
+        vertices=m[np.sort(h.vertices)],
+        n_facets=_n_facets(h),
+        half_width=None,
+        n_samples=m.shape[0],
+    )

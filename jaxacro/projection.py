@@ -71,6 +71,17 @@ class Projection(NamedTuple):
     status: Status
     extra: dict | None = None
 
+    @property
+    def certified(self) -> bool:
+        """The solver returned a point (``status`` ok); the projectors raise otherwise, and
+        their ``certify`` is the independent check of (K, Q)."""
+        return self.status.ok
+
+    def require(self) -> Projection:
+        """Return self if ``certified``, else raise the status's error."""
+        self.status.raise_for("projection")
+        return self
+
 
 def _trace_free_basis() -> np.ndarray:
     """(9, 4, 4) a basis of the symmetric 4×4 matrices with zero trace: E_ij + E_ji (i < j) and
@@ -326,7 +337,9 @@ class Projector:
         skip = Q is not None and not force_sdp and not self.has_extra
         if skip and self.lmi_slack(K_t, Q) > 0:
             Q = np.asarray(Q, dtype=np.float64)
-            return Projection(K_t, Q, False, 0.0, 0.0, Status.OPTIMAL)
+            return Projection(
+                K=K_t, Q=Q, sdp=False, solve_s=0.0, distance=0.0, status=Status.OPTIMAL
+            )
         t0 = time.perf_counter()
         self._kt.value = (K_t * self.basis.d / self.basis.r)[None]
         status, msg = solve(self._prob, self._opts)
@@ -339,7 +352,9 @@ class Projector:
         Kn = np.linalg.solve(Qn, Yn)
         dist = float(np.linalg.norm((Kn - K_t) / self.K0))
         extra = {v.name(): np.array(v.value, dtype=np.float64) for v in self._extra_vars}
-        res = Projection(Kn, Qn, True, solve_s, dist, status, extra)
+        res = Projection(
+            K=Kn, Q=Qn, sdp=True, solve_s=solve_s, distance=dist, status=status, extra=extra
+        )
         if self.polish:
             res = self.refine(K_t, res)
             res = res._replace(solve_s=time.perf_counter() - t0)
@@ -366,7 +381,9 @@ class Projector:
         Q, Y = self.basis.from_scaled(np.eye(4) + np.tensordot(x[:9], _S9, 1), x[9:])
         K = np.linalg.solve(Q, Y)
         dist = float(np.linalg.norm((K - K_t) / self.K0))
-        return Projection(K, Q, True, solve_s, dist, status, extra)
+        return Projection(
+            K=K, Q=Q, sdp=True, solve_s=solve_s, distance=dist, status=status, extra=extra
+        )
 
     def certify(self, K, Q) -> Certificate:
         """Independent certificate (numpy) of K with P = Q⁻¹: :func:`certify` on the vertices
@@ -494,7 +511,9 @@ class ActiveSetProjector:
         Q, Y = self.basis.from_scaled(np.eye(4) + np.tensordot(x[:9], _S9, 1), x[9:])
         K = np.linalg.solve(Q, Y)
         dist = float(np.linalg.norm((K - K_t) / self.K0))
-        return Projection(K, Q, True, solve_s, dist, status, {})
+        return Projection(
+            K=K, Q=Q, sdp=True, solve_s=solve_s, distance=dist, status=status, extra={}
+        )
 
     def _seed(self, K_t) -> np.ndarray:
         """The target's first working set (class docstring)."""
@@ -512,7 +531,14 @@ class ActiveSetProjector:
         if not np.all(np.isfinite(K_t)):
             raise InputError("the target gain K_t must be finite")
         if Q is not None and not force_sdp and self.lmi_slack(K_t, Q) > 0:
-            return Projection(K_t, np.asarray(Q, dtype=np.float64), False, 0.0, 0.0, Status.OPTIMAL)
+            return Projection(
+                K=K_t,
+                Q=np.asarray(Q, dtype=np.float64),
+                sdp=False,
+                solve_s=0.0,
+                distance=0.0,
+                status=Status.OPTIMAL,
+            )
         t0 = time.perf_counter()
         d, r = self.basis
         J, e0 = _projection_objective(K_t * d / r)

@@ -60,7 +60,7 @@ from . import validate as vd
 from . import walking as wk
 from .errordyn import B_ERR, error_matrices
 from .errordyn import mu as mu_of
-from .errors import InputError, LMIInfeasibleError, LMISolverError, Status
+from .errors import InputError, Status
 from .gait import Gait, gait_state, mu_samples, reference_torque_of, step_index, w_ref
 from .lmi import lqr, solve, whitened_max_eig
 from .model import Params
@@ -178,8 +178,10 @@ def _track(ref) -> _Track:
     if isinstance(ref, Gait):
         n = step_index(ref) + 1
         t = ref.t[:n]
-        return _Track(ref.walker, t, ref.x[:n], ref.tau[:n], w_ref(ref.w_coeffs, t))
-    return _Track(ref.params, ref.t, ref.x, ref.tau, jnp.zeros_like(ref.t))
+        return _Track(
+            params=ref.walker, t=t, x=ref.x[:n], tau=ref.tau[:n], w=w_ref(ref.w_coeffs, t)
+        )
+    return _Track(params=ref.params, t=ref.t, x=ref.x, tau=ref.tau, w=jnp.zeros_like(ref.t))
 
 
 def saturation_model(
@@ -221,7 +223,17 @@ def saturation_model(
         limits = wl[k]
     else:
         raise InputError(f"model must be 'frozen' or 'first_order', got {model!r}")
-    return SaturationModel(u, float(wl[i]), float(t[i]), t, alpha, tau, model, offsets, limits)
+    return SaturationModel(
+        u_max=u,
+        w_limit=float(wl[i]),
+        t_worst=float(t[i]),
+        t=t,
+        alpha_ref=alpha,
+        tau_ref=tau,
+        model=model,
+        offsets=offsets,
+        limits=limits,
+    )
 
 
 def initial_error_map(ref: Reference) -> np.ndarray:
@@ -361,6 +373,17 @@ class Check(NamedTuple):
     corners: float
     n_checked: int
 
+    @property
+    def status(self) -> Status:
+        """:class:`Status` ``CERTIFIED`` or ``CHECK_FAILED`` (no solver is involved)."""
+        return Status.CERTIFIED if self.certified else Status.CHECK_FAILED
+
+    def require(self) -> Check:
+        """Return self if certified, else raise :class:`LMISolverError` (check_failed)."""
+        detail = f"(rate {self.rate_vertices:.3g}, inclusion {self.inclusion:.6f}, corners "
+        self.status.raise_for("satcert.check", detail + f"{self.corners:.6f})")
+        return self
+
 
 def _unit_diag(P):
     """(t, P̃) with P̃ = diag(t) P diag(t) of unit diagonal (t = 1/sqrt(diag P))."""
@@ -442,7 +465,15 @@ def check(
     p_min = float(np.min(np.linalg.eigvalsh(Pt)))
     n = sum(s.shape[0] for s in sets)
     if not (p_min > 0 and np.all(np.diag(P) > 0)) or (sector and not T > 0):
-        return Check(False, p_min, -np.inf, -np.inf, np.inf, np.inf, n)
+        return Check(
+            certified=False,
+            p_min=p_min,
+            rate_vertices=-np.inf,
+            rate_samples=-np.inf,
+            inclusion=np.inf,
+            corners=np.inf,
+            n_checked=n,
+        )
     rates = [
         float(np.min(_decay_rates(P, error_matrices(s) + B_ERR @ K[None], G, T))) for s in sets
     ]
@@ -460,7 +491,13 @@ def check(
         and radius >= 0
     )
     return Check(
-        bool(ok), p_min, rates[0], rates[1] if len(rates) > 1 else float("nan"), inc, cor, n
+        certified=bool(ok),
+        p_min=p_min,
+        rate_vertices=rates[0],
+        rate_samples=rates[1] if len(rates) > 1 else float("nan"),
+        inclusion=inc,
+        corners=cor,
+        n_checked=n,
     )
 
 
@@ -474,7 +511,8 @@ class EllipsoidCertificate:
 
     Attributes:
       kind: "linear" or "sector".
-      status: "certified", "infeasible", "solver_error" or "check_failed".
+      status: a :class:`Status`, ``CERTIFIED``, ``INFEASIBLE``, ``SOLVER_ERROR`` or
+        ``CHECK_FAILED`` (a ``str``: it serialises as "certified", ...).
       K: (4,) gain, u = K e.
       P: (4, 4) or None; V = eᵀPe in the error coordinates e = ξ − ξ_ref.
       rate: the stated decay rate [1/s]: V̇ ≤ −rate·V on E at every vertex.
@@ -489,7 +527,7 @@ class EllipsoidCertificate:
     """
 
     kind: str
-    status: str
+    status: Status
     K: np.ndarray
     P: np.ndarray | None
     rate: float
@@ -508,14 +546,13 @@ class EllipsoidCertificate:
 
     @property
     def certified(self) -> bool:
-        return self.status == "certified"
+        """``status`` is ``CERTIFIED`` (the numpy :func:`check` confirmed the solve)."""
+        return self.status is Status.CERTIFIED
 
     def require(self) -> EllipsoidCertificate:
         """Return self if certified, else raise LMIInfeasibleError / LMISolverError."""
-        if self.status == "infeasible":
-            raise LMIInfeasibleError(f"{self.kind} certificate: infeasible. {self.message}")
         if not self.certified:
-            raise LMISolverError(f"{self.kind} certificate: {self.status}. {self.message}")
+            self.status.raise_for(f"{self.kind} certificate", self.message)
         return self
 
 
@@ -737,49 +774,50 @@ def _run(
     elapsed = time.perf_counter() - t0
     Kout = np.zeros(4) if K is None and best is None else (best[2] if best else K)
     if best is None:
-        st = _outcome(status)
-        if st == "infeasible":
+        # the solver returned a point that the numpy check refused, or said infeasible, or failed
+        st = Status.CHECK_FAILED if status.ok else Status.of_outcome(status)
+        if st is Status.INFEASIBLE:
             msg = f"no ellipsoid satisfies the {kind} conditions at rate {rate:g}/s {msg}"
         elif not msg:
             msg = f"CLARABEL status {status!r}"
         return EllipsoidCertificate(
-            kind,
-            st,
-            Kout,
-            None,
-            rate,
-            0.0,
-            None,
-            None,
-            sat.u_max,
-            ub,
-            None,
-            None,
-            V.shape[0],
-            n,
-            elapsed,
-            msg,
-            sat.model,
+            kind=kind,
+            status=st,
+            K=Kout,
+            P=None,
+            rate=rate,
+            radius=0.0,
+            G=None,
+            T=None,
+            u_max=sat.u_max,
+            w_limit=ub,
+            P_delta=None,
+            check=None,
+            n_vertices=V.shape[0],
+            n_passes=n,
+            solve_s=elapsed,
+            message=msg,
+            model=sat.model,
         )
     P, radius, Kn, G, T, chk = best
     return EllipsoidCertificate(
-        kind,
-        "certified",
-        Kn,
-        P,
-        rate,
-        float(radius),
-        G,
-        T,
-        sat.u_max,
-        ub,
-        delta_section(P, J),
-        chk,
-        V.shape[0],
-        n,
-        elapsed,
-        "",
-        sat.model,
+        kind=kind,
+        status=Status.CERTIFIED,
+        K=Kn,
+        P=P,
+        rate=rate,
+        radius=float(radius),
+        G=G,
+        T=T,
+        u_max=sat.u_max,
+        w_limit=ub,
+        P_delta=delta_section(P, J),
+        check=chk,
+        n_vertices=V.shape[0],
+        n_passes=n,
+        solve_s=elapsed,
+        message="",
+        model=sat.model,
     )
 
 
@@ -980,21 +1018,21 @@ def plant_check(
         "slow": int(np.sum(bad & ~failed & stayed)),
     }
     return PlantCheck(
-        int(delta.shape[0]),
-        float(np.mean(success)),
-        delta,
-        success,
-        failed,
-        v0,
-        vmax,
-        vT,
-        stayed,
-        decayed,
-        saturated,
-        fin,
-        ini,
-        success_u,
-        reasons,
+        n=int(delta.shape[0]),
+        success_rate=float(np.mean(success)),
+        delta=delta,
+        success=success,
+        failed=failed,
+        v0=v0,
+        v_max=vmax,
+        v_final=vT,
+        stayed=stayed,
+        decayed=decayed,
+        saturated=saturated,
+        final_error=fin,
+        initial_error=ini,
+        success_unsaturated=success_u,
+        reasons=reasons,
     )
 
 

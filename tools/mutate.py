@@ -63,8 +63,8 @@ MUTANTS = [
            'margin > rtol * max(', 'margin > -1 + 0 * rtol * max(', CERT),
     Mutant("cert-best-not-worst", "jaxacro/lmi.py", 'margin = min(res)', 'margin = max(res)', CERT),
     Mutant("cert-ignores-samples", "jaxacro/lmi.py",
-           'A_sets.append(_vertex_matrices(samples))',
-           'A_sets.append(_vertex_matrices(vertices))', CERT),
+           'A_sets.append(vertex_matrices(samples))',
+           'A_sets.append(vertex_matrices(vertices))', CERT),
     # --- the LMI designs and the projector (lmi.vertex_lmis is shared by all of them)
     Mutant("h2-input-weight-x2", "jaxacro/lmi.py",
            '+ wu * r**2 * z[0, 0]', '+ 2 * wu * r**2 * z[0, 0]', LMI),
@@ -73,8 +73,8 @@ MUTANTS = [
            'rhs=margin * np.eye(4)', 'rhs=0.55 * margin * np.eye(4)', DESIGNS),
     Mutant("proj-55pct", "jaxacro/lmi.py",
            'M = M + decay * Qt', 'M = M + 0.55 * decay * Qt', REFINE),
-    Mutant("proj-shortcut-accepts-infeasible", "jaxacro/lmi.py",
-           'self.lmi_slack(K_t, Q) > 0', 'self.lmi_slack(K_t, Q) > -1e3', REFINE),
+    Mutant("proj-shortcut-accepts-infeasible", "jaxacro/projection.py",
+           'skip and self.lmi_slack(K_t, Q) > 0', 'skip and self.lmi_slack(K_t, Q) > -1e3', REFINE),
     # --- the refinement's loss (refine.py)
     Mutant("loss-no-tracking", "jaxacro/refine.py",
            '+ cfg.w_track * track', '+ 0.0 * track', REFINE),
