@@ -15,7 +15,7 @@ rollout can evaluate the reference consistently at every integrator stage time.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +30,8 @@ __all__ = [
     "DEFAULT_A",
     "DEFAULT_T",
     "Reference",
+    "Drive",
+    "ReferenceSignal",
     "ReferenceStepError",
     "pseudo_passive_torque",
     "pseudo_passive_step",
@@ -66,6 +68,40 @@ class Reference(NamedTuple):
     xi: jax.Array
     dxi: jax.Array
     tau: jax.Array
+
+    def drive(self, t) -> Drive:
+        """The :class:`ReferenceSignal` drive: ξ_ref(t) by cubic Hermite interpolation
+        (:func:`reference_xi`) and w_ref = 0 (the pseudo-passive step, paper §4)."""
+        return Drive(reference_xi(self, t), jnp.zeros_like(t))
+
+    def state(self, t) -> jax.Array:
+        """x_ref(t), shape (4,) (:func:`reference_state`)."""
+        return reference_state(self, t)
+
+
+class Drive(NamedTuple):
+    """The reference at one time: ξ_ref(t), shape (4,), and the feed-forward w_ref(t) (scalar)."""
+
+    xi: jax.Array
+    w: jax.Array
+
+
+@runtime_checkable
+class ReferenceSignal(Protocol):
+    """A reference trajectory, as the rollouts take it (a pytree, so a new one never
+    recompiles): :class:`Reference` (the pseudo-passive step) and the walker's ``Gait``
+    satisfy it, and so does any user type with the three members.
+
+    T: the horizon [s]; ``drive(t)``: :class:`Drive` (ξ_ref(t), w_ref(t)) at a scalar time t
+    (vmapped over stage times); ``state(t)``: x_ref(t), shape (4,) (the summary's errors).
+    """
+
+    @property
+    def T(self) -> jax.Array: ...
+
+    def drive(self, t) -> Drive: ...
+
+    def state(self, t) -> jax.Array: ...
 
 
 def pseudo_passive_torque(p: Params, x):

@@ -29,9 +29,10 @@ The pieces, so that a hybrid (walking) rollout can reuse them and add only a gua
     dynamics; the drift accelerations computed for β are reused for the plant when the plant is
     the controller's model;
   * a reference signal: any pytree with ``T``, ``drive(t) -> Drive(ξ_ref(t), w_ref(t))`` and
-    ``state(t) -> x_ref(t)`` (``StepSignal`` wraps the pseudo-passive ``Reference``: cubic
-    Hermite ξ_ref, w_ref = 0), evaluated at every stage time once per call, outside any
-    ``vmap``, never held over a step;
+    ``state(t) -> x_ref(t)`` (the protocol ``reference.ReferenceSignal``: the pseudo-passive
+    ``Reference`` is one, cubic Hermite ξ_ref and w_ref = 0, and so is the walker's gait; no
+    wrapper), evaluated at every stage time once per call, outside any ``vmap``, never held
+    over a step;
   * the integrator: ``jaxacro.integrators.rk4_fsal`` (classical RK4, the evaluation at the end
     of a step is the first of the next: 4 evaluations a step) and ``rk4_split``; with
     ``RolloutConfig(method="dop853")`` the 8th-order ``erk_step`` / ``erk_split`` (12 a step),
@@ -62,7 +63,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple, Protocol
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -75,7 +76,7 @@ from .fastmath import arctan, kernel_jit, materialise, quotient, sincos
 from .grids import equidistribute, stage_times
 from .integrators import TABLEAUX, erk_split, erk_step, linear_crossing, rk4_fsal, rk4_split
 from .model import Params, Theta, theta
-from .reference import Reference, reference_state, reference_xi
+from .reference import Drive, Reference, ReferenceSignal, reference_state, reference_xi
 
 __all__ = [
     "RolloutConfig",
@@ -268,31 +269,14 @@ class Summary(NamedTuple):
 # The reference as a signal of time
 
 
-class Drive(NamedTuple):
-    """The reference at one time: ξ_ref(t), shape (4,), and the feed-forward w_ref(t) (scalar)."""
-
-    xi: jax.Array
-    w: jax.Array
-
-
-class ReferenceSignal(Protocol):
-    """What the rollout needs of a reference (a pytree, so a new one never recompiles).
-
-    T: the horizon [s]; ``drive(t)``: ``Drive`` at a scalar time t (vmapped over stage times);
-    ``state(t)``: x_ref(t), shape (4,) (for the summary's errors).
-    """
-
-    @property
-    def T(self) -> jax.Array: ...
-
-    def drive(self, t) -> Drive: ...
-
-    def state(self, t) -> jax.Array: ...
+# ``Drive`` and the ``ReferenceSignal`` protocol are ``jaxacro.reference``'s (re-exported here):
+# a ``Reference`` is itself a signal, and so is the walker's gait.
 
 
 class StepSignal(NamedTuple):
-    """The pseudo-passive reference step as a ``ReferenceSignal``: ξ_ref by cubic Hermite
-    interpolation (``reference.reference_xi``), w_ref = 0 (paper §4)."""
+    """A ``Reference`` wrapped as a ``ReferenceSignal`` (kept for a release: a ``Reference`` is
+    itself one, ``Reference.drive``): ξ_ref by cubic Hermite interpolation
+    (``reference.reference_xi``), w_ref = 0 (paper §4)."""
 
     ref: Reference
 
@@ -305,10 +289,6 @@ class StepSignal(NamedTuple):
 
     def state(self, t) -> jax.Array:
         return reference_state(self.ref, t)
-
-
-def _signal(ref) -> ReferenceSignal:
-    return StepSignal(ref) if isinstance(ref, Reference) else ref
 
 
 # --------------------------------------------------------------------------------------------
@@ -333,7 +313,9 @@ def consts(th: Theta) -> Consts:
     s = th.theta1 + th.theta2
     c = (th.theta2 - th.theta1) / jnp.sqrt(s**2 - 4 * th.theta3**2)
     k = jnp.sqrt((s - 2 * th.theta3) / (s + 2 * th.theta3))
-    return Consts(th.theta1, th.theta2, th.theta3, th.g * th.theta4, th.g * th.theta5, c, k)
+    return Consts(
+        t1=th.theta1, t2=th.theta2, t3=th.theta3, g4=th.g * th.theta4, g5=th.g * th.theta5, c=c, k=k
+    )
 
 
 # sin/cos and arctan: vectorisable float64 polynomials (jaxacro.fastmath). XLA:CPU's own float64
@@ -410,7 +392,7 @@ def _kernel(cc: Consts, cp: Consts | None, x, r: Drive, K, u_max, s_min) -> Fiel
         ddq2 = quotient(n2 + d11 * tau, det_d)
     else:
         ddq1, ddq2 = plant_accel(cp, s1, s2, c2, s12, dq1, dq2, tau)
-    return FieldEval((dq1, dq2, ddq1, ddq2), tau, tau_u, e, s)
+    return FieldEval(dx=(dq1, dq2, ddq1, ddq2), tau=tau, tau_u=tau_u, e=e, s=s)
 
 
 def plant_accel(cp: Consts, s1, s2, c2, s12, dq1, dq2, tau):
@@ -600,7 +582,7 @@ def equidistributing_density(
     x0s = jnp.asarray(V.batch("x0s", x0s))
     K = V.vector("K", K, 4)
     check_model("plant", plant)
-    plant, signal = _as_f64((plant, _signal(ref)))
+    plant, signal = _as_f64((plant, ref))
     K = jnp.asarray(K, dtype=jnp.float64)
     T = float(signal.T)
     p1 = TABLEAUX[method].order + 1
@@ -819,12 +801,12 @@ def _prepare(plant, ref, K, x0, ctrl, u_max, cfg, save, batched=False, batch_pla
         check_model("ctrl", ctrl)
     if batch_plant and ctrl is None:
         raise InputError("batch_plant=True needs the controller's nominal model as ctrl")
-    if not isinstance(ref, (Reference,)) and not hasattr(ref, "drive"):
+    if not isinstance(ref, ReferenceSignal):
         V.instance("ref", ref, Reference, "a reference.Reference or a ReferenceSignal")
     f64 = functools.partial(jnp.asarray, dtype=jnp.float64)
     K = f64(V.vector("K", K, 4))
     x0 = f64(V.batch("x0s", x0) if batched else V.vector("x0", x0, 4))
-    plant, ctrl, signal = _as_f64((plant, ctrl, _signal(ref)))
+    plant, ctrl, signal = _as_f64((plant, ctrl, ref))
     return plant, ctrl, signal, K, x0, (None if u_max is None else f64(u_max))
 
 
