@@ -383,20 +383,10 @@ def by_active_set(
             st = Status.of_outcome(sol.status)
             msg = f"no gain on {W.size} of the vertices (CLARABEL: {sol.detail}). {st.message}"
             nv, wall = v.shape[0], time.perf_counter() - t0
-            res = lmi.LMIResult(
-                design=name,
-                status=st,
-                K=None,
-                Q=None,
-                Y=None,
-                objective=None,
-                n_vertices=nv,
-                setup_s=setup,
-                solve_s=wall,
-                n_passes=rounds,
+            res = lmi.LMIResult.failed(
+                name, st, msg, n_vertices=nv, setup_s=setup, solve_s=wall, n_passes=rounds,
                 iterations=0,
-                message=msg,
-            )
+            )  # fmt: skip
             return ActiveSetResult(
                 result=res,
                 active=W,

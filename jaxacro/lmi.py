@@ -121,6 +121,36 @@ class LMIResult:
     iterations: int
     message: str = ""
 
+    @classmethod
+    def failed(
+        cls,
+        design: str,
+        status: Status,
+        message: str,
+        *,
+        n_vertices: int,
+        setup_s: float,
+        solve_s: float,
+        n_passes: int,
+        iterations: int,
+    ) -> LMIResult:
+        """The result of a design that found no gain: K, Q, Y and objective None, ``status`` the
+        failed solve's (``Status.of_outcome``: infeasible, else solver_error)."""
+        return cls(
+            design=design,
+            status=Status.of_outcome(status),
+            K=None,
+            Q=None,
+            Y=None,
+            objective=None,
+            n_vertices=n_vertices,
+            setup_s=setup_s,
+            solve_s=solve_s,
+            n_passes=n_passes,
+            iterations=iterations,
+            message=message,
+        )
+
     @property
     def ok(self) -> bool:
         """A gain was found (``status`` optimal or optimal_inaccurate)."""
@@ -358,20 +388,10 @@ def _design(
             else "no usable solution"
         )
         message = f"{what} {msg}. {st.message}"
-        return LMIResult(
-            design=name,
-            status=st,
-            K=None,
-            Q=None,
-            Y=None,
-            objective=None,
-            n_vertices=nv,
-            setup_s=setup,
-            solve_s=elapsed,
-            n_passes=n,
+        return LMIResult.failed(
+            name, st, message, n_vertices=nv, setup_s=setup, solve_s=elapsed, n_passes=n,
             iterations=iters,
-            message=message,
-        )
+        )  # fmt: skip
     st, Qb, Yb, Kb, ob, it = best
     return LMIResult(
         design=name,
