@@ -4,7 +4,7 @@
 
 For each design (``jaxacro.designs``): the cvxpy modelling time (problem construction, summed
 over the scaling passes), the total design time (all passes, including CLARABEL), the number of
-passes; minimum over R repeats. For the projector (``jaxacro.lmi.Projector``, built once with
+passes; minimum over R repeats. For the projector (``jaxacro.projection.Projector``, built once with
 cvxpy Parameters, DPP): the build time, the first solve (which canonicalises and caches) and the
 re-solve time for new targets K_t = K_H2·(1 + 5% noise) without recompiling.
 
@@ -33,7 +33,7 @@ import warnings
 import numpy as np
 
 from experiments import cli
-from jaxacro import activeset, designs, lmi, reference
+from jaxacro import activeset, designs, lmi, projection, reference
 
 TIMED_DESIGNS = ("box", "prism", "box-min-norm", "h2-box", "h2-prism", "h2-sampling")
 
@@ -77,7 +77,7 @@ def bench(repeat: int = 3, n_project: int = 20, seed: int = 0) -> dict:
         base = lmi.h2(v).require()
         bases[poly] = base
         t0 = time.perf_counter()
-        proj = lmi.Projector(v, base.Q, base.Y, samples=mu)
+        proj = projection.Projector(v, base.Q, base.Y, samples=mu)
         build = time.perf_counter() - t0
         first = proj.project(base.K * 1.2, force_sdp=True).solve_s
         times, certified = [], 0
@@ -146,13 +146,13 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
     # the projection: full projectors (CLARABEL's answer, and polished) and the working-set
     # projector (polished), the same targets, interleaved
     t0 = time.perf_counter()
-    full_p = lmi.Projector(v, base.Q, base.Y, samples=mu, polish=True)
+    full_p = projection.Projector(v, base.Q, base.Y, samples=mu, polish=True)
     build_full = time.perf_counter() - t0
-    raw_p = lmi.Projector(v, base.Q, base.Y, samples=mu)
+    raw_p = projection.Projector(v, base.Q, base.Y, samples=mu)
     t0 = time.perf_counter()
-    act_p = activeset.ActiveSetProjector(v, base.Q, base.Y, samples=mu)
+    act_p = projection.ActiveSetProjector(v, base.Q, base.Y, samples=mu)
     build_act = time.perf_counter() - t0
-    same_p = activeset.ActiveSetProjector(v, base.Q, base.Y, samples=mu, every_vertex=True)
+    same_p = projection.ActiveSetProjector(v, base.Q, base.Y, samples=mu, every_vertex=True)
     rows = []
     for K_t in [base.K * 1.2] + _targets(base.K, n_project, rng):
         c = raw_p.project(K_t, force_sdp=True)
@@ -171,7 +171,7 @@ def bench_active_set(polys, mu, base: lmi.LMIResult, repeat: int, n_project: int
                 sizes=act_p.history[-1],
                 dK=_rel(b.K, a.K),
                 dK_raw=_rel(c.K, a.K),
-                moved=a.distance > lmi.POLISH_BELOW,
+                moved=a.distance > projection.POLISH_BELOW,
                 oa=oa,
                 ob=ob,
                 slack=act_p.lmi_slack(b.K, b.Q),

@@ -17,7 +17,7 @@ import numpy as np  # noqa: E402
 from experiments import cli  # noqa: E402
 from experiments import common as C  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
-from jaxacro import lmi, polytopes, rollout, satcert  # noqa: E402
+from jaxacro import lmi, polytopes, projection, rollout, satcert  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro import refine as RF  # noqa: E402
 
@@ -280,7 +280,7 @@ def run_start(
     if saturation is not None:
         sec, keep, Q0, Y0 = _saturation_start(name, res, poly, mus, saturation, log)
     extra = None if keep is None else keep.constraints()
-    cset = lmi.Projector(poly.vertices, Q0, Y0, margin=st.margin, samples=mus, extra=extra)
+    cset = projection.Projector(poly.vertices, Q0, Y0, margin=st.margin, samples=mus, extra=extra)
     log(
         f"[{name}] K0 = {np.array2string(res.K, precision=2)}; projecting onto the "
         f"{poly.name} LMIs ({poly.n_vertices} vertices), margin γ = {st.margin}"

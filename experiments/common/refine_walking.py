@@ -23,7 +23,7 @@ from experiments.common import refine as RFS  # noqa: E402
 from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
 from jaxacro import gait as G  # noqa: E402
-from jaxacro import lmi  # noqa: E402
+from jaxacro import lmi, projection  # noqa: E402
 from jaxacro import refine as RF  # noqa: E402
 from jaxacro import walking as Wk  # noqa: E402
 from jaxacro.errors import InputError  # noqa: E402
@@ -87,7 +87,7 @@ def evaluate(g, K, x0s, u_max, n_steps: int, k: int, step_min=None) -> dict:
 def run_start(name, b, g, poly, mu, st, cfg, loss_cfg, x_train, x_held, n_eval, log) -> dict:
     """Refine one start (a :class:`jaxacro.designs.Built` on the gait) and evaluate both gains."""
     res = b.result
-    cset = lmi.Projector(poly.vertices, res.Q, res.Y, margin=st.margin, samples=mu)
+    cset = projection.Projector(poly.vertices, res.Q, res.Y, margin=st.margin, samples=mu)
     log(
         f"[walking {name}] K0 = {np.array2string(res.K, precision=2)}; projecting onto the "
         f"gait's {poly.name} LMIs ({poly.n_vertices} vertices), margin γ = {st.margin}; "
