@@ -5,9 +5,11 @@ analysis and design for Acrobot walking", Int. J. Control 83(8), 2010.
 
 Modules, one idea each (the method: docs/method.md, docs/walking.md, docs/saturation.md):
 ``model`` (the Acrobot), ``coords`` (ξ = T(x), α, β), ``reference`` (the pseudo-passive step),
-``errordyn`` (μ(t), A(μ)), ``polytopes`` and ``lmi`` (LMI designs and certificates), ``designs``
-(the design registry), ``activeset`` (vertex LMIs by working set), ``satcert`` (certificates under
-the torque limit), ``integrators`` and ``rollout`` (the batched closed loop), ``montecarlo``
+``errordyn`` (μ(t), A(μ)), ``polytopes`` and ``lmi`` (LMI designs and certificates),
+``projection`` (the map back onto the certified set), ``designs`` (the design registry),
+``activeset`` (vertex LMIs by working set), ``satcert`` (certificates under the torque limit),
+``grids`` (node times, equidistribution), ``integrators`` and ``rollout`` (the batched closed
+loop), ``montecarlo``
 (robustness sweeps), ``distributed`` (sweeps over processes), ``refine`` (certified gradient
 refinement), ``walking`` (the two-leg walker, a subpackage: its parameters, heel-strike,
 periodic gait, return map, the multi-step rollout, the walking study's sweep and its
@@ -37,6 +39,7 @@ from . import lmi as lmi  # noqa: E402
 from . import model as model  # noqa: E402
 from . import montecarlo as montecarlo  # noqa: E402
 from . import polytopes as polytopes  # noqa: E402
+from . import projection as projection  # noqa: E402
 from . import reference as reference  # noqa: E402
 from . import refine as refine  # noqa: E402
 from . import rollout as rollout  # noqa: E402
@@ -101,6 +104,7 @@ __all__ = [
     "montecarlo",
     "poincare",
     "polytopes",
+    "projection",
     "pseudo_passive_step",
     "reference",
     "refine",

@@ -22,7 +22,7 @@ from experiments import cli  # noqa: E402
 from experiments.common import refine as RFS  # noqa: E402
 from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
-from jaxacro import lmi  # noqa: E402
+from jaxacro import lmi, projection  # noqa: E402
 from jaxacro import refine as RF  # noqa: E402
 from jaxacro import walking as Wk  # noqa: E402
 from jaxacro.errors import InputError  # noqa: E402
@@ -88,26 +88,15 @@ def evaluate(g, K, x0s, u_max, n_steps: int, k: int, step_min=None) -> dict:
 def run_start(name, b, g, poly, mu, st, cfg, loss_cfg, x_train, x_held, n_eval, log) -> dict:
     """Refine one start (a :class:`jaxacro.designs.Built` on the gait) and evaluate both gains."""
     res = b.result
-    cset = lmi.Projector(poly.vertices, res.Q, res.Y, margin=st.margin, samples=mu)
+    cset = projection.Projector(poly.vertices, res.Q, res.Y, margin=st.margin, samples=mu)
     log(
         f"[walking {name}] K0 = {np.array2string(res.K, precision=2)}; projecting onto the "
         f"gait's {poly.name} LMIs ({poly.n_vertices} vertices), margin γ = {st.margin}; "
         f"loss over {loss_cfg.walk.max_steps} steps"
     )
     t0 = time.perf_counter()
-    out = RF.refine(
-        g.walker,
-        g,
-        res.Q,
-        res.Y,
-        x_train,
-        cset,
-        cfg,
-        loss_cfg,
-        log=log,
-        loss_fn=RF.walk_loss,
-        forward_mode=True,
-    )
+    objective = RF.Objective.walking(g.walker, g, loss_cfg)
+    out = RF.refine(res, x_train, cset, objective=objective, cfg=cfg, log=log)
     rec = RFS.run_record(name, out, time.perf_counter() - t0)
     k = loss_cfg.walk.max_steps
     for key, K, Q in (("start", out.K0, res.Q), ("tuned", out.K, out.Q)):
@@ -139,8 +128,8 @@ def _g(v, f="{:.3g}"):
 
 def study(
     out: Path,
-    st: RF.StudyConfig = RF.WALK_STUDY,
-    cfg: RF.RefineConfig = RF.RefineConfig(steps=RF.WALK_STUDY.steps),
+    st: RFS.StudyConfig = RFS.WALK_STUDY,
+    cfg: RF.RefineConfig = RF.RefineConfig(steps=RFS.WALK_STUDY.steps),
     loss_cfg: RF.WalkLossConfig | None = None,
     quick: bool = False,
     log=print,

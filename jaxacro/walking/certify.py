@@ -35,7 +35,7 @@ from .. import validate as vd
 from ..errordyn import B_ERR, error_matrices
 from ..errordyn import mu as mu_of
 from ..errors import InputError, Status
-from ..lmi import _solve, whitened_max_eig
+from ..lmi import solve, whitened_max_eig
 from ..satcert import (
     CORNERS,
     EPS_BOUND,
@@ -223,7 +223,7 @@ def _gevp_feasible(Acl, d, rate, Xi=None, gamma=None, solver_opts=None):
     if Xi is not None:
         sdp.par["Xi"].value = Di @ Xi @ D
         sdp.par["gamma"].value = gamma
-    status, _ = _solve(sdp.problem, solver_opts)
+    status, _ = solve(sdp.problem, solver_opts)
     if not status.ok or sdp.Qt.value is None:
         return None
     try:
@@ -596,7 +596,7 @@ def certify_step_map(
         p["lam2"].value = lam**2 * (1.0 - EPS_BOUND)
         p["L"].value = np.einsum("ki,kj->kij", vt, vt).reshape(-1, 16)
         p["v"].value = Di @ (wm.J @ CORNERS.T)
-        status, msg = _solve(sdp.problem, solver_opts)
+        status, msg = solve(sdp.problem, solver_opts)
         Qv = sdp.var["Qt"].value
         if not status.ok or Qv is None:
             break
@@ -929,7 +929,7 @@ def certify_scheduled(
     p["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
     p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
     prob, Ps, s = sdp.problem, sdp.var["P"], sdp.var["s"]
-    status, msg = _solve(prob, solver_opts)
+    status, msg = solve(prob, solver_opts)
     nan = np.nan
     bad = dict(P=None, radius=0.0, P_delta=None, step_factor=nan, decay=nan, inclusion=nan)
     bad.update(impact=nan, segments=N)

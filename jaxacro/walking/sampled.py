@@ -39,7 +39,8 @@ import jax.numpy as jnp
 from .. import integrators
 from ..errors import InputError
 from ..fastmath import kernel_jit, sincos
-from ..rollout import Drive, _consts, closed_loop, plant_accel
+from ..rollout import Drive, closed_loop, plant_accel
+from ..rollout import consts as _consts
 from . import impact
 from .disturbances import Disturbance, sample_noise, step_key
 from .gait import Gait, gait_torque, gait_xi, w_ref
