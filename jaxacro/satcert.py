@@ -54,8 +54,8 @@ from . import montecarlo as mc
 from . import rollout as ro
 from . import validate as vd
 from .errordyn import B_ERR, error_matrices
-from .errors import InputError, LMIInfeasibleError, LMISolverError, Status
-from .lmi import solve, lqr, whitened_max_eig
+from .errors import InputError, Status
+from .lmi import lqr, solve, whitened_max_eig
 from .model import Params
 from .reference import Reference, pseudo_passive_torque, reference_state
 
@@ -414,9 +414,7 @@ def check(
             corners=np.inf,
             n_checked=n,
         )
-    rates = [
-        float(np.min(decay_rates(P, error_matrices(s) + B_ERR @ K[None], G, T))) for s in sets
-    ]
+    rates = [float(np.min(decay_rates(P, error_matrices(s) + B_ERR @ K[None], G, T))) for s in sets]
     h = K[None] + sat.offsets - (G[None] if sector else 0.0)  # (n_k, 4)
     Lp = np.linalg.cholesky(Pt)
     inc = float(np.max(np.linalg.norm(np.linalg.solve(Lp, (h * t).T), axis=0) / sat.limits))

@@ -305,7 +305,7 @@ class AcrossImpact(NamedTuple):
       message: why nothing is certified.
     """
 
-    status: str
+    status: Status
     feasible: bool
     kind: str
     P: np.ndarray | None
@@ -324,6 +324,13 @@ class AcrossImpact(NamedTuple):
     @property
     def certified(self) -> bool:
         return self.feasible
+
+    def require(self) -> AcrossImpact:
+        """Self if certified, else raise the status's error (``Status.raise_for``) with the
+        message."""
+        if not self.certified:
+            self.status.raise_for("across-impact certificate", self.message)
+        return self
 
 
 def certify_across_impact(
@@ -381,7 +388,7 @@ def certify_across_impact(
             else "the in-step certificate with the impact constraint was not certified"
         )
         return AcrossImpact(
-            status="infeasible",
+            status=Status.INFEASIBLE,
             feasible=False,
             kind=kind,
             P=None,
@@ -399,7 +406,7 @@ def certify_across_impact(
         )
     growth = impact_growth(cert.P, wm.Xi)
     return AcrossImpact(
-        status="certified",
+        status=Status.CERTIFIED,
         feasible=True,
         kind=kind,
         P=cert.P,
@@ -445,7 +452,7 @@ class StepMapCertificate(NamedTuple):
     :class:`StepMapCheck` or None; n_rows: torque rows in the SDP; solve_s; message.
     """
 
-    status: str
+    status: Status
     P: np.ndarray | None
     lam: float
     radius: float
@@ -459,7 +466,14 @@ class StepMapCertificate(NamedTuple):
 
     @property
     def certified(self) -> bool:
-        return self.status == "certified"
+        return self.status is Status.CERTIFIED
+
+    def require(self) -> StepMapCertificate:
+        """Self if certified, else raise the status's error (``Status.raise_for``) with the
+        message."""
+        if not self.certified:
+            self.status.raise_for("step-map certificate", self.message)
+        return self
 
 
 def step_rows(K, Phis, wm: WalkingModel) -> np.ndarray:
@@ -566,7 +580,7 @@ def certify_step_map(
         msg = f"λ = {lam:g} is not above ρ(M) = {rho:.6g}: no Q ≻ 0 has MQMᵀ ⪯ λ²Q"
         elapsed = time.perf_counter() - t0
         return StepMapCertificate(
-            status="infeasible",
+            status=Status.INFEASIBLE,
             P=None,
             lam=lam,
             radius=0.0,
@@ -627,7 +641,7 @@ def certify_step_map(
     elapsed = time.perf_counter() - t0
     if best is None:
         st = outcome(status)
-        if st == "infeasible":
+        if st is Status.INFEASIBLE:
             msg = (
                 f"no Q has M Q Mᵀ ⪯ λ²Q with the torque rows (λ = {lam:g}, ρ(M) = {rho:.4g}) {msg}"
             )
@@ -646,7 +660,7 @@ def certify_step_map(
         )
     P, radius, chk = best
     return StepMapCertificate(
-        status="certified",
+        status=Status.CERTIFIED,
         P=P,
         lam=lam,
         radius=float(radius),
@@ -781,7 +795,7 @@ class ScheduledCertificate(NamedTuple):
     λmax(ΞᵀP(0)Ξ, P(T)) (≤ 1); segments; solve_s; message.
     """
 
-    status: str
+    status: Status
     P: np.ndarray | None
     radius: float
     P_delta: np.ndarray | None
@@ -795,7 +809,14 @@ class ScheduledCertificate(NamedTuple):
 
     @property
     def certified(self) -> bool:
-        return self.status == "certified"
+        return self.status is Status.CERTIFIED
+
+    def require(self) -> ScheduledCertificate:
+        """Self if certified, else raise the status's error (``Status.raise_for``) with the
+        message."""
+        if not self.certified:
+            self.status.raise_for("scheduled walking certificate", self.message)
+        return self
 
 
 def _segment_data(g: Gait, K, wm: WalkingModel, segments: int, dense: int = 4):
@@ -934,13 +955,15 @@ def certify_scheduled(
     bad = dict(P=None, radius=0.0, P_delta=None, step_factor=nan, decay=nan, inclusion=nan)
     bad.update(impact=nan, segments=N)
     if not status.ok or s.value is None:
-        st = "infeasible" if status is Status.INFEASIBLE else "solver_error"
+        st = Status.of_outcome(status)
         dt = time.perf_counter() - t0
         return ScheduledCertificate(status=st, **bad, solve_s=dt, message=f"{st} {msg}")
     P = np.stack([Di @ (0.5 * (p.value + p.value.T)) @ Di for p in Ps])
     if not np.all(np.isfinite(P)) or not all(np.min(np.linalg.eigvalsh(D @ p @ D)) > 0 for p in P):
         dt = time.perf_counter() - t0
-        return ScheduledCertificate(status="solver_error", **bad, solve_s=dt, message="P not ≻ 0")
+        return ScheduledCertificate(
+            status=Status.SOLVER_ERROR, **bad, solve_s=dt, message="P not ≻ 0"
+        )
     radius = (1.0 - RADIUS_SHRINK) * box_radius(P[0], wm.J)
     decay, inc, imp, step, cor = check_scheduled(P, Acl, ub, K, M, wm.Xi, wm.J, wm.T, radius, d)
     ok = decay < 0 and inc <= 1 and imp <= 1 and step < 1 and cor <= 1
@@ -950,7 +973,7 @@ def certify_scheduled(
         else f"numpy re-check failed (decay {decay:.3g}, inclusion {inc:.6f}, impact {imp:.6f})"
     )
     return ScheduledCertificate(
-        status="certified" if ok else "check_failed",
+        status=Status.CERTIFIED if ok else Status.CHECK_FAILED,
         P=P if ok else None,
         radius=float(radius) if ok else 0.0,
         P_delta=delta_section(P[0], wm.J) if ok else None,

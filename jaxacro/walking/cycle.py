@@ -363,7 +363,7 @@ class CycleCertificate(NamedTuple):
     """
 
     name: str
-    status: str
+    status: Status
     K: np.ndarray | None
     K0: np.ndarray
     P: np.ndarray | None
@@ -383,7 +383,7 @@ class CycleCertificate(NamedTuple):
 
     @property
     def certified(self) -> bool:
-        return self.status == "certified"
+        return self.status is Status.CERTIFIED
 
     @property
     def lambda_(self) -> float:
@@ -392,16 +392,15 @@ class CycleCertificate(NamedTuple):
     def require(self) -> CycleCertificate:
         """Self if certified, else raise the :class:`Status` error with the message."""
         if not self.certified:
-            st = Status.INFEASIBLE if self.status == "infeasible" else Status.SOLVER_ERROR
-            raise st.error(f"cycle design {self.name!r}: {self.status}. {self.message}")
+            self.status.raise_for(f"cycle design {self.name!r}", self.message)
         return self
 
 
-def _outcome(status) -> str:
-    """The record's status of a failed P-step: "check_failed", "infeasible" or "solver_error"."""
-    if status == "check_failed":
-        return "check_failed"
-    return "infeasible" if status is Status.INFEASIBLE else "solver_error"
+def _outcome(status) -> Status:
+    """The record's status of a failed P-step: check_failed, infeasible or solver_error."""
+    if status is Status.CHECK_FAILED:
+        return Status.CHECK_FAILED
+    return Status.of_outcome(status)
 
 
 def _certified_point(g, K, prob, d, solver_opts):
@@ -420,7 +419,7 @@ def _certified_point(g, K, prob, d, solver_opts):
         chk = check_cycle(P, K, prob, M, radius, d)
         if chk.certified:
             return P, radius, chk, M
-    return None, "check_failed", f"numpy re-check failed: {chk}", M
+    return None, Status.CHECK_FAILED, f"numpy re-check failed: {chk}", M
 
 
 def build_cycle(
@@ -510,7 +509,7 @@ def build_cycle(
     rho = float(np.max(np.abs(np.linalg.eigvals(poincare.jacobian_autodiff(g, K)))))
     return CycleCertificate(
         name=name,
-        status="certified",
+        status=Status.CERTIFIED,
         K=K,
         K0=K0,
         P=P,
