@@ -32,7 +32,7 @@ import warnings
 
 import numpy as np
 
-from experiments import cli
+from experiments.common import cli
 from jaxacro import activeset, designs, lmi, reference
 
 TIMED_DESIGNS = ("box", "prism", "box-min-norm", "h2-box", "h2-prism", "h2-sampling")

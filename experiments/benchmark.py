@@ -38,7 +38,7 @@ from 1 to 8192 (16384 in the full run); the scipy rate is measured in the same p
 accuracy set. Also timed: the gradient of a 1024-trajectory loss with respect to K against one
 forward batch, and stripped-down kernels that say where the time goes.
 
-Peers (``experiments/_peers.py``; the optional ``bench`` extra, skipped with a note when not
+Peers (``experiments/common/peers.py``; the optional ``bench`` extra, skipped with a note when not
 installed): diffrax (RK4 tableau, Tsit5 fixed, Tsit5 adaptive) and numba (scalar loop,
 structure-of-arrays loop, 256- and 512-bit builds) on the same closed loop, each at the cheapest
 setting that reaches the scipy baseline's accuracy, timed with our rollout at the same batch on
@@ -86,8 +86,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
 import jaxacro  # noqa: E402, F401  (float64)
-from experiments import _peers as peers  # noqa: E402
-from experiments import cli  # noqa: E402
+from experiments.common import cli  # noqa: E402
+from experiments.common import peers as peers  # noqa: E402
 from jaxacro import designs, gradient, model  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro import rollout as ro  # noqa: E402
@@ -668,7 +668,8 @@ def run_benchmark(
     notes = where_time_goes(bd, n_match)
     log(notes)
 
-    # the peers (diffrax, numba; experiments/_peers.py) on the same closed loop, one pinned core
+    # the peers (diffrax, numba; experiments/common/peers.py) on the same closed loop, one pinned
+    # core
     peer_res = None
     if with_peers:
         log("peers on one pinned core (diffrax, numba) ...")

@@ -49,8 +49,8 @@ import argparse
 import numpy as np
 
 import jaxacro  # noqa: F401  (float64)
-from experiments import cli
 from experiments import common as C
+from experiments.common import cli
 from experiments.common import saturation_cert as SC
 from jaxacro import satcert as S
 

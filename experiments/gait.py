@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments import cli
+from experiments.common import cli
 from experiments.common import gait as GS
 from jaxacro import gait as G
 from jaxacro.errors import SolverError

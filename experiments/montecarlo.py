@@ -27,8 +27,8 @@ import sys
 from pathlib import Path
 
 import jaxacro  # noqa: F401  (float64)
-from experiments import cli
 from experiments import common as C
+from experiments.common import cli
 from experiments.common import montecarlo as MC
 from jaxacro import designs as D
 from jaxacro import distributed as dist

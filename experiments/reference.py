@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from experiments import cli
+from experiments.common import cli
 from experiments.common import reference_step as REF
 from jaxacro import reference as R
 

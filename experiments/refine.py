@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import argparse
 
-from experiments import cli
+from experiments.common import cli
 from experiments.common import refine as RFS
 from experiments.common import refine_walking as RFW
 from jaxacro import refine as RF

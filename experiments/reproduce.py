@@ -26,8 +26,8 @@ import json
 import time
 from pathlib import Path
 
-from experiments import cli
 from experiments import common as C
+from experiments.common import cli
 from experiments.common import gait as GAIT
 from experiments.common import montecarlo as MC
 from experiments.common import reference_step as REF

@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments import cli
+from experiments.common import cli
 from experiments.common import robustness as R
 from jaxacro import distributed as dist
 from jaxacro.errors import InputError

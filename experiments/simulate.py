@@ -20,8 +20,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from experiments import cli
 from experiments import common as C
+from experiments.common import cli
 from experiments.common import tracking as TR
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments import cli
+from experiments.common import cli
 from experiments.common import table1 as T1
 
 

@@ -8,8 +8,13 @@ it. A fresh folder per session (removed at its end), as on a clean CI machine, u
 ``JAX_COMPILATION_CACHE_DIR`` is set already (then that folder is used and kept).
 
 Session fixtures: the default reference step, its μ samples, the default gait: built once per
-worker (they are also the experiments' own cached objects, ``experiments.common.reference`` and
-``experiments.common.walk.default_gait``, so the commands the tests run in-process reuse them).
+worker with the library alone (tests/lib imports only jaxacro). tests/experiments/conftest.py
+overrides ``paper_ref`` and ``gait_256`` there with the experiments' own cached objects
+(``experiments.common.reference``, ``experiments.common.walk.default_gait``: the same calls), so
+that the commands those tests run in-process reuse them.
+
+Layout: tests/lib/ (imports only jaxacro), tests/experiments/ (imports experiments or runs the
+commands), tests/support/ (the independent references and helpers both use).
 """
 
 import atexit
@@ -35,10 +40,9 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 @pytest.fixture(scope="session")
 def paper_ref():
     """The default pseudo-passive step (``pseudo_passive_step()``, 4096 RK4 steps)."""
-    from experiments import common as C
-    from jaxacro.model import DEFAULT_PARAMS
+    from jaxacro import reference
 
-    return C.reference(DEFAULT_PARAMS)
+    return reference.pseudo_passive_step()
 
 
 @pytest.fixture(scope="session")
@@ -60,9 +64,9 @@ def ref_1024():
 @pytest.fixture(scope="session")
 def gait_256():
     """The default walker's gait on a 256-step RK4 grid (``solve_gait(n_steps=256)``)."""
-    from experiments.common import walk
+    from jaxacro import gait
 
-    return walk.default_gait(256)
+    return gait.solve_gait(n_steps=256)
 
 
 @pytest.fixture(scope="session")

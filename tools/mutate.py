@@ -40,19 +40,19 @@ class Mutant(NamedTuple):
 
 
 # test groups (fastest first; pytest stops at the first failure)
-PHYS = ("tests/test_physics.py",)
-MODEL = PHYS + ("tests/test_model.py",)
-COORDS = PHYS + ("tests/test_coords.py",)
-CERT = ("tests/test_certificate.py",)
-LMI = ("tests/test_lmi.py",)
-DESIGNS = ("tests/test_designs.py",)
-POLY = ("tests/test_polytopes.py",)
-LIN = ("tests/test_linearisation.py", "tests/test_reference.py")
-REF = ("tests/test_reference.py",)
-FLAGS = ("tests/test_flags.py",)
-ROLL = ("tests/test_rollout.py",)
-REFINE = ("tests/test_refine.py",)
-INTEG = ("tests/test_integrators.py",)
+PHYS = ("tests/lib/test_physics.py",)
+MODEL = PHYS + ("tests/lib/test_model.py",)
+COORDS = PHYS + ("tests/lib/test_coords.py",)
+CERT = ("tests/lib/test_certificate.py",)
+LMI = ("tests/lib/test_lmi.py",)
+DESIGNS = ("tests/lib/test_designs.py",)
+POLY = ("tests/lib/test_polytopes.py",)
+LIN = ("tests/lib/test_linearisation.py", "tests/lib/test_reference.py")
+REF = ("tests/lib/test_reference.py",)
+FLAGS = ("tests/lib/test_flags.py",)
+ROLL = ("tests/lib/test_rollout.py",)
+REFINE = ("tests/lib/test_refine.py",)
+INTEG = ("tests/lib/test_integrators.py",)
 
 # One table: (name, file, old, new, tests). Keep patterns short (one expression); the rows are
 # easy to edit after a refactor: `--check` says which patterns no longer match exactly once.

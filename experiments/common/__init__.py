@@ -23,7 +23,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import cli
+from experiments.common import cli
 from jaxacro import designs as D
 from jaxacro import gait as G
 from jaxacro import reference as R

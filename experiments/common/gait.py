@@ -17,8 +17,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial import ConvexHull  # noqa: E402
 
-from experiments import cli  # noqa: E402
 from experiments import common as C  # noqa: E402
+from experiments.common import cli  # noqa: E402
 from jaxacro import designs  # noqa: E402
 from jaxacro import gait as G  # noqa: E402
 from jaxacro import poincare as P  # noqa: E402

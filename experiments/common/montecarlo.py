@@ -12,8 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import cli  # noqa: E402
 from experiments import common as C  # noqa: E402
+from experiments.common import cli  # noqa: E402
 from jaxacro import distributed as dist  # noqa: E402
 from jaxacro import montecarlo as mc  # noqa: E402
 from jaxacro import rollout as ro  # noqa: E402

@@ -546,7 +546,7 @@ class NumbaWorker:
             import llvmlite.binding as llvm
 
             env["NUMBA_CPU_NAME"] = llvm.get_host_cpu_name()
-        code = "from experiments._peers import _numba_worker; _numba_worker()"
+        code = "from experiments.common.peers import _numba_worker; _numba_worker()"
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
         self.p = subprocess.Popen(

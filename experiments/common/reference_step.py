@@ -11,8 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import cli  # noqa: E402
 from experiments import common as C  # noqa: E402
+from experiments.common import cli  # noqa: E402
 from jaxacro import reference as R  # noqa: E402
 from jaxacro.model import Params  # noqa: E402
 

@@ -18,7 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import cli  # noqa: E402
+from experiments.common import cli  # noqa: E402
 from experiments.common import refine as RFS  # noqa: E402
 from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402

@@ -29,7 +29,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import cli  # noqa: E402
+from experiments.common import cli  # noqa: E402
 from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
 from jaxacro import distributed as dist  # noqa: E402

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import cli
 from experiments import common as C
+from experiments.common import cli
 from jaxacro import designs as D
 from jaxacro import lmi, polytopes, reference
 from jaxacro.model import Params

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import cli
 from experiments import common as C
+from experiments.common import cli
 from jaxacro import plotting
 
 

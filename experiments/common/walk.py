@@ -38,8 +38,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
-from experiments import cli  # noqa: E402
 from experiments import common as C  # noqa: E402
+from experiments.common import cli  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
 from jaxacro import distributed as dist
 from jaxacro import gait as G

@@ -1,5 +1,5 @@
 """The walking rows of ``experiments.benchmark`` beyond the throughput table: jaxacro's walk
-against the walking peers (``experiments._walk_peers``) at matched accuracy, its accuracy
+against the walking peers (``experiments.common.walk_peers``) at matched accuracy, its accuracy
 against scipy DOP853 (rtol 1e-12) with event location, and the reverse-mode gradient's cost.
 
 Conventions (docs/walking.md §9; SPEC §11):
@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import _peers as pe
-from experiments import _walk_peers as wp
+from experiments.common import peers as pe
+from experiments.common import walk_peers as wp
 from jaxacro import walking as Wk
 from jaxacro.errors import SolverError
 

@@ -8,7 +8,7 @@ from experiments import benchmark as bm
 from jaxacro import reference as R
 from jaxacro import rollout as ro
 from jaxacro.model import DEFAULT_PARAMS
-from tests.table1_gains import GAINS
+from tests.support.table1_gains import GAINS
 
 K_TEST = np.asarray(GAINS["h2-sampling"])
 

@@ -18,9 +18,9 @@ from experiments import common
 from jaxacro import distributed as dist
 from jaxacro.errors import InputError, JaxacroError
 from jaxacro.model import DEFAULT_PARAMS
-from tests.table1_gains import GAINS
+from tests.support.table1_gains import GAINS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--designs", "h2-sampling", "box", "--n", "20", "--umax", "none", "--steps", "64"]
 ARGS += ["--chunk", "8", "--mismatch", "2"]
 

@@ -4,13 +4,13 @@ import json
 
 import numpy as np
 import pytest
-import walker_physics as wp
-from run_cli import run_command
 from scipy.integrate import solve_ivp
 
 from experiments import gait as exp
 from experiments.common import gait as GS
 from jaxacro.walker import Walker
+from tests.support import walker_physics as wp
+from tests.support.run_cli import run_command
 
 
 @pytest.mark.slow

@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
-from run_cli import run_command
 
 from experiments import reference as exp
+from tests.support.run_cli import run_command
 
 
 def test_reference_json_contract(tmp_path):

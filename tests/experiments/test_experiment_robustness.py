@@ -7,13 +7,13 @@ import math
 
 import numpy as np
 import pytest
-from run_cli import run_command
-from test_disturbances import _replay
 
 from experiments import robustness as exp
 from experiments.common import robustness as R
 from experiments.common import walk as W
 from jaxacro.walker import Walker
+from tests.lib.test_disturbances import _replay
+from tests.support.run_cli import run_command
 
 CRITS = ["mismatch_mH", "delay", "push_backward", "terrain"]
 N_STEPS = 3

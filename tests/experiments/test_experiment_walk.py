@@ -8,14 +8,14 @@ import json
 import jax
 import numpy as np
 import pytest
-import walker_physics as wp
-from run_cli import run_command
 
 from experiments import walk as exp
 from experiments.common import walk as W
 from jaxacro import coords
 from jaxacro import gait as G
 from jaxacro.walker import Walker
+from tests.support import walker_physics as wp
+from tests.support.run_cli import run_command
 
 N_STEPS = 5
 MC_N = 16
@@ -187,7 +187,7 @@ def test_walking_sweep_split_over_processes_is_that_of_one(run, monkeypatch):
     """The walking Monte-Carlo (``--processes N``) split by rows into two blocks, each walked
     in its own padded chunks, merges into the one-process outcomes: the same steps survived
     and flags, the states and times to rounding. (The launch and the cross-process gather are
-    those of tests/test_distributed.py.)"""
+    those of tests/experiments/test_distributed.py.)"""
     _, d = run
     g = W.default_gait(d["config"]["gait_n"])
     K = np.asarray(d["designs"]["h2-box"]["K"])

@@ -1,5 +1,5 @@
 """Hostile input against every command: one line on stderr, the right exit status, and a results
-folder that does not lie (experiments.cli).
+folder that does not lie (experiments.common.cli).
 
 The commands run as subprocesses. Starting Python with jax costs seconds, so the bulk of the
 cases run in ONE subprocess (``_DRIVER``: each case is ``cli.run(module.main, argv)`` in its own
@@ -20,14 +20,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from run_cli import run_command
-from table1_gains import GAINS
 
-from experiments import cli
+from experiments.common import cli
 from jaxacro.errors import InputError
 from jaxacro.model import DEFAULT_PARAMS, Params
+from tests.support.run_cli import run_command
+from tests.support.table1_gains import GAINS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
 COMMANDS = (
     "reference",
@@ -42,7 +42,10 @@ COMMANDS = (
     "benchmark",
     "certify_saturation",
     "gait",
+    "walk",
+    "robustness",
 )
+NO_PARAMS = ("bench_lmi", "benchmark", "gait", "walk", "robustness")  # these take no --params
 GOOD = DEFAULT_PARAMS.to_dict()
 BASE = {"simulate": ["--design", "box"]}  # required options other than --out
 
@@ -50,7 +53,7 @@ BASE = {"simulate": ["--design", "box"]}  # required options other than --out
 _DRIVER = textwrap.dedent(
     """
     import contextlib, importlib, io, json, os, sys
-    from experiments import cli
+    from experiments.common import cli
     cases = json.load(open("cases.json"))
     results = {}
     for cid, (module, argv) in cases.items():
@@ -139,7 +142,7 @@ def _cases(tmp: Path) -> dict:
         )
         c[f"{cmd}_no_out"] = (cmd, b, 2, ["--out"])
         c[f"{cmd}_unknown_option"] = (cmd, [*b, "--bogus", "--out", "out"], 2, ["--bogus"])
-        if cmd not in ("bench_lmi", "benchmark", "gait"):  # these take no --params
+        if cmd not in NO_PARAMS:
             c[f"{cmd}_params_dir"] = (
                 cmd,
                 [*b, "--params", str(tmp / "params"), "--out", "out"],
@@ -194,6 +197,22 @@ def _cases(tmp: Path) -> dict:
         "certify_saturation": _bad_options(
             "--u-max 0", "--n-check 2", "--rate nan", ("--designs nope", "nope")
         ),
+        "walk": _bad_options(
+            "--steps 0",
+            "--mc-n 0",
+            "--mismatch -1",
+            "--mismatch 50",
+            "--processes 0",
+            "--step-min -0.1",
+            ("--design nope", "nope"),
+        ),
+        "robustness": _bad_options(
+            "--seed -1",
+            "--processes 0",
+            "--criterion nope",
+            "--tuned no-such-file.json",
+            ("--design nope", "nope"),
+        ),
     }
     for cmd, cases in bad_opts.items():
         for i, (argv, word) in enumerate(cases):
@@ -245,6 +264,21 @@ def _run_module(module, *args, cwd, timeout=180, **kw):
         text=True,
         **kw,
     )
+
+
+def test_every_command_is_listed():
+    """COMMANDS (the hostile cases above run through every one) is every experiments/*.py that
+    defines ``main``: a new command joins the list or this test fails."""
+    with_main = {
+        p.stem
+        for p in (ROOT / "experiments").glob("*.py")
+        if any(
+            isinstance(n, ast.FunctionDef) and n.name == "main"
+            for n in ast.parse(p.read_text()).body
+        )
+    }
+    assert {"walk", "robustness", "reference"} <= with_main  # the scan sees the files
+    assert sorted(COMMANDS) == sorted(with_main)
 
 
 def test_entry_points_go_through_cli_run():
@@ -356,7 +390,7 @@ def test_ctrl_c_and_sigterm_one_line_and_earlier_results_kept(tmp_path):
 
 
 def test_internal_error_one_line_exit_1_traceback_only_with_debug(tmp_path):
-    code = "from experiments import cli\ncli.run(lambda argv: {}['no such key'])"
+    code = "from experiments.common import cli\ncli.run(lambda argv: {}['no such key'])"
     for extra, has_tb in (([], False), (["--debug"], True)):
         r = subprocess.run(
             [sys.executable, "-c", code, *extra], env=ENV, capture_output=True, text=True

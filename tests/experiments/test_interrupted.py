@@ -1,7 +1,7 @@
 """A command killed at any moment (SIGKILL: no handler runs) leaves its results folder as it was or
-visibly incomplete (the ``INCOMPLETE`` marker of experiments.cli), never new results beside stale
-ones unmarked; the next run of the same configuration completes it and removes what the killed
-run left (issue 25 item 5, docs in experiments/cli.py).
+visibly incomplete (the ``INCOMPLETE`` marker of experiments.common.cli), never new results beside
+stale ones unmarked; the next run of the same configuration completes it and removes what the killed
+run left (issue 25 item 5, docs in experiments/common/cli.py).
 
 The commands run as subprocesses (``python -m experiments.NAME``), killed once the manifest lists
 a file of theirs.
@@ -16,12 +16,11 @@ import sys
 import time
 from pathlib import Path
 
-from run_cli import run_command
-
-from experiments import cli
+from experiments.common import cli
 from jaxacro.model import DEFAULT_PARAMS
+from tests.support.run_cli import run_command
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
 OLD_RUN = "20000101T000000Z-1"
 

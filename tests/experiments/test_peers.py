@@ -1,4 +1,4 @@
-"""The benchmark's peers (experiments/_peers.py) integrate our closed loop: they agree with
+"""The benchmark's peers (experiments/common/peers.py) integrate our closed loop: they agree with
 ``jaxacro.rollout`` on a tiny batch (same method → same states to rounding; a different
 method → agreement to its accuracy). Skipped, with the reason, without the ``bench`` extra."""
 
@@ -8,11 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import _peers as pe
+from experiments.common import peers as pe
 from jaxacro import model
 from jaxacro import reference as R
 from jaxacro import rollout as ro
-from tests.table1_gains import GAINS
+from tests.support.table1_gains import GAINS
 
 P = model.DEFAULT_PARAMS
 K = np.asarray(GAINS["h2-sampling"])
@@ -85,7 +85,7 @@ def test_diffrax_solvers_agree_with_our_rollout(setup):
 
 
 # --------------------------------------------------------------------------------------------
-# The walking peers (experiments/_walk_peers.py): the hybrid closed loop of jaxacro.walking
+# The walking peers (experiments/common/walk_peers.py): the hybrid closed loop of jaxacro.walking
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +106,7 @@ WALK_STEPS = 3
 @pytest.fixture(scope="module")
 def walk_ref(walk_setup):
     """scipy DOP853 (rtol 1e-12) with the SPEC guard as a terminal event, unsaturated."""
-    from experiments import _walk_peers as wp
+    from experiments.common import walk_peers as wp
 
     g, K, x0s = walk_setup
     d = wp.WalkData(g, K)
@@ -118,7 +118,7 @@ def test_walk_kernels_are_jaxacro_closed_loop(walk_setup):
     jaxacro.walking's controller and model.dynamics, and impact.impact_full."""
     import jax.numpy as jnp
 
-    from experiments import _walk_peers as wp
+    from experiments.common import walk_peers as wp
     from jaxacro import impact as I
     from jaxacro import walking as Wk
     from jaxacro.model import dynamics
@@ -155,7 +155,7 @@ def test_scipy_reference_against_jaxacro_walk(walk_setup, walk_ref):
     (old guard) lands where the scipy reference (SPEC guard) does."""
     import jax.numpy as jnp
 
-    from experiments import _walk_peers as wp
+    from experiments.common import walk_peers as wp
     from jaxacro import walking as Wk
 
     g, K, x0s = walk_setup
@@ -170,7 +170,7 @@ def test_scipy_reference_against_jaxacro_walk(walk_setup, walk_ref):
 
 def test_scipy_and_numba_walks_against_the_reference(walk_setup, walk_ref):
     pytest.importorskip("numba", reason="numba is in the optional bench extra")
-    from experiments import _walk_peers as wp
+    from experiments.common import walk_peers as wp
 
     g, K, x0s = walk_setup
     d, ref = walk_ref
@@ -199,7 +199,7 @@ def test_diffrax_walk_against_the_reference(walk_setup, walk_ref):
     pytest.importorskip("diffrax", reason="diffrax is in the optional bench extra")
     import jax.numpy as jnp
 
-    from experiments import _walk_peers as wp
+    from experiments.common import walk_peers as wp
 
     g, K, x0s = walk_setup
     d, ref = walk_ref
@@ -211,7 +211,7 @@ def test_diffrax_walk_against_the_reference(walk_setup, walk_ref):
 
 
 def test_walk_errors_and_agreement():
-    from experiments import _walk_peers as wp
+    from experiments.common import walk_peers as wp
 
     x = np.zeros((1, 3, 4))
     t = np.full((1, 2), 0.5)

@@ -7,7 +7,6 @@ Small sizes: the prism (6 vertices), 4 training cases, 3 iterations, short rollo
 
 import numpy as np
 import pytest
-from table1_gains import GAINS
 
 from experiments import common as C
 from jaxacro import lmi, polytopes, rollout, satcert
@@ -15,6 +14,7 @@ from jaxacro import reference as R
 from jaxacro import refine as RF
 from jaxacro.errors import InputError
 from jaxacro.model import DEFAULT_PARAMS
+from tests.support.table1_gains import GAINS
 
 U_MAX = 10.0
 N_STEPS = 256  # as tests/test_refine.py: short training rollouts
@@ -151,8 +151,8 @@ def test_short_refinement_keeps_the_box_at_every_iterate(setup):
     ],
 )
 def test_bad_saturation_flags_are_one_line_errors(tmp_path, capsys, argv, words):
-    from experiments import cli
     from experiments import refine as E
+    from experiments.common import cli
 
     with pytest.raises(SystemExit) as exc:
         cli.run(E.main, ["--quick", *argv, "--out", str(tmp_path / "o")])

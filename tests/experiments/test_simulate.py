@@ -3,11 +3,8 @@ lowest-level search, Fig. 2 / Fig. 15 and the quick main job (slow)."""
 
 import json
 
-import closed_loop
 import numpy as np
 import pytest
-from run_cli import run_command
-from table1_gains import GAINS
 
 from experiments import common as C
 from experiments import reproduce, simulate
@@ -15,6 +12,9 @@ from experiments.benchmark import NumpyClosedLoop
 from experiments.common import tracking
 from jaxacro import reference as R
 from jaxacro.model import DEFAULT_PARAMS, Params
+from tests.support import closed_loop
+from tests.support.run_cli import run_command
+from tests.support.table1_gains import GAINS
 
 # RK4 steps of the simulations here: those of the quick main job (test_reproduce_quick), so that
 # the rollouts of this file share one compiled program per saturation setting
@@ -138,7 +138,7 @@ def test_reproduce_quick(tmp_path):
     assert res["refine"]["tuned"]["certified"]
     # every stage's wall time: in run.json under this run and in the README's table, the same
     # numbers (main is called as a function here: the run is finished by cli.run, not by it)
-    from experiments import cli
+    from experiments.common import cli
 
     (run,) = json.loads((tmp_path / cli.MANIFEST).read_text())["runs"].values()
     stages = run["stages"]

@@ -3,11 +3,11 @@ five reproduce the shared table of gains, and the paper's hand-sized prism."""
 
 import numpy as np
 import pytest
-from table1_gains import GAINS, PAPER_PRISM_GAINS, gain_rtol
 
 from jaxacro import designs as D
 from jaxacro import lmi, polytopes
 from jaxacro.errors import InputError
+from tests.support.table1_gains import GAINS, PAPER_PRISM_GAINS, gain_rtol
 
 
 @pytest.fixture(scope="module")

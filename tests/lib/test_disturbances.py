@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import walker_physics as wp
 from scipy.integrate import solve_ivp
 
 from jaxacro import coords, lmi, polytopes
@@ -17,6 +16,7 @@ from jaxacro import disturbances as Dist
 from jaxacro import gait as G
 from jaxacro import sampled as S
 from jaxacro import walking as Wk
+from tests.support import walker_physics as wp
 
 U_MAX = 10.0
 N = 3

@@ -4,10 +4,10 @@ paper (24)); |s| along the trajectory is recomputed independently with coords.si
 import jax
 import numpy as np
 import pytest
-from table1_gains import GAINS
 
 from jaxacro import coords
 from jaxacro import rollout as RO
+from tests.support.table1_gains import GAINS
 
 K = np.array(GAINS["h2-sampling"])
 N = 1024  # RK4 steps of every rollout here (one compilation)

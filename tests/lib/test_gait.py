@@ -5,13 +5,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import walker_physics as wp
 from scipy.integrate import simpson, solve_ivp
 
 from jaxacro import coords, errordyn, lmi, polytopes
 from jaxacro import gait as G
 from jaxacro import poincare as P
 from jaxacro.errors import ReferenceStepError
+from tests.support import walker_physics as wp
 
 N_STEPS = 256
 

@@ -5,12 +5,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from table1_gains import GAINS
 
 from jaxacro import gradient, rollout
 from jaxacro import reference as R
 from jaxacro.errors import InputError
 from jaxacro.model import DEFAULT_PARAMS as P
+from tests.support.table1_gains import GAINS
 
 CFG = rollout.RolloutConfig(n_steps=64)  # short rollouts: the same code path as the long ones
 K0 = np.asarray(GAINS["h2-sampling"])

@@ -1,6 +1,7 @@
 """The fast walking kernel (``jaxacro.hybrid``) against an independent hybrid integrator (scipy
 solve_ivp, DOP853 at rtol 1e-12, event location on the SPEC §11 guard, hand-derived dynamics, the
-conservation-law impact map: tests/hybrid_reference.py) over 10 steps, unsaturated and at ±10 Nm;
+conservation-law impact map: tests/support/hybrid_reference.py) over 10 steps, unsaturated and
+at ±10 Nm;
 against ``walking.walk`` at fine RK4; ``walk`` against ``walk_batch``; the failure flags. Not
 yet here: the gradients (reverse mode is NaN with failing trajectories in the batch, a lane that
 blows up inside a grid step being masked only after it; the comparison with central differences
@@ -10,12 +11,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hybrid_reference import scipy_walk
 
 from jaxacro import hybrid as H
 from jaxacro import lmi, polytopes
 from jaxacro import walking as Wk
 from jaxacro.errors import InputError
+from tests.support.hybrid_reference import scipy_walk
 
 N_STEPS = 10
 CFG = H.HybridConfig(max_steps=N_STEPS)

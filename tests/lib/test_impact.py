@@ -5,10 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import walker_physics as wp
 
 from jaxacro import impact, model
 from jaxacro.walker import DEFAULT_WALKER, Walker
+from tests.support import walker_physics as wp
 
 POINT_MASS = Walker(m=1.0, l=0.25, b=0.125, I_c=0.0, m_H=3.0)
 THICK = Walker(m=0.8, l=0.3, b=0.1, I_c=0.02, m_H=1.5)

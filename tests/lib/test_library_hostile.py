@@ -22,7 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from table1_gains import GAINS
 
 from jaxacro import (
     activeset,
@@ -55,6 +54,7 @@ from jaxacro.errors import (
 )
 from jaxacro.model import DEFAULT_PARAMS, Params
 from jaxacro.walker import DEFAULT_WALKER, Walker
+from tests.support.table1_gains import GAINS
 
 NAN, INF = math.nan, math.inf
 K_H2 = np.asarray(GAINS["h2-box"])
@@ -1511,7 +1511,7 @@ _BARE = {"ValueError", "RuntimeError", "TypeError"}
 
 def test_no_bare_builtin_raise_in_the_package():
     """Every error jaxacro raises on purpose is a JaxacroError: no ``raise ValueError`` etc."""
-    root = Path(__file__).resolve().parents[1] / "jaxacro"
+    root = Path(__file__).resolve().parents[2] / "jaxacro"
     bad = []
     for path in sorted(root.glob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):

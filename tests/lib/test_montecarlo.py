@@ -1,15 +1,13 @@
-"""Monte-Carlo sweeps (jaxacro.montecarlo, experiments.montecarlo)."""
-
-import json
+"""Monte-Carlo sweeps (jaxacro.montecarlo; the command: tests/experiments/)."""
 
 import numpy as np
 import pytest
-from table1_gains import GAINS
 
 from jaxacro import montecarlo as mc
 from jaxacro import reference as R
 from jaxacro import rollout as ro
 from jaxacro.model import DEFAULT_PARAMS, theta
+from tests.support.table1_gains import GAINS
 
 # An H2-sampling-like gain (u = K e) of the default step; the sweeps' logic does not depend on
 # which stabilising gain is used, and this keeps the tests free of LMI solves.
@@ -150,64 +148,3 @@ def test_statistics_of_a_hand_made_outcome():
     assert st.peak_tau["max"] == 3.0 and st.peak_tau["mean"] == 2.0
     assert st.error_ratio["max"] == pytest.approx(0.9)  # e0 = 0 and the flagged case left out
     assert st.sat_fraction["mean"] == pytest.approx(0.25)
-
-
-@pytest.mark.slow
-def test_cli_writes_outputs(tmp_path, capsys):
-    from experiments import montecarlo as exp
-
-    rec = exp.main(
-        [
-            "--designs",
-            "h2-box",
-            "--n",
-            "6",
-            "--steps",
-            "64",
-            "--chunk",
-            "4",
-            "--umax",
-            "none",
-            "12",
-            "--mismatch",
-            "2",
-            "--out",
-            str(tmp_path),
-        ]
-    )
-    for name in (
-        "montecarlo.json",
-        "montecarlo.md",
-        "montecarlo.npz",
-        "montecarlo_cdf.png",
-        "montecarlo_success_map.png",
-    ):
-        assert (tmp_path / name).stat().st_size > 0
-    js = json.loads((tmp_path / "montecarlo.json").read_text())
-    assert [r["u_max"] for r in js["results"]] == ["none", "12"]
-    assert js["config"]["mismatch_pct"] == 2.0 and "criterion" in js
-    assert 0.0 <= rec["results"][0]["stats"]["success_rate"] <= 1.0
-
-
-def test_cli_rejects_bad_input(tmp_path):
-    from experiments import montecarlo as exp
-
-    with pytest.raises(ValueError, match="--n"):
-        exp.main(["--n", "0", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit):
-        exp.main(["--designs", "nonsense", "--out", str(tmp_path)])
-
-
-@pytest.mark.parametrize("u_max", [None, 10.0])
-def test_single_trajectory_equals_experiments_simulate(ref, u_max):
-    """N = 1 reproduces ``experiments.simulate``'s run record (same rollout, same criterion)."""
-    from experiments import common as C
-
-    s = mc.draw(1, seed=2, dq_span=0.2)
-    o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=u_max, cfg=CFG)
-    tr = C.simulate(DEFAULT_PARAMS, ref, K_TEST, s.delta_dq[0], u_max, n_steps=N_STEPS)
-    rec = C.run_record(tr, C.reference_on(ref, np.asarray(tr.t)), u_max)
-    np.testing.assert_allclose(o.peak_tau[0], rec["peak_tau"], rtol=1e-12)
-    np.testing.assert_allclose(o.final_error[0], rec["final_error"], rtol=1e-10)
-    np.testing.assert_allclose(o.x0_error[0], rec["initial_error"], rtol=1e-12)
-    assert bool(o.success[0]) == rec["tracks"]

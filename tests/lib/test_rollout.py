@@ -5,18 +5,18 @@ criterion, the integrator steps with evaluation reuse, gradients."""
 
 from typing import NamedTuple
 
-import closed_loop
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from table1_gains import GAINS
 
 from jaxacro import coords, integrators
 from jaxacro import reference as R
 from jaxacro import rollout as RO
 from jaxacro.errors import InputError
 from jaxacro.model import DEFAULT_PARAMS, dynamics
+from tests.support import closed_loop
+from tests.support.table1_gains import GAINS
 
 C256 = RO.RolloutConfig(n_steps=256)
 C512 = RO.RolloutConfig(n_steps=512)
@@ -28,7 +28,7 @@ def ref(paper_ref):
 
 
 def _solve_ivp(ref, K, x0, u_max, w_ref=None):
-    """x(T) of the core-function closed loop (tests/closed_loop.py), DOP853 at rtol 1e-10."""
+    """x(T) of the core-function closed loop (tests/support/closed_loop.py), DOP853, rtol 1e-10."""
     return closed_loop.final_state(closed_loop.rhs(ref, K, u_max, w_ref), ref.T, x0)
 
 

@@ -3,27 +3,24 @@
 Small sizes: the prism (6 vertices) and the box (8) instead of the hull, 4 plant simulations.
 """
 
-import json
-
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from table1_gains import GAINS
 
-from experiments import common as C
 from jaxacro import coords, polytopes, satcert
 from jaxacro import reference as R
 from jaxacro import rollout as ro
 from jaxacro.errordyn import B_ERR, error_matrices
 from jaxacro.errors import InputError
 from jaxacro.model import DEFAULT_PARAMS
+from tests.support.table1_gains import GAINS
 
 U_MAX = 10.0
 
 
 @pytest.fixture(scope="module")
-def setup():
-    ref = C.reference(DEFAULT_PARAMS)  # the experiment's (cached) step: compiled rollouts shared
+def setup(paper_ref):
+    ref = paper_ref  # the session's default step (tests/conftest.py): compiled rollouts shared
     _, mu = R.mu_samples(ref, 129)
     return {
         "ref": ref,
@@ -265,26 +262,3 @@ def test_bad_input_is_one_line_input_error(setup):
         satcert.certify_sector(np.ones(4), s["prism"], s["J"], s["sat"], rate=-1)
     for e in (e1, e2, e3, e4):
         assert "\n" not in str(e.value)
-
-
-def test_experiment_contract(tmp_path, setup):
-    """experiments.certify_saturation writes the JSON keys of the contract, re-checkable."""
-    from experiments import certify_saturation as CS
-
-    argv = ["--designs", "h2-box", "--polytope", "prism", "--n-check", "4", "--n-mc", "4"]
-    argv += ["--no-walking"]  # the walking part: tests/test_walk_cert.py
-    CS.main(argv + ["--cert-samples", "129", "--out", str(tmp_path)])
-    rec = json.loads((tmp_path / "saturation_cert.json").read_text())
-    J = np.array(rec["J"])
-    assert J.shape == (4, 2)
-    d = rec["designs"]["h2-box"]
-    b = d["by_u_max"]["10"]
-    for kind in ("linear", "sector"):
-        c = b[kind]
-        assert set(c) >= {"P", "rate", "radius"}
-        q = [c["radius"] ** 2 * float(v @ np.array(c["P"]) @ v) for v in (J @ [[1, 1], [1, -1]]).T]
-        assert max(q) < 1
-    assert set(b["plant_check"]) >= {"n", "success_rate"} and b["plant_check"]["n"] == 8
-    assert (tmp_path / "saturation_cert.md").exists()
-    assert (tmp_path / "saturation_cert_h2-box.png").exists()
-    np.testing.assert_allclose(np.array(d["K"]), GAINS["h2-box"], rtol=1e-4, atol=0)

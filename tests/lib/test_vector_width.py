@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 FLAG = "--xla_cpu_prefer_vector_width=512"
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # run in a fresh interpreter: XLA reads XLA_FLAGS once, when the backend starts
 SCRIPT = r"""
@@ -25,7 +25,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 from jaxacro import model, reference, rollout as ro
 sys.path.insert(0, "tests")
-from table1_gains import GAINS
+from tests.support.table1_gains import GAINS
 
 P = model.DEFAULT_PARAMS
 ref = reference.pseudo_passive_step(P, n_steps=1024)

@@ -5,11 +5,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import walker_physics as wp
 
 from jaxacro import coords, model
 from jaxacro.errors import InputError
 from jaxacro.walker import DEFAULT_WALKER, Walker, positions
+from tests.support import walker_physics as wp
 
 WALKERS = [
     DEFAULT_WALKER,

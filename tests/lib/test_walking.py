@@ -5,11 +5,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import walker_physics as wp
 from scipy.integrate import solve_ivp
 
 from jaxacro import coords, impact, lmi, polytopes
 from jaxacro import walking as Wk
+from tests.support import walker_physics as wp
 
 N_STEPS = 5
 CFG = Wk.WalkConfig(n_per_step=256, max_steps=N_STEPS)

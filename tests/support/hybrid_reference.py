@@ -1,16 +1,16 @@
-"""An independent hybrid integrator for tests/test_hybrid.py: scipy solve_ivp (DOP853) with event
-location on the guard of SPEC §11, hand-derived walker dynamics (tests/walker_physics.py), the
-conservation-law impact map, and the gait's reference integrated alongside (z = (x, x_ref), the
-clock and x_ref(0) = g.x0 restarted at every impact)."""
+"""An independent hybrid integrator for tests/lib/test_hybrid.py: scipy solve_ivp (DOP853) with
+event location on the guard of SPEC §11, hand-derived walker dynamics
+(tests/support/walker_physics.py), the conservation-law impact map, and the gait's reference
+integrated alongside (z = (x, x_ref), the clock and x_ref(0) = g.x0 restarted at every impact)."""
 
 from __future__ import annotations
 
 import jax
 import numpy as np
-import walker_physics as wp
 from scipy.integrate import solve_ivp
 
 from jaxacro import coords
+from tests.support import walker_physics as wp
 
 
 def scipy_walk(g, K, x0, u_max, n_steps, step_min=None, rtol=1e-12, atol=1e-12):

@@ -1,7 +1,7 @@
 """A command run in the test process (no test here): ``cli.run(module.main, argv)`` as
 ``python -m experiments.NAME`` would run it, without starting another Python and jax.
 
-tests/test_hostile.py checks that every ``python -m experiments.NAME`` goes through
+tests/experiments/test_hostile.py checks that every ``python -m experiments.NAME`` goes through
 ``cli.run`` (and runs a few as real subprocesses), so the exit status and the stderr line seen
 here are those of the command line.
 """
@@ -12,7 +12,7 @@ import contextlib
 import importlib
 import io
 
-from experiments import cli
+from experiments.common import cli
 
 
 def run_command(name: str, argv: list[str]) -> tuple[int, str]:
