@@ -39,6 +39,29 @@ class Mutant(NamedTuple):
     tests: tuple  # pytest arguments (files or node ids), fastest first
 
 
+# Where each mutated module lives: one table, so that a move (the walking subpackage) is one
+# edit here. `--check` reports any row whose file or pattern no longer matches exactly once.
+FILES = {
+    "activeset": "jaxacro/activeset.py",
+    "coords": "jaxacro/coords.py",
+    "designs": "jaxacro/designs.py",
+    "errordyn": "jaxacro/errordyn.py",
+    "gait": "jaxacro/gait.py",  # -> jaxacro/walking/gait.py
+    "impact": "jaxacro/impact.py",  # -> jaxacro/walking/impact.py
+    "integrators": "jaxacro/integrators.py",
+    "lmi": "jaxacro/lmi.py",
+    "model": "jaxacro/model.py",
+    "montecarlo": "jaxacro/montecarlo.py",
+    "poincare": "jaxacro/poincare.py",  # -> jaxacro/walking/poincare.py
+    "polytopes": "jaxacro/polytopes.py",
+    "reference": "jaxacro/reference.py",
+    "refine": "jaxacro/refine.py",
+    "rollout": "jaxacro/rollout.py",
+    "satcert": "jaxacro/satcert.py",  # the one-step certificates
+    "satcert-walking": "jaxacro/satcert.py",  # its walking half -> jaxacro/walking/certify.py
+    "walking": "jaxacro/walking.py",  # -> jaxacro/walking/hybrid.py
+}
+
 # test groups (fastest first; pytest stops at the first failure)
 PHYS = ("tests/lib/test_physics.py",)
 MODEL = PHYS + ("tests/lib/test_model.py",)
@@ -53,107 +76,193 @@ FLAGS = ("tests/lib/test_flags.py",)
 ROLL = ("tests/lib/test_rollout.py",)
 REFINE = ("tests/lib/test_refine.py",)
 INTEG = ("tests/lib/test_integrators.py",)
+WALK = ("tests/lib/test_walking.py",)
+IMPACT = ("tests/lib/test_impact.py",)
+GAIT = ("tests/lib/test_gait.py",)
+WCERT = ("tests/lib/test_walk_cert.py",)
+SATCERT = ("tests/lib/test_satcert.py",)
+ACTIVE = ("tests/lib/test_activeset.py",)
+MC = ("tests/lib/test_montecarlo.py",)
 
 # One table: (name, file, old, new, tests). Keep patterns short (one expression); the rows are
 # easy to edit after a refactor: `--check` says which patterns no longer match exactly once.
 # fmt: off
 MUTANTS = [
     # --- the certificate (lmi.certify)
-    Mutant("cert-accepts-margin>-1", "jaxacro/lmi.py",
+    Mutant("cert-accepts-margin>-1", FILES["lmi"],
            'margin > rtol * max(', 'margin > -1 + 0 * rtol * max(', CERT),
-    Mutant("cert-best-not-worst", "jaxacro/lmi.py", 'margin = min(res)', 'margin = max(res)', CERT),
-    Mutant("cert-ignores-samples", "jaxacro/lmi.py",
+    Mutant("cert-best-not-worst", FILES["lmi"], 'margin = min(res)', 'margin = max(res)', CERT),
+    Mutant("cert-ignores-samples", FILES["lmi"],
            'A_sets.append(_vertex_matrices(samples))',
            'A_sets.append(_vertex_matrices(vertices))', CERT),
     # --- the LMI designs and the projector (lmi.vertex_lmis is shared by all of them)
-    Mutant("h2-input-weight-x2", "jaxacro/lmi.py",
+    Mutant("h2-input-weight-x2", FILES["lmi"],
            '+ wu * r**2 * z[0, 0]', '+ 2 * wu * r**2 * z[0, 0]', LMI),
-    Mutant("vertex-lmi-rhs-sign", "jaxacro/lmi.py", 'M = M + R', 'M = M - R', LMI),
-    Mutant("quadstab-margin-55pct", "jaxacro/lmi.py",
+    Mutant("vertex-lmi-rhs-sign", FILES["lmi"], 'M = M + R', 'M = M - R', LMI),
+    Mutant("quadstab-margin-55pct", FILES["lmi"],
            'rhs=margin * np.eye(4)', 'rhs=0.55 * margin * np.eye(4)', DESIGNS),
-    Mutant("proj-55pct", "jaxacro/lmi.py",
+    Mutant("proj-55pct", FILES["lmi"],
            'M = M + decay * Qt', 'M = M + 0.55 * decay * Qt', REFINE),
-    Mutant("proj-shortcut-accepts-infeasible", "jaxacro/lmi.py",
+    Mutant("proj-shortcut-accepts-infeasible", FILES["lmi"],
            'self.lmi_slack(K_t, Q) > 0', 'self.lmi_slack(K_t, Q) > -1e3', REFINE),
     # --- the refinement's loss (refine.py)
-    Mutant("loss-no-tracking", "jaxacro/refine.py",
+    Mutant("loss-no-tracking", FILES["refine"],
            '+ cfg.w_track * track', '+ 0.0 * track', REFINE),
-    Mutant("loss-no-barrier", "jaxacro/refine.py",
+    Mutant("loss-no-barrier", FILES["refine"],
            '+ cfg.w_sing * barrier', '+ 0.0 * barrier', REFINE),
-    Mutant("loss-peak-unmasked", "jaxacro/refine.py",
+    Mutant("loss-peak-unmasked", FILES["refine"],
            'smooth_max(a, cfg.temp, where=alive)', 'smooth_max(a, cfg.temp)', REFINE),
     # --- the model: one θ coefficient off by 1% (shared by all the code), the dynamics, C, G
-    Mutant("theta1-1pct", "jaxacro/model.py",
+    Mutant("theta1-1pct", FILES["model"],
            'theta1=(p.m1 + p.m2)', 'theta1=1.01 * (p.m1 + p.m2)', MODEL),
-    Mutant("theta2-1pct", "jaxacro/model.py",
+    Mutant("theta2-1pct", FILES["model"],
            'theta2=p.m2 * p.l2**2', 'theta2=1.01 * p.m2 * p.l2**2', MODEL),
-    Mutant("theta3-1pct", "jaxacro/model.py",
+    Mutant("theta3-1pct", FILES["model"],
            'theta3=p.m2 * p.l1', 'theta3=1.01 * p.m2 * p.l1', MODEL),
-    Mutant("theta4-1pct", "jaxacro/model.py",
+    Mutant("theta4-1pct", FILES["model"],
            'theta4=(p.m1 + p.m2)', 'theta4=1.01 * (p.m1 + p.m2)', MODEL),
-    Mutant("theta5-1pct", "jaxacro/model.py",
+    Mutant("theta5-1pct", FILES["model"],
            'theta5=p.m2 * p.l2', 'theta5=1.01 * p.m2 * p.l2', MODEL),
-    Mutant("dynamics-centrifugal-1pct", "jaxacro/model.py",
+    Mutant("dynamics-centrifugal-1pct", FILES["model"],
            '+ dq2**2) + th.g', '+ 1.01 * dq2**2) + th.g', MODEL),
-    Mutant("coriolis-C21-sign", "jaxacro/model.py",
+    Mutant("coriolis-C21-sign", FILES["model"],
            '[s2 * dq[0], 0 * s2]', '[-s2 * dq[0], 0 * s2]', MODEL),
-    Mutant("gravity-G2-sign", "jaxacro/model.py",
+    Mutant("gravity-G2-sign", FILES["model"],
            ', -th.theta5 * th.g * s12]', ', th.theta5 * th.g * s12]', MODEL),
-    Mutant("energy-kinetic-1pct", "jaxacro/model.py",
+    Mutant("energy-kinetic-1pct", FILES["model"],
            'kinetic = 0.5 * dq', 'kinetic = 0.505 * dq', MODEL),
     # --- the linearising coordinates
-    Mutant("p-of-q-c-1pct", "jaxacro/coords.py",
+    Mutant("p-of-q-c-1pct", FILES["coords"],
            '0.5 * q2 + c * branch', '0.5 * q2 + 1.01 * c * branch', COORDS),
-    Mutant("alpha-1pct", "jaxacro/coords.py",
+    Mutant("alpha-1pct", FILES["coords"],
            'alpha_ = (d11_ * r2', 'alpha_ = 1.01 * (d11_ * r2', COORDS),
     # --- the error dynamics μ(t)
-    Mutant("mu1-1pct", "jaxacro/errordyn.py",
+    Mutant("mu1-1pct", FILES["errordyn"],
            'sigma * dinv * (-r1 / s)', '1.01 * sigma * dinv * (-r1 / s)', LIN),
-    Mutant("mu3-sign-flip-q2>pi", "jaxacro/errordyn.py",
+    Mutant("mu3-sign-flip-q2>pi", FILES["errordyn"],
            'sigma * dinv / s]', 'jnp.where(x[1] > jnp.pi, -1.0, 1.0) * sigma * dinv / s]', LIN),
-    Mutant("mu2-1pct", "jaxacro/errordyn.py", '1.0 / d11, sigma', '1.01 / d11, sigma', LIN),
+    Mutant("mu2-1pct", FILES["errordyn"], '1.0 / d11, sigma', '1.01 / d11, sigma', LIN),
     # --- polytopes: hull vertices/facets, containment
-    Mutant("hull-drops-a-vertex", "jaxacro/polytopes.py",
+    Mutant("hull-drops-a-vertex", FILES["polytopes"],
            'm[np.sort(h.vertices)]', 'm[np.sort(h.vertices)[1:]]', POLY),
-    Mutant("contains-loose", "jaxacro/polytopes.py",
+    Mutant("contains-loose", FILES["polytopes"],
            '<= rtol * scale, axis=1)', '<= 1e-3 * scale, axis=1)', POLY),
     # --- the reference step
-    Mutant("reference-start-angle", "jaxacro/reference.py",
+    Mutant("reference-start-angle", FILES["reference"],
            'jnp.stack([-a, jnp.pi + 2 * a])', 'jnp.stack([-a, jnp.pi + 2.02 * a])', REF),
-    Mutant("reference-hermite-h11-sign", "jaxacro/integrators.py",
+    Mutant("reference-hermite-h11-sign", FILES["integrators"],
            'h11 = t3 - t2', 'h11 = t2 - t3', REF + INTEG),
     # --- the rollout: singular flag, RK4 weights, saturation, reference at the stage times
-    Mutant("singular-flag-0.3smin", "jaxacro/rollout.py",
+    Mutant("singular-flag-0.3smin", FILES["rollout"],
            '(abs_s < s_min)', '(abs_s < 0.3 * s_min)', FLAGS),
-    Mutant("singular-flag-initial-0.3smin", "jaxacro/rollout.py",
+    Mutant("singular-flag-initial-0.3smin", FILES["rollout"],
            'jnp.abs(ev0.s) < s_min', 'jnp.abs(ev0.s) < 0.3 * s_min', FLAGS),
-    Mutant("rollout-rk4-weights", "jaxacro/integrators.py",  # rk4_fsal, the rollout's step
+    Mutant("rollout-rk4-weights", FILES["integrators"],  # rk4_fsal, the rollout's step
            '(a + 2 * b + 2 * c + d),\n', '(a + 2 * b + c + 2 * d),\n', ROLL),
-    Mutant("rollout-saturation-clip", "jaxacro/rollout.py",
+    Mutant("rollout-saturation-clip", FILES["rollout"],
            'jnp.clip(tau_u, -u_max, u_max)', 'jnp.clip(tau_u, -u_max, 1.5 * u_max)', ROLL),
-    Mutant("rollout-reference-held-mid-step", "jaxacro/rollout.py",
+    Mutant("rollout-reference-held-mid-step", FILES["rollout"],
            'at_inner = jax.tree_util.tree_map(lambda v: v[1::2], drives)',
            'at_inner = jax.tree_util.tree_map(lambda v: v[0:-1:2], drives)', ROLL),
-    Mutant("rollout-control-xi4-ref", "jaxacro/rollout.py",
+    Mutant("rollout-control-xi4-ref", FILES["rollout"],
            'r1 * dq1 + r2 * dq2 - xi_ref[3]', 'r1 * dq1 + r2 * dq2 - 1.001 * xi_ref[3]', ROLL),
-    Mutant("rollout-fell-at-pi", "jaxacro/rollout.py",
+    Mutant("rollout-fell-at-pi", FILES["rollout"],
            '(jnp.abs(x_new[0]) >= jnp.pi / 2)', '(jnp.abs(x_new[0]) >= jnp.pi)', ROLL),
-    Mutant("rollout-nonfinite-ignored", "jaxacro/rollout.py",
+    Mutant("rollout-nonfinite-ignored", FILES["rollout"],
            'flags.nonfinite | ~finite', 'flags.nonfinite', FLAGS + ROLL),
     # --- the refinement loop, the reference's shooting, the parameter checks
-    Mutant("refine-accepts-rejected", "jaxacro/refine.py",
+    Mutant("refine-accepts-rejected", FILES["refine"],
            'accepted = bool(c.certified)', 'accepted = True', REFINE),
-    Mutant("reference-shooting-tol-1e-3", "jaxacro/reference.py",
+    Mutant("reference-shooting-tol-1e-3", FILES["reference"],
            'tol: float = 1e-13', 'tol: float = 1e-3', REF),
-    Mutant("lemma-theta1-check-loose", "jaxacro/model.py",
+    Mutant("lemma-theta1-check-loose", FILES["model"],
            'if not th.theta1 > th.theta3:', 'if not th.theta1 > 0.5 * th.theta3:', MODEL),
-    Mutant("lemma-theta2-check-loose", "jaxacro/model.py",
+    Mutant("lemma-theta2-check-loose", FILES["model"],
            'if not th.theta2 > th.theta3:', 'if not th.theta2 > 0.5 * th.theta3:', MODEL),
     # --- the shared integrators
-    Mutant("integrators-rk4-weights", "jaxacro/integrators.py",  # rk4_step
+    Mutant("integrators-rk4-weights", FILES["integrators"],  # rk4_step
            '(a + 2 * b + 2 * c + d), x, k1', '(a + 2 * b + c + 2 * d), x, k1', INTEG),
-    Mutant("integrators-hermite-h10", "jaxacro/integrators.py",
+    Mutant("integrators-hermite-h10", FILES["integrators"],
            'h10 = t3 - 2 * t2 + theta', 'h10 = t3 - t2 + theta', INTEG),
+    # --- the multi-step walk (walking.py): the plant's impact and guard, the impact's checks,
+    # the peak torque over every node, the fall
+    Mutant("walk-impact-controller-model", FILES["walking"],
+           'r = impact.impact_full(w, x_minus)', 'r = impact.impact_full(g.walker, x_minus)', WALK),
+    Mutant("walk-guard-controller-model", FILES["walking"],
+           'touch = impact.guard_crossed(w, x, f0, x1s, f1, h, step_min)',
+           'touch = impact.guard_crossed(g.walker, x, f0, x1s, f1, h, step_min)', WALK),
+    Mutant("walk-no-lift-off-check", FILES["walking"],
+           '(r.impulse[1] <= 0) | (r.lift_off[1] <= 0) | ~good', '(r.impulse[1] <= 0) | ~good',
+           WALK),
+    Mutant("walk-no-impulse-check", FILES["walking"],
+           '(r.impulse[1] <= 0) | (r.lift_off[1] <= 0) | ~good', '(r.lift_off[1] <= 0) | ~good',
+           WALK),
+    Mutant("walk-peak-skips-first-node", FILES["walking"],
+           'jnp.abs(tau0), jnp.zeros(()))', '0.0 * jnp.abs(tau0), jnp.zeros(()))', WALK),
+    Mutant("walk-fell-at-pi", FILES["walking"],
+           'jnp.abs(x1s[0]) >= jnp.pi / 2', 'jnp.abs(x1s[0]) >= jnp.pi', WALK),
+    # --- the impact map and the guard (impact.py)
+    Mutant("impact-inertia-half", FILES["impact"],
+           'De + w.I_c * (j.T @ j)', 'De + 0.5 * w.I_c * (j.T @ j)', IMPACT),
+    Mutant("impact-relabel-dq2-sign", FILES["impact"],
+           'x[2] + x[3], -x[3]]', 'x[2] + x[3], x[3]]', IMPACT),
+    Mutant("impact-lift-off-sign", FILES["impact"],
+           'lift_off=dqe_plus[2:]', 'lift_off=-dqe_plus[2:]', IMPACT),
+    Mutant("guard-ignores-step-min", FILES["impact"],
+           'return jnp.maximum(swing_height(w, q, ground), step_min - swing_ahead(w, q))',
+           'return swing_height(w, q, ground) + 0 * step_min', IMPACT),
+    # --- the periodic gait (gait.py)
+    Mutant("gait-periodic-without-impact", FILES["gait"],
+           'dq_plus = impact.impact(w, xT)[0][2:]', 'dq_plus = xT[2:]', GAIT),
+    Mutant("gait-end-angle", FILES["gait"],
+           'jnp.stack([a, jnp.pi - 2 * a])', 'jnp.stack([a, jnp.pi - 2.02 * a])', GAIT),
+    Mutant("gait-torque-rectangle-rule", FILES["gait"],
+           'jnp.full(n + 1, h).at[0].set(h / 2).at[-1].set(h / 2)', 'jnp.full(n + 1, h)', GAIT),
+    # --- the return map and its Jacobians (poincare.py)
+    Mutant("poincare-no-saltation", FILES["poincare"],
+           'S = jnp.eye(4) - jnp.outer(dxiT, grad_y_xi) / (grad_y_xi @ dxiT)',
+           'S = jnp.eye(4) + 0 * jnp.outer(dxiT, grad_y_xi)', GAIT + WCERT),
+    Mutant("poincare-fd-step-5pct", FILES["poincare"],
+           '(out[:4] - out[4:]).T / (2 * eps)', '(out[:4] - out[4:]).T / (2.1 * eps)', GAIT),
+    Mutant("poincare-error-1pct-ref", FILES["poincare"],
+           'e = coords.to_xi(w, x) - coords.to_xi(w, xr)',
+           'e = coords.to_xi(w, x) - 1.01 * coords.to_xi(w, xr)', GAIT),
+    # --- the saturation certificates' numpy check (satcert.py): inclusion loosened by 10%
+    Mutant("satcert-inclusion-10pct", FILES["satcert"],
+           'and inc <= 1.0', 'and inc <= 1.1', SATCERT),
+    Mutant("satcert-corners-10pct", FILES["satcert"],
+           'and cor <= 1.0\n        and np.isfinite', 'and cor <= 1.1\n        and np.isfinite',
+           SATCERT),
+    Mutant("satcert-walk-torque-10pct", FILES["satcert-walking"],
+           'tq <= 1.0 and cor <= 1.0', 'tq <= 1.1 and cor <= 1.0', WCERT),
+    Mutant("satcert-scheduled-inclusion-10pct", FILES["satcert-walking"],
+           'inc <= 1 and imp <= 1', 'inc <= 1.1 and imp <= 1', WCERT),
+    # --- the hull's inclusion test (polytopes.contains) loosened by 10% of the scale
+    Mutant("contains-loose-10pct", FILES["polytopes"],
+           '<= rtol * scale, axis=1)', '<= 0.1 * scale, axis=1)', POLY),
+    # --- the working-set solvers (activeset.py)
+    Mutant("activeset-violation-tol-loose", FILES["activeset"],
+           'viol = np.flatnonzero(r > tol)', 'viol = np.flatnonzero(r > tol + 1e-2)', ACTIVE),
+    Mutant("activeset-projector-tol-loose", FILES["activeset"],
+           'viol = np.flatnonzero(r > self.tol)', 'viol = np.flatnonzero(r > self.tol + 1e-2)',
+           ACTIVE),
+    Mutant("activeset-shortcut-accepts-infeasible", FILES["activeset"],
+           'self.lmi_slack(K_t, Q) > 0', 'self.lmi_slack(K_t, Q) > -1e3', ACTIVE),
+    # --- the Monte-Carlo sweep (montecarlo.py)
+    Mutant("mc-peak-skips-first-node", FILES["montecarlo"],
+           'peak = jnp.max(abs_tau, axis=-1)', 'peak = jnp.max(abs_tau[..., 1:], axis=-1)', MC),
+    Mutant("mc-mismatch-ignored", FILES["montecarlo"],
+           'mismatch = bool(np.any(sample.plant_rel != 0))', 'mismatch = False', MC),
+    Mutant("mc-stats-include-flagged", FILES["montecarlo"],
+           'peak_tau=_dist(o.peak_tau[ok])', 'peak_tau=_dist(o.peak_tau)', MC),
+    Mutant("mc-sat-fraction-strict", FILES["montecarlo"],
+           '(abs_tau >= u_max * (1 - 1e-12))', '(abs_tau > u_max * (1 + 1e-12))', MC),
+    # --- the registry (designs.py)
+    Mutant("designs-certificate-ignores-samples", FILES["designs"],
+           'lmi.certify(res.K, poly.vertices, mu, Q=res.Q)',
+           'lmi.certify(res.K, poly.vertices, poly.vertices, Q=res.Q)', DESIGNS),
+    Mutant("designs-h2-prism-on-the-box", FILES["designs"],
+           'Design("h2-prism", "prism", "h2"', 'Design("h2-prism", "box", "h2"', DESIGNS),
 ]
 # fmt: on
 

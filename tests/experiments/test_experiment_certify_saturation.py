@@ -7,12 +7,12 @@ import numpy as np
 from tests.support.table1_gains import GAINS
 
 
-def test_experiment_contract(tmp_path, setup):
+def test_experiment_contract(tmp_path, paper_ref):  # paper_ref: the cached step, built once
     """experiments.certify_saturation writes the JSON keys of the contract, re-checkable."""
     from experiments import certify_saturation as CS
 
     argv = ["--designs", "h2-box", "--polytope", "prism", "--n-check", "4", "--n-mc", "4"]
-    argv += ["--no-walking"]  # the walking part: tests/test_walk_cert.py
+    argv += ["--no-walking"]  # the walking part: tests/lib/test_walk_cert.py
     CS.main(argv + ["--cert-samples", "129", "--out", str(tmp_path)])
     rec = json.loads((tmp_path / "saturation_cert.json").read_text())
     J = np.array(rec["J"])

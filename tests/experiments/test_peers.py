@@ -93,7 +93,7 @@ def walk_setup():
     from jaxacro import gait as G
     from jaxacro import lmi, polytopes
 
-    g = G.solve_gait(n_steps=256)  # the grid of tests/test_walking.py
+    g = G.solve_gait(n_steps=256)  # the grid of tests/lib/test_walking.py
     _, mu = G.mu_samples(g, 100)
     K = np.asarray(lmi.h2(polytopes.box(mu).vertices).require().K)
     x0s = np.asarray(g.x0) * np.array([[1, 1, 1, 1], [1, 1, 1.05, 0.97]])  # δ = 0, (0.05, −0.03)

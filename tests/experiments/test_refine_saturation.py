@@ -17,7 +17,7 @@ from jaxacro.model import DEFAULT_PARAMS
 from tests.support.table1_gains import GAINS
 
 U_MAX = 10.0
-N_STEPS = 256  # as tests/test_refine.py: short training rollouts
+N_STEPS = 256  # as tests/lib/test_refine.py: short training rollouts
 
 
 @pytest.fixture(scope="module")

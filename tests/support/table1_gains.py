@@ -2,7 +2,7 @@
 
 # The Table 1 gains at the default parameters (u = K e), as table1.json writes them (CLARABEL),
 # so that the rollout and Monte-Carlo tests do not depend on the LMI layer;
-# tests/test_designs.py checks that the design registry reproduces them. Box and prism come from
+# tests/lib/test_designs.py checks that the design registry reproduces them. Box and prism come from
 # quadratic stabilisation (feasibility), the H2 designs from box, prism and hull. The box gain is
 # the highest (‖K‖ ≈ 1.07e5).
 GAINS = {
