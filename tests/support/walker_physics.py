@@ -138,17 +138,19 @@ def gait_field(w, c):
     return f
 
 
-def tracking_field(w, c, K, to_xi, u_max=None):
+def tracking_field(w, c, K, to_xi, u_max=None, plant=None):
     """dz/dt(t, z) of the tracking loop with its reference alongside, z = (x, x_ref) (8,):
-    τ = clip(τ_for_w(x, w_ref(t) + K e), ±u_max), e = T(x) − T(x_ref) (``to_xi``: x ↦ ξ)."""
+    τ = clip(τ_for_w(x, w_ref(t) + K e), ±u_max), e = T(x) − T(x_ref) (``to_xi``: x ↦ ξ). The
+    controller and the reference use the model w; the state x moves with ``plant`` (default w)."""
     u = np.inf if u_max is None else u_max
+    p = w if plant is None else plant
 
     def f(t, z):
         x, xr = z[:4], z[4:]
         wt = w_ref(c, t)
         e = np.asarray(to_xi(x)) - np.asarray(to_xi(xr))
         tau = float(np.clip(tau_for_w(w, x, wt + K @ e), -u, u))
-        return np.concatenate([x[2:], ddq(w, x, tau), xr[2:], ddq(w, xr, tau_for_w(w, xr, wt))])
+        return np.concatenate([x[2:], ddq(p, x, tau), xr[2:], ddq(w, xr, tau_for_w(w, xr, wt))])
 
     return f
 
@@ -164,13 +166,19 @@ def guard(w, q, step_min, ground=0.0):
     return max(y_f - ground, step_min - x_f)
 
 
-def impact_ok(w, x_minus, x_plus):
-    """The ground's impulse (linear momentum change) pushes up and the old stance foot lifts."""
+def impact_forces(w, x_minus, x_plus):
+    """(F, v): the ground's impulse on the new stance foot (the change of linear momentum) and
+    the old stance foot's velocity right after the impact, both (2,)."""
     before, _ = bodies_of_state(w, x_minus)
     after, _ = bodies_of_state(w, x_plus)
     F = linear_momentum(after) - linear_momentum(before)
     phi2, dphi2 = x_plus[0] + x_plus[1], x_plus[2] + x_plus[3]
-    v_old_foot = after[1][3] + w.l * dphi2 * de(phi2)
+    return F, after[1][3] + w.l * dphi2 * de(phi2)
+
+
+def impact_ok(w, x_minus, x_plus):
+    """The ground's impulse (linear momentum change) pushes up and the old stance foot lifts."""
+    F, v_old_foot = impact_forces(w, x_minus, x_plus)
     return F[1] > 0 and v_old_foot[1] > 0
 
 

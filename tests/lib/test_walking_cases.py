@@ -1,0 +1,95 @@
+"""Hand-built cases of the multi-step walk (``jaxacro.walking.walk``) against the independent
+physics of tests/support/walker_physics.py: a plant that differs from the controller's model
+(its own dynamics, guard and impact), an impact whose old stance foot would be pulled into the
+ground (refused), and the peak torque over every node of a step, the first included."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from jaxacro import coords, impact, lmi, polytopes
+from jaxacro import walking as Wk
+from tests.support import walker_physics as wp
+
+
+@pytest.fixture(scope="module")
+def setup(gait_256, gait_mu):
+    g, mu = gait_256, gait_mu  # solve_gait(n_steps=256), its 100 μ samples (tests/conftest.py)
+    K = lmi.h2(polytopes.box(mu).vertices).require().K
+    return g, np.asarray(K)
+
+
+def test_walk_of_a_mismatched_plant_matches_scipy(setup):
+    """plant ≠ model (m −5%, l +3%, m_H +8%): the state moves with the plant's dynamics, lands
+    on the plant's guard and goes through the plant's impact, while the controller, its clock
+    and the reference are the model's. One step against solve_ivp (DOP853, tol 1e-10) with event
+    location (measured: t_c within 2e-9 s, x⁺ within 1.1e-8)."""
+    g, K = setup
+    w = g.walker
+    plant = dataclasses.replace(w, m=w.m * 0.95, l=w.l * 1.03, m_H=w.m_H * 1.08)
+    x0 = np.asarray(g.x0) * np.array([1, 1, 1.03, 0.98])
+    r = Wk.walk(g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1), plant)
+    assert int(r.steps_survived) == 1 and all(int(f) == -1 for f in r.flags)
+    to_xi = jax.jit(lambda x: coords.to_xi(w, x))
+    f = wp.tracking_field(w, np.asarray(g.w_coeffs), K, to_xi, None, plant=plant)
+    sm = float(impact.default_step_min(w, g.a))  # the walk's default: the model's gait
+    x_ref0, t_end = np.asarray(g.x0), 1.5 * g.T
+    xs, tcs, xms, why = wp.hybrid_walk(plant, f, x0, x_ref0, t_end, sm, 1, 1e-10, 1e-10)
+    assert why == "ok", why
+    np.testing.assert_allclose(np.asarray(r.t_touchdown), tcs, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(r.x_plus[1]), xs[1], rtol=0, atol=1e-6)
+    # the case tells the plant from the model: the model's impact at the same x⁻ lands 7e-3 away
+    model_impact = wp.impact_conservation(w, xms[0])
+    assert np.max(np.abs(model_impact - xs[1])) > 1e-3
+
+
+# The old stance foot at (q1, q2) = (0.4, π − 0.8 − 0.005) with q̇ = (0, 12) rad/s: the swing
+# foot 0.5 mm above the ground, coming down at 1.2 m/s, 19 cm ahead. At its touchdown (within
+# the first RK4 step) the ground pushes up (F_y ≈ 0.34 N s) but the old stance foot would move
+# into the ground (ẏ_f⁺ ≈ −0.1 m/s): no valid impact (docs/walking.md §2).
+NO_LIFT_OFF = np.array([0.4, np.pi - 0.8 - 0.005, 0.0, 12.0])
+
+
+def test_an_impact_whose_old_stance_foot_does_not_lift_is_refused(setup):
+    g, K = setup
+    w = g.walker
+
+    def passive(t, x):  # the walk below runs with |τ| ≤ 1e-9 Nm
+        return np.concatenate([x[2:], wp.ddq(w, x, 0.0)])
+
+    def height(t, x):
+        return wp.swing_foot(w, x[:2])[1]
+
+    height.terminal, height.direction = True, -1
+    sol = solve_ivp(passive, (0.0, 0.01), NO_LIFT_OFF, events=height, rtol=1e-12, atol=1e-12)
+    (x_minus,) = sol.y_events[0]
+    assert wp.swing_foot(w, x_minus[:2])[0] > 0.1  # well past step_min: a touchdown
+    F, v_old_foot = wp.impact_forces(w, x_minus, wp.impact_conservation(w, x_minus))
+    assert F[1] > 0.3 and v_old_foot[1] < -0.09  # the impulse is fine, the lift-off is not
+    r = Wk.walk(g, K, jnp.asarray(NO_LIFT_OFF), 1e-9, Wk.WalkConfig(n_per_step=256, max_steps=2))
+    assert int(r.flags.bad_impact) == 0 and not bool(r.completed[0])
+    assert int(r.steps_survived) == 0 and int(r.flags.no_touchdown) == -1
+    np.testing.assert_array_equal(np.asarray(r.x_plus[1]), NO_LIFT_OFF)  # frozen, not impacted
+
+
+def test_peak_torque_counts_every_node_including_the_first(setup):
+    """peak_tau[n] = max |τ| over the step's nodes, node 0 (the post-impact state) included:
+    a start with a large velocity error has its largest torque there. Against numpy: τ(x0) from
+    walker_physics (the torque that makes dξ4/dt = w_ref(0) + K e(0)), and the max over the
+    recorded nodes."""
+    g, K = setup
+    w = g.walker
+    x0 = np.asarray(g.x0) * np.array([1, 1, 1.25, 0.8])
+    cfg = Wk.WalkConfig(n_per_step=256, max_steps=2, record_nodes=True)
+    r = Wk.walk(g, K, jnp.asarray(x0), None, cfg)
+    e0 = np.asarray(coords.to_xi(w, x0)) - np.asarray(coords.to_xi(w, np.asarray(g.x0)))
+    tau0 = wp.tau_for_w(w, x0, wp.w_ref(np.asarray(g.w_coeffs), 0.0) + K @ e0)
+    tau = np.abs(np.asarray(r.nodes.tau)) * np.asarray(r.nodes.active)
+    np.testing.assert_allclose(tau[0, 0], abs(tau0), rtol=1e-9, atol=0)
+    # the case: the first node holds the peak (measured 4.316 Nm, the next node 4.183 Nm)
+    assert abs(tau0) > 1.02 * np.max(tau[0, 1:])
+    np.testing.assert_allclose(np.asarray(r.peak_tau), np.max(tau, axis=1), rtol=1e-12, atol=0)
