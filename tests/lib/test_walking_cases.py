@@ -1,7 +1,8 @@
 """Hand-built cases of the multi-step walk (``jaxacro.walking.walk``) against the independent
 physics of tests/support/walker_physics.py: a plant that differs from the controller's model
-(its own dynamics, guard and impact), an impact whose old stance foot would be pulled into the
-ground (refused), and the peak torque over every node of a step, the first included."""
+(its own dynamics, guard and impact), impacts that are not physical (the old stance foot does
+not lift off, or the ground would pull: refused), and the peak torque over every node of a
+step, the first included."""
 
 import dataclasses
 
@@ -47,14 +48,19 @@ def test_walk_of_a_mismatched_plant_matches_scipy(setup):
     assert np.max(np.abs(model_impact - xs[1])) > 1e-3
 
 
-# The old stance foot at (q1, q2) = (0.4, π − 0.8 − 0.005) with q̇ = (0, 12) rad/s: the swing
-# foot 0.5 mm above the ground, coming down at 1.2 m/s, 19 cm ahead. At its touchdown (within
-# the first RK4 step) the ground pushes up (F_y ≈ 0.34 N s) but the old stance foot would move
-# into the ground (ẏ_f⁺ ≈ −0.1 m/s): no valid impact (docs/walking.md §2).
+# Two touchdowns within the first RK4 step (h = T/256 ≈ 2 ms), each failing one of the impact's
+# two conditions (docs/walking.md §2), found by a scan over pre-impact states:
+# - NO_LIFT_OFF: (q1, q2) = (0.4, π − 0.8 − 0.005), q̇ = (0, 12) rad/s; the swing foot 0.5 mm up,
+#   coming down at 1.2 m/s, 19 cm ahead. The ground pushes up (F_y ≈ +0.34 N s) but the old
+#   stance foot would move into the ground (ẏ_f⁺ ≈ −0.10 m/s).
+# - NO_PUSH: (0.7, π − 1.4 − 0.005), q̇ = (−5, 12) rad/s; 32 cm ahead. The old stance foot lifts
+#   (ẏ_f⁺ ≈ +0.17 m/s) but the ground would have to pull the new one down (F_y ≈ −3.6 N s).
 NO_LIFT_OFF = np.array([0.4, np.pi - 0.8 - 0.005, 0.0, 12.0])
+NO_PUSH = np.array([0.7, np.pi - 1.4 - 0.005, -5.0, 12.0])
 
 
-def test_an_impact_whose_old_stance_foot_does_not_lift_is_refused(setup):
+@pytest.mark.parametrize("x0, push_up, lifts", [(NO_LIFT_OFF, True, False), (NO_PUSH, False, True)])
+def test_an_impact_that_is_not_physical_is_refused(setup, x0, push_up, lifts):
     g, K = setup
     w = g.walker
 
@@ -65,15 +71,17 @@ def test_an_impact_whose_old_stance_foot_does_not_lift_is_refused(setup):
         return wp.swing_foot(w, x[:2])[1]
 
     height.terminal, height.direction = True, -1
-    sol = solve_ivp(passive, (0.0, 0.01), NO_LIFT_OFF, events=height, rtol=1e-12, atol=1e-12)
+    sol = solve_ivp(passive, (0.0, 0.01), x0, events=height, rtol=1e-12, atol=1e-12)
     (x_minus,) = sol.y_events[0]
     assert wp.swing_foot(w, x_minus[:2])[0] > 0.1  # well past step_min: a touchdown
     F, v_old_foot = wp.impact_forces(w, x_minus, wp.impact_conservation(w, x_minus))
-    assert F[1] > 0.3 and v_old_foot[1] < -0.09  # the impulse is fine, the lift-off is not
-    r = Wk.walk(g, K, jnp.asarray(NO_LIFT_OFF), 1e-9, Wk.WalkConfig(n_per_step=256, max_steps=2))
+    assert (F[1] > 0.3) == push_up and (v_old_foot[1] > 0.09) == lifts  # the case, by margins
+    assert (F[1] < -3) != push_up and (v_old_foot[1] < -0.09) != lifts
+    r = Wk.walk(g, K, jnp.asarray(x0), 1e-9, Wk.WalkConfig(n_per_step=256, max_steps=2))
     assert int(r.flags.bad_impact) == 0 and not bool(r.completed[0])
     assert int(r.steps_survived) == 0 and int(r.flags.no_touchdown) == -1
-    np.testing.assert_array_equal(np.asarray(r.x_plus[1]), NO_LIFT_OFF)  # frozen, not impacted
+    assert int(r.flags.fell) == -1 and int(r.flags.singular) == -1
+    np.testing.assert_array_equal(np.asarray(r.x_plus[1]), x0)  # frozen, not impacted
 
 
 def test_peak_torque_counts_every_node_including_the_first(setup):
