@@ -262,3 +262,31 @@ def test_bad_input_is_one_line_input_error(setup):
         satcert.certify_sector(np.ones(4), s["prism"], s["J"], s["sat"], rate=-1)
     for e in (e1, e2, e3, e4):
         assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("excess", [0.05, -0.05])
+def test_check_refuses_an_ellipsoid_just_outside_its_regions(setup, certs, excess):
+    """The two inclusions of the numpy check at their boundary, recomputed here by hand:
+    E = {e: eᵀPe ≤ 1} lies in the linear region |K e| ≤ ū iff sqrt(K P⁻¹ Kᵀ)/ū ≤ 1, and the
+    δ-box corners c (J c, radius r) lie in E iff r² (Jc)ᵀP(Jc) ≤ 1. Scaling P (the decay rates do
+    not change) or r puts each at 1 ± 5%: accepted at 0.95, refused at 1.05."""
+    s = setup
+    K, lin, _ = certs
+    sat, J = s["sat"], s["J"]
+    args = (s["prism"], J, sat, lin.rate)
+    h = K[None] + sat.offsets  # the inclusion rows (frozen model: one row, offset 0, limit ū)
+    inc = np.max(np.sqrt(np.einsum("ki,ij,kj->k", h, np.linalg.inv(lin.P), h)) / sat.limits)
+    corners = J @ np.array([[1.0, 1.0], [1.0, -1.0]]).T  # ±c give the same value
+    cor = lin.radius**2 * np.max(np.einsum("ic,ij,jc->c", corners, lin.P, corners))
+    assert inc <= 1 and cor <= 1 + 1e-12
+    # inclusion at 1 + excess: P' = P (inc / (1 + excess))²; the radius shrunk to keep the corners
+    scale = (inc / (1 + excess)) ** 2
+    radius = lin.radius / np.sqrt(max(scale, 1.0)) * (1 - 1e-9)
+    chk = satcert.check(K, lin.P * scale, *args, radius)
+    np.testing.assert_allclose(chk.inclusion, 1 + excess, rtol=1e-9, atol=0)
+    assert chk.corners <= 1 and chk.certified == (excess < 0)
+    # the corners at 1 + excess (P unchanged)
+    radius = lin.radius * np.sqrt((1 + excess) / cor)
+    chk = satcert.check(K, lin.P, *args, radius)
+    np.testing.assert_allclose(chk.corners, 1 + excess, rtol=1e-9, atol=0)
+    assert chk.inclusion <= 1 and chk.certified == (excess < 0)
