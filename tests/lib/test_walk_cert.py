@@ -207,3 +207,20 @@ def test_scheduled_certificate_rechecked_with_numpy(setup):
     assert 1 - 1e-6 < q <= 1
     with pytest.raises(InputError):
         satcert.certify_scheduled(g, K, wm, segments=7)  # must divide the 256 steps
+
+
+@pytest.mark.parametrize("excess", [0.05, -0.05])
+def test_step_map_check_refuses_an_ellipsoid_just_outside_the_torque_region(setup, excess):
+    """The step-map check's torque condition at its boundary, recomputed by hand: max over the
+    step's nodes of sqrt(v_k P⁻¹ v_kᵀ) (v_k the rows of ``step_rows``, already divided by ū(t_k))
+    ≤ 1. P scaled (λ does not change) to put it at 1 ± 5%: accepted at 0.95, refused at 1.05."""
+    g, wm, K = setup["g"], setup["wm"], setup["K"]["h2-box"]
+    sm = setup["sm"]["h2-box"]
+    rows = satcert.step_rows(K, satcert.step_transitions(g, K), wm)
+    tq = np.max(np.sqrt(np.einsum("ki,ij,kj->k", rows, np.linalg.inv(sm.P), rows)))
+    assert tq <= 1
+    scale = (tq / (1 + excess)) ** 2
+    radius = sm.radius / np.sqrt(max(scale, 1.0)) * (1 - 1e-9)  # the corners stay inside
+    chk = satcert.check_step_map(sm.P * scale, sm.M, rows, wm.J, sm.lam, radius)
+    np.testing.assert_allclose(chk.torque, 1 + excess, rtol=1e-9, atol=0)
+    assert chk.corners <= 1 and chk.lam <= sm.lam and chk.certified == (excess < 0)
