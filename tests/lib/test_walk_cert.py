@@ -224,3 +224,24 @@ def test_step_map_check_refuses_an_ellipsoid_just_outside_the_torque_region(setu
     chk = satcert.check_step_map(sm.P * scale, sm.M, rows, wm.J, sm.lam, radius)
     np.testing.assert_allclose(chk.torque, 1 + excess, rtol=1e-9, atol=0)
     assert chk.corners <= 1 and chk.lam <= sm.lam and chk.certified == (excess < 0)
+
+
+def test_scheduled_certificate_is_refused_when_its_recheck_finds_the_torque_region_exceeded(
+    setup, monkeypatch
+):
+    """certify_scheduled certifies only what its numpy re-check (``check_scheduled``) confirms:
+    with the re-check's inclusion reported 5% over (K P⁻¹ Kᵀ/ū² = 1.05; the SDP itself keeps it
+    ≤ 1, so only a solver's inaccuracy could get there), the status is check_failed."""
+    g, wm, K = setup["g"], setup["wm"], setup["K"]["box"]
+    real = satcert.check_scheduled
+    seen = []
+
+    def over(*args, **kw):
+        decay, inc, imp, step, cor = real(*args, **kw)
+        seen.append(inc)
+        return decay, 1.05, imp, step, cor
+
+    monkeypatch.setattr(satcert, "check_scheduled", over)
+    c = satcert.certify_scheduled(g, K, wm, segments=32)
+    assert seen and max(seen) <= 1  # the real re-check passed: only the inclusion is off
+    assert not c.certified and c.inclusion == 1.05
