@@ -1,5 +1,6 @@
 """Monte-Carlo sweeps (jaxacro.montecarlo; the command: tests/experiments/)."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -83,6 +84,28 @@ def test_single_trajectory_equals_rollout(ref):
     assert o.singular[0] == bool(tr.flags.singular) and o.fell[0] == bool(tr.flags.fell)
     sat = np.mean(np.abs(np.asarray(tr.tau)) >= 10.0 * (1 - 1e-12))
     np.testing.assert_allclose(o.sat_fraction[0], sat, rtol=0, atol=0)
+
+
+def test_mismatched_sweep_equals_each_plants_rollout(ref):
+    """With plant mismatch (±3%), each trajectory of the sweep is the rollout of its own
+    perturbed plant under the nominal controller; unsaturated, its peak |τ| is the max over every
+    node, here at node 0 (the initial error is largest there: measured 5–6% above any other)."""
+    s = mc.draw(3, seed=2, dq_span=0.2, mismatch=0.03)
+    o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=None, cfg=CFG)
+    plants = mc.perturbed_params(DEFAULT_PARAMS, s.plant_rel)
+    x0 = mc.initial_states(ref, s)
+    x_ref_T = np.asarray(R.reference_state(ref, ref.T))
+    for j in range(3):
+        plant = jax.tree.map(lambda v: v[j], plants)
+        tr = ro.rollout(plant, ref, K_TEST, x0[j], cfg=CFG, ctrl=DEFAULT_PARAMS)
+        nominal = ro.rollout(DEFAULT_PARAMS, ref, K_TEST, x0[j], cfg=CFG)
+        tau = np.abs(np.asarray(tr.tau))
+        assert np.argmax(tau) == 0 and tau[0] > 1.02 * np.max(tau[1:])  # the case
+        np.testing.assert_allclose(o.peak_tau[j], np.max(tau), rtol=1e-12, atol=0)
+        fin = np.max(np.abs(np.asarray(tr.x[-1]) - x_ref_T))
+        np.testing.assert_allclose(o.final_error[j], fin, rtol=1e-10, atol=0)
+        fin_nominal = np.max(np.abs(np.asarray(nominal.x[-1]) - x_ref_T))
+        assert abs(fin - fin_nominal) > 1e-4 * fin  # the case tells the plant from the model
 
 
 def test_zero_errors_zero_mismatch_succeed(ref):
