@@ -84,3 +84,27 @@ def test_paper_prism(built, mu, hull):
     # the same vertices as the auto-sized construction at h = 0.31
     v = polytopes._prism_vertices(mu, 0.31, True)
     np.testing.assert_array_equal(built["prism-paper"].polytope.vertices, v)
+
+
+@pytest.mark.parametrize("name", ["prism-paper", "h2-box"])
+def test_the_built_certificate_checks_every_sample(built, mu, name):
+    """A Built's certificate is the check at the polytope's vertices and at every μ sample (on the
+    paper's hand-sized prism 206 of them lie outside it): the worst sample and the margin,
+    recomputed here with scipy's generalised eigenvalues (M v = λ P v, P = Q⁻¹)."""
+    import scipy.linalg as sla
+
+    from jaxacro.errordyn import B_ERR, error_matrices
+
+    b = built[name]
+    P = np.linalg.inv(b.result.Q)
+
+    def worst(points):
+        A = error_matrices(np.asarray(points)) + B_ERR @ np.asarray(b.K)[None]
+        return min(-sla.eigh(a.T @ P + P @ a, P, eigvals_only=True).max() for a in A)
+
+    worst_sample, worst_vertex = worst(mu), worst(b.polytope.vertices)
+    c = b.certificate
+    assert c.n_checked == len(b.polytope.vertices) + len(mu)
+    np.testing.assert_allclose(c.worst_sample, worst_sample, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(c.worst_vertex, worst_vertex, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(c.margin, min(worst_sample, worst_vertex), rtol=1e-6, atol=0)
