@@ -83,6 +83,18 @@ WCERT = ("tests/lib/test_walk_cert.py",)
 SATCERT = ("tests/lib/test_satcert.py",)
 ACTIVE = ("tests/lib/test_activeset.py",)
 MC = ("tests/lib/test_montecarlo.py",)
+WCASES = ("tests/lib/test_walking_cases.py",)  # hand-built walks: plant ≠ model, bad impacts, peak
+SAT_EDGE = ("tests/lib/test_satcert.py::test_check_refuses_an_ellipsoid_just_outside_its_regions",)
+STEP_EDGE = (
+    "tests/lib/test_walk_cert.py::"
+    "test_step_map_check_refuses_an_ellipsoid_just_outside_the_torque_region",
+)
+SCHED_EDGE = (
+    "tests/lib/test_walk_cert.py::"
+    "test_scheduled_certificate_is_refused_when_its_recheck_finds_the_torque_region_exceeded",
+)
+MC_PLANTS = ("tests/lib/test_montecarlo.py::test_mismatched_sweep_equals_each_plants_rollout",)
+DESIGNS_SAMPLES = ("tests/lib/test_designs.py::test_the_built_certificate_checks_every_sample",)
 
 # One table: (name, file, old, new, tests). Keep patterns short (one expression); the rows are
 # easy to edit after a refactor: `--check` says which patterns no longer match exactly once.
@@ -187,20 +199,21 @@ MUTANTS = [
     # --- the multi-step walk (walking.py): the plant's impact and guard, the impact's checks,
     # the peak torque over every node, the fall
     Mutant("walk-impact-controller-model", FILES["walking"],
-           'r = impact.impact_full(w, x_minus)', 'r = impact.impact_full(g.walker, x_minus)', WALK),
+           'r = impact.impact_full(w, x_minus)', 'r = impact.impact_full(g.walker, x_minus)',
+           WCASES + WALK),
     Mutant("walk-guard-controller-model", FILES["walking"],
            'touch = impact.guard_crossed(w, x, f0, x1s, f1, h, step_min)',
-           'touch = impact.guard_crossed(g.walker, x, f0, x1s, f1, h, step_min)', WALK),
+           'touch = impact.guard_crossed(g.walker, x, f0, x1s, f1, h, step_min)', WCASES + WALK),
     Mutant("walk-no-lift-off-check", FILES["walking"],
            '(r.impulse[1] <= 0) | (r.lift_off[1] <= 0) | ~good', '(r.impulse[1] <= 0) | ~good',
-           WALK),
+           WCASES + WALK),
     Mutant("walk-no-impulse-check", FILES["walking"],
            '(r.impulse[1] <= 0) | (r.lift_off[1] <= 0) | ~good', '(r.lift_off[1] <= 0) | ~good',
-           WALK),
+           WCASES + WALK),
     Mutant("walk-peak-skips-first-node", FILES["walking"],
-           'jnp.abs(tau0), jnp.zeros(()))', '0.0 * jnp.abs(tau0), jnp.zeros(()))', WALK),
+           'jnp.abs(tau0), jnp.zeros(()))', '0.0 * jnp.abs(tau0), jnp.zeros(()))', WCASES + WALK),
     Mutant("walk-fell-at-pi", FILES["walking"],
-           'jnp.abs(x1s[0]) >= jnp.pi / 2', 'jnp.abs(x1s[0]) >= jnp.pi', WALK),
+           'jnp.abs(x1s[0]) >= jnp.pi / 2', 'jnp.abs(x1s[0]) >= jnp.pi', WCASES + WALK),
     # --- the impact map and the guard (impact.py)
     Mutant("impact-inertia-half", FILES["impact"],
            'De + w.I_c * (j.T @ j)', 'De + 0.5 * w.I_c * (j.T @ j)', IMPACT),
@@ -229,14 +242,14 @@ MUTANTS = [
            'e = coords.to_xi(w, x) - 1.01 * coords.to_xi(w, xr)', GAIT),
     # --- the saturation certificates' numpy check (satcert.py): inclusion loosened by 10%
     Mutant("satcert-inclusion-10pct", FILES["satcert"],
-           'and inc <= 1.0', 'and inc <= 1.1', SATCERT),
+           'and inc <= 1.0', 'and inc <= 1.1', SAT_EDGE + SATCERT),
     Mutant("satcert-corners-10pct", FILES["satcert"],
            'and cor <= 1.0\n        and np.isfinite', 'and cor <= 1.1\n        and np.isfinite',
-           SATCERT),
+           SAT_EDGE + SATCERT),
     Mutant("satcert-walk-torque-10pct", FILES["satcert-walking"],
-           'tq <= 1.0 and cor <= 1.0', 'tq <= 1.1 and cor <= 1.0', WCERT),
+           'tq <= 1.0 and cor <= 1.0', 'tq <= 1.1 and cor <= 1.0', STEP_EDGE + WCERT),
     Mutant("satcert-scheduled-inclusion-10pct", FILES["satcert-walking"],
-           'inc <= 1 and imp <= 1', 'inc <= 1.1 and imp <= 1', WCERT),
+           'inc <= 1 and imp <= 1', 'inc <= 1.1 and imp <= 1', SCHED_EDGE + WCERT),
     # --- the hull's inclusion test (polytopes.contains) loosened by 10% of the scale
     Mutant("contains-loose-10pct", FILES["polytopes"],
            '<= rtol * scale, axis=1)', '<= 0.1 * scale, axis=1)', POLY),
@@ -250,9 +263,10 @@ MUTANTS = [
            'self.lmi_slack(K_t, Q) > 0', 'self.lmi_slack(K_t, Q) > -1e3', ACTIVE),
     # --- the Monte-Carlo sweep (montecarlo.py)
     Mutant("mc-peak-skips-first-node", FILES["montecarlo"],
-           'peak = jnp.max(abs_tau, axis=-1)', 'peak = jnp.max(abs_tau[..., 1:], axis=-1)', MC),
+           'peak = jnp.max(abs_tau, axis=-1)', 'peak = jnp.max(abs_tau[..., 1:], axis=-1)',
+           MC_PLANTS + MC),
     Mutant("mc-mismatch-ignored", FILES["montecarlo"],
-           'mismatch = bool(np.any(sample.plant_rel != 0))', 'mismatch = False', MC),
+           'mismatch = bool(np.any(sample.plant_rel != 0))', 'mismatch = False', MC_PLANTS + MC),
     Mutant("mc-stats-include-flagged", FILES["montecarlo"],
            'peak_tau=_dist(o.peak_tau[ok])', 'peak_tau=_dist(o.peak_tau)', MC),
     Mutant("mc-sat-fraction-strict", FILES["montecarlo"],
@@ -260,7 +274,7 @@ MUTANTS = [
     # --- the registry (designs.py)
     Mutant("designs-certificate-ignores-samples", FILES["designs"],
            'lmi.certify(res.K, poly.vertices, mu, Q=res.Q)',
-           'lmi.certify(res.K, poly.vertices, poly.vertices, Q=res.Q)', DESIGNS),
+           'lmi.certify(res.K, poly.vertices, poly.vertices, Q=res.Q)', DESIGNS_SAMPLES + DESIGNS),
     Mutant("designs-h2-prism-on-the-box", FILES["designs"],
            'Design("h2-prism", "prism", "h2"', 'Design("h2-prism", "box", "h2"', DESIGNS),
 ]
