@@ -78,6 +78,14 @@ for _old, _new in _MOVED.items():
     _sys.modules[f"{__name__}.{_old}"] = globals()[_old] = _m
 del _old, _new, _m
 
+# The projectors moved into jaxacro.projection; for a release their old homes name them too
+# (``from jaxacro.lmi import Projector``, ``activeset.ActiveSetProjector``). Set here, where
+# every module is loaded, so that no module imports the one built on it.
+for _name in ("Projector", "Projection", "POLISH_BELOW", "ExtraConstraints"):
+    setattr(lmi, _name, getattr(projection, _name))
+activeset.ActiveSetProjector = projection.ActiveSetProjector
+del _name
+
 __version__ = "0.1.0"
 
 __all__ = [

@@ -467,14 +467,3 @@ def quadratic_min_norm(
 
     name = "quadratic-min_norm"
     return by_active_set(step, vertices, margin, lmi.y_norm, name, ref, **kw)
-
-
-def __getattr__(name: str):
-    """``ActiveSetProjector`` lives in :mod:`jaxacro.projection`; re-exported here (imported on
-    first use: the projection module builds on this one, so a module-level import would be a
-    cycle)."""
-    if name == "ActiveSetProjector":
-        from . import projection
-
-        return projection.ActiveSetProjector
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

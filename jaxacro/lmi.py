@@ -795,16 +795,3 @@ def polish_h2(res: LMIResult, vertices, wx=None, wu: float = 1.0, gap_rel: float
         iterations=newton,
         message="",
     )
-
-
-_MOVED = ("Projector", "Projection", "POLISH_BELOW", "ExtraConstraints")
-
-
-def __getattr__(name: str):
-    """The projector's names, re-exported from :mod:`jaxacro.projection` (imported on first
-    use: the projection builds on this module, so a module-level import would be a cycle)."""
-    if name in _MOVED:
-        from . import projection
-
-        return getattr(projection, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
