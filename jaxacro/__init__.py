@@ -44,6 +44,7 @@ from . import reference as reference  # noqa: E402
 from . import refine as refine  # noqa: E402
 from . import rollout as rollout  # noqa: E402
 from . import satcert as satcert  # noqa: E402
+from . import saturation as saturation  # noqa: E402
 from . import walking as walking  # noqa: E402
 from .errors import JaxacroError as JaxacroError  # noqa: E402
 from .lmi import Certificate as Certificate  # noqa: E402
@@ -119,6 +120,7 @@ __all__ = [
     "rollout",
     "rollout_batch",
     "satcert",
+    "saturation",
     "walker",
     "walking",
 ]

@@ -32,6 +32,7 @@ CORE = (
     "refine",
     "rollout",
     "satcert",
+    "saturation",
     "validate",
 )
 # satcert's second half (the walking certificates) is moving to jaxacro.walking
