@@ -1,14 +1,18 @@
 """The walking robustness scorecard of SPEC §13: every design × criterion × level.
 
     python -m experiments.robustness [--quick] [--design NAME ...] [--criterion NAME ...]
-                                     [--seed S] [--tuned REFINE_JSON] [--processes N] --out DIR
+                                     [--seed S] [--tuned REFINE_JSON] [--tune] [--processes N]
+                                     --out DIR
 
 Writes DIR/robustness.json, DIR/robustness.md (the results-README section) and the figures
 DIR/robustness_success.png (success against level, one panel per criterion, one line per
 design) and DIR/robustness_scores.png (the scores). Study: experiments/common/robustness.py;
 method: docs/robustness.md. --tuned adds the tuned walking gains of a refine.json
-(experiments.refine --objective walking). With --processes N the walks are split over N local
-processes (jax.distributed) and merged: the same robustness.json.
+(experiments.refine --objective walking). --tune adds the gains tuned for the scorecard from
+h2-box and h2-sampling ("<start>-robust", docs/robustness.md §4: trained on other seeds, every
+iterate certified on the start's hull LMIs), evaluated beside their starts. With --processes N
+the walks are split over N local processes (jax.distributed) and merged: the same
+robustness.json.
 """
 
 from __future__ import annotations
@@ -36,6 +40,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=cli.nonnegative_int, default=0, help="seed of the draws")
     parser.add_argument("--tuned", default=None, help="refine.json with tuned walking gains")
     parser.add_argument(
+        "--tune",
+        action="store_true",
+        help="add gains tuned for the scorecard (<start>-robust, certified; docs/robustness.md §4)",
+    )
+    parser.add_argument(
         "--processes",
         type=cli.positive_int,
         default=1,
@@ -55,7 +64,9 @@ def main(argv: list[str] | None = None) -> dict:
     ):
         return json.loads((Path(args.out) / "robustness.json").read_text())
     out = cli.out_dir(args.out, overwrite=args.overwrite)
-    return R.write(out, args.design, args.criterion, args.quick, args.seed, args.tuned)
+    return R.write(
+        out, args.design, args.criterion, args.quick, args.seed, args.tuned, tune=args.tune
+    )
 
 
 if __name__ == "__main__":

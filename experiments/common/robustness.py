@@ -34,6 +34,9 @@ from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
 from jaxacro import distributed as dist  # noqa: E402
 from jaxacro import disturbances as Dist  # noqa: E402
+from jaxacro import gait as Gt  # noqa: E402
+from jaxacro import lmi  # noqa: E402
+from jaxacro import robust as RB  # noqa: E402
 from jaxacro import sampled as S  # noqa: E402
 from jaxacro.errors import InputError  # noqa: E402
 from jaxacro.walker import Walker  # noqa: E402
@@ -50,6 +53,42 @@ N_CASES = 6  # recorded runs per deterministic criterion and design
 FULL = {"n_starts": 256, "n_steps": N_STEPS}
 QUICK = {"n_starts": 16, "n_steps": 10}
 QUICK_DESIGNS = ("h2-box", "h2-sampling")
+# gains tuned for the scorecard (--tune, docs/robustness.md §4)
+TUNE_STARTS = ("h2-box", "h2-sampling")  # certified starts; "<start>-robust" the tuned gains
+TUNE_POLYTOPE = "hull"  # every iterate keeps the start's hull vertex LMIs (as docs/walking.md §10)
+TUNE_MARGIN = 2e-3  # their decay rate γ [1/s]
+TRAIN_SEED_OFFSET = 1000  # training level j draws with seed + TRAIN_SEED_OFFSET + j
+TUNE = {"n_per_level": 4, "walk_steps": 6, "steps": 8, "lr": 0.02}
+TUNE_QUICK = {"n_per_level": 2, "walk_steps": 4, "steps": 3, "lr": 0.02}
+# the training levels: per criterion the levels where the certified starts begin to fail
+# (docs/robustness.md §3), so that the surrogate's gradient carries information
+TRAIN_LEVELS = (
+    ("mismatch_m", -10),
+    ("mismatch_m", 10),
+    ("mismatch_l", -10),
+    ("mismatch_l", 10),
+    ("mismatch_b", 10),
+    ("mismatch_b", 40),
+    ("mismatch_I", -40),
+    ("mismatch_I", 40),
+    ("mismatch_mH", -10),
+    ("mismatch_mH", 10),
+    ("control_rate", 25.0),
+    ("velocity_noise", 0.2),
+    ("velocity_noise", 0.5),
+    ("velocity_noise_filtered", 0.5),
+    ("torque_noise", 2.0),
+    ("torque_noise", 5.0),
+    ("torque_response", 0.05),
+    ("delay", 0.03),
+    ("delay", 0.05),
+    ("push_forward", 0.1),
+    ("push_forward", 0.2),
+    ("push_backward", -0.3),
+    ("push_backward", -0.5),
+    ("terrain", 0.002),
+    ("terrain", 0.005),
+)
 _PCT = [-50, -40, -30, -20, -10, 0, 10, 20, 30, 40, 50]
 _MISMATCH = {"m": "m", "l": "l", "b": "b", "I": "I_c", "mH": "m_H"}
 
@@ -259,12 +298,15 @@ def designs_of(g, names, tuned: dict | None = None) -> dict:
             "certificate": f"{b.design.summary}: the {b.design.polytope} vertex LMIs of the "
             f"error dynamics along the gait's μ(t){margin} (first-order, SPEC §14)",
         }
-    for name, (K, start) in (tuned or {}).items():
+    for name, (K, start, *cert) in (tuned or {}).items():
         poly = D.get(start).polytope if start in D.names() else "hull"
         out[name] = {
             "K": np.asarray(K, float),
             "tuned": True,
-            "certificate": f"the {poly} LMIs of its start {start} (every iterate projected; "
+            "start": start,
+            "certificate": cert[0]
+            if cert
+            else f"the {poly} LMIs of its start {start} (every iterate projected; "
             "first-order, SPEC §14)",
         }
     return out
@@ -285,13 +327,112 @@ def tuned_from(path) -> dict:
     return {f"tuned-{k}": (np.asarray(v["tuned"]["K"], float), k) for k, v in starts_.items()}
 
 
+def training_seeds(seed: int, n_levels: int = len(TRAIN_LEVELS)) -> list:
+    """The seeds of the training levels: seed + TRAIN_SEED_OFFSET + j (never the scorecard's
+    ``seed``: the tuned gains are evaluated on held-out draws)."""
+    return [seed + TRAIN_SEED_OFFSET + j for j in range(n_levels)]
+
+
+def training_cases(g, seed: int, n_per_level: int, walk_steps: int, step_min: float):
+    """(:class:`jaxacro.robust.Cases`, :class:`jaxacro.robust.RobustLossConfig`): for every
+    training level j of TRAIN_LEVELS, n_per_level starts and their disturbances drawn with
+    ``training_seeds(seed)[j]`` (the scorecard's draws with another seed), walked walk_steps
+    steps by one compiled config (noise and the delay line)."""
+    x0s, rows = [], []
+    for (crit, level), s in zip(TRAIN_LEVELS, training_seeds(seed), strict=True):
+        made = disturbance_rows(g, crit, level, n_per_level, s, walk_steps)
+        if made is None:
+            raise InputError(f"training level {crit} = {level}: an impossible walker")
+        x0s.append(starts(g, n_per_level, s))
+        rows.append(made[1])
+    cat = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+    loss_cfg = RB.RobustLossConfig(
+        walk=config("all", walk_steps), u_max=U_MAX, step_min=step_min, on_cycle=ON_CYCLE
+    )
+    return RB.Cases(jnp.asarray(np.concatenate(x0s)), _disturbance(cat)), loss_cfg
+
+
+def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
+    """The gains tuned for the scorecard from each of TUNE_STARTS with a gain on the gait
+    (docs/robustness.md §4): ({"<start>-robust": (K, start, certificate)}, the record stored
+    under robustness.json's ``tuning``). Every iterate keeps the start's TUNE_POLYTOPE vertex
+    LMIs (``lmi.Projector``); the returned gain is re-checked by ``lmi.certify``."""
+    t_all = time.perf_counter()
+    size = TUNE_QUICK if quick else TUNE
+    builds = W.gait_builds(g, TUNE_STARTS)
+    _, mu = Gt.mu_samples(g, W.GAIT_N_MU)
+    poly = D.polytope(TUNE_POLYTOPE, mu)
+    cases, loss_cfg = training_cases(g, seed, size["n_per_level"], size["walk_steps"], step_min)
+    cfg = RB.TuneConfig(steps=size["steps"], lr=size["lr"])
+    tuned, runs = {}, {}
+    for start, b in builds.items():
+        cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=TUNE_MARGIN, samples=mu)
+        log(f"[robustness] tuning {start} on {cases.x0s.shape[0]} training cases")
+        res = RB.tune(g, b.result.Q, b.result.Y, cases, cset, loss_cfg, cfg, log=log)
+        check = lmi.certify(res.K, poly.vertices, mu, Q=res.Q)
+        if not check.certified:
+            raise InputError(f"the tuned gain of {start} fails lmi.certify ({check.margin:.3g})")
+        name = f"{start}-robust"
+        tuned[name] = (
+            res.K,
+            start,
+            f"the {poly.name} vertex LMIs of its start {start} on the gait's μ(t), decay rate "
+            f"γ = {TUNE_MARGIN:g} 1/s, certificate margin {check.margin:.3g} (every iterate "
+            "projected, refused unless lmi.certify accepts it; first-order, SPEC §14)",
+        )
+        runs[name] = {
+            "start": start,
+            "K0": res.K0.tolist(),
+            "K": res.K.tolist(),
+            "Q": np.asarray(res.Q).tolist(),
+            "best_it": res.best_it,
+            "certified": bool(check.certified),
+            "certificate_margin": float(check.margin),
+            "start_certificate_margin": float(res.start_certificate.margin),
+            "compile_s": res.compile_s,
+            "history": [
+                {k: (list(v) if k == "K" else v) for k, v in h._asdict().items() if k != "Q"}
+                for h in res.history
+            ],
+        }
+    record = {
+        "runs": runs,
+        "polytope": {"name": poly.name, "n_vertices": poly.n_vertices},
+        "margin": TUNE_MARGIN,
+        "train_levels": [[c, level_json(v)] for c, v in TRAIN_LEVELS],
+        "train_seeds": training_seeds(seed),
+        "eval_seed": seed,
+        "n_train": int(cases.x0s.shape[0]),
+        **size,
+        "loss": {k: v for k, v in loss_cfg._asdict().items() if k != "walk"},
+        "objective": "mean over cases b and steps n <= walk_steps of phi_bn / p, phi_bn = p "
+        "tanh(rho_bn / p) if step n completed else p, rho_bn = ||x+_bn - x*||^2 / (on_cycle "
+        "||x*||)^2; plus w_tau smax(peak |tau| of the completed steps; temp) / tau_scale; "
+        "forward-mode gradient; docs/robustness.md §4",
+        "wall_s": time.perf_counter() - t_all,
+    }
+    return tuned, record
+
+
+def score_se(by_criterion: dict, n: int) -> float:
+    """Binomial standard error of the overall score: every level's success p̂ from n starts
+    (variance p̂ (1 − p̂) / n), levels taken as independent, the score's weights 1 / (C L_c)."""
+    var = 0.0
+    for rec in by_criterion.values():
+        ps = [p for p in rec["success"] if p is not None]
+        var += sum(p * (1 - p) / n for p in ps) / len(ps) ** 2
+    return float(np.sqrt(var) / len(by_criterion))
+
+
 def _case_levels(levels) -> list:
     k = len(levels)
     return sorted(set(int(round(i)) for i in np.linspace(0, k - 1, min(N_CASES, k))))
 
 
-def study(names=None, criteria=None, quick=False, seed=0, tuned=None, log=_progress):
-    """Runs the scorecard; returns the robustness.json record (module docstring)."""
+def study(names=None, criteria=None, quick=False, seed=0, tuned=None, log=_progress, tune=False):
+    """Runs the scorecard; returns the robustness.json record (module docstring). With
+    ``tune``, the gains tuned from TUNE_STARTS (``tune_designs``, training seeds ≠ ``seed``) are
+    added to the designs and the record gets ``tuning``."""
     t_all = time.perf_counter()
     size = QUICK if quick else FULL
     n, N = size["n_starts"], size["n_steps"]
@@ -299,6 +440,10 @@ def study(names=None, criteria=None, quick=False, seed=0, tuned=None, log=_progr
     step_min = float(0.1 * 2 * g.walker.l * np.sin(g.a))
     if names is None:
         names = QUICK_DESIGNS if quick else D.names()
+    tuning = None
+    if tune:
+        made, tuning = tune_designs(g, seed, quick, step_min, log)
+        tuned = {**(tuned or {}), **made}
     designs = designs_of(g, names, tuned)
     if not designs:
         raise InputError(f"none of {', '.join(names)} has a gain on the gait")
@@ -378,6 +523,8 @@ def study(names=None, criteria=None, quick=False, seed=0, tuned=None, log=_progr
     for name in dn:
         by = out_designs[name]["by_criterion"]
         out_designs[name]["score"] = float(np.mean([v["score"] for v in by.values()]))
+        out_designs[name]["score_se"] = score_se(by, n)
+    extra = {} if tuning is None else {"tuning": tuning}
     return {
         "u_max": U_MAX,
         "n_steps": N,
@@ -408,6 +555,7 @@ def study(names=None, criteria=None, quick=False, seed=0, tuned=None, log=_progr
         "traj_steps": traj_steps,
         "traj_steps_per_s": traj_steps / t_run if t_run else None,
         "wall_s": time.perf_counter() - t_all,
+        **extra,
     }
 
 
@@ -565,23 +713,85 @@ def markdown(rec: dict) -> str:
         f"({rec['traj_steps_per_s'] or 0:.0f} traj-steps/s while walking).",
         "",
     ]
-    tuned = [n for n in names if rec["designs"][n]["tuned"]]
-    if tuned:
-        for t in tuned:
-            others = [n for n in names if not rec["designs"][n]["tuned"]]
-            ahead = all(rec["designs"][t]["score"] > rec["designs"][o]["score"] for o in others)
-            lines.append(
-                f"- {t}: overall {rec['designs'][t]['score']:.3f}, "
-                f"{'ahead of' if ahead else 'not ahead of'} every registry design."
+    return "\n".join(lines + tuned_lines(rec)) + "\n"
+
+
+def _crit_se(rec: dict, n: int) -> float:
+    ps = [p for p in rec["success"] if p is not None]
+    return float(np.sqrt(sum(p * (1 - p) / n for p in ps)) / len(ps))
+
+
+def tuned_lines(rec: dict) -> list:
+    """The README lines of the tuned designs: per tuned gain with its start among the designs,
+    a table start vs tuned, every criterion side by side; and whether it is ahead of every
+    untuned design on the overall score (with the binomial standard errors of ``score_se``)."""
+    names, n = list(rec["designs"]), rec["n_starts"]
+    des = rec["designs"]
+    others = [o for o in names if not des[o]["tuned"]]
+    lines = []
+    for t in (t for t in names if des[t]["tuned"]):
+        d, start = des[t], des[t].get("start")
+        if start in des:
+            s0 = des[start]
+            lines += [
+                f"### Certified start {start} vs tuned {t} (held-out seed {rec['seed']})",
+                "",
+                f"{t}: {d['certificate']}.",
+                "",
+                f"| criterion | {start} | {t} | Δ | ± (2 SE) |",
+                "|---|---|---|---|---|",
+            ]
+            for c in rec["criteria"]:
+                a, b = s0["by_criterion"][c], d["by_criterion"][c]
+                se = np.hypot(_crit_se(a, n), _crit_se(b, n))
+                lines.append(
+                    f"| {c} | {a['score']:.3f} | {b['score']:.3f} | "
+                    f"{b['score'] - a['score']:+.3f} | {2 * se:.3f} |"
+                )
+            se = np.hypot(s0["score_se"], d["score_se"])
+            lines += [
+                f"| **overall** | **{s0['score']:.3f}** | **{d['score']:.3f}** | "
+                f"**{d['score'] - s0['score']:+.3f}** | {2 * se:.3f} |",
+                "",
+            ]
+        if not others:
+            continue
+        best = max(others, key=lambda o: des[o]["score"])
+        gap = d["score"] - des[best]["score"]
+        se = float(np.hypot(d["score_se"], des[best]["score_se"]))
+        behind = [
+            c
+            for c in rec["criteria"]
+            if any(
+                d["by_criterion"][c]["score"]
+                < des[o]["by_criterion"][c]["score"]
+                - 2
+                * np.hypot(
+                    _crit_se(d["by_criterion"][c], n), _crit_se(des[o]["by_criterion"][c], n)
+                )
+                for o in others
             )
-        lines.append("")
-    return "\n".join(lines) + "\n"
+        ]
+        verdict = (
+            f"ahead of every untuned design (Table 1-style) on the overall score, by {gap:+.3f}"
+            if gap > 0
+            else f"not ahead of every untuned design: {gap:+.3f} against the best"
+        )
+        lines += [
+            f"- {t}: overall {d['score']:.3f} ± {d['score_se']:.3f} (binomial SE), {verdict} "
+            f"(best untuned: {best}, {des[best]['score']:.3f} ± {des[best]['score_se']:.3f}; "
+            f"the difference's SE {se:.3f}, {'beyond' if abs(gap) > 2 * se else 'within'} 2 SE)"
+            f"; behind some untuned design beyond 2 SE on "
+            f"{', '.join(behind) if behind else 'no criterion'}.",
+            "",
+        ]
+    return lines
 
 
-def write(out, names=None, criteria=None, quick=False, seed=0, tuned_path=None) -> dict:
+def write(out, names=None, criteria=None, quick=False, seed=0, tuned_path=None, tune=False):
     """Runs the study and writes DIR/robustness.json, robustness.md and the two figures."""
     tuned = tuned_from(tuned_path) if tuned_path else None
-    rec = study(names, criteria, quick, seed, tuned)
+    rec = study(names, criteria, quick, seed, tuned, tune=tune)
     if not dist.is_main_process():
         return rec
     rec["processes"] = dist.process_count()
