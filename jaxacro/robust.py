@@ -113,7 +113,7 @@ def robust_loss(K, g: Gait, cases: Cases, cfg: RobustLossConfig):
     r = sampled.walk_sampled_batch(g, K, cases.x0s, cases.d, cfg.u_max, cfg.step_min, cfg.walk)
     x_star = g.x0
     tol2 = (cfg.on_cycle**2) * jnp.sum(x_star**2)
-    rho = jnp.sum((r.x_plus[:, 1:] - x_star) ** 2, axis=-1) / tol2  # (B, k)
+    rho = jnp.sum((r.x_plus[:, 1:] - x_star[None, None]) ** 2, axis=-1) / tol2  # (B, k)
     p = cfg.fail_penalty
     phi = jnp.where(r.completed, p * jnp.tanh(rho / p), p)
     fail = jnp.mean(phi) / p
@@ -201,8 +201,9 @@ def adam(lr: float, clip: float) -> optax.GradientTransformation:
 
 @functools.lru_cache(maxsize=8)
 def make_tune_step(optimizer: optax.GradientTransformation, cfg: RobustLossConfig):
-    """A jitted pure step (θ, opt_state, K0, g, cases) → (θ', opt_state', L, aux, |∇|),
-    K = K0 ⊙ (1 + θ), the gradient by forward mode (4 tangents through the while_loop)."""
+    """A jitted pure step (θ, opt_state, K0, g, cases) → (θ', opt_state', L, aux, ∂L/∂θ),
+    K = K0 ⊙ (1 + θ), the gradient by forward mode (4 tangents through the while_loop); compiled
+    once per (optimizer, cfg) and batch shape."""
     lg = loss_and_grad(cfg)
 
     def vg(th, K0, g, cases):
@@ -213,7 +214,7 @@ def make_tune_step(optimizer: optax.GradientTransformation, cfg: RobustLossConfi
     def step(th, opt_state, K0, g, cases):
         (value, aux), grad = vg(th, K0, g, cases)
         updates, opt_state = optimizer.update(grad, opt_state, th)
-        return optax.apply_updates(th, updates), opt_state, value, aux, optax.tree.norm(grad)
+        return optax.apply_updates(th, updates), opt_state, value, aux, grad
 
     return step
 
@@ -265,7 +266,7 @@ def tune(
     history, best, compile_s = [], (np.inf, K, Q, cert, 0), 0.0
     for it in range(cfg.steps + 1):
         t0 = time.perf_counter()
-        th_new, opt_state_new, value, aux, gn = step(th, opt_state, K0j, g, cases)
+        th_new, opt_state_new, value, aux, grad = step(th, opt_state, K0j, g, cases)
         value = float(value)
         step_s = time.perf_counter() - t0
         compile_s = step_s if it == 0 else compile_s
@@ -298,7 +299,7 @@ def tune(
             K=tuple(map(float, rec_K)),
             Q=rec_Q,
             margin=float(rec_margin),
-            grad_norm=float(gn),
+            grad_norm=float(np.linalg.norm(np.asarray(grad))),
             accepted=accepted,
             sdp=sdp,
             step_s=step_s,

@@ -327,10 +327,10 @@ def tuned_from(path) -> dict:
     return {f"tuned-{k}": (np.asarray(v["tuned"]["K"], float), k) for k, v in starts_.items()}
 
 
-def training_seeds(seed: int, n_levels: int = len(TRAIN_LEVELS)) -> list:
-    """The seeds of the training levels: seed + TRAIN_SEED_OFFSET + j (never the scorecard's
-    ``seed``: the tuned gains are evaluated on held-out draws)."""
-    return [seed + TRAIN_SEED_OFFSET + j for j in range(n_levels)]
+def training_seeds(seed: int) -> list:
+    """The seeds of the training levels: seed + TRAIN_SEED_OFFSET + j, j over TRAIN_LEVELS
+    (never the scorecard's ``seed``: the tuned gains are evaluated on held-out draws)."""
+    return [seed + TRAIN_SEED_OFFSET + j for j in range(len(TRAIN_LEVELS))]
 
 
 def training_cases(g, seed: int, n_per_level: int, walk_steps: int, step_min: float):

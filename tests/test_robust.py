@@ -1,0 +1,176 @@
+"""jaxacro.robust (docs/robustness.md §4): the forward-mode gradient of the scorecard surrogate
+against central differences of the same loss; every iterate of the tuning certified by the
+independent lmi.certify; a target the projector cannot certify is refused; the same seeds give
+the same result; training seeds are not the scorecard's; experiments.robustness --tune keeps the
+robustness.json contract for the tuned designs.
+
+Small sizes: 3 training cases (one per training level), 3 steps; one compiled step for the
+whole module (the same loss config and batch shape everywhere)."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import robustness as exp
+from experiments.common import robustness as R
+from experiments.common import walk as W
+from jaxacro import designs as D
+from jaxacro import gait as Gt
+from jaxacro import lmi
+from jaxacro import robust as RB
+from jaxacro.errors import InputError
+
+LEVELS = (("mismatch_m", 10), ("push_forward", 0.1), ("delay", 0.01))
+K_STEPS = 3
+SEED = 0
+
+
+@pytest.fixture(scope="module")
+def setup():
+    mp = pytest.MonkeyPatch()
+    mp.setattr(R, "TRAIN_LEVELS", LEVELS)
+    g = W.default_gait(W.FULL["gait_n"])
+    b = W.gait_builds(g, ["h2-box"])["h2-box"]
+    _, mu = Gt.mu_samples(g, W.GAIT_N_MU)
+    poly = D.polytope(R.TUNE_POLYTOPE, mu)
+    step_min = float(0.1 * 2 * g.walker.l * np.sin(g.a))
+    cases, cfg = R.training_cases(g, SEED, 1, K_STEPS, step_min)
+    yield {"g": g, "b": b, "mu": mu, "poly": poly, "cases": cases, "cfg": cfg, "mp": mp}
+    mp.undo()
+
+
+def _projector(s):
+    r = s["b"].result
+    return lmi.Projector(s["poly"].vertices, r.Q, r.Y, margin=R.TUNE_MARGIN, samples=s["mu"])
+
+
+def test_gradient_matches_central_differences(setup):
+    s = setup
+    g, cases, cfg = s["g"], s["cases"], s["cfg"]
+    K0 = np.asarray(s["b"].K)
+    opt = RB.adam(0.02, 1.0)
+    step = RB.make_tune_step(opt, cfg)
+    th0 = jnp.zeros(4)
+    _, _, value, aux, grad = step(th0, opt.init(th0), jnp.asarray(K0), g, cases)
+    assert float(aux.walked) > 0  # some case walks: the loss has a gradient to check
+    loss = RB.robust_loss  # the primal, compiled on its own
+
+    def f(th):
+        return float(loss(jnp.asarray(K0 * (1 + th)), g, cases, cfg)[0])
+
+    assert f(np.zeros(4)) == pytest.approx(float(value), rel=1e-12)
+    h = 1e-5
+    fd = np.array([(f(h * e) - f(-h * e)) / (2 * h) for e in np.eye(4)])
+    np.testing.assert_allclose(np.asarray(grad), fd, rtol=1e-5, atol=1e-9 * np.abs(fd).max())
+    assert np.all(np.abs(fd) > 0)
+
+
+def test_every_iterate_certified_and_deterministic(setup):
+    s = setup
+    r = s["b"].result
+    cfg = RB.TuneConfig(steps=2, lr=0.05)
+    a = RB.tune(s["g"], r.Q, r.Y, s["cases"], _projector(s), s["cfg"], cfg)
+    assert len(a.history) == cfg.steps + 1
+    for h in a.history:
+        c = lmi.certify(np.asarray(h.K), s["poly"].vertices, s["mu"], Q=h.Q)
+        assert c.certified and c.margin > 0, h.it
+    assert lmi.certify(a.K, s["poly"].vertices, s["mu"], Q=a.Q).certified
+    losses = [h.loss for h in a.history]
+    assert a.history[a.best_it].loss == min(losses)
+    np.testing.assert_array_equal(a.K, np.asarray(a.history[a.best_it].K))
+    np.testing.assert_array_equal(a.K0, np.asarray(r.K))
+    assert any(h.accepted for h in a.history[:-1])
+    assert np.any(np.asarray(a.history[-1].K) != a.K0)  # the iterates moved
+    b = RB.tune(s["g"], r.Q, r.Y, s["cases"], _projector(s), s["cfg"], cfg)
+    np.testing.assert_array_equal(a.K, b.K)
+    assert [h.loss for h in b.history] == losses
+
+
+class _Refusing:
+    """A projector whose answers are never certified (a gain 100 times the target, its Q)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def certify(self, K, Q):
+        return self.inner.certify(K, Q)
+
+    def project(self, K_t, Q=None):
+        p = self.inner.project(K_t, Q)
+        return p._replace(K=100 * np.asarray(p.K))
+
+
+def test_uncertified_target_is_refused(setup):
+    s = setup
+    r = s["b"].result
+    res = RB.tune(
+        s["g"], r.Q, r.Y, s["cases"], _Refusing(_projector(s)), s["cfg"], RB.TuneConfig(steps=2)
+    )
+    assert not any(h.accepted for h in res.history[:-1])
+    for h in res.history:
+        np.testing.assert_array_equal(np.asarray(h.K), np.asarray(r.K))
+    np.testing.assert_array_equal(res.K, np.asarray(r.K))
+    assert res.best_it == 0
+
+
+def test_start_must_be_certified(setup):
+    s = setup
+    r = s["b"].result
+    with pytest.raises(InputError, match="not certified"):
+        RB.tune(s["g"], r.Q, -r.Y, s["cases"], _projector(s), s["cfg"], RB.TuneConfig(steps=1))
+
+
+def test_training_seeds_are_not_the_scorecards(setup):
+    s = setup
+    for seed in (0, 3, 17):
+        assert seed not in R.training_seeds(seed)
+        assert len(set(R.training_seeds(seed))) == len(R.TRAIN_LEVELS)
+    held = R.starts(s["g"], 1, SEED)
+    x = np.asarray(s["cases"].x0s)
+    assert not np.any(np.all(x == held[0], axis=1))  # no training start is a scorecard start
+    assert len({tuple(v) for v in x}) == x.shape[0]  # one start per level
+
+
+@pytest.fixture(scope="module")
+def tuned_run(setup, tmp_path_factory):
+    out = tmp_path_factory.mktemp("robust_tune")
+    mp = pytest.MonkeyPatch()
+    mp.setitem(R.QUICK, "n_starts", 6)  # ≥ N_CASES: case s is start s
+    mp.setitem(R.QUICK, "n_steps", K_STEPS)
+    mp.setattr(R, "TUNE_QUICK", {"n_per_level": 1, "walk_steps": K_STEPS, "steps": 1, "lr": 0.02})
+    mp.setattr(R, "TUNE_STARTS", ("h2-box",))
+    try:
+        args = ["--quick", "--tune", "--design", "h2-box", "--criterion", "delay", "terrain"]
+        exp.main([*args, "--out", str(out)])
+    finally:
+        mp.undo()
+    return out, json.loads((out / "robustness.json").read_text())
+
+
+def test_tune_keeps_the_json_contract(tuned_run):
+    out, d = tuned_run
+    assert set(d["designs"]) == {"h2-box", "h2-box-robust"}
+    t = d["designs"]["h2-box-robust"]
+    assert {"K", "tuned", "certificate", "by_criterion", "score"} <= set(t) and t["tuned"]
+    assert "hull" in t["certificate"] and "h2-box" in t["certificate"]
+    assert set(t["by_criterion"]) == {"delay", "terrain"}
+    for name, c in t["by_criterion"].items():
+        assert len(c["success"]) == len(c["on_cycle"]) == len(d["criteria"][name]["levels"])
+        assert c["score"] == pytest.approx(np.mean(c["success"]))
+    assert t["score"] == pytest.approx(np.mean([c["score"] for c in t["by_criterion"].values()]))
+    assert {c["criterion"] for c in d["cases"] if c["design"] == "h2-box-robust"} == {
+        "delay",
+        "terrain",
+    }
+    run = d["tuning"]["runs"]["h2-box-robust"]
+    assert d["seed"] not in d["tuning"]["train_seeds"] and d["tuning"]["eval_seed"] == d["seed"]
+    g = W.default_gait(W.FULL["gait_n"])
+    _, mu = Gt.mu_samples(g, W.GAIT_N_MU)
+    poly = D.polytope("hull", mu)
+    np.testing.assert_array_equal(run["K"], t["K"])
+    assert lmi.certify(np.asarray(t["K"]), poly.vertices, mu, Q=np.asarray(run["Q"])).certified
+    md = (out / "robustness.md").read_text()
+    assert "Certified start h2-box vs tuned h2-box-robust" in md
+    assert "h2-box-robust: overall" in md
