@@ -20,7 +20,7 @@ from jaxacro import designs as D
 from jaxacro import gait as Gt
 from jaxacro import lmi
 from jaxacro import robust as RB
-from jaxacro.errors import InputError
+from jaxacro.errors import InputError, LMIInfeasibleError
 
 LEVELS = (("mismatch_m", 10), ("push_forward", 0.1), ("delay", 0.01))
 K_STEPS = 3
@@ -89,25 +89,28 @@ def test_every_iterate_certified_and_deterministic(setup):
 
 
 class _Refusing:
-    """A projector whose answers are never certified (a gain 100 times the target, its Q)."""
+    """A projector whose answers are never certified (a gain 100 times the target, its Q), or
+    whose SDP always fails (``fail``)."""
 
-    def __init__(self, inner):
-        self.inner = inner
+    def __init__(self, inner, fail=False):
+        self.inner, self.fail = inner, fail
 
     def certify(self, K, Q):
         return self.inner.certify(K, Q)
 
     def project(self, K_t, Q=None):
+        if self.fail:
+            raise LMIInfeasibleError("projection SDP: infeasible (test)")
         p = self.inner.project(K_t, Q)
         return p._replace(K=100 * np.asarray(p.K))
 
 
-def test_uncertified_target_is_refused(setup):
+@pytest.mark.parametrize("fail", [False, True], ids=["uncertified", "sdp_fails"])
+def test_uncertified_target_is_refused(setup, fail):
     s = setup
     r = s["b"].result
-    res = RB.tune(
-        s["g"], r.Q, r.Y, s["cases"], _Refusing(_projector(s)), s["cfg"], RB.TuneConfig(steps=2)
-    )
+    cset = _Refusing(_projector(s), fail)
+    res = RB.tune(s["g"], r.Q, r.Y, s["cases"], cset, s["cfg"], RB.TuneConfig(steps=2))
     assert not any(h.accepted for h in res.history[:-1])
     for h in res.history:
         np.testing.assert_array_equal(np.asarray(h.K), np.asarray(r.K))

@@ -54,7 +54,7 @@ FULL = {"n_starts": 256, "n_steps": N_STEPS}
 QUICK = {"n_starts": 16, "n_steps": 10}
 QUICK_DESIGNS = ("h2-box", "h2-sampling")
 # gains tuned for the scorecard (--tune, docs/robustness.md §4)
-TUNE_STARTS = ("h2-box", "h2-sampling")  # certified starts; "<start>-robust" the tuned gains
+TUNE_STARTS = ("h2-box", "h2-sampling", "box")  # certified starts; "<start>-robust" tuned
 TUNE_POLYTOPE = "hull"  # every iterate keeps the start's hull vertex LMIs (as docs/walking.md §10)
 TUNE_MARGIN = 2e-3  # their decay rate γ [1/s]
 TRAIN_SEED_OFFSET = 1000  # training level j draws with seed + TRAIN_SEED_OFFSET + j
