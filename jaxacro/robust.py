@@ -125,11 +125,11 @@ def robust_loss(K, g: Gait, cases: Cases, cfg: RobustLossConfig):
     value = fail + cfg.w_tau * peak / cfg.tau_scale
     walked = r.completed[:, -1]
     aux = RobustAux(
-        fail,
-        peak,
-        jnp.mean(r.steps_survived.astype(jnp.float64)),
-        jnp.mean(walked.astype(jnp.float64)),
-        jnp.mean((walked & (rho[:, -1] <= 1.0)).astype(jnp.float64)),
+        fail=fail,
+        peak_smooth=peak,
+        survived=jnp.mean(r.steps_survived.astype(jnp.float64)),
+        walked=jnp.mean(walked.astype(jnp.float64)),
+        on_cycle=jnp.mean((walked & (rho[:, -1] <= 1.0)).astype(jnp.float64)),
     )
     return value, aux
 
@@ -145,8 +145,8 @@ class TuneConfig(NamedTuple):
 
 class TuneStep(NamedTuple):
     """One iteration of :func:`tune`: the loss and its diagnostics at iterate ``it`` (0: the
-    start), its gain K and Q (P = Q⁻¹ certifies K), its certificate margin [1/s], the gradient's
-    norm, whether the projected target of this iteration was accepted (False: refused, the
+    start), its gain K and Q (P = Q⁻¹ certifies K), its certificate margin [1/s], ‖∂L/∂θ‖
+    (grad_norm), whether the projected target of this iteration was accepted (False: refused, the
     iterate stays), whether the SDP ran, and the times of the loss-and-gradient step and of the
     projection [s]."""
 
@@ -313,4 +313,13 @@ def tune(
                 f"  |g| {rec.grad_norm:.2e}  step {step_s:.1f}s{'' if accepted else '  REFUSED'}"
             )
     _, Kb, Qb, certb, best_it = best
-    return TuneResult(K0, np.asarray(Kb), Qb, certb, cert0, history, best_it, compile_s)
+    return TuneResult(
+        K0=K0,
+        K=np.asarray(Kb),
+        Q=Qb,
+        certificate=certb,
+        start_certificate=cert0,
+        history=history,
+        best_it=best_it,
+        compile_s=compile_s,
+    )
