@@ -8,7 +8,8 @@ of the same loop), ``sweep`` (starts from δ, perturbed walkers, the chunked and
 drivers, :func:`walks`: the walking study in the library), ``certify`` (certified errors across
 the impact, docs/saturation.md §10), ``cycle`` and ``evidence`` (certificates of the cycle,
 docs/cycle.md), ``sampled`` and ``disturbances`` (the sampled-data controller and what disturbs
-it, docs/robustness.md).
+it, docs/robustness.md), ``tuning`` (gains tuned for the robustness scorecard that keep their
+certificate, docs/robustness.md §4).
 
 The public names below are re-exported here, so ``jaxacro.walking.walk(...)`` works as it did
 when ``walking`` was one module; the headline Monte-Carlo in a few calls is in the README.
@@ -51,6 +52,7 @@ from .sweep import (
     walk_sweep,
     walks,
 )
+from .tuning import Cases, RobustLossConfig, TuneConfig, TuneResult, robust_loss, tune
 from .walker import DEFAULT_WALKER, Walker
 
 __all__ = [
@@ -98,4 +100,11 @@ __all__ = [
     "ProbabilisticCertificate",
     "probabilistic_certificate",
     "falsify",
+    # gains tuned for the robustness scorecard (walking.tuning)
+    "Cases",
+    "RobustLossConfig",
+    "robust_loss",
+    "TuneConfig",
+    "TuneResult",
+    "tune",
 ]
