@@ -33,6 +33,7 @@ from experiments.common import montecarlo as MC
 from experiments.common import reference_step as REF
 from experiments.common import refine as RFS
 from experiments.common import refine_walking as RFW
+from experiments.common import robustness as ROB
 from experiments.common import saturation as SAT
 from experiments.common import saturation_cert as SC
 from experiments.common import table1 as T1
@@ -217,6 +218,7 @@ def write_readme(
         "Figures: " + _links(out, ["walk_decay.png", "walk_hist.png", "walk_map.png", "walk.gif"]),
         "",
     ]
+    lines += _demoted(out / "robustness.md", "Walking robustness scorecard (docs/robustness.md)")
     lines += ["## Wall time per stage", "", *_stage_table(timings, total), ""]
     lines += [
         "## All figures",
@@ -238,7 +240,7 @@ def main(argv: list[str] | None = None) -> dict:
     params = cli.load_params(args.params)  # fail early on a bad file
     out = cli.out_dir(args.out, params, overwrite=args.overwrite)
     timings: dict[str, float] = {}
-    n = 12
+    n = 13
 
     t0 = _step("reference step", 1, n)
     REF.write(out, params)
@@ -332,7 +334,11 @@ def main(argv: list[str] | None = None) -> dict:
     refined = RFW.add_to(out, refined, wdoc, wlines)
     _done(t0, timings, "refine_walking")
 
-    t0 = _step("README.md", 12, n)
+    t0 = _step("walking robustness scorecard (SPEC §13, docs/robustness.md)", 12, n)
+    ROB.write(out, quick=args.quick)
+    _done(t0, timings, "robustness")
+
+    t0 = _step("README.md", 13, n)
     readme = write_readme(
         out, sims, sat_md, sat_swing_md, res_swing, timings, args.quick, mc, refined
     )

@@ -130,8 +130,9 @@ def test_reproduce_quick(tmp_path):
         assert fig in readme and (tmp_path / fig).exists()
     assert set(res["saturation"]["designs"]) == set(C.DESIGNS)
     # the project's headline is part of the main job: the Monte-Carlo sweep and certified vs tuned
-    for name in ("montecarlo.json", "refine.json", "table1.json"):
+    for name in ("montecarlo.json", "refine.json", "table1.json", "robustness.json"):
         assert (tmp_path / name).exists()
+    assert "Walking robustness scorecard" in readme and "robustness_scores.png" in readme
     assert "Monte-Carlo robustness sweep" in readme and "Certified vs tuned" in readme
     assert "h2-prism-paper" in readme
     assert {r["design"] for r in res["montecarlo"]["results"]} == set(C.DESIGNS)
