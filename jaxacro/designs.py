@@ -36,7 +36,7 @@ import numpy as np
 from . import lmi, polytopes
 from . import reference as R
 from . import validate as V
-from .errors import InputError, Status
+from .errors import InputError, Status, require_certified
 from .model import Params
 
 __all__ = [
@@ -204,8 +204,7 @@ class Built(NamedTuple):
 
     def require(self) -> Built:
         """Return self if certified, else raise the status's error."""
-        self.status.raise_for(f"design {self.design.name}", self.result.message)
-        return self
+        return require_certified(self, f"design {self.design.name}", self.result.message)
 
 
 def names(paper_only: bool = False) -> tuple[str, ...]:

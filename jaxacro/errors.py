@@ -32,6 +32,7 @@ __all__ = [
     "LMIError",
     "LMIInfeasibleError",
     "LMISolverError",
+    "require_certified",
 ]
 
 
@@ -107,11 +108,26 @@ class Status(enum.StrEnum):
         ``solver_error``."""
         return cls.INFEASIBLE if status is cls.INFEASIBLE else cls.SOLVER_ERROR
 
+    @classmethod
+    def of_check(cls, certified: bool) -> Status:
+        """The status of an independent numpy check (no solver): ``certified`` or
+        ``check_failed``."""
+        return cls.CERTIFIED if certified else cls.CHECK_FAILED
+
     def raise_for(self, what: str, detail: str = "") -> None:
         """Raise :attr:`error` with "WHAT: status. detail message" unless :attr:`ok`."""
         if not self.ok:
             extra = f" {detail}" if detail else ""
             raise self.error(f"{what}: {self.value}.{extra} {self.message}")
+
+
+def require_certified(record, what: str, detail: str | None = None):
+    """``record`` if ``record.certified``, else raise its status's error (:meth:`Status.raise_for`)
+    with "WHAT: status. DETAIL" (DETAIL: ``record.message`` unless given): the ``.require()`` of
+    every certificate type."""
+    if not record.certified:
+        record.status.raise_for(what, record.message if detail is None else detail)
+    return record
 
 
 _STATUS_MESSAGES = {

@@ -46,7 +46,15 @@ import scipy.linalg as sla
 
 from . import validate as V
 from .errordyn import B_ERR, error_matrices
-from .errors import InputError, LMIError, LMIInfeasibleError, LMISolverError, SolverError, Status
+from .errors import (
+    InputError,
+    LMIError,
+    LMIInfeasibleError,
+    LMISolverError,
+    SolverError,
+    Status,
+    require_certified,
+)
 
 __all__ = [
     "CLARABEL_OPTS",
@@ -552,13 +560,11 @@ class Certificate(NamedTuple):
     @property
     def status(self) -> Status:
         """:class:`Status` ``CERTIFIED`` or ``CHECK_FAILED`` (no solver is involved)."""
-        return Status.CERTIFIED if self.certified else Status.CHECK_FAILED
+        return Status.of_check(self.certified)
 
     def require(self) -> Certificate:
         """Return self if certified, else raise :class:`LMISolverError` (check_failed)."""
-        if not self.certified:
-            self.status.raise_for("lmi.certify", f"(margin {self.margin:.3g})")
-        return self
+        return require_certified(self, "lmi.certify", f"(margin {self.margin:.3g})")
 
 
 def real_array(name: str, v, shape: tuple) -> np.ndarray:

@@ -31,7 +31,7 @@ import numpy as np
 from . import activeset
 from . import validate as V
 from .errordyn import B_ERR, error_matrices
-from .errors import InputError, Status
+from .errors import InputError, Status, require_certified
 from .lmi import (
     Basis,
     Certificate,
@@ -79,8 +79,7 @@ class Projection(NamedTuple):
 
     def require(self) -> Projection:
         """Return self if ``certified``, else raise the status's error."""
-        self.status.raise_for("projection")
-        return self
+        return require_certified(self, "projection", "")
 
 
 def _trace_free_basis() -> np.ndarray:

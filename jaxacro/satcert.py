@@ -51,7 +51,7 @@ from . import montecarlo as mc
 from . import rollout as ro
 from . import validate as vd
 from .errordyn import B_ERR, error_matrices
-from .errors import InputError, Status
+from .errors import InputError, Status, require_certified
 from .lmi import lqr, solve, whitened_max_eig
 from .model import Params
 from .reference import Reference, reference_state
@@ -152,13 +152,12 @@ class Check(NamedTuple):
     @property
     def status(self) -> Status:
         """:class:`Status` ``CERTIFIED`` or ``CHECK_FAILED`` (no solver is involved)."""
-        return Status.CERTIFIED if self.certified else Status.CHECK_FAILED
+        return Status.of_check(self.certified)
 
     def require(self) -> Check:
         """Return self if certified, else raise :class:`LMISolverError` (check_failed)."""
         detail = f"(rate {self.rate_vertices:.3g}, inclusion {self.inclusion:.6f}, corners "
-        self.status.raise_for("satcert.check", detail + f"{self.corners:.6f})")
-        return self
+        return require_certified(self, "satcert.check", detail + f"{self.corners:.6f})")
 
 
 def unit_diag(P):
@@ -334,9 +333,7 @@ class EllipsoidCertificate:
 
     def require(self) -> EllipsoidCertificate:
         """Return self if certified, else raise LMIInfeasibleError / LMISolverError."""
-        if not self.certified:
-            self.status.raise_for(f"{self.kind} certificate", self.message)
-        return self
+        return require_certified(self, f"{self.kind} certificate")
 
 
 def outcome(status: Status) -> Status:

@@ -34,7 +34,7 @@ from .. import coords, integrators
 from .. import validate as vd
 from ..errordyn import B_ERR, error_matrices
 from ..errordyn import mu as mu_of
-from ..errors import InputError, Status
+from ..errors import InputError, Status, require_certified
 from ..lmi import solve, whitened_max_eig
 from ..satcert import (
     CORNERS,
@@ -326,11 +326,8 @@ class AcrossImpact(NamedTuple):
         return self.feasible
 
     def require(self) -> AcrossImpact:
-        """Self if certified, else raise the status's error (``Status.raise_for``) with the
-        message."""
-        if not self.certified:
-            self.status.raise_for("across-impact certificate", self.message)
-        return self
+        """Self if certified, else raise the status's error with the message."""
+        return require_certified(self, "across-impact certificate")
 
 
 def certify_across_impact(
@@ -469,11 +466,8 @@ class StepMapCertificate(NamedTuple):
         return self.status is Status.CERTIFIED
 
     def require(self) -> StepMapCertificate:
-        """Self if certified, else raise the status's error (``Status.raise_for``) with the
-        message."""
-        if not self.certified:
-            self.status.raise_for("step-map certificate", self.message)
-        return self
+        """Self if certified, else raise the status's error with the message."""
+        return require_certified(self, "step-map certificate")
 
 
 def step_rows(K, Phis, wm: WalkingModel) -> np.ndarray:
@@ -812,11 +806,8 @@ class ScheduledCertificate(NamedTuple):
         return self.status is Status.CERTIFIED
 
     def require(self) -> ScheduledCertificate:
-        """Self if certified, else raise the status's error (``Status.raise_for``) with the
-        message."""
-        if not self.certified:
-            self.status.raise_for("scheduled walking certificate", self.message)
-        return self
+        """Self if certified, else raise the status's error with the message."""
+        return require_certified(self, "scheduled walking certificate")
 
 
 def _segment_data(g: Gait, K, wm: WalkingModel, segments: int, dense: int = 4):

@@ -58,7 +58,7 @@ import scipy.linalg as sla
 import scipy.optimize as opt
 
 from ..errordyn import B_ERR, error_matrices
-from ..errors import InputError, Status
+from ..errors import InputError, Status, require_certified
 from ..lmi import solve, whitened_max_eig
 from ..satcert import box_radius, impact_growth
 from . import poincare
@@ -180,6 +180,14 @@ class CycleCheck(NamedTuple):
     corners: float
     lam: float
 
+    @classmethod
+    def failed(cls, p_min: float, lam: float) -> CycleCheck:
+        """The check of a P that is no metric (non-finite, wrong shape or p_min ≤ 0): not
+        certified, every other measure +inf."""
+        inf = np.inf
+        return cls(certified=False, p_min=p_min, decay=inf, torque=inf, impact=inf,
+                   step_factor=inf, corners=inf, lam=lam)  # fmt: skip
+
 
 def _rows(K, wm: WalkingModel) -> np.ndarray:
     """h_k = K + α_ref(t_k) c(t_k), (n+1, 4): the first-order torque row at the nodes (in w
@@ -201,31 +209,13 @@ def check_cycle(P, K, prob: CycleProblem, M, radius: float, d=None) -> CycleChec
     K = np.asarray(K, dtype=np.float64)
     N, wm = prob.N, prob.wm
     if P.shape != (N + 1, 4, 4) or not np.all(np.isfinite(P)):
-        return CycleCheck(
-            certified=False,
-            p_min=-np.inf,
-            decay=np.inf,
-            torque=np.inf,
-            impact=np.inf,
-            step_factor=np.inf,
-            corners=np.inf,
-            lam=prob.lam,
-        )
+        return CycleCheck.failed(-np.inf, prob.lam)
     d = 1.0 / np.sqrt(np.abs(np.diag(P[0]))) if d is None else np.asarray(d, dtype=np.float64)
     D, Di = np.diag(d), np.diag(1.0 / d)
     Pt = D @ (0.5 * (P + np.swapaxes(P, -1, -2))) @ D
     p_min = float(np.min(np.linalg.eigvalsh(Pt)))
     if not p_min > 0:
-        return CycleCheck(
-            certified=False,
-            p_min=p_min,
-            decay=np.inf,
-            torque=np.inf,
-            impact=np.inf,
-            step_factor=np.inf,
-            corners=np.inf,
-            lam=prob.lam,
-        )
+        return CycleCheck.failed(p_min, prob.lam)
     Acl = Di @ (prob.A + B_ERR @ K[None]) @ D  # (N, 8, 4, 4)
     dt = wm.T / N
     decay = -np.inf
@@ -391,9 +381,7 @@ class CycleCertificate(NamedTuple):
 
     def require(self) -> CycleCertificate:
         """Self if certified, else raise the :class:`Status` error with the message."""
-        if not self.certified:
-            self.status.raise_for(f"cycle design {self.name!r}", self.message)
-        return self
+        return require_certified(self, f"cycle design {self.name!r}")
 
 
 def _outcome(status) -> Status:
