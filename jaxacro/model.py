@@ -31,6 +31,7 @@ __all__ = [
     "dynamics",
     "energy",
     "numbers_from_dict",
+    "register_parameters",
 ]
 
 _FIELDS = ("m1", "m2", "l1", "l2", "I1", "I2", "g")
@@ -111,20 +112,26 @@ class Params:
         return dataclasses.replace(self, **changes)
 
 
-def _params_unflatten(_aux, leaves) -> Params:
-    # Rebuilt without __post_init__: pytree leaves are tracers, gradients or placeholders.
-    p = object.__new__(Params)
-    for f, v in zip(_FIELDS, leaves, strict=True):
-        object.__setattr__(p, f, v)
-    return p
+def register_parameters(cls, fields: tuple[str, ...]) -> None:
+    """Register the frozen dataclass ``cls`` of physical parameters as a pytree whose leaves are
+    ``fields`` (keyed by name). Pytree operations rebuild it without ``__post_init__``: their
+    leaves are tracers, gradients or placeholders, not parameter sets to validate."""
+
+    def unflatten(_aux, leaves):
+        obj = object.__new__(cls)
+        for f, v in zip(fields, leaves, strict=True):
+            object.__setattr__(obj, f, v)
+        return obj
+
+    jax.tree_util.register_pytree_with_keys(
+        cls,
+        lambda o: (tuple((jax.tree_util.GetAttrKey(f), getattr(o, f)) for f in fields), None),
+        unflatten,
+        flatten_func=lambda o: (tuple(getattr(o, f) for f in fields), None),
+    )
 
 
-jax.tree_util.register_pytree_with_keys(
-    Params,
-    lambda p: (tuple((jax.tree_util.GetAttrKey(f), getattr(p, f)) for f in _FIELDS), None),
-    _params_unflatten,
-    flatten_func=lambda p: (tuple(getattr(p, f) for f in _FIELDS), None),
-)
+register_parameters(Params, _FIELDS)
 
 
 def numbers_from_dict(d, fields: tuple[str, ...], what: str = "parameter") -> dict[str, float]:

@@ -28,13 +28,12 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import validate
 from ..errors import InputError
-from ..model import PARAM_RANGE, Theta, numbers_from_dict
+from ..model import PARAM_RANGE, Theta, numbers_from_dict, register_parameters
 
 __all__ = [
     "Walker",
@@ -103,20 +102,7 @@ class Walker:
         return dataclasses.replace(self, **changes)
 
 
-def _walker_unflatten(_aux, leaves) -> Walker:
-    # Rebuilt without __post_init__: pytree leaves are tracers, gradients or placeholders.
-    w = object.__new__(Walker)
-    for f, v in zip(_FIELDS, leaves, strict=True):
-        object.__setattr__(w, f, v)
-    return w
-
-
-jax.tree_util.register_pytree_with_keys(
-    Walker,
-    lambda w: (tuple((jax.tree_util.GetAttrKey(f), getattr(w, f)) for f in _FIELDS), None),
-    _walker_unflatten,
-    flatten_func=lambda w: (tuple(getattr(w, f) for f in _FIELDS), None),
-)
+register_parameters(Walker, _FIELDS)
 
 
 def _validate(w: Walker) -> None:
