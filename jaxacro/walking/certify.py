@@ -70,6 +70,7 @@ __all__ = [
     "gait_track",
     "impact_jacobian",
     "step_transitions",
+    "step_scales",
     "WalkingModel",
     "walking_model",
     "max_common_rate",
@@ -136,6 +137,17 @@ def step_transitions(g: Gait, K) -> np.ndarray:
     so that Ξ Φ(T, 0) is its M)."""
     vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
     return np.asarray(_transitions(g, jnp.asarray(vd.gain(K), dtype=g.x0.dtype)))
+
+
+def step_scales(M, lam: float) -> np.ndarray:
+    """d (4,): the scales of the discrete Lyapunov function of M/λ (Q = Σ (M/λ)ⁱ(M/λ)ⁱᵀ,
+    d = sqrt(diag Q); ones where it fails): the diagonal basis P̃ = DPD, D = diag(1/d) ≈
+    diag(1/sqrt(diag P)), of the scheduled and the cycle certificates' solves."""
+    try:
+        q = np.diag(sla.solve_discrete_lyapunov(M / lam, np.eye(4)))
+    except (ValueError, np.linalg.LinAlgError):
+        return np.ones(4)
+    return np.sqrt(q) if np.all(np.isfinite(q) & (q > 0)) else np.ones(4)
 
 
 class WalkingModel(NamedTuple):
@@ -461,6 +473,12 @@ class StepMapCertificate(NamedTuple):
     solve_s: float
     message: str
 
+    @classmethod
+    def failed(cls, status: Status, *, lam, M, rho, n_rows, solve_s, message) -> StepMapCertificate:
+        """The certificate of a step map that none was found for: no P, radius 0."""
+        return cls(status=status, P=None, lam=lam, radius=0.0, M=M, rho=rho, P_delta=None,
+                   check=None, n_rows=n_rows, solve_s=solve_s, message=message)  # fmt: skip
+
     @property
     def certified(self) -> bool:
         return self.status is Status.CERTIFIED
@@ -572,19 +590,9 @@ def certify_step_map(
     sub = rows[::every]
     if not rho < lam:  # an eigenvector w of Mᵀ gives |z|² w*Qw ≤ λ² w*Qw: no Q can exist
         msg = f"λ = {lam:g} is not above ρ(M) = {rho:.6g}: no Q ≻ 0 has MQMᵀ ⪯ λ²Q"
-        elapsed = time.perf_counter() - t0
-        return StepMapCertificate(
-            status=Status.INFEASIBLE,
-            P=None,
-            lam=lam,
-            radius=0.0,
-            M=M,
-            rho=rho,
-            P_delta=None,
-            check=None,
-            n_rows=sub.shape[0],
-            solve_s=elapsed,
-            message=msg,
+        dt = time.perf_counter() - t0
+        return StepMapCertificate.failed(
+            Status.INFEASIBLE, lam=lam, M=M, rho=rho, n_rows=sub.shape[0], solve_s=dt, message=msg
         )
     sdp = _step_sdp(sub.shape[0])
     try:
@@ -639,18 +647,8 @@ def certify_step_map(
             msg = (
                 f"no Q has M Q Mᵀ ⪯ λ²Q with the torque rows (λ = {lam:g}, ρ(M) = {rho:.4g}) {msg}"
             )
-        return StepMapCertificate(
-            status=st,
-            P=None,
-            lam=lam,
-            radius=0.0,
-            M=M,
-            rho=rho,
-            P_delta=None,
-            check=None,
-            n_rows=sub.shape[0],
-            solve_s=elapsed,
-            message=msg,
+        return StepMapCertificate.failed(
+            st, lam=lam, M=M, rho=rho, n_rows=sub.shape[0], solve_s=elapsed, message=msg
         )
     P, radius, chk = best
     return StepMapCertificate(
@@ -921,13 +919,7 @@ def certify_scheduled(
     Acl, ub = _segment_data(g, K, wm, segments)
     N = segments
     M = wm.Xi @ step_transitions(g, K)[-1]
-    try:
-        Q0 = sla.solve_discrete_lyapunov(M / STEP_LAMBDA, np.eye(4))
-        d = np.sqrt(np.diag(Q0))
-        if not np.all(np.isfinite(d) & (d > 0)):
-            raise np.linalg.LinAlgError("not positive definite")
-    except (ValueError, np.linalg.LinAlgError):
-        d = np.ones(4)
+    d = step_scales(M, STEP_LAMBDA)
     D, Di = np.diag(d), np.diag(1 / d)
     sdp = _scheduled_sdp(N)
     p = sdp.par

@@ -54,7 +54,6 @@ from typing import NamedTuple
 
 import cvxpy as cp
 import numpy as np
-import scipy.linalg as sla
 import scipy.optimize as opt
 
 from ..errordyn import B_ERR, error_matrices
@@ -62,7 +61,7 @@ from ..errors import InputError, Status, require_certified
 from ..lmi import solve, whitened_max_eig
 from ..satcert import box_radius, impact_growth
 from . import poincare
-from .certify import STEP_LAMBDA, WalkingModel, step_transitions, walking_model
+from .certify import STEP_LAMBDA, WalkingModel, step_scales, step_transitions, walking_model
 from .gait import Gait, mu_samples, step_index
 
 __all__ = [
@@ -292,16 +291,6 @@ def _p_sdp(N: int, n: int):
     return cp.Problem(cp.Minimize(s), cons), par, Ps, s
 
 
-def _basis(M, lam: float) -> np.ndarray:
-    """d (4,): the scales of the discrete Lyapunov function of M/λ (Q = Σ (M/λ)ⁱ(M/λ)ⁱᵀ),
-    P̃ = DPD with D = diag(1/sqrt(diag P)) ~ diag(sqrt(diag Q))."""
-    try:
-        q = np.diag(sla.solve_discrete_lyapunov(M / lam, np.eye(4)))
-    except (ValueError, np.linalg.LinAlgError):
-        return np.ones(4)
-    return np.sqrt(q) if np.all(np.isfinite(q) & (q > 0)) else np.ones(4)
-
-
 def _eps(At) -> float:
     return EPS_DECAY * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
 
@@ -450,7 +439,7 @@ def build_cycle(
     if not (isinstance(evaluations, (int, np.integer)) and evaluations >= 0):
         raise InputError(f"evaluations must be an integer ≥ 0, got {evaluations!r}")
     prob = cycle_problem(g, u_max, segments, lam, dense)
-    d = _basis(prob.wm.Xi @ step_transitions(g, K0)[-1], prob.lam)
+    d = step_scales(prob.wm.Xi @ step_transitions(g, K0)[-1], prob.lam)
     first = _certified_point(g, K0, prob, d, solver_opts)
     if first[0] is None:
         _, status, msg, M = first
