@@ -451,6 +451,12 @@ class StepMapCheck(NamedTuple):
     torque: float
     corners: float
 
+    @classmethod
+    def failed(cls, p_min: float) -> StepMapCheck:
+        """The check of a P that is no metric (non-finite or p_min ≤ 0): every measure +inf."""
+        inf = np.inf
+        return cls(certified=False, p_min=p_min, lam=inf, torque=inf, corners=inf)
+
 
 class StepMapCertificate(NamedTuple):
     """A first-order certificate of the step map (docs/saturation.md §10, (2)).
@@ -508,14 +514,12 @@ def check_step_map(P, M, rows, J, lam: float, radius: float) -> StepMapCheck:
     lam = vd.number("lam", lam, lo=0.0, hi=1.0, open_lo=True, open_hi=True)
     radius = vd.number("radius", radius, nonneg=True)
     if not np.all(np.isfinite(P)):
-        return StepMapCheck(
-            certified=False, p_min=-np.inf, lam=np.inf, torque=np.inf, corners=np.inf
-        )
+        return StepMapCheck.failed(-np.inf)
     P = 0.5 * (P + P.T)
     t, Pt = unit_diag(P)
     p_min = float(np.min(np.linalg.eigvalsh(Pt))) if np.all(np.diag(P) > 0) else -np.inf
     if not p_min > 0:
-        return StepMapCheck(certified=False, p_min=p_min, lam=np.inf, torque=np.inf, corners=np.inf)
+        return StepMapCheck.failed(p_min)
     lam_a = float(np.sqrt(max(impact_growth(P, M), 0.0)))
     Lp = np.linalg.cholesky(Pt)
     tq = float(np.max(np.linalg.norm(np.linalg.solve(Lp, (np.asarray(rows) * t).T), axis=0)))
@@ -799,6 +803,16 @@ class ScheduledCertificate(NamedTuple):
     solve_s: float
     message: str
 
+    @classmethod
+    def failed(
+        cls, status: Status, *, segments: int, solve_s: float, message: str
+    ) -> ScheduledCertificate:
+        """The certificate of a solve that gave no P (or none ≻ 0): radius 0, measures NaN."""
+        nan = np.nan
+        return cls(status=status, P=None, radius=0.0, P_delta=None, step_factor=nan, decay=nan,
+                   inclusion=nan, impact=nan, segments=segments, solve_s=solve_s,
+                   message=message)  # fmt: skip
+
     @property
     def certified(self) -> bool:
         return self.status is Status.CERTIFIED
@@ -934,18 +948,15 @@ def certify_scheduled(
     p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
     prob, Ps, s = sdp.problem, sdp.var["P"], sdp.var["s"]
     status, msg = solve(prob, solver_opts)
-    nan = np.nan
-    bad = dict(P=None, radius=0.0, P_delta=None, step_factor=nan, decay=nan, inclusion=nan)
-    bad.update(impact=nan, segments=N)
     if not status.ok or s.value is None:
         st = Status.of_outcome(status)
         dt = time.perf_counter() - t0
-        return ScheduledCertificate(status=st, **bad, solve_s=dt, message=f"{st} {msg}")
+        return ScheduledCertificate.failed(st, segments=N, solve_s=dt, message=f"{st} {msg}")
     P = np.stack([Di @ (0.5 * (p.value + p.value.T)) @ Di for p in Ps])
     if not np.all(np.isfinite(P)) or not all(np.min(np.linalg.eigvalsh(D @ p @ D)) > 0 for p in P):
         dt = time.perf_counter() - t0
-        return ScheduledCertificate(
-            status=Status.SOLVER_ERROR, **bad, solve_s=dt, message="P not ≻ 0"
+        return ScheduledCertificate.failed(
+            Status.SOLVER_ERROR, segments=N, solve_s=dt, message="P not ≻ 0"
         )
     radius = (1.0 - RADIUS_SHRINK) * box_radius(P[0], wm.J)
     decay, inc, imp, step, cor = check_scheduled(P, Acl, ub, K, M, wm.Xi, wm.J, wm.T, radius, d)
