@@ -160,6 +160,12 @@ class Check(NamedTuple):
         return require_certified(self, "satcert.check", detail + f"{self.corners:.6f})")
 
 
+def strict_margin(At, eps: float = EPS_LMI) -> float:
+    """eps·max(1, max_i ‖Ã_i‖₂): the margin of the scaled decay LMIs (⪯ −margin·I), above the
+    solver's tolerance whatever the size of the scaled vertex matrices Ã_i (..., 4, 4)."""
+    return eps * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+
+
 def unit_diag(P):
     """(t, P̃) with P̃ = diag(t) P diag(t) of unit diagonal (t = 1/sqrt(diag P))."""
     t = 1.0 / np.sqrt(np.abs(np.diag(P)))
@@ -439,7 +445,7 @@ def _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts, impact=None):
     p = sdp.par
     p["At"].value = At.reshape(-1, 4)
     p["rate"].value = rate
-    p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+    p["eps"].value = strict_margin(At)
     p["v"].value = Di @ (J @ CORNERS.T)
     sk = ub / np.asarray(sat.limits)
     p["sk"].value = sk
@@ -852,7 +858,7 @@ def region_constraints(vertices, J, sat: SaturationModel, region: float, rate=DE
         wh = cp.Variable((1, 4), name="sat_wh")
         sh = cp.Variable(name="sat_sh")
         At = np.einsum("ij,njk,kl->nil", np.diag(1 / d), A_all, np.diag(d))
-        eps = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+        eps = strict_margin(At)
         cons = [sh >= 0]
         for Ai in At:
             C = Ai @ Qt + (r / d[3]) * (e4 @ Yh)

@@ -57,6 +57,7 @@ from ..satcert import (
     outcome,
     saturation_model,
     start_scaling,
+    strict_margin,
     torque_sensitivity,
     unit_diag,
 )
@@ -231,7 +232,7 @@ def _gevp_feasible(Acl, d, rate, Xi=None, gamma=None, solver_opts=None):
     At = np.einsum("ij,njk,kl->nil", Di, Acl, D)
     sdp.par["At"].value = At.reshape(-1, 4)
     sdp.par["rate"].value = rate
-    sdp.par["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+    sdp.par["eps"].value = strict_margin(At)
     if Xi is not None:
         sdp.par["Xi"].value = Di @ Xi @ D
         sdp.par["gamma"].value = gamma
@@ -945,7 +946,7 @@ def certify_scheduled(
     p["Xt"].value = Di @ wm.Xi @ D
     v = Di @ (wm.J @ CORNERS[:2].T)  # (4, 2)
     p["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
-    p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+    p["eps"].value = strict_margin(At)
     prob, Ps, s = sdp.problem, sdp.var["P"], sdp.var["s"]
     status, msg = solve(prob, solver_opts)
     if not status.ok or s.value is None:

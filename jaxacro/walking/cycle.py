@@ -59,7 +59,7 @@ import scipy.optimize as opt
 from ..errordyn import B_ERR, error_matrices
 from ..errors import InputError, Status, require_certified
 from ..lmi import solve, whitened_max_eig
-from ..satcert import box_radius, impact_growth
+from ..satcert import box_radius, impact_growth, strict_margin
 from . import poincare
 from .certify import STEP_LAMBDA, WalkingModel, step_scales, step_transitions, walking_model
 from .gait import Gait, mu_samples, step_index
@@ -291,10 +291,6 @@ def _p_sdp(N: int, n: int):
     return cp.Problem(cp.Minimize(s), cons), par, Ps, s
 
 
-def _eps(At) -> float:
-    return EPS_DECAY * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
-
-
 def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None, margin: float = 1.0):
     """The P-step: for a fixed gain, the P_j (N+1, 4, 4) of (D), (U), (J) with the largest
     δ-box in R (minimise s, (Jc)ᵀP_0(Jc) ≤ s), the margins of (D), (U) and (J) ``margin`` × the
@@ -313,7 +309,7 @@ def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None, margin: f
     par["lam2"].value = prob.lam**2 * (1 - margin * EPS_REL)
     v = Di @ (wm.J @ _CORNERS.T)
     par["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
-    par["eps"].value = margin * _eps(At)
+    par["eps"].value = margin * strict_margin(At, EPS_DECAY)
     status, msg = solve(sdp, solver_opts)
     if not status.ok or s.value is None or any(p.value is None for p in Ps):
         return status, None, msg
