@@ -79,6 +79,7 @@ __all__ = [
     "h2_weights",
     "h2_objective",
     "initial_scaling",
+    "lyapunov_start",
     "y_norm",
 ]
 
@@ -316,18 +317,28 @@ def lqr(A, wx=None, wu=1.0):
     return K[0], P
 
 
+def lyapunov_start(solve_lyapunov, A, Q) -> np.ndarray | None:
+    """``solve_lyapunov(A, Q)`` (scipy's continuous or discrete Lyapunov solver) if it succeeds
+    and is finite and ≻ 0, else None: the start basis of the iterated scaled solves."""
+    try:
+        Q0 = solve_lyapunov(A, Q)
+        if np.all(np.isfinite(Q0)) and np.min(np.linalg.eigvalsh(Q0)) > 0:
+            return Q0
+    except (ValueError, np.linalg.LinAlgError):
+        pass
+    return None
+
+
 def initial_scaling(A_all, wx, wu):
     """(Q, Y) of the LQR design at the mean vertex of A_all (m, 4, 4): the first scaled basis
     of the iterated designs (Q = I, Y = 1 if the LQR or its Lyapunov equation fails)."""
     try:
         K0, _ = lqr(A_all.mean(axis=0), wx, wu)
-        Acl = A_all.mean(axis=0) + B_ERR @ K0[None]
-        Q0 = sla.solve_continuous_lyapunov(Acl, -np.eye(4))
-        if not np.all(np.isfinite(Q0)) or np.min(np.linalg.eigvalsh(Q0)) <= 0:
-            raise np.linalg.LinAlgError("not positive definite")
-        return Q0, K0 @ Q0
     except (ValueError, np.linalg.LinAlgError, SolverError):
         return np.eye(4), np.ones(4)
+    Acl = A_all.mean(axis=0) + B_ERR @ K0[None]
+    Q0 = lyapunov_start(sla.solve_continuous_lyapunov, Acl, -np.eye(4))
+    return (np.eye(4), np.ones(4)) if Q0 is None else (Q0, K0 @ Q0)
 
 
 def _design(

@@ -52,7 +52,7 @@ from . import rollout as ro
 from . import validate as vd
 from .errordyn import B_ERR, error_matrices
 from .errors import InputError, Status, require_certified
-from .lmi import lqr, solve, whitened_max_eig
+from .lmi import lqr, lyapunov_start, solve, whitened_max_eig
 from .model import Params
 from .reference import Reference, reference_state
 from .saturation import (
@@ -484,12 +484,8 @@ def start_scaling(A_all, K, ub, rate) -> np.ndarray:
     if K is None:
         K, _ = lqr(A0)
     Acl = A0 + B_ERR @ K[None] + 0.5 * rate * np.eye(4)
-    try:
-        Q0 = sla.solve_continuous_lyapunov(Acl, -np.eye(4))
-        if not (np.all(np.isfinite(Q0)) and np.min(np.linalg.eigvalsh(Q0)) > 0):
-            raise np.linalg.LinAlgError("not positive definite")
-    except (ValueError, np.linalg.LinAlgError):
-        Q0 = np.eye(4)
+    Q0 = lyapunov_start(sla.solve_continuous_lyapunov, Acl, -np.eye(4))
+    Q0 = np.eye(4) if Q0 is None else Q0
     kq = float(K @ Q0 @ K)
     c = ub / np.sqrt(kq) if kq > 0 else 1.0
     return np.sqrt(np.diag(Q0)) * c

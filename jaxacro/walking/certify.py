@@ -35,7 +35,7 @@ from .. import validate as vd
 from ..errordyn import B_ERR, error_matrices
 from ..errordyn import mu as mu_of
 from ..errors import InputError, Status, require_certified
-from ..lmi import solve, whitened_max_eig
+from ..lmi import lyapunov_start, solve, whitened_max_eig
 from ..satcert import (
     CORNERS,
     EPS_BOUND,
@@ -600,12 +600,8 @@ def certify_step_map(
             Status.INFEASIBLE, lam=lam, M=M, rho=rho, n_rows=sub.shape[0], solve_s=dt, message=msg
         )
     sdp = _step_sdp(sub.shape[0])
-    try:
-        Q0 = sla.solve_discrete_lyapunov(M / lam, np.eye(4))
-        if not (np.all(np.isfinite(Q0)) and np.min(np.linalg.eigvalsh(Q0)) > 0):
-            raise np.linalg.LinAlgError("not positive definite")
-    except (ValueError, np.linalg.LinAlgError):
-        Q0 = np.eye(4)
+    Q0 = lyapunov_start(sla.solve_discrete_lyapunov, M / lam, np.eye(4))
+    Q0 = np.eye(4) if Q0 is None else Q0
     s0 = float(np.max(np.einsum("ki,ij,kj->k", rows, Q0, rows)))
     d = np.sqrt(np.diag(Q0) / s0)
     best, status, msg, n = None, Status.SOLVER_ERROR, "", 0
