@@ -72,6 +72,7 @@ __all__ = [
     "impact_jacobian",
     "step_transitions",
     "step_scales",
+    "segment_decay",
     "WalkingModel",
     "walking_model",
     "max_common_rate",
@@ -870,6 +871,15 @@ def check_scheduled(P, Acl, ub, K, M, Xi, J, T: float, radius: float, d) -> tupl
     return decay, inc, impact, step, cor
 
 
+def segment_decay(par: dict, Ps: list, j: int, Pe) -> list:
+    """The decay LMIs of segment j at its end Pe (P_j or P_{j+1}) for the segment's 8 vertex
+    matrices Ãᵢ (rows 4(8j+i) … of ``par["At"]``): Ṗ + ÃᵢᵀPe + PeÃᵢ ⪯ −eps·I, Ṗ = (P_{j+1} −
+    P_j)·inv_dt (P piecewise linear in the clock; the scheduled and the cycle certificates)."""
+    Pdot = par["inv_dt"] * (Ps[j + 1] - Ps[j])
+    rows = (par["At"][4 * (8 * j + i) : 4 * (8 * j + i) + 4, :] for i in range(8))
+    return [neg_def(Pdot + Ai.T @ Pe + Pe @ Ai, par["eps"]) for Ai in rows]
+
+
 @functools.lru_cache(maxsize=4)
 def _scheduled_sdp(N: int) -> SDP:
     """The SDP of :func:`certify_scheduled` for N segments in the scaled basis P̃ = DPD (DPP:
@@ -889,12 +899,8 @@ def _scheduled_sdp(N: int) -> SDP:
     cons = [P >> EPS_LMI * np.eye(4) for P in Ps]
     kd = par["kd"]
     for j in range(N):
-        Pdot = par["inv_dt"] * (Ps[j + 1] - Ps[j])
         for Pe in (Ps[j], Ps[j + 1]):
-            for i in range(8):
-                r0 = 4 * (8 * j + i)
-                Ai = par["At"][r0 : r0 + 4, :]
-                cons.append(neg_def(Pdot + Ai.T @ Pe + Pe @ Ai, par["eps"]))
+            cons += segment_decay(par, Ps, j, Pe)
             corner = cp.reshape(par["ub2"][j], (1, 1), order="C")
             cons.append(cp.bmat([[Pe, kd.T], [kd, corner]]) >> 0)
     XP = Ps[0] @ par["Xt"]

@@ -61,7 +61,14 @@ from ..errors import InputError, Status, require_certified
 from ..lmi import solve, whitened_max_eig
 from ..satcert import box_radius, impact_growth, strict_margin
 from . import poincare
-from .certify import STEP_LAMBDA, WalkingModel, step_scales, step_transitions, walking_model
+from .certify import (
+    STEP_LAMBDA,
+    WalkingModel,
+    segment_decay,
+    step_scales,
+    step_transitions,
+    walking_model,
+)
 from .gait import Gait, mu_samples, step_index
 
 __all__ = [
@@ -269,15 +276,9 @@ def _p_sdp(N: int, n: int):
     Ps = [cp.Variable((4, 4), symmetric=True, name=f"P{j}") for j in range(N + 1)]
     s = cp.Variable(name="s")
     cons = [P >> 0 for P in Ps]
-    eye = np.eye(4)
     for j in range(N):
-        Pdot = par["inv_dt"] * (Ps[j + 1] - Ps[j])
         for Pe in (Ps[j], Ps[j + 1]):
-            for i in range(8):
-                r0 = 4 * (8 * j + i)
-                Ai = par["At"][r0 : r0 + 4, :]
-                X = Pdot + Ai.T @ Pe + Pe @ Ai
-                cons.append(0.5 * (X + X.T) << -par["eps"] * eye)
+            cons += segment_decay(par, Ps, j, Pe)
     W = node_weights(n, N)
     for k in range(n + 1):
         j = np.flatnonzero(W[k])
