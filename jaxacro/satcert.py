@@ -51,8 +51,8 @@ from . import montecarlo as mc
 from . import rollout as ro
 from . import validate as vd
 from .errordyn import B_ERR, error_matrices
-from .errors import InputError, Status
-from .lmi import lqr, solve, whitened_max_eig
+from .errors import InputError, Status, require_certified
+from .lmi import lqr, lyapunov_start, solve, whitened_max_eig
 from .model import Params
 from .reference import Reference, reference_state
 from .saturation import (
@@ -152,13 +152,18 @@ class Check(NamedTuple):
     @property
     def status(self) -> Status:
         """:class:`Status` ``CERTIFIED`` or ``CHECK_FAILED`` (no solver is involved)."""
-        return Status.CERTIFIED if self.certified else Status.CHECK_FAILED
+        return Status.of_check(self.certified)
 
     def require(self) -> Check:
         """Return self if certified, else raise :class:`LMISolverError` (check_failed)."""
         detail = f"(rate {self.rate_vertices:.3g}, inclusion {self.inclusion:.6f}, corners "
-        self.status.raise_for("satcert.check", detail + f"{self.corners:.6f})")
-        return self
+        return require_certified(self, "satcert.check", detail + f"{self.corners:.6f})")
+
+
+def strict_margin(At, eps: float = EPS_LMI) -> float:
+    """eps·max(1, max_i ‖Ã_i‖₂): the margin of the scaled decay LMIs (⪯ −margin·I), above the
+    solver's tolerance whatever the size of the scaled vertex matrices Ã_i (..., 4, 4)."""
+    return eps * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
 
 
 def unit_diag(P):
@@ -334,9 +339,7 @@ class EllipsoidCertificate:
 
     def require(self) -> EllipsoidCertificate:
         """Return self if certified, else raise LMIInfeasibleError / LMISolverError."""
-        if not self.certified:
-            self.status.raise_for(f"{self.kind} certificate", self.message)
-        return self
+        return require_certified(self, f"{self.kind} certificate")
 
 
 def outcome(status: Status) -> Status:
@@ -442,7 +445,7 @@ def _solve_scaled(A_all, J, K, sat, rate, kind, d, solver_opts, impact=None):
     p = sdp.par
     p["At"].value = At.reshape(-1, 4)
     p["rate"].value = rate
-    p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+    p["eps"].value = strict_margin(At)
     p["v"].value = Di @ (J @ CORNERS.T)
     sk = ub / np.asarray(sat.limits)
     p["sk"].value = sk
@@ -481,12 +484,8 @@ def start_scaling(A_all, K, ub, rate) -> np.ndarray:
     if K is None:
         K, _ = lqr(A0)
     Acl = A0 + B_ERR @ K[None] + 0.5 * rate * np.eye(4)
-    try:
-        Q0 = sla.solve_continuous_lyapunov(Acl, -np.eye(4))
-        if not (np.all(np.isfinite(Q0)) and np.min(np.linalg.eigvalsh(Q0)) > 0):
-            raise np.linalg.LinAlgError("not positive definite")
-    except (ValueError, np.linalg.LinAlgError):
-        Q0 = np.eye(4)
+    Q0 = lyapunov_start(sla.solve_continuous_lyapunov, Acl, -np.eye(4))
+    Q0 = np.eye(4) if Q0 is None else Q0
     kq = float(K @ Q0 @ K)
     c = ub / np.sqrt(kq) if kq > 0 else 1.0
     return np.sqrt(np.diag(Q0)) * c
@@ -855,7 +854,7 @@ def region_constraints(vertices, J, sat: SaturationModel, region: float, rate=DE
         wh = cp.Variable((1, 4), name="sat_wh")
         sh = cp.Variable(name="sat_sh")
         At = np.einsum("ij,njk,kl->nil", np.diag(1 / d), A_all, np.diag(d))
-        eps = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+        eps = strict_margin(At)
         cons = [sh >= 0]
         for Ai in At:
             C = Ai @ Qt + (r / d[3]) * (e4 @ Yh)

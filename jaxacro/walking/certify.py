@@ -34,8 +34,8 @@ from .. import coords, integrators
 from .. import validate as vd
 from ..errordyn import B_ERR, error_matrices
 from ..errordyn import mu as mu_of
-from ..errors import InputError, Status
-from ..lmi import solve, whitened_max_eig
+from ..errors import InputError, Status, require_certified
+from ..lmi import lyapunov_start, solve, whitened_max_eig
 from ..satcert import (
     CORNERS,
     EPS_BOUND,
@@ -57,6 +57,7 @@ from ..satcert import (
     outcome,
     saturation_model,
     start_scaling,
+    strict_margin,
     torque_sensitivity,
     unit_diag,
 )
@@ -70,6 +71,8 @@ __all__ = [
     "gait_track",
     "impact_jacobian",
     "step_transitions",
+    "step_scales",
+    "segment_decay",
     "WalkingModel",
     "walking_model",
     "max_common_rate",
@@ -136,6 +139,17 @@ def step_transitions(g: Gait, K) -> np.ndarray:
     so that Ξ Φ(T, 0) is its M)."""
     vd.instance("g", g, Gait, "a gait.Gait (gait.solve_gait)")
     return np.asarray(_transitions(g, jnp.asarray(vd.gain(K), dtype=g.x0.dtype)))
+
+
+def step_scales(M, lam: float) -> np.ndarray:
+    """d (4,): the scales of the discrete Lyapunov function of M/λ (Q = Σ (M/λ)ⁱ(M/λ)ⁱᵀ,
+    d = sqrt(diag Q); ones where it fails): the diagonal basis P̃ = DPD, D = diag(1/d) ≈
+    diag(1/sqrt(diag P)), of the scheduled and the cycle certificates' solves."""
+    try:
+        q = np.diag(sla.solve_discrete_lyapunov(M / lam, np.eye(4)))
+    except (ValueError, np.linalg.LinAlgError):
+        return np.ones(4)
+    return np.sqrt(q) if np.all(np.isfinite(q) & (q > 0)) else np.ones(4)
 
 
 class WalkingModel(NamedTuple):
@@ -219,7 +233,7 @@ def _gevp_feasible(Acl, d, rate, Xi=None, gamma=None, solver_opts=None):
     At = np.einsum("ij,njk,kl->nil", Di, Acl, D)
     sdp.par["At"].value = At.reshape(-1, 4)
     sdp.par["rate"].value = rate
-    sdp.par["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+    sdp.par["eps"].value = strict_margin(At)
     if Xi is not None:
         sdp.par["Xi"].value = Di @ Xi @ D
         sdp.par["gamma"].value = gamma
@@ -326,11 +340,8 @@ class AcrossImpact(NamedTuple):
         return self.feasible
 
     def require(self) -> AcrossImpact:
-        """Self if certified, else raise the status's error (``Status.raise_for``) with the
-        message."""
-        if not self.certified:
-            self.status.raise_for("across-impact certificate", self.message)
-        return self
+        """Self if certified, else raise the status's error with the message."""
+        return require_certified(self, "across-impact certificate")
 
 
 def certify_across_impact(
@@ -442,6 +453,12 @@ class StepMapCheck(NamedTuple):
     torque: float
     corners: float
 
+    @classmethod
+    def failed(cls, p_min: float) -> StepMapCheck:
+        """The check of a P that is no metric (non-finite or p_min ≤ 0): every measure +inf."""
+        inf = np.inf
+        return cls(certified=False, p_min=p_min, lam=inf, torque=inf, corners=inf)
+
 
 class StepMapCertificate(NamedTuple):
     """A first-order certificate of the step map (docs/saturation.md §10, (2)).
@@ -464,16 +481,19 @@ class StepMapCertificate(NamedTuple):
     solve_s: float
     message: str
 
+    @classmethod
+    def failed(cls, status: Status, *, lam, M, rho, n_rows, solve_s, message) -> StepMapCertificate:
+        """The certificate of a step map that none was found for: no P, radius 0."""
+        return cls(status=status, P=None, lam=lam, radius=0.0, M=M, rho=rho, P_delta=None,
+                   check=None, n_rows=n_rows, solve_s=solve_s, message=message)  # fmt: skip
+
     @property
     def certified(self) -> bool:
         return self.status is Status.CERTIFIED
 
     def require(self) -> StepMapCertificate:
-        """Self if certified, else raise the status's error (``Status.raise_for``) with the
-        message."""
-        if not self.certified:
-            self.status.raise_for("step-map certificate", self.message)
-        return self
+        """Self if certified, else raise the status's error with the message."""
+        return require_certified(self, "step-map certificate")
 
 
 def step_rows(K, Phis, wm: WalkingModel) -> np.ndarray:
@@ -496,14 +516,12 @@ def check_step_map(P, M, rows, J, lam: float, radius: float) -> StepMapCheck:
     lam = vd.number("lam", lam, lo=0.0, hi=1.0, open_lo=True, open_hi=True)
     radius = vd.number("radius", radius, nonneg=True)
     if not np.all(np.isfinite(P)):
-        return StepMapCheck(
-            certified=False, p_min=-np.inf, lam=np.inf, torque=np.inf, corners=np.inf
-        )
+        return StepMapCheck.failed(-np.inf)
     P = 0.5 * (P + P.T)
     t, Pt = unit_diag(P)
     p_min = float(np.min(np.linalg.eigvalsh(Pt))) if np.all(np.diag(P) > 0) else -np.inf
     if not p_min > 0:
-        return StepMapCheck(certified=False, p_min=p_min, lam=np.inf, torque=np.inf, corners=np.inf)
+        return StepMapCheck.failed(p_min)
     lam_a = float(np.sqrt(max(impact_growth(P, M), 0.0)))
     Lp = np.linalg.cholesky(Pt)
     tq = float(np.max(np.linalg.norm(np.linalg.solve(Lp, (np.asarray(rows) * t).T), axis=0)))
@@ -578,27 +596,13 @@ def certify_step_map(
     sub = rows[::every]
     if not rho < lam:  # an eigenvector w of Mᵀ gives |z|² w*Qw ≤ λ² w*Qw: no Q can exist
         msg = f"λ = {lam:g} is not above ρ(M) = {rho:.6g}: no Q ≻ 0 has MQMᵀ ⪯ λ²Q"
-        elapsed = time.perf_counter() - t0
-        return StepMapCertificate(
-            status=Status.INFEASIBLE,
-            P=None,
-            lam=lam,
-            radius=0.0,
-            M=M,
-            rho=rho,
-            P_delta=None,
-            check=None,
-            n_rows=sub.shape[0],
-            solve_s=elapsed,
-            message=msg,
+        dt = time.perf_counter() - t0
+        return StepMapCertificate.failed(
+            Status.INFEASIBLE, lam=lam, M=M, rho=rho, n_rows=sub.shape[0], solve_s=dt, message=msg
         )
     sdp = _step_sdp(sub.shape[0])
-    try:
-        Q0 = sla.solve_discrete_lyapunov(M / lam, np.eye(4))
-        if not (np.all(np.isfinite(Q0)) and np.min(np.linalg.eigvalsh(Q0)) > 0):
-            raise np.linalg.LinAlgError("not positive definite")
-    except (ValueError, np.linalg.LinAlgError):
-        Q0 = np.eye(4)
+    Q0 = lyapunov_start(sla.solve_discrete_lyapunov, M / lam, np.eye(4))
+    Q0 = np.eye(4) if Q0 is None else Q0
     s0 = float(np.max(np.einsum("ki,ij,kj->k", rows, Q0, rows)))
     d = np.sqrt(np.diag(Q0) / s0)
     best, status, msg, n = None, Status.SOLVER_ERROR, "", 0
@@ -645,18 +649,8 @@ def certify_step_map(
             msg = (
                 f"no Q has M Q Mᵀ ⪯ λ²Q with the torque rows (λ = {lam:g}, ρ(M) = {rho:.4g}) {msg}"
             )
-        return StepMapCertificate(
-            status=st,
-            P=None,
-            lam=lam,
-            radius=0.0,
-            M=M,
-            rho=rho,
-            P_delta=None,
-            check=None,
-            n_rows=sub.shape[0],
-            solve_s=elapsed,
-            message=msg,
+        return StepMapCertificate.failed(
+            st, lam=lam, M=M, rho=rho, n_rows=sub.shape[0], solve_s=elapsed, message=msg
         )
     P, radius, chk = best
     return StepMapCertificate(
@@ -807,16 +801,23 @@ class ScheduledCertificate(NamedTuple):
     solve_s: float
     message: str
 
+    @classmethod
+    def failed(
+        cls, status: Status, *, segments: int, solve_s: float, message: str
+    ) -> ScheduledCertificate:
+        """The certificate of a solve that gave no P (or none ≻ 0): radius 0, measures NaN."""
+        nan = np.nan
+        return cls(status=status, P=None, radius=0.0, P_delta=None, step_factor=nan, decay=nan,
+                   inclusion=nan, impact=nan, segments=segments, solve_s=solve_s,
+                   message=message)  # fmt: skip
+
     @property
     def certified(self) -> bool:
         return self.status is Status.CERTIFIED
 
     def require(self) -> ScheduledCertificate:
-        """Self if certified, else raise the status's error (``Status.raise_for``) with the
-        message."""
-        if not self.certified:
-            self.status.raise_for("scheduled walking certificate", self.message)
-        return self
+        """Self if certified, else raise the status's error with the message."""
+        return require_certified(self, "scheduled walking certificate")
 
 
 def _segment_data(g: Gait, K, wm: WalkingModel, segments: int, dense: int = 4):
@@ -870,6 +871,15 @@ def check_scheduled(P, Acl, ub, K, M, Xi, J, T: float, radius: float, d) -> tupl
     return decay, inc, impact, step, cor
 
 
+def segment_decay(par: dict, Ps: list, j: int, Pe) -> list:
+    """The decay LMIs of segment j at its end Pe (P_j or P_{j+1}) for the segment's 8 vertex
+    matrices Ãᵢ (rows 4(8j+i) … of ``par["At"]``): Ṗ + ÃᵢᵀPe + PeÃᵢ ⪯ −eps·I, Ṗ = (P_{j+1} −
+    P_j)·inv_dt (P piecewise linear in the clock; the scheduled and the cycle certificates)."""
+    Pdot = par["inv_dt"] * (Ps[j + 1] - Ps[j])
+    rows = (par["At"][4 * (8 * j + i) : 4 * (8 * j + i) + 4, :] for i in range(8))
+    return [neg_def(Pdot + Ai.T @ Pe + Pe @ Ai, par["eps"]) for Ai in rows]
+
+
 @functools.lru_cache(maxsize=4)
 def _scheduled_sdp(N: int) -> SDP:
     """The SDP of :func:`certify_scheduled` for N segments in the scaled basis P̃ = DPD (DPP:
@@ -889,12 +899,8 @@ def _scheduled_sdp(N: int) -> SDP:
     cons = [P >> EPS_LMI * np.eye(4) for P in Ps]
     kd = par["kd"]
     for j in range(N):
-        Pdot = par["inv_dt"] * (Ps[j + 1] - Ps[j])
         for Pe in (Ps[j], Ps[j + 1]):
-            for i in range(8):
-                r0 = 4 * (8 * j + i)
-                Ai = par["At"][r0 : r0 + 4, :]
-                cons.append(neg_def(Pdot + Ai.T @ Pe + Pe @ Ai, par["eps"]))
+            cons += segment_decay(par, Ps, j, Pe)
             corner = cp.reshape(par["ub2"][j], (1, 1), order="C")
             cons.append(cp.bmat([[Pe, kd.T], [kd, corner]]) >> 0)
     XP = Ps[0] @ par["Xt"]
@@ -930,13 +936,7 @@ def certify_scheduled(
     Acl, ub = _segment_data(g, K, wm, segments)
     N = segments
     M = wm.Xi @ step_transitions(g, K)[-1]
-    try:
-        Q0 = sla.solve_discrete_lyapunov(M / STEP_LAMBDA, np.eye(4))
-        d = np.sqrt(np.diag(Q0))
-        if not np.all(np.isfinite(d) & (d > 0)):
-            raise np.linalg.LinAlgError("not positive definite")
-    except (ValueError, np.linalg.LinAlgError):
-        d = np.ones(4)
+    d = step_scales(M, STEP_LAMBDA)
     D, Di = np.diag(d), np.diag(1 / d)
     sdp = _scheduled_sdp(N)
     p = sdp.par
@@ -948,21 +948,18 @@ def certify_scheduled(
     p["Xt"].value = Di @ wm.Xi @ D
     v = Di @ (wm.J @ CORNERS[:2].T)  # (4, 2)
     p["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
-    p["eps"].value = EPS_LMI * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
+    p["eps"].value = strict_margin(At)
     prob, Ps, s = sdp.problem, sdp.var["P"], sdp.var["s"]
     status, msg = solve(prob, solver_opts)
-    nan = np.nan
-    bad = dict(P=None, radius=0.0, P_delta=None, step_factor=nan, decay=nan, inclusion=nan)
-    bad.update(impact=nan, segments=N)
     if not status.ok or s.value is None:
         st = Status.of_outcome(status)
         dt = time.perf_counter() - t0
-        return ScheduledCertificate(status=st, **bad, solve_s=dt, message=f"{st} {msg}")
+        return ScheduledCertificate.failed(st, segments=N, solve_s=dt, message=f"{st} {msg}")
     P = np.stack([Di @ (0.5 * (p.value + p.value.T)) @ Di for p in Ps])
     if not np.all(np.isfinite(P)) or not all(np.min(np.linalg.eigvalsh(D @ p @ D)) > 0 for p in P):
         dt = time.perf_counter() - t0
-        return ScheduledCertificate(
-            status=Status.SOLVER_ERROR, **bad, solve_s=dt, message="P not ≻ 0"
+        return ScheduledCertificate.failed(
+            Status.SOLVER_ERROR, segments=N, solve_s=dt, message="P not ≻ 0"
         )
     radius = (1.0 - RADIUS_SHRINK) * box_radius(P[0], wm.J)
     decay, inc, imp, step, cor = check_scheduled(P, Acl, ub, K, M, wm.Xi, wm.J, wm.T, radius, d)

@@ -54,15 +54,21 @@ from typing import NamedTuple
 
 import cvxpy as cp
 import numpy as np
-import scipy.linalg as sla
 import scipy.optimize as opt
 
 from ..errordyn import B_ERR, error_matrices
-from ..errors import InputError, Status
+from ..errors import InputError, Status, require_certified
 from ..lmi import solve, whitened_max_eig
-from ..satcert import box_radius, impact_growth
+from ..satcert import box_radius, impact_growth, strict_margin
 from . import poincare
-from .certify import STEP_LAMBDA, WalkingModel, step_transitions, walking_model
+from .certify import (
+    STEP_LAMBDA,
+    WalkingModel,
+    segment_decay,
+    step_scales,
+    step_transitions,
+    walking_model,
+)
 from .gait import Gait, mu_samples, step_index
 
 __all__ = [
@@ -180,6 +186,14 @@ class CycleCheck(NamedTuple):
     corners: float
     lam: float
 
+    @classmethod
+    def failed(cls, p_min: float, lam: float) -> CycleCheck:
+        """The check of a P that is no metric (non-finite, wrong shape or p_min ≤ 0): not
+        certified, every other measure +inf."""
+        inf = np.inf
+        return cls(certified=False, p_min=p_min, decay=inf, torque=inf, impact=inf,
+                   step_factor=inf, corners=inf, lam=lam)  # fmt: skip
+
 
 def _rows(K, wm: WalkingModel) -> np.ndarray:
     """h_k = K + α_ref(t_k) c(t_k), (n+1, 4): the first-order torque row at the nodes (in w
@@ -201,31 +215,13 @@ def check_cycle(P, K, prob: CycleProblem, M, radius: float, d=None) -> CycleChec
     K = np.asarray(K, dtype=np.float64)
     N, wm = prob.N, prob.wm
     if P.shape != (N + 1, 4, 4) or not np.all(np.isfinite(P)):
-        return CycleCheck(
-            certified=False,
-            p_min=-np.inf,
-            decay=np.inf,
-            torque=np.inf,
-            impact=np.inf,
-            step_factor=np.inf,
-            corners=np.inf,
-            lam=prob.lam,
-        )
+        return CycleCheck.failed(-np.inf, prob.lam)
     d = 1.0 / np.sqrt(np.abs(np.diag(P[0]))) if d is None else np.asarray(d, dtype=np.float64)
     D, Di = np.diag(d), np.diag(1.0 / d)
     Pt = D @ (0.5 * (P + np.swapaxes(P, -1, -2))) @ D
     p_min = float(np.min(np.linalg.eigvalsh(Pt)))
     if not p_min > 0:
-        return CycleCheck(
-            certified=False,
-            p_min=p_min,
-            decay=np.inf,
-            torque=np.inf,
-            impact=np.inf,
-            step_factor=np.inf,
-            corners=np.inf,
-            lam=prob.lam,
-        )
+        return CycleCheck.failed(p_min, prob.lam)
     Acl = Di @ (prob.A + B_ERR @ K[None]) @ D  # (N, 8, 4, 4)
     dt = wm.T / N
     decay = -np.inf
@@ -280,15 +276,9 @@ def _p_sdp(N: int, n: int):
     Ps = [cp.Variable((4, 4), symmetric=True, name=f"P{j}") for j in range(N + 1)]
     s = cp.Variable(name="s")
     cons = [P >> 0 for P in Ps]
-    eye = np.eye(4)
     for j in range(N):
-        Pdot = par["inv_dt"] * (Ps[j + 1] - Ps[j])
         for Pe in (Ps[j], Ps[j + 1]):
-            for i in range(8):
-                r0 = 4 * (8 * j + i)
-                Ai = par["At"][r0 : r0 + 4, :]
-                X = Pdot + Ai.T @ Pe + Pe @ Ai
-                cons.append(0.5 * (X + X.T) << -par["eps"] * eye)
+            cons += segment_decay(par, Ps, j, Pe)
     W = node_weights(n, N)
     for k in range(n + 1):
         j = np.flatnonzero(W[k])
@@ -300,20 +290,6 @@ def _p_sdp(N: int, n: int):
     cons.append(cp.bmat([[par["lam2"] * Ps[N], XP.T], [XP, Ps[0]]]) >> 0)
     cons.append(par["L"] @ cp.reshape(Ps[0], (16,), order="C") <= s)
     return cp.Problem(cp.Minimize(s), cons), par, Ps, s
-
-
-def _basis(M, lam: float) -> np.ndarray:
-    """d (4,): the scales of the discrete Lyapunov function of M/λ (Q = Σ (M/λ)ⁱ(M/λ)ⁱᵀ),
-    P̃ = DPD with D = diag(1/sqrt(diag P)) ~ diag(sqrt(diag Q))."""
-    try:
-        q = np.diag(sla.solve_discrete_lyapunov(M / lam, np.eye(4)))
-    except (ValueError, np.linalg.LinAlgError):
-        return np.ones(4)
-    return np.sqrt(q) if np.all(np.isfinite(q) & (q > 0)) else np.ones(4)
-
-
-def _eps(At) -> float:
-    return EPS_DECAY * max(1.0, float(np.max(np.linalg.norm(At, 2, axis=(-2, -1)))))
 
 
 def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None, margin: float = 1.0):
@@ -334,7 +310,7 @@ def solve_p(K, prob: CycleProblem, d, solver_opts: dict | None = None, margin: f
     par["lam2"].value = prob.lam**2 * (1 - margin * EPS_REL)
     v = Di @ (wm.J @ _CORNERS.T)
     par["L"].value = np.einsum("ic,jc->cij", v, v).reshape(2, 16)
-    par["eps"].value = margin * _eps(At)
+    par["eps"].value = margin * strict_margin(At, EPS_DECAY)
     status, msg = solve(sdp, solver_opts)
     if not status.ok or s.value is None or any(p.value is None for p in Ps):
         return status, None, msg
@@ -391,9 +367,7 @@ class CycleCertificate(NamedTuple):
 
     def require(self) -> CycleCertificate:
         """Self if certified, else raise the :class:`Status` error with the message."""
-        if not self.certified:
-            self.status.raise_for(f"cycle design {self.name!r}", self.message)
-        return self
+        return require_certified(self, f"cycle design {self.name!r}")
 
 
 def _outcome(status) -> Status:
@@ -462,7 +436,7 @@ def build_cycle(
     if not (isinstance(evaluations, (int, np.integer)) and evaluations >= 0):
         raise InputError(f"evaluations must be an integer ≥ 0, got {evaluations!r}")
     prob = cycle_problem(g, u_max, segments, lam, dense)
-    d = _basis(prob.wm.Xi @ step_transitions(g, K0)[-1], prob.lam)
+    d = step_scales(prob.wm.Xi @ step_transitions(g, K0)[-1], prob.lam)
     first = _certified_point(g, K0, prob, d, solver_opts)
     if first[0] is None:
         _, status, msg, M = first
