@@ -24,26 +24,43 @@ def setup(gait_256, gait_mu):
     return g, np.asarray(K)
 
 
-def test_walk_of_a_mismatched_plant_matches_scipy(setup):
-    """plant ≠ model (m −5%, l +3%, m_H +8%): the state moves with the plant's dynamics, lands
-    on the plant's guard and goes through the plant's impact, while the controller, its clock
-    and the reference are the model's. One step against solve_ivp (DOP853, tol 1e-10) with event
-    location (measured: t_c within 2e-9 s, x⁺ within 1.1e-8)."""
+# plant ≠ model: (m, l, m_H) factors, the start's relative velocity errors, step_min [m] (None:
+# the walk's default, from the model's gait), and whether the foot lands on the step_min branch
+# (still below the ground when it gets that far ahead: measured 3.2 mm deep for the second case).
+# The guard's height is proportional to l, so only the step_min branch tells the plant's guard
+# from the model's.
+MISMATCH = [
+    ((0.95, 1.03, 1.08), (0.03, -0.02), None, False),
+    ((1.0, 1.05, 1.0), (0.12, 0.0), 0.03, True),
+]
+
+
+@pytest.mark.parametrize("factors, delta, step_min, on_step_min", MISMATCH)
+def test_walk_of_a_mismatched_plant_matches_scipy(setup, factors, delta, step_min, on_step_min):
+    """The state moves with the plant's dynamics, lands on the plant's guard and goes through the
+    plant's impact, while the controller, its clock and the reference are the model's. One step
+    against solve_ivp (DOP853, tol 1e-10) with event location (measured for the first case: t_c
+    within 2e-9 s, x⁺ within 1.1e-8)."""
     g, K = setup
     w = g.walker
-    plant = dataclasses.replace(w, m=w.m * 0.95, l=w.l * 1.03, m_H=w.m_H * 1.08)
-    x0 = np.asarray(g.x0) * np.array([1, 1, 1.03, 0.98])
-    r = Wk.walk(g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1), plant)
+    fm, fl, fh = factors
+    plant = dataclasses.replace(w, m=w.m * fm, l=w.l * fl, m_H=w.m_H * fh)
+    x0 = np.asarray(g.x0) * np.array([1, 1, 1 + delta[0], 1 + delta[1]])
+    cfg = Wk.WalkConfig(n_per_step=256, max_steps=1, step_min=step_min)
+    r = Wk.walk(g, K, jnp.asarray(x0), None, cfg, plant)
     assert int(r.steps_survived) == 1 and all(int(f) == -1 for f in r.flags)
     to_xi = jax.jit(lambda x: coords.to_xi(w, x))
     f = wp.tracking_field(w, np.asarray(g.w_coeffs), K, to_xi, None, plant=plant)
-    sm = float(impact.default_step_min(w, g.a))  # the walk's default: the model's gait
+    sm = float(impact.default_step_min(w, g.a)) if step_min is None else step_min
     x_ref0, t_end = np.asarray(g.x0), 1.5 * g.T
     xs, tcs, xms, why = wp.hybrid_walk(plant, f, x0, x_ref0, t_end, sm, 1, 1e-10, 1e-10)
     assert why == "ok", why
+    depth = -wp.swing_foot(plant, xms[0][:2])[1]
+    assert (depth > 1e-3) == on_step_min  # the case
+    np.testing.assert_allclose(float(r.landing_depth[0]), max(depth, 0.0), rtol=0, atol=1e-7)
     np.testing.assert_allclose(np.asarray(r.t_touchdown), tcs, rtol=0, atol=1e-7)
     np.testing.assert_allclose(np.asarray(r.x_plus[1]), xs[1], rtol=0, atol=1e-6)
-    # the case tells the plant from the model: the model's impact at the same x⁻ lands 7e-3 away
+    # the case tells the plant from the model: the model's impact at the same x⁻ lands elsewhere
     model_impact = wp.impact_conservation(w, xms[0])
     assert np.max(np.abs(model_impact - xs[1])) > 1e-3
 
