@@ -84,6 +84,9 @@ SATCERT = ("tests/lib/test_satcert.py",)
 ACTIVE = ("tests/lib/test_activeset.py",)
 MC = ("tests/lib/test_montecarlo.py",)
 WCASES = ("tests/lib/test_walking_cases.py",)  # hand-built walks: plant ≠ model, bad impacts, peak
+FALL = (
+    "tests/lib/test_walking_cases.py::test_a_fall_is_flagged_where_the_stance_leg_passes_the_horizontal",
+)
 SAT_EDGE = ("tests/lib/test_satcert.py::test_check_refuses_an_ellipsoid_just_outside_its_regions",)
 STEP_EDGE = (
     "tests/lib/test_walk_cert.py::"
@@ -213,7 +216,7 @@ MUTANTS = [
     Mutant("walk-peak-skips-first-node", FILES["walking"],
            'jnp.abs(tau0), jnp.zeros(()))', '0.0 * jnp.abs(tau0), jnp.zeros(()))', WCASES + WALK),
     Mutant("walk-fell-at-pi", FILES["walking"],
-           'jnp.abs(x1s[0]) >= jnp.pi / 2', 'jnp.abs(x1s[0]) >= jnp.pi', WCASES + WALK),
+           'jnp.abs(x1s[0]) >= jnp.pi / 2', 'jnp.abs(x1s[0]) >= jnp.pi', FALL + WALK),
     # --- the impact map and the guard (impact.py)
     Mutant("impact-inertia-half", FILES["impact"],
            'De + w.I_c * (j.T @ j)', 'De + 0.5 * w.I_c * (j.T @ j)', IMPACT),

@@ -118,3 +118,34 @@ def test_peak_torque_counts_every_node_including_the_first(setup):
     # the case: the first node holds the peak (measured 4.316 Nm, the next node 4.183 Nm)
     assert abs(tau0) > 1.02 * np.max(tau[0, 1:])
     np.testing.assert_allclose(np.asarray(r.peak_tau), np.max(tau, axis=1), rtol=1e-12, atol=0)
+
+
+def test_a_fall_is_flagged_where_the_stance_leg_passes_the_horizontal(setup):
+    """From the gait's start with q̇ = (−3, 0) rad/s and no torque (|τ| ≤ 1e-9 Nm) the walker
+    falls backwards: solve_ivp (DOP853, tol 1e-10, the event |q1| = π/2) finds the fall at
+    t ≈ 0.244 s, before any touchdown. The walk flags it at step 0, on the RK4 step that holds
+    that time (its nodes are recorded up to the first with |q1| ≥ π/2)."""
+    g, _ = setup
+    w = g.walker
+    x0 = np.array([*np.asarray(g.x0[:2]), -3.0, 0.0])
+
+    def passive(t, x):
+        return np.concatenate([x[2:], wp.ddq(w, x, 0.0)])
+
+    def fell(t, x):
+        return np.pi / 2 - abs(x[0])
+
+    def height(t, x):
+        return wp.swing_foot(w, x[:2])[1]
+
+    fell.terminal = True
+    sol = solve_ivp(passive, (0.0, 0.75), x0, events=[fell, height], rtol=1e-10, atol=1e-10)
+    (t_fell,) = sol.t_events[0]
+    assert sol.t_events[1].size == 0  # no touchdown before
+    cfg = Wk.WalkConfig(n_per_step=256, max_steps=1, record_nodes=True)
+    r = Wk.walk(g, np.zeros(4), jnp.asarray(x0), 1e-9, cfg)
+    assert int(r.flags.fell) == 0 and int(r.steps_survived) == 0
+    assert all(int(f) == -1 for f in r.flags[1:])
+    h = g.T / cfg.n_per_step
+    last = int(np.sum(np.asarray(r.nodes.active[0]))) - 1  # the node where the fall is seen
+    assert (last - 1) * h < t_fell <= last * h
