@@ -96,6 +96,7 @@ SCHED_EDGE = (
     "tests/lib/test_walk_cert.py::"
     "test_scheduled_certificate_is_refused_when_its_recheck_finds_the_torque_region_exceeded",
 )
+MC_SAT = ("tests/lib/test_montecarlo.py::test_saturated_fraction_counts_the_nodes_at_the_limit",)
 MC_PLANTS = ("tests/lib/test_montecarlo.py::test_mismatched_sweep_equals_each_plants_rollout",)
 DESIGNS_SAMPLES = ("tests/lib/test_designs.py::test_the_built_certificate_checks_every_sample",)
 
@@ -273,7 +274,7 @@ MUTANTS = [
     Mutant("mc-stats-include-flagged", FILES["montecarlo"],
            'peak_tau=_dist(o.peak_tau[ok])', 'peak_tau=_dist(o.peak_tau)', MC),
     Mutant("mc-sat-fraction-strict", FILES["montecarlo"],
-           '(abs_tau >= u_max * (1 - 1e-12))', '(abs_tau > u_max * (1 + 1e-12))', MC),
+           '(abs_tau >= u_max * (1 - 1e-12))', '(abs_tau > u_max * (1 + 1e-12))', MC_SAT + MC),
     # --- the registry (designs.py)
     Mutant("designs-certificate-ignores-samples", FILES["designs"],
            'lmi.certify(res.K, poly.vertices, mu, Q=res.Q)',

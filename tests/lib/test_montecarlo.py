@@ -108,6 +108,23 @@ def test_mismatched_sweep_equals_each_plants_rollout(ref):
         assert abs(fin - fin_nominal) > 1e-4 * fin  # the case tells the plant from the model
 
 
+def test_saturated_fraction_counts_the_nodes_at_the_limit(ref):
+    """At u_max = 5 Nm (unsaturated peaks of these starts: 7–26 Nm) the sweep's sat_fraction is
+    the fraction of the rollout's nodes whose |τ| is at the limit (the clipped torque equals
+    ±u_max exactly), counted here with numpy."""
+    s = mc.draw(2, seed=2, dq_span=0.2)
+    o = mc.evaluate(DEFAULT_PARAMS, ref, K_TEST, s, u_max=5.0, cfg=CFG)
+    x0 = mc.initial_states(ref, s)
+    for j in range(2):
+        tau = np.abs(
+            np.asarray(ro.rollout(DEFAULT_PARAMS, ref, K_TEST, x0[j], cfg=CFG, u_max=5.0).tau)
+        )
+        assert np.max(tau) == 5.0  # clipped to the limit exactly
+        frac = np.mean(tau == 5.0)
+        assert frac > 0.01  # the case: saturation is active
+        np.testing.assert_allclose(o.sat_fraction[j], frac, rtol=1e-14, atol=0)
+
+
 def test_zero_errors_zero_mismatch_succeed(ref):
     s = mc.draw(3, seed=0, dq_span=0.0, q_span=0.0, mismatch=0.0)
     for u_max in (None, 10.0):
