@@ -97,6 +97,10 @@ SCHED_EDGE = (
     "test_scheduled_certificate_is_refused_when_its_recheck_finds_the_torque_region_exceeded",
 )
 MC_SAT = ("tests/lib/test_montecarlo.py::test_saturated_fraction_counts_the_nodes_at_the_limit",)
+ACTIVE_SHORTCUT = (
+    "tests/lib/test_activeset.py::"
+    "test_projector_solves_when_the_given_q_does_not_certify_the_target",
+)
 MC_PLANTS = ("tests/lib/test_montecarlo.py::test_mismatched_sweep_equals_each_plants_rollout",)
 DESIGNS_SAMPLES = ("tests/lib/test_designs.py::test_the_built_certificate_checks_every_sample",)
 
@@ -264,7 +268,7 @@ MUTANTS = [
            'viol = np.flatnonzero(r > self.tol)', 'viol = np.flatnonzero(r > self.tol + 1e-2)',
            ACTIVE),
     Mutant("activeset-shortcut-accepts-infeasible", FILES["activeset"],
-           'self.lmi_slack(K_t, Q) > 0', 'self.lmi_slack(K_t, Q) > -1e3', ACTIVE),
+           'self.lmi_slack(K_t, Q) > 0', 'self.lmi_slack(K_t, Q) > -1e3', ACTIVE_SHORTCUT + ACTIVE),
     # --- the Monte-Carlo sweep (montecarlo.py)
     Mutant("mc-peak-skips-first-node", FILES["montecarlo"],
            'peak = jnp.max(abs_tau, axis=-1)', 'peak = jnp.max(abs_tau[..., 1:], axis=-1)',

@@ -146,3 +146,16 @@ def test_bad_input(hull):
         AS.ActiveSetProjector(v, np.eye(4), np.ones(4), seed=[-1])
     with pytest.raises(InputError, match="margin"):
         AS.ActiveSetProjector(v, np.eye(4), np.ones(4), margin=0.0)
+
+
+def test_projector_solves_when_the_given_q_does_not_certify_the_target(full_h2, hull):
+    """The shortcut (return the target unchanged, no SDP) is only for a target the given Q
+    certifies: with the design's Q and a target no Q certifies (K·(1, 1, 0.3, 0.3), as above;
+    the numpy certificate refuses it), the projector solves, and its answer is certified."""
+    poly, mu = hull
+    act = AS.ActiveSetProjector(poly.vertices, full_h2.Q, full_h2.Y, samples=mu)
+    K_t = full_h2.K * np.array([1.0, 1.0, 0.3, 0.3])
+    assert not act.certify(K_t, full_h2.Q).certified
+    p = act.project(K_t, full_h2.Q)
+    assert p.sdp and p.distance > 1e-3
+    assert act.certify(p.K, p.Q).certified
