@@ -85,6 +85,9 @@ SATCERT = ("tests/lib/test_satcert.py",)
 ACTIVE = ("tests/lib/test_activeset.py",)
 MC = ("tests/lib/test_montecarlo.py",)
 WCASES = ("tests/lib/test_walking_cases.py",)  # hand-built walks: plant ≠ model, bad impacts, peak
+FALL = (
+    "tests/lib/test_walking_cases.py::test_a_fall_is_flagged_where_the_stance_leg_passes_the_horizontal",
+)
 SAT_EDGE = ("tests/lib/test_satcert.py::test_check_refuses_an_ellipsoid_just_outside_its_regions",)
 STEP_EDGE = (
     "tests/lib/test_walk_cert.py::"
@@ -93,6 +96,11 @@ STEP_EDGE = (
 SCHED_EDGE = (
     "tests/lib/test_walk_cert.py::"
     "test_scheduled_certificate_is_refused_when_its_recheck_finds_the_torque_region_exceeded",
+)
+MC_SAT = ("tests/lib/test_montecarlo.py::test_saturated_fraction_counts_the_nodes_at_the_limit",)
+ACTIVE_SHORTCUT = (
+    "tests/lib/test_activeset.py::"
+    "test_projector_solves_when_the_given_q_does_not_certify_the_target",
 )
 MC_PLANTS = ("tests/lib/test_montecarlo.py::test_mismatched_sweep_equals_each_plants_rollout",)
 DESIGNS_SAMPLES = ("tests/lib/test_designs.py::test_the_built_certificate_checks_every_sample",)
@@ -214,7 +222,7 @@ MUTANTS = [
     Mutant("walk-peak-skips-first-node", FILES["walking"],
            'jnp.abs(tau0), jnp.zeros(()))', '0.0 * jnp.abs(tau0), jnp.zeros(()))', WCASES + WALK),
     Mutant("walk-fell-at-pi", FILES["walking"],
-           'jnp.abs(x1s[0]) >= jnp.pi / 2', 'jnp.abs(x1s[0]) >= jnp.pi', WCASES + WALK),
+           'jnp.abs(x1s[0]) >= jnp.pi / 2', 'jnp.abs(x1s[0]) >= jnp.pi', FALL + WALK),
     # --- the impact map and the guard (impact.py)
     Mutant("impact-inertia-half", FILES["impact"],
            'De + w.I_c * (j.T @ j)', 'De + 0.5 * w.I_c * (j.T @ j)', IMPACT),
@@ -262,7 +270,7 @@ MUTANTS = [
            ACTIVE),
     Mutant("activeset-shortcut-accepts-infeasible", FILES["projection"],
            'not force_sdp and self.lmi_slack(K_t, Q) > 0',
-           'not force_sdp and self.lmi_slack(K_t, Q) > -1e3', ACTIVE),
+           'not force_sdp and self.lmi_slack(K_t, Q) > -1e3', ACTIVE_SHORTCUT + ACTIVE),
     # --- the Monte-Carlo sweep (montecarlo.py)
     Mutant("mc-peak-skips-first-node", FILES["montecarlo"],
            'peak = jnp.max(abs_tau, axis=-1)', 'peak = jnp.max(abs_tau[..., 1:], axis=-1)',
@@ -272,7 +280,7 @@ MUTANTS = [
     Mutant("mc-stats-include-flagged", FILES["montecarlo"],
            'peak_tau=_dist(o.peak_tau[ok])', 'peak_tau=_dist(o.peak_tau)', MC),
     Mutant("mc-sat-fraction-strict", FILES["montecarlo"],
-           '(abs_tau >= u_max * (1 - 1e-12))', '(abs_tau > u_max * (1 + 1e-12))', MC),
+           '(abs_tau >= u_max * (1 - 1e-12))', '(abs_tau > u_max * (1 + 1e-12))', MC_SAT + MC),
     # --- the registry (designs.py)
     Mutant("designs-certificate-ignores-samples", FILES["designs"],
            'lmi.certify(res.K, poly.vertices, mu, Q=res.Q)',
