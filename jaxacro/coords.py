@@ -70,7 +70,7 @@ def _arctan(z):
     (its 8-wide argument is passed in memory but the caller passes a register); atan2 is
     libm's in every vector width. Same values as ``jnp.arctan`` to 1 ulp (where jnp.arctan is
     libm's atan: bitwise on the reference step's nodes), the derivative dz / (1 + z²) to 1 ulp;
-    ``tests/test_vector_width.py``.
+    ``tests/lib/test_vector_width.py``.
     """
     return jnp.arctan2(z, 1.0 + 0.0 * z)
 

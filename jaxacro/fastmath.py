@@ -16,7 +16,7 @@ Per backend: the polynomials are used where JAX's default backend is the CPU; on
 the backend's own sin, cos and arctan (``use_polynomials``, chosen at trace time; the
 environment variable JAXACRO_FASTMATH=poly|native forces one).
 
-Accuracy (``tests/test_fastmath.py``): under ``jit``, sincos within 4e-16 of ``numpy`` for
+Accuracy (``tests/lib/test_fastmath.py``): under ``jit``, sincos within 4e-16 of ``numpy`` for
 |x| ≤ 1e3 and arctan within 2 ulp; a non-finite argument gives NaN (1 + 0·x is NaN there).
 The two-part π of the reduction has a full-precision high part, so k·π_hi is exact only for
 small k: un-jitted (no fused multiply-add) the error grows to about 6e-14 at |x| = 1e3. The
@@ -229,7 +229,7 @@ def compiler_options() -> dict:
     On XLA:CPU the kernels prefer 512-bit vectors (``xla_cpu_prefer_vector_width``; XLA's
     default is 256): LLVM uses them where the CPU has AVX-512 and falls back to the widest it
     has elsewhere. The batched rollout is about 1.25× faster so, with the same results
-    (``tests/test_vector_width.py``; the kernels avoid XLA's vectorised atan, whose 512-bit
+    (``tests/lib/test_vector_width.py``; the kernels avoid XLA's vectorised atan, whose 512-bit
     build is wrong, see ``coords._arctan``). None elsewhere. JAXACRO_VECTOR_WIDTH=256 or 512
     forces a width on the CPU (auto: 512).
     """

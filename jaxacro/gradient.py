@@ -12,7 +12,7 @@ docs/performance.md §4. K has 4 entries and the losses of :mod:`jaxacro.refine`
   tangents finite, where a reverse pass multiplies 0 by an infinite cotangent
   (docs/walking.md §10).
 
-Both give the same gradient to rounding (``tests/test_gradient.py``). Which one is faster depends
+Both give the same gradient to rounding (tests/lib/test_gradient.py). Which one is faster depends
 on how the compiler fuses the tangent arithmetic of the kernel: measured on XLA:CPU
 (docs/performance.md §4), reverse mode costs about 6–7 forward batches through RK4 and DOP853,
 forward mode about 19 through RK4 and hundreds through DOP853 (the tangents of the

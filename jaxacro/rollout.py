@@ -44,7 +44,7 @@ steps (h = T/2048 ≈ 0.15 ms) give final-state errors < 1e-9 unsaturated. With 
 vector field is only Lipschitz where the clip switches and plain RK4 drops to low order there
 (errors ~1e-6, not monotone in h); ``locate_switches=True`` splits each step containing a switch
 at the located switching instant: errors < 7e-7 at 2048 steps and < 2e-7 at 4096 (±10 and
-±25 Nm, every design; ``tests/test_rollout.py``). The simulations written to JSON use 4096 steps
+±25 Nm, every design; ``tests/lib/test_rollout.py``). The simulations written to JSON use 4096 steps
 with located switches (``SIMULATION``).
 
 Failure flags (sticky, per trajectory): ``singular`` — a stage state had |s(q)| < ``s_min``
