@@ -167,3 +167,15 @@ def test_the_moved_projectors_keep_their_old_names():
     assert activeset.ActiveSetProjector is projection.ActiveSetProjector
     with pytest.raises(AttributeError):
         lmi.NoSuchName  # noqa: B018
+
+
+def test_every_subpackage_is_installed():
+    """pyproject.toml lists its packages by hand: every folder of jaxacro with an ``__init__.py``
+    must be there, or a wheel would ship without it (an editable install hides the gap)."""
+    import tomllib
+
+    listed = set(
+        tomllib.loads((PKG.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    )
+    found = {".".join(p.parent.relative_to(PKG.parent).parts) for p in PKG.rglob("__init__.py")}
+    assert found == listed
