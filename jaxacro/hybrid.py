@@ -42,10 +42,14 @@ alive), so the continuation past the batch's last touchdown costs nothing.
 Gradients: trajectories that have landed, failed or died are integrated from the gait's own
 state x_ref(t_k) instead of their frozen state (the inputs are masked before the step, not only
 the outputs: the double-``where``), the touchdown of a trajectory without one is located on the
-gait's own landing step, and Newton's divisions are guarded. Each grid step is recomputed from
-its carry in the backward pass (``jax.checkpoint``). Not yet covered: a trajectory whose state
-blows up inside an active grid step (near s = 0) is masked only after the step, and its 0 · ∞
-makes a reverse-mode gradient NaN (docs/performance.md §5).
+gait's own landing step, and Newton's divisions are guarded. A trajectory that blows up *inside*
+a grid step (near s = 0) is covered too: each grid step is computed once without derivatives,
+which decides the lanes whose result is used, and again with the derivatives of its inputs, of
+the gain and of the plant zeroed on the other lanes (``_lane_mask``: where(keep, v,
+stop_gradient(v)); XLA merges the two computations), so that no 0 · ∞ reaches a reverse-mode
+gradient. A trajectory's gradient is that of the steps it completed (a lane that fails in its
+first step has a zero gradient w.r.t. its start). Each grid step is recomputed from its carry in
+the backward pass (``jax.checkpoint``). Gradients w.r.t. the gait (the reference) are not masked.
 
 Not done here: the guard of ``jaxacro.impact`` (written in parallel, merged by the lead) has the
 same semantics as ``_guard_branches``.
@@ -350,6 +354,8 @@ class _Ctx(NamedTuple):
     l: jax.Array  # plant leg length, () or (B,)
     step_min: jax.Array
     u_max: jax.Array | None
+    params: tuple  # (K as a 4-tuple, the plant's θ or None): what field_of differentiates
+    field_of: object  # params -> the closed-loop field (masked per lane by _grid_step)
 
 
 def _locate_switch(fld, drive, x, ev1, ev_end, t0, h, u_max, iters):
@@ -394,14 +400,10 @@ def _switches(ev1, stages, u_max):
     return functools.reduce(jnp.logical_or, [_mode(ev.tau_u, u_max) != m0 for ev in stages])
 
 
-def _grid_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, carry, inp):
-    """One DOP853 grid step of the batch with flags, touchdown detection and records."""
-    x, ev1, gv, active, bad, land_k, land_x, peak, scuff = carry
-    k, t0, h, r_inner, r_end, xr, evr = inp
-    # double-where: lanes not integrating take the gait's own state (finite, benign), so that
-    # nothing non-finite is computed in a branch that is thrown away (NaN-free reverse mode)
-    x_in = tuple(jnp.where(active, a, b) for a, b in zip(x, xr))
-    ev_in = _where(active, ev1, evr)
+def _advance(fld, drive, ctx: _Ctx, cfg: HybridConfig, x_in, ev_in, active, inp):
+    """The DOP853 grid step of the batch from (x_in, ev_in): (x1, the FieldEval at x1, min |s|
+    over its stages), redone as two steps split at the switch where the saturation switches."""
+    _, t0, h, r_inner, r_end, _, _ = inp
     rs = [jax.tree_util.tree_map(lambda v, i=i: v[i], r_inner) for i in range(len(_INNER))]
     x1, stages = erk_step(_TAB, fld, x_in, ev_in, h, rs, r_end)
     ev_new, abs_s = stages[-1], _min_abs_s(stages)
@@ -418,9 +420,42 @@ def _grid_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, carry, inp):
             return _where(switch, (xs, st[-1], _min_abs_s(st)), (x1, ev_new, abs_s))
 
         x1, ev_new, abs_s = jax.lax.cond(jnp.any(switch), split, lambda: (x1, ev_new, abs_s))
+    return x1, ev_new, abs_s
+
+
+def _lane_mask(keep, tree):
+    """tree's leaves broadcast to the lanes (shape of keep), their value unchanged and their
+    derivative zeroed on the lanes where keep is False: where(keep, v, stop_gradient(v)). The
+    cotangent of such a lane stops here, whatever the computation after it (0 · ∞ included)."""
+    sg = jax.lax.stop_gradient
+
+    def one(v):
+        v = jnp.broadcast_to(v, keep.shape)
+        return jnp.where(keep, v, sg(v))
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+def _grid_step(drive, ctx: _Ctx, cfg: HybridConfig, carry, inp):
+    """One DOP853 grid step of the batch with flags, touchdown detection and records.
+
+    The step is computed twice (XLA merges the two: the values are the same): without
+    derivatives, which decides the lanes whose result is used (``on``: integrating, finite, not
+    flagged, no touchdown), and with derivatives on those lanes only (the inputs, the gain and the
+    plant masked by :func:`_lane_mask`, the double-``where``): a lane that blows up inside the
+    step (near s = 0) sends no 0 · ∞ into a reverse-mode gradient (docs/performance.md §5)."""
+    x, ev1, gv, active, bad, land_k, land_x, peak, scuff = carry
+    k, _, _, _, _, xr, evr = inp
+    # double-where: lanes not integrating take the gait's own state (finite, benign), so that
+    # nothing non-finite is computed in a branch that is thrown away (NaN-free reverse mode)
+    x_in = tuple(jnp.where(active, a, b) for a, b in zip(x, xr))
+    ev_in = _where(active, ev1, evr)
+    sg = jax.lax.stop_gradient
+    x1, ev_new, abs_s = _advance(
+        ctx.field_of(sg(ctx.params)), drive, ctx, cfg, sg(x_in), sg(ev_in), active, inp
+    )
     finite = jnp.isfinite(x1[0] + x1[1] + x1[2] + x1[3])
-    x1 = tuple(jnp.where(finite, a, b) for a, b in zip(x1, x_in))
-    ev_new = _where(finite, ev_new, ev_in)
+    x1 = tuple(jnp.where(finite, a, b) for a, b in zip(x1, sg(x_in)))
     g1 = _guard(ctx.l, ctx.step_min, x1[0], x1[1])
     touch = active & (gv > 0) & (g1 <= 0) & finite
     new_bad = jnp.stack([jnp.abs(x1[0]) >= jnp.pi / 2, abs_s < cfg.s_min, ~finite])
@@ -428,6 +463,17 @@ def _grid_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, carry, inp):
     land_k = jnp.where(touch, k, land_k)
     land_x = tuple(jnp.where(touch, a, b) for a, b in zip(x_in, land_x))
     on = active & ~touch & ~jnp.any(bad, axis=0)
+    # the step again, differentiated on the lanes that go on only
+    x1, ev_new, _ = _advance(
+        ctx.field_of(_lane_mask(on, ctx.params)),
+        drive,
+        ctx,
+        cfg,
+        _lane_mask(on, x_in),
+        _lane_mask(on, ev_in),
+        active,
+        inp,
+    )
     peak = jnp.where(on, jnp.maximum(peak, jnp.abs(ev_new.tau)), peak)
     hgt, dist = _guard_branches(ctx.l, ctx.step_min, x1[0], x1[1])
     scuff = jnp.where(on & (dist > 0), jnp.maximum(scuff, -hgt), scuff)
@@ -537,7 +583,7 @@ def _walk_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, impact_fn, x_plus, aliv
         jax.tree_util.tree_map(lambda v: v[:-1], ctx.ev_ref),
     )
     chunks = jax.tree_util.tree_map(lambda v: v.reshape((n // c, c) + v.shape[1:]), inputs)
-    body = jax.checkpoint(functools.partial(_grid_step, fld, drive, ctx, cfg), prevent_cse=False)
+    body = jax.checkpoint(functools.partial(_grid_step, drive, ctx, cfg), prevent_cse=False)
     rec_zero = (
         (jnp.zeros((c, B)), jnp.zeros((c, B), bool), jnp.zeros((c, B)))
         if cfg.record_nodes
@@ -589,7 +635,9 @@ def _walk_step(fld, drive, ctx: _Ctx, cfg: HybridConfig, impact_fn, x_plus, aliv
     )
 
 
-def _context(g: Gait, fld, table: ReferenceTable, cfg: HybridConfig, plant, u_max) -> _Ctx:
+def _context(
+    g: Gait, field_of, params, table: ReferenceTable, cfg: HybridConfig, plant, u_max
+) -> _Ctx:
     s = grid_fractions(cfg)
     t_nodes = (cfg.t_max * g.T) * jnp.asarray(s)
     hs = t_nodes[1:] - t_nodes[:-1]
@@ -600,10 +648,20 @@ def _context(g: Gait, fld, table: ReferenceTable, cfg: HybridConfig, plant, u_ma
     at_inner = Drive(jnp.moveaxis(d.xi, 0, -1), d.w)  # (n, m, 4)
     x_ref = jnp.stack(table.state(t_nodes), axis=-1)
     xr = tuple(x_ref[:, i][:, None] for i in range(4))
-    ev_ref = fld(xr, Drive(at_nodes.xi.T[:, :, None], at_nodes.w[:, None]))
+    ev_ref = field_of(params)(xr, Drive(at_nodes.xi.T[:, :, None], at_nodes.w[:, None]))
     step_min = 0.2 * g.walker.l * jnp.sin(g.a) if cfg.step_min is None else cfg.step_min
     return _Ctx(
-        t_nodes, hs, at_nodes, at_inner, x_ref, ev_ref, plant.l, jnp.asarray(step_min), u_max
+        t_nodes=t_nodes,
+        hs=hs,
+        at_nodes=at_nodes,
+        at_inner=at_inner,
+        x_ref=x_ref,
+        ev_ref=ev_ref,
+        l=plant.l,
+        step_min=jnp.asarray(step_min),
+        u_max=u_max,
+        params=params,
+        field_of=field_of,
     )
 
 
@@ -615,12 +673,17 @@ def _walk_impl(g: Gait, K, x0s, u_max, cfg: HybridConfig, plant) -> WalkResult:
     B = x0s.shape[0]
     th_p = None if plant is None else theta(plant)
     plant = g.walker if plant is None else plant
-    fld = _keep_stage_states(
-        closed_loop(theta(g.walker), K, th_plant=th_p, u_max=u, s_min=cfg.s_min)
-    )
+    th_c = theta(g.walker)
+
+    def field_of(params):
+        K_, th_ = params
+        return _keep_stage_states(closed_loop(th_c, K_, th_plant=th_, u_max=u, s_min=cfg.s_min))
+
+    params = (tuple(K[i] for i in range(4)), th_p)
+    fld = field_of(params)
     table = reference_table(g, cfg.t_max * g.T, cfg.n_steps * cfg.reference_sub)
     drive = table.drive
-    ctx = _context(g, fld, table, cfg, plant, u)
+    ctx = _context(g, field_of, params, table, cfg, plant, u)
     axes = jax.tree_util.tree_map(lambda v: 0 if jnp.ndim(v) else None, plant)
     impact_fn = jax.vmap(impact.impact_full, in_axes=(axes, 0))
     impact_fn = functools.partial(impact_fn, plant)

@@ -1,10 +1,9 @@
 """The fast walking kernel (``jaxacro.hybrid``) against an independent hybrid integrator (scipy
 solve_ivp, DOP853 at rtol 1e-12, event location on the SPEC §11 guard, hand-derived dynamics, the
 conservation-law impact map: tests/hybrid_reference.py) over 10 steps, unsaturated and at ±10 Nm;
-against ``walking.walk`` at fine RK4; ``walk`` against ``walk_batch``; the failure flags. Not
-yet here: the gradients (reverse mode is NaN with failing trajectories in the batch, a lane that
-blows up inside a grid step being masked only after it; the comparison with central differences
-and forward mode has not yet run to the end; docs/performance.md §5)."""
+against ``walking.walk`` at fine RK4; ``walk`` against ``walk_batch``; the failure flags; the
+reverse-mode gradient, with a trajectory in the batch that blows up inside a grid step, against
+forward mode and central differences (docs/performance.md §5)."""
 
 import jax
 import jax.numpy as jnp
@@ -90,6 +89,55 @@ def test_failures_are_flagged_and_finite(setup):
         assert s < N_STEPS  # these starts do not walk
         assert np.min(failed[b][failed[b] >= 0]) == s  # flagged at the step it happened
         assert not np.any(np.asarray(r.completed[b, s:]))
+
+
+# walking starts and one that blows up inside its first grid steps (non-finite: the lane the
+# masking before the step did not cover)
+GRAD_DELTAS = ((-0.1, -0.1), (-0.15, 0.1), (2.0, 2.0), (0.4, 0.4))
+GRAD_CFG = H.HybridConfig(max_steps=2, record_nodes=True)
+
+
+def _grad_loss(g, u_max):
+    def loss(K, x0s):
+        r = H.walk_batch(g, K, x0s, u_max, GRAD_CFG)
+        on = r.nodes.active & r.completed[..., None]
+        e = jnp.sum((r.x_plus[:, -1] - g.x0[None]) ** 2, axis=-1)
+        peak = jnp.sum(jnp.where(on, r.nodes.tau**2, 0.0)) / jnp.maximum(jnp.sum(on), 1)
+        walked = jnp.mean(jnp.where(r.completed[:, -1], e, 1.0))
+        return walked + 1e-3 * peak + jnp.mean(r.t_touchdown), (r.steps_survived, r.flags)
+
+    return loss
+
+
+def test_reverse_gradient_with_failing_lanes_matches_forward_mode_and_differences(setup):
+    """Reverse mode through the kernel is finite with failing trajectories in the batch (one
+    non-finite inside its first grid steps) and equals forward mode (``jax.jvp`` along each of
+    K's basis directions: the columns of ``jacfwd``, one compiled program) and central
+    differences. A trajectory's gradient w.r.t. its own start is defined through the steps it
+    completed: zero for the lane that fails in its first step (its terms are constants)."""
+    g, K = setup
+    x0s = jnp.asarray(_starts(g, GRAD_DELTAS))
+    K = jnp.asarray(K)
+    loss = _grad_loss(g, None)
+    (gK, gx), (survived, flags) = jax.jit(jax.grad(loss, argnums=(0, 1), has_aux=True))(K, x0s)
+    gK, gx, survived = np.asarray(gK), np.asarray(gx), np.asarray(survived)
+    assert list(survived) == [2, 2, 0, 2]
+    assert int(flags.nonfinite[2]) == 0  # blew up inside its first step
+    assert np.all(np.isfinite(gK)) and np.all(np.isfinite(gx))
+    np.testing.assert_array_equal(gx[2], 0.0)
+    assert np.all(gx[[0, 1, 3]] != 0.0)
+
+    @jax.jit
+    def value_and_jvp(K, v):
+        return jax.jvp(lambda k: loss(k, x0s)[0], (K,), (v,))
+
+    for i in range(4):
+        fwd = float(value_and_jvp(K, jnp.zeros(4).at[i].set(1.0))[1])
+        assert gK[i] == pytest.approx(fwd, rel=1e-9)
+        dk = 1e-4 * abs(float(K[i]))
+        e = jnp.zeros(4).at[i].set(dk)
+        cd = (float(value_and_jvp(K + e, e)[0]) - float(value_and_jvp(K - e, e)[0])) / (2 * dk)
+        assert gK[i] == pytest.approx(cd, rel=1e-5)
 
 
 def test_config_is_checked():
