@@ -80,9 +80,14 @@ class WalkConfig:
     must come before t_max · T; s_min: |s(q)| below it is 'singular'; record_nodes: also return
     the torque and |s(q)| at every RK4 node (:class:`StepNodes`, for the walking loss of
     docs/walking.md §10); step_min: the guard's minimum step length [m] (docs/walking.md §3),
-    None for the gait's default 0.1 · 2 l sin a (``impact.default_step_min``). Checked on
-    construction (InputError): n_per_step, max_steps integers ≥ 1, t_max > 1, s_min ≥ 0
-    (finite), record_nodes a bool, step_min None or finite ≥ 0.
+    None for the gait's default 0.1 · 2 l sin a (``impact.default_step_min``); method: the
+    integrator, ``"rk4"`` (this module: n_per_step RK4 steps per T, the guard located on the
+    step's Hermite interpolant) or ``"dop853"`` (the fast kernel ``jaxacro.hybrid``: DOP853 on
+    80 uniform steps over t_max · T, the guard on its dense output, ~30× faster a
+    trajectory-step, matched to scipy DOP853 to 1e-7 s / 1e-6; n_per_step unused, nodes and
+    scuff at its 81 grid nodes; docs/performance.md §5). Checked on construction (InputError):
+    n_per_step, max_steps integers ≥ 1, t_max > 1, s_min ≥ 0 (finite), record_nodes a bool,
+    step_min None or finite ≥ 0, method one of METHODS (dop853: s_min > 0).
     """
 
     n_per_step: int = 256
@@ -91,6 +96,7 @@ class WalkConfig:
     s_min: float = 1e-3
     record_nodes: bool = False
     step_min: float | None = None
+    method: str = "rk4"
 
     def __post_init__(self):
         set_ = functools.partial(object.__setattr__, self)
@@ -100,6 +106,24 @@ class WalkConfig:
         set_("s_min", V.number("s_min", self.s_min, nonneg=True))
         set_("record_nodes", V.flag("record_nodes", self.record_nodes))
         set_("step_min", impact.check_step_min(self.step_min))
+        V.choice("method", self.method, METHODS)
+        if self.method == "dop853" and not self.s_min > 0:
+            raise InputError("method 'dop853' needs s_min > 0 (it also bounds α away from 0)")
+
+    def kernel_config(self):
+        """The ``hybrid.HybridConfig`` of ``method="dop853"`` (its default grid)."""
+        from .hybrid import HybridConfig
+
+        return HybridConfig(
+            max_steps=self.max_steps,
+            t_max=self.t_max,
+            s_min=self.s_min,
+            step_min=self.step_min,
+            record_nodes=self.record_nodes,
+        )
+
+
+METHODS = ("rk4", "dop853")
 
 
 class Flags(NamedTuple):
@@ -280,6 +304,10 @@ def walk(
       InputError for a bad argument (docs/errors.md); traced arguments are not checked.
     """
     K, x0, u_max = _check(g, K, x0, u_max, cfg, plant)
+    if cfg.method == "dop853":
+        from . import hybrid
+
+        return hybrid.walk(g, K, x0, u_max, cfg.kernel_config(), plant)
     return _walk(g, K, x0, u_max, cfg, plant)
 
 
@@ -340,6 +368,10 @@ def walk_batch(
             raise InputError(
                 f"plants' array leaves must have shape ({x0s.shape[0]},) like x0s, got {shapes}"
             )
+    if cfg.method == "dop853":
+        from . import hybrid
+
+        return hybrid.walk_batch(g, K, x0s, u_max, cfg.kernel_config(), plants)
     return _walk_batch(g, K, x0s, u_max, cfg, plants)
 
 

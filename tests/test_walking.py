@@ -231,3 +231,31 @@ def test_step_min_must_be_below_the_step_length(setup):
         Wk.walk(g, K, g.x0, None, Wk.WalkConfig(max_steps=1, step_min=L))
     with pytest.raises(InputError, match="step length"):
         Wk.walk_batch(g, K, g.x0[None], None, Wk.WalkConfig(max_steps=1, step_min=2 * L))
+
+
+def test_method_is_validated():
+    from jaxacro.errors import InputError
+
+    with pytest.raises(InputError, match="method"):
+        Wk.WalkConfig(method="euler")
+    with pytest.raises(InputError, match="s_min > 0"):
+        Wk.WalkConfig(method="dop853", s_min=0.0)
+
+
+def test_method_dop853_is_the_kernel_and_matches_scipy(setup):
+    """``WalkConfig(method="dop853")`` walks with ``jaxacro.hybrid`` (the same result fields), and
+    that walk matches the independent scipy walk (DOP853 kernel: 1e-7 s, 1e-6)."""
+    from jaxacro import hybrid as H
+
+    g, K = setup
+    deltas = [(0.0, 0.0), (0.05, -0.03)]
+    x0s = jnp.asarray(np.stack([_x0(g, d) for d in deltas]))
+    r = Wk.walk_batch(g, K, x0s, None, Wk.WalkConfig(max_steps=N_STEPS, method="dop853"))
+    ref = H.walk_batch(g, K, x0s, None, H.HybridConfig(max_steps=N_STEPS))
+    for a, b in zip(jax.tree_util.tree_leaves(r), jax.tree_util.tree_leaves(ref), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.asarray(r.steps_survived) == N_STEPS)
+    for i, d in enumerate(deltas):
+        want_x, want_t, _ = _scipy_walk(g, K, _x0(g, d), None, N_STEPS, tol=1e-12)
+        np.testing.assert_allclose(np.asarray(r.t_touchdown[i]), want_t, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(r.x_plus[i]), want_x, rtol=0, atol=1e-6)

@@ -133,15 +133,19 @@ def perturbed_plants(w: Walker, rel: np.ndarray) -> Walker:
     return Walker(**vals, g=np.full(rel.shape[0], w.g))
 
 
-def walk_many(g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None, step_min=None) -> dict:
+def walk_many(
+    g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None, step_min=None, method="rk4"
+) -> dict:
     """``walking.walk_batch`` over n_steps steps, chained in compiled chunks of CHUNK_STEPS,
-    with the guard's step_min [m] (None: the gait's default).
+    with the guard's step_min [m] (None: the gait's default) and ``WalkConfig.method``.
 
     Returns numpy arrays: x_plus (B, n+1, 4), peak_tau (B, n), t_touchdown (B, n),
     scuff (B, n), landing_depth (B, n), completed (B, n), steps_survived (B,), flags (B, 5)
     (step or −1).
     """
-    cfg = Wk.WalkConfig(n_per_step=n_per_step, max_steps=CHUNK_STEPS, step_min=step_min)
+    cfg = Wk.WalkConfig(
+        n_per_step=n_per_step, max_steps=CHUNK_STEPS, step_min=step_min, method=method
+    )
     x = jnp.asarray(x0s)
     B = x.shape[0]
     alive = np.ones(B, bool)
@@ -674,11 +678,11 @@ def throughput(
     then the walking peers, jaxacro's accuracy and the gradient's cost
     (``walk_bench.walking_peers``; with_peers=False: scipy only, no numba or diffrax).
 
-    Starts: δ uniform in ±20% (the Monte-Carlo's), unsaturated, N steps, T/128 RK4 steps; the
-    design (or H2-box where it has no gain on the gait). Both are compiled first and timed best
-    of ``repeats``; one at a time waits for each result before the next call. The single results
-    must equal the batched ones (post-impact states to 1e-9, steps survived exactly) or an error
-    is raised.
+    Starts: δ uniform in ±20% (the Monte-Carlo's), unsaturated, N steps, ``walk_bench.METHOD``
+    (the DOP853 kernel); the design (or H2-box where it has no gain on the gait). Both are
+    compiled first and timed best of ``repeats``; one at a time waits for each result before the
+    next call. The single results must equal the batched ones (post-impact states to 1e-9, steps
+    survived exactly) or an error is raised.
 
     Returns {n_steps, batch (the fastest batch), batched_traj_steps_per_s (its rate),
     single_traj_steps_per_s, batched_over_single, rows: [{batch, traj_steps_per_s}], design,
@@ -698,7 +702,7 @@ def throughput(
     gains = gait_designs(g, (design, "h2-box"))
     design = design if design in gains else "h2-box"
     K = jnp.asarray(gains[design])
-    cfg = Wk.WalkConfig(n_per_step=nps, max_steps=N)
+    cfg = Wk.WalkConfig(n_per_step=nps, max_steps=N, method=WB.METHOD)  # as jaxacro_walk
     x0_all = jnp.asarray(
         initial_states(g, MC.draw(max(sz["batches"]), seed, dq_span=MC_SPAN).delta_dq)
     )
@@ -731,7 +735,8 @@ def throughput(
 
     single = n1 * N / _best_time(singles, sz["repeats"])
     best = max(rows, key=lambda r: r["traj_steps_per_s"])
-    log(f"walking throughput ({design}, N = {N} steps, T/{nps} RK4 steps, trajectory-steps/s):")
+    how = f"T/{nps} RK4 steps" if WB.METHOD == "rk4" else "the DOP853 kernel"
+    log(f"walking throughput ({design}, N = {N} steps, {how}, trajectory-steps/s):")
     log("| batch | trajectory-steps/s | × one at a time |")
     log("|---:|---:|---:|")
     for r in rows:
@@ -755,6 +760,13 @@ def throughput(
     }
 
 
+def _walk_label(rec: dict) -> str:
+    """How the benchmarked walk integrates (``walk_bench.METHOD``)."""
+    if rec.get("timing", {}).get("jaxacro_method", "rk4") == "rk4":
+        return f"T/{rec['n_per_step']} RK4 steps"
+    return "the DOP853 kernel (80 steps over 1.5 T)"
+
+
 def append_throughput_markdown(rec: dict, path) -> None:
     """Appends the table of :func:`throughput` to a markdown report."""
     single = rec["single_traj_steps_per_s"]
@@ -764,7 +776,7 @@ def append_throughput_markdown(rec: dict, path) -> None:
         "",
         f"`walking.walk_batch` against `walking.walk` compiled once and called one start at a "
         f"time ({rec['n_single']} starts), design {rec['design']}, {rec['n_steps']} steps, "
-        f"T/{rec['n_per_step']} RK4 steps, δ uniform in ±20%, unsaturated; same results checked.",
+        f"{_walk_label(rec)}, δ uniform in ±20%, unsaturated; same results checked.",
         "",
         "| batch | trajectory-steps/s | × one at a time |",
         "|---:|---:|---:|",

@@ -44,7 +44,8 @@ U_MAX = 10.0  # Nm
 TARGET_T = 1e-7  # s
 TARGET_X = 1e-6
 REF_RTOL = 1e-12
-N_PER_STEP = 128  # jaxacro's RK4 steps per T (experiments.common.walk's FULL["n_per_step"])
+N_PER_STEP = 128  # the RK4 walk's steps per T (experiments.common.walk's FULL["n_per_step"])
+METHOD = "dop853"  # jaxacro's walk: the DOP853 kernel (jaxacro.hybrid, docs/performance.md §5)
 SIZES = {
     "quick": {"batch": 256, "batch_diffrax": 32, "batch_grad": 32, "n_scipy": 2, "repeats": 2},
     "full": {"batch": 256, "batch_diffrax": 256, "batch_grad": 256, "n_scipy": 8, "repeats": 3},
@@ -59,11 +60,12 @@ for _s in SIZES.values():
 
 def jaxacro_walk(g, K, x0s, u_max, n_steps: int):
     """jaxacro's batched walk: (x_plus (B, N+1, 4), t_touchdown (B, N)) as JAX arrays, NaN
-    after a failure (the peers' convention); ``walking.walk_batch`` with T/N_PER_STEP RK4 steps.
+    after a failure (the peers' convention); ``walking.walk_batch`` with ``method=METHOD`` (the
+    DOP853 kernel on its 80-step grid; "rk4": T/N_PER_STEP RK4 steps).
 
     u_max: a float (``math.inf`` for none, passed to the walk as None).
     """
-    cfg = Wk.WalkConfig(n_per_step=N_PER_STEP, max_steps=n_steps)
+    cfg = Wk.WalkConfig(n_per_step=N_PER_STEP, max_steps=n_steps, method=METHOD)
     r = Wk.walk_batch(g, K, x0s, None if math.isinf(u_max) else float(u_max), cfg)
     done = r.completed
     x_plus = r.x_plus.at[:, 1:].set(jnp.where(done[..., None], r.x_plus[:, 1:], jnp.nan))
@@ -371,6 +373,7 @@ def walking_peers(
             "pinned_core": core,
             "repeats": reps,
             "jaxacro_n_per_step": N_PER_STEP,
+            "jaxacro_method": METHOD,
         },
         "targets": {"touchdown": TARGET_T, "state": TARGET_X},
         "skipped": skipped,
@@ -410,6 +413,12 @@ def _saturation_active(d, ref) -> bool:
     return False
 
 
+def _method_label(tm: dict) -> str:
+    if tm.get("jaxacro_method", "rk4") == "rk4":
+        return f"RK4 T/{tm['jaxacro_n_per_step']}"
+    return "DOP853 kernel, 80 steps over 1.5 T"
+
+
 def markdown(rec: dict) -> list[str]:
     """The walking peers' table (``walking_peers``' result) as markdown lines."""
     acc, tm = rec["accuracy"], rec["timing"]
@@ -427,7 +436,7 @@ def markdown(rec: dict) -> list[str]:
         "| name | setting | trajectory-steps/s | jaxacro speedup | touchdown error [s] | "
         "state error | max diff vs jaxacro (t / x) |",
         "|---|---|---:|---:|---:|---:|---:|",
-        f"| jaxacro (walk_batch, RK4 T/{tm['jaxacro_n_per_step']}) | — | "
+        f"| jaxacro (walk_batch, {_method_label(tm)}) | — | "
         f"{rec['jaxacro_traj_steps_per_s']:.0f} | 1 | {acc['touchdown_time_max_err']:.2e} | "
         f"{acc['state_max_err']:.2e} | — |",
     ]
