@@ -51,6 +51,12 @@ gradient. A trajectory's gradient is that of the steps it completed (a lane that
 first step has a zero gradient w.r.t. its start). Each grid step is recomputed from its carry in
 the backward pass (``jax.checkpoint``). Gradients w.r.t. the gait (the reference) are not masked.
 
+Not yet covered: the guard is tested at the grid nodes only, so a dip of g below 0 that comes back
+within one grid step (a landing at step_min with the swing foot ~1e-4 m below the ground) is
+missed, and that step goes on to a later touchdown; the RK4 walk and scipy's event location see
+it (docs/performance.md §5, "Known gap"). Hence ``walking.WalkConfig`` keeps ``method="rk4"``
+as its default.
+
 Not done here: the guard of ``jaxacro.impact`` (written in parallel, merged by the lead) has the
 same semantics as ``_guard_branches``.
 """
