@@ -679,10 +679,10 @@ def throughput(
     (``walk_bench.walking_peers``; with_peers=False: scipy only, no numba or diffrax).
 
     Starts: δ uniform in ±20% (the Monte-Carlo's), unsaturated, N steps, ``walk_bench.METHOD``
-    (the DOP853 kernel); the design (or H2-box where it has no gain on the gait). Both are
-    compiled first and timed best of ``repeats``; one at a time waits for each result before the
-    next call. The single results must equal the batched ones (post-impact states to 1e-9, steps
-    survived exactly) or an error is raised.
+    (T/128 RK4 steps, or the DOP853 kernel); the design (or H2-box where it has no gain on the
+    gait). Both are compiled first and timed best of ``repeats``; one at a time waits for each
+    result before the next call. The single results must equal the batched ones (post-impact
+    states to 1e-9, steps survived exactly) or an error is raised.
 
     Returns {n_steps, batch (the fastest batch), batched_traj_steps_per_s (its rate),
     single_traj_steps_per_s, batched_over_single, rows: [{batch, traj_steps_per_s}], design,

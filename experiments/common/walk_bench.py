@@ -45,7 +45,10 @@ TARGET_T = 1e-7  # s
 TARGET_X = 1e-6
 REF_RTOL = 1e-12
 N_PER_STEP = 128  # the RK4 walk's steps per T (experiments.common.walk's FULL["n_per_step"])
-METHOD = "dop853"  # jaxacro's walk: the DOP853 kernel (jaxacro.hybrid, docs/performance.md §5)
+# jaxacro's walk: "rk4" for now. With "dop853" (the kernel, docs/performance.md §5) the timing
+# starts are chosen by the kernel's walk, and a landing it still misses (a guard dip shorter than
+# its 32 samples, 1 of 512 Monte-Carlo starts) makes the RK4 peers refuse them (SolverError)
+METHOD = "rk4"
 SIZES = {
     "quick": {"batch": 256, "batch_diffrax": 32, "batch_grad": 32, "n_scipy": 2, "repeats": 2},
     "full": {"batch": 256, "batch_diffrax": 256, "batch_grad": 256, "n_scipy": 8, "repeats": 3},
@@ -60,8 +63,8 @@ for _s in SIZES.values():
 
 def jaxacro_walk(g, K, x0s, u_max, n_steps: int):
     """jaxacro's batched walk: (x_plus (B, N+1, 4), t_touchdown (B, N)) as JAX arrays, NaN
-    after a failure (the peers' convention); ``walking.walk_batch`` with ``method=METHOD`` (the
-    DOP853 kernel on its 80-step grid; "rk4": T/N_PER_STEP RK4 steps).
+    after a failure (the peers' convention); ``walking.walk_batch`` with ``method=METHOD`` ("rk4":
+    T/N_PER_STEP RK4 steps; "dop853": the DOP853 kernel on its 80-step grid).
 
     u_max: a float (``math.inf`` for none, passed to the walk as None).
     """
