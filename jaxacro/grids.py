@@ -4,7 +4,7 @@ docs/performance.md §1. A rollout integrates on a fixed grid t_0 = 0 < … < t_
 (steps shrinking geometrically towards t = T, where the closed loop gets fast on the
 pseudo-passive step) or equidistributing a step density g (h(t) ∝ 1/g(t); de Boor's
 equidistribution, ``rollout.equidistributing_density`` measures the g that makes every step's
-local error alike). numpy and jnp only: :mod:`jaxacro.rollout` and :mod:`jaxacro.hybrid` build on
+local error alike). numpy and jnp only: :mod:`jaxacro.rollout` and :mod:`.walking.kernel` build on
 this module, and ``rollout`` re-exports its names.
 """
 

@@ -37,8 +37,10 @@ from .. import validate as V
 from ..errors import InputError
 from ..fastmath import kernel_jit
 from ..model import dynamics
-from . import impact
+from . import impact, kernel
 from .gait import Gait, gait_state, gait_xi, reference_torque_of, w_ref
+from .kernel import HybridConfig
+from .records import Flags, StepNodes, WalkResult
 from .walker import Walker
 
 __all__ = [
@@ -81,9 +83,14 @@ class WalkConfig:
     must come before t_max · T; s_min: |s(q)| below it is 'singular'; record_nodes: also return
     the torque and |s(q)| at every RK4 node (:class:`StepNodes`, for the walking loss of
     docs/walking.md §10); step_min: the guard's minimum step length [m] (docs/walking.md §3),
-    None for the gait's default 0.1 · 2 l sin a (``impact.default_step_min``). Checked on
-    construction (InputError): n_per_step, max_steps integers ≥ 1, t_max > 1, s_min ≥ 0
-    (finite), record_nodes a bool, step_min None or finite ≥ 0.
+    None for the gait's default 0.1 · 2 l sin a (``impact.default_step_min``); method: the
+    integrator, ``"rk4"`` (this module: n_per_step RK4 steps per T, the guard located on the
+    step's Hermite interpolant) or ``"dop853"`` (the fast kernel ``walking.kernel``: DOP853 on
+    80 uniform steps over t_max · T, the guard on its dense output, ~30× faster a
+    trajectory-step, matched to scipy DOP853 to 1e-7 s / 1e-6; n_per_step unused, nodes and
+    scuff at its 81 grid nodes; docs/performance.md §5). Checked on construction (InputError):
+    n_per_step, max_steps integers ≥ 1, t_max > 1, s_min ≥ 0 (finite), record_nodes a bool,
+    step_min None or finite ≥ 0, method one of METHODS (dop853: s_min > 0).
     """
 
     n_per_step: int = 256
@@ -92,6 +99,7 @@ class WalkConfig:
     s_min: float = 1e-3
     record_nodes: bool = False
     step_min: float | None = None
+    method: str = "rk4"
 
     def __post_init__(self):
         set_ = functools.partial(object.__setattr__, self)
@@ -101,62 +109,22 @@ class WalkConfig:
         set_("s_min", V.number("s_min", self.s_min, nonneg=True))
         set_("record_nodes", V.flag("record_nodes", self.record_nodes))
         set_("step_min", impact.check_step_min(self.step_min))
+        V.choice("method", self.method, METHODS)
+        if self.method == "dop853" and not self.s_min > 0:
+            raise InputError("method 'dop853' needs s_min > 0 (it also bounds α away from 0)")
+
+    def kernel_config(self):
+        """The ``kernel.HybridConfig`` of ``method="dop853"`` (its default grid)."""
+        return HybridConfig(
+            max_steps=self.max_steps,
+            t_max=self.t_max,
+            s_min=self.s_min,
+            step_min=self.step_min,
+            record_nodes=self.record_nodes,
+        )
 
 
-class Flags(NamedTuple):
-    """The step (0-based) at which each failure first happened, −1 if never (int arrays)."""
-
-    fell: jax.Array
-    singular: jax.Array
-    nonfinite: jax.Array
-    no_touchdown: jax.Array
-    bad_impact: jax.Array
-
-
-class StepNodes(NamedTuple):
-    """The RK4 nodes of every step (``WalkConfig.record_nodes``), node 0 the post-impact state.
-
-    Fields, shape (N, M + 1) with M = round(t_max · n_per_step):
-      tau: the torque τ at the node [Nm] (0 where not active).
-      active: the node belongs to the step (before its touchdown, finite, the trajectory alive);
-        max(|tau| · active) over a step is ``WalkResult.peak_tau``.
-      abs_s: |s(q)| (paper (24)) at the node, controller's model (0 where not active).
-    """
-
-    tau: jax.Array
-    active: jax.Array
-    abs_s: jax.Array
-
-
-class WalkResult(NamedTuple):
-    """One multi-step rollout (batched: a leading batch axis on every field).
-
-    Fields:
-      x_plus: post-impact states, x_plus[0] the initial state, shape (N+1, 4).
-      t_touchdown: touchdown time of each step on its clock [s], shape (N,).
-      peak_tau: max |τ| of each step over the RK4 nodes [Nm], shape (N,).
-      scuff: deepest dip of the swing foot below the ground while nearer than step_min (at the
-        RK4 nodes) [m], shape (N,).
-      landing_depth: how far below the ground the swing foot was when it reached step_min and
-        landed there [m] (0 when it touched down on the ground), shape (N,).
-      impulse: (F_x, F_y) of each impact [N s], shape (N, 2).
-      completed: whether step n ended in a valid impact, shape (N,) bool.
-      steps_survived: number of completed steps (int).
-      flags: :class:`Flags`.
-      nodes: :class:`StepNodes` with ``WalkConfig.record_nodes``, else None.
-    Entries of steps after a failure repeat the frozen state (x_plus) or are 0.
-    """
-
-    x_plus: jax.Array
-    t_touchdown: jax.Array
-    peak_tau: jax.Array
-    scuff: jax.Array
-    landing_depth: jax.Array
-    impulse: jax.Array
-    completed: jax.Array
-    steps_survived: jax.Array
-    flags: Flags
-    nodes: StepNodes | None = None
+METHODS = ("rk4", "dop853")
 
 
 def controller_torque(g: Gait, K, x, t, u_max):
@@ -281,6 +249,8 @@ def walk(
       InputError for a bad argument (docs/errors.md); traced arguments are not checked.
     """
     K, x0, u_max = _check(g, K, x0, u_max, cfg, plant)
+    if cfg.method == "dop853":
+        return kernel.walk(g, K, x0, u_max, cfg.kernel_config(), plant)
     return _walk(g, K, x0, u_max, cfg, plant)
 
 
@@ -341,6 +311,8 @@ def walk_batch(
             raise InputError(
                 f"plants' array leaves must have shape ({x0s.shape[0]},) like x0s, got {shapes}"
             )
+    if cfg.method == "dop853":
+        return kernel.walk_batch(g, K, x0s, u_max, cfg.kernel_config(), plants)
     return _walk_batch(g, K, x0s, u_max, cfg, plants)
 
 

@@ -65,17 +65,20 @@ def perturbed_plants(w: Walker, rel) -> Walker:
     return Walker(**vals, g=np.full(rel.shape[0], w.g))
 
 
-def walk_many(g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None, step_min=None) -> dict:
+def walk_many(
+    g, K, x0s, u_max, n_steps: int, n_per_step: int, plants=None, step_min=None, method="rk4"
+) -> dict:
     """``walking.walk_batch`` over n_steps steps, chained in compiled chunks of CHUNK_STEPS,
-    with the guard's step_min [m] (None: the gait's default), ±u_max (None: unsaturated) and,
-    if given, one perturbed plant per start (:func:`perturbed_plants`).
+    with the guard's step_min [m] (None: the gait's default), ±u_max (None: unsaturated), the
+    integrator ``WalkConfig.method`` and, if given, one perturbed plant per start
+    (:func:`perturbed_plants`).
 
     Returns numpy arrays: x_plus (B, n+1, 4), peak_tau (B, n), t_touchdown (B, n),
     scuff (B, n), landing_depth (B, n), completed (B, n), steps_survived (B,), flags (B, 5)
     (step or −1).
     """
     n_steps = V.count("n_steps", n_steps)
-    cfg = WalkConfig(n_per_step=n_per_step, max_steps=CHUNK_STEPS, step_min=step_min)
+    cfg = WalkConfig(n_per_step=n_per_step, max_steps=CHUNK_STEPS, step_min=step_min, method=method)
     x = jnp.asarray(x0s)
     B = x.shape[0]
     alive = np.ones(B, bool)
