@@ -239,7 +239,8 @@ MUTANTS = [
     Mutant("gait-end-angle", FILES["gait"],
            'jnp.stack([a, jnp.pi - 2 * a])', 'jnp.stack([a, jnp.pi - 2.02 * a])', GAIT),
     Mutant("gait-torque-rectangle-rule", FILES["gait"],
-           'jnp.full(n + 1, h).at[0].set(h / 2).at[-1].set(h / 2)', 'jnp.full(n + 1, h)', GAIT),
+           'jnp.full(n + 1, h).at[0].set(h / 2).at[-1].set(h / 2)', 'jnp.full(n + 1, h)',
+           ("tests/lib/test_gait.py::test_torque_objective_is_the_trapezoid_integral_of_tau_squared",)),
     # --- the return map and its Jacobians (poincare.py)
     Mutant("poincare-no-saltation", FILES["poincare"],
            'S = jnp.eye(4) - jnp.outer(dxiT, grad_y_xi) / (grad_y_xi @ dxiT)',

@@ -135,3 +135,17 @@ def test_quadratic_w_ref_is_the_least_torque_gait(gait):
 
     assert cost(g2) <= cost(gait) * (1 + 1e-9)
     assert abs(float(g2.w_coeffs[2])) > 0  # the extra freedom is used
+
+
+def test_torque_objective_is_the_trapezoid_integral_of_tau_squared(gait_256):
+    """The torque objective of the degree > 1 gaits (docs/walking.md §4), ‖r(z)‖² = ∫₀ᵀ τ² dt, is
+    the trapezoid rule on the gait's own nodes: against scipy's trapezoid of the stored τ."""
+    import scipy.integrate as si
+
+    g = gait_256
+    n = G.step_index(g)
+    z = jnp.concatenate([jnp.asarray(g.x0)[2:], jnp.asarray(g.w_coeffs)])
+    r = np.asarray(G._torque_residual(g.walker, g.a, g.T, z, n))
+    tau, t = np.asarray(g.tau[: n + 1]), np.asarray(g.t[: n + 1])
+    assert abs(tau[0]) > 1e-3 and abs(tau[-1]) > 1e-3  # the end weights matter
+    np.testing.assert_allclose(np.sum(r**2), si.trapezoid(tau**2, t), rtol=1e-9)
