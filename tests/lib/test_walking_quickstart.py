@@ -11,7 +11,7 @@ import pytest
 
 from jaxacro import walking
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 SIZES = "N, STEPS, CHUNK = 2048, 30, 256"
 SMALL = "N, STEPS, CHUNK = 16, 10, 16"
 
