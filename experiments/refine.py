@@ -54,6 +54,7 @@ from experiments.common import cli
 from experiments.common import refine as RFS
 from experiments.common import refine_walking as RFW
 from jaxacro import refine as RF
+from jaxacro import walking as Wk
 
 STARTS = RFS.STUDY.starts
 _CFG, _LOSS, _ST, _QUICK = RF.RefineConfig(), RF.LossConfig(), RFS.STUDY, RFS.STUDY_QUICK
@@ -163,7 +164,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument(
         "--walk-w-track",
         type=cli.nonnegative_float,
-        default=RF.WalkLossConfig().loss.w_track,
+        default=Wk.WalkLossConfig().loss.w_track,
         dest="w_track_walk",
         help="weight of the error after the walking loss's steps",
     )

@@ -94,77 +94,28 @@ class Design(NamedTuple):
 _FEAS = (("objective", "feasibility"),)
 _MIN_NORM = (("objective", "min_norm"),)
 
+_ROWS = (
+    # name, polytope, lmi, options, paper, summary
+    ("box", "box", "quadratic", _FEAS, True, "quadratic stabilisation on the box"),
+    ("prism", "prism", "quadratic", _FEAS, True, "quadratic stabilisation, prism"),
+    ("h2-box", "box", "h2", (), True, "H2 on the box"),
+    ("h2-prism", "prism", "h2", (), True, "H2 on the prism"),
+    ("h2-sampling", "hull", "h2", (), True, "H2 on the hull of the samples"),
+    ("box-min-norm", "box", "quadratic", _MIN_NORM, False, "min ‖Y‖ on the box"),
+    ("prism-min-norm", "prism", "quadratic", _MIN_NORM, False, "min ‖Y‖, prism"),
+    (
+        "prism-paper",
+        "prism-paper",
+        "quadratic",
+        _FEAS,
+        False,
+        "quadratic stabilisation on the paper's hand-sized prism",
+    ),
+    ("h2-prism-paper", "prism-paper", "h2", (), False, "H2 on the paper's prism"),
+)
+
 REGISTRY: dict[str, Design] = {
-    d.name: d
-    for d in (
-        Design(
-            name="box",
-            polytope="box",
-            lmi="quadratic",
-            options=_FEAS,
-            paper=True,
-            summary="quadratic stabilisation on the box",
-        ),
-        Design(
-            name="prism",
-            polytope="prism",
-            lmi="quadratic",
-            options=_FEAS,
-            paper=True,
-            summary="quadratic stabilisation, prism",
-        ),
-        Design(
-            name="h2-box", polytope="box", lmi="h2", options=(), paper=True, summary="H2 on the box"
-        ),
-        Design(
-            name="h2-prism",
-            polytope="prism",
-            lmi="h2",
-            options=(),
-            paper=True,
-            summary="H2 on the prism",
-        ),
-        Design(
-            name="h2-sampling",
-            polytope="hull",
-            lmi="h2",
-            options=(),
-            paper=True,
-            summary="H2 on the hull of the samples",
-        ),
-        Design(
-            name="box-min-norm",
-            polytope="box",
-            lmi="quadratic",
-            options=_MIN_NORM,
-            paper=False,
-            summary="min ‖Y‖ on the box",
-        ),
-        Design(
-            name="prism-min-norm",
-            polytope="prism",
-            lmi="quadratic",
-            options=_MIN_NORM,
-            paper=False,
-            summary="min ‖Y‖, prism",
-        ),
-        Design(
-            name="prism-paper",
-            polytope="prism-paper",
-            lmi="quadratic",
-            options=_FEAS,
-            paper=False,
-            summary="quadratic stabilisation on the paper's hand-sized prism",
-        ),
-        Design(
-            name="h2-prism-paper",
-            polytope="prism-paper",
-            lmi="h2",
-            options=(),
-            paper=False,
-            summary="H2 on the paper's prism",
-        ),
-    )
+    row[0]: Design(**dict(zip(Design._fields, row, strict=True))) for row in _ROWS
 }
 """Every design by name, in table order."""
 

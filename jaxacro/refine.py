@@ -29,13 +29,11 @@ sector-certified ellipsoid E = {eᵀQ⁻¹e ≤ 1} (:func:`jaxacro.satcert.regio
 iterate is accepted only if :func:`jaxacro.satcert.check` (numpy) also re-checks that
 certificate for the box of radius R.
 
-The walking objective (docs/walking.md §10, :func:`walk_loss`): the smooth peak torque over
-the first k steps of the multi-step rollout (:func:`jaxacro.walking.walk_batch`) plus the error
-after them, differentiated in forward mode; the same loop and projection
-(:meth:`Objective.walking`), the start designed on the gait's μ(t).
-
-What is minimised is an :class:`Objective` (the loss, its model and reference, its settings and
-its differentiation): :meth:`Objective.one_step` or :meth:`Objective.walking`. The defaults of
+What is minimised is an :class:`Objective` (the loss, its model and reference, its settings,
+its differentiation and its training data): :meth:`Objective.one_step` here; the walking
+objectives (the first k steps of the walk, docs/walking.md §10, and the robustness scorecard,
+docs/robustness.md §4) are built by :mod:`jaxacro.walking.tuning` and run through the same loop
+and projection. The defaults of
 :class:`LossConfig` and :class:`RefineConfig` are the settings of the published comparison
 (README, "Certified vs tuned"); the study's own presets (starts, batch sizes, seeds) are those of
 ``experiments/common/refine.py``. :func:`refine` prints nothing unless given ``log``.
@@ -54,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import gradient, lmi, montecarlo, projection, rollout, satcert, walking
+from . import gradient, lmi, montecarlo, projection, rollout, satcert
 from . import validate as V
 from .errors import InputError, LMIError
 from .model import Params, theta
@@ -69,12 +67,12 @@ __all__ = [
     "smooth_max",
     "alive_mask",
     "loss",
-    "WalkLossConfig",
-    "walk_loss",
     "make_optimizer",
     "make_step",
     "Objective",
+    "starts",
     "refine",
+    "progress_line",
     "SectorRegion",
     "sample_deltas",
 ]
@@ -206,78 +204,14 @@ def loss(K, plant: Params, ref: Reference, x0s, cfg: LossConfig):
 
 
 # ----------------------------------------------------------------------------------------------
-# The walking loss
-
-
-class WalkLossConfig(NamedTuple):
-    """Settings of :func:`walk_loss` (hashable: closed over by the jitted step).
-
-    loss: the weights shared with the single-step loss (temp, tau_scale, w_track, fail_penalty,
-      tau_cap, eps; the barrier and n_steps are not used).
-    walk: the multi-step rollout; ``walk.max_steps`` is k, the steps in the loss;
-      ``record_nodes`` must be True.
-    u_max: the torque limit of the training rollouts [Nm] (None: unsaturated).
-    """
-
-    loss: LossConfig = LossConfig(w_track=1.0, fail_penalty=10.0)
-    walk: walking.WalkConfig = walking.WalkConfig(n_per_step=128, max_steps=4, record_nodes=True)
-    u_max: float | None = None
-
-
-def walk_loss(K, plant, g, x0s, cfg: WalkLossConfig):
-    """Smooth peak torque over the first k steps plus the error after them (docs/walking.md §10).
-
-        L = smax_{b, n<k, j}(c·tanh(|τ_bnj|/c); temp) / tau_scale + w_track · mean_b r_b,
-
-    j the RK4 nodes of step n of trajectory b, r_b = p·tanh(ρ_b/p) with
-    ρ_b = (‖x⁺_k − x_ref(0)‖ / ‖x⁺_0 − x_ref(0)‖)² for a trajectory that completes the k steps
-    (≈ ρ_b when small, never worse than a fall), and the constant p = fail_penalty for one that
-    does not. The smooth max runs over the nodes of the completed steps only: the torques of a step
-    that ends in a failure carry no meaning for walking (and spike near s(q) = 0).
-
-    Args:
-      K: gain (4,); plant: the simulated :class:`jaxacro.walker.Walker` (the controller uses
-        ``g.walker``); g: the :class:`jaxacro.gait.Gait`; x0s: post-impact initial states (B, 4).
-      cfg: :class:`WalkLossConfig`.
-    Returns:
-      (L, :class:`LossAux`); min_s: the smallest |s(q)| on the completed steps' nodes.
-    """
-    V.instance("cfg", cfg, WalkLossConfig)
-    lc, k = cfg.loss, cfg.walk.max_steps
-    if not cfg.walk.record_nodes:
-        raise InputError("walk_loss needs WalkConfig(record_nodes=True)")
-    r = walking.walk_batch(g, K, x0s, cfg.u_max, cfg.walk, plant)
-    on = r.nodes.active & r.completed[..., None]  # (B, k, M+1)
-    a = jnp.sqrt(r.nodes.tau**2 + lc.eps**2)
-    a = lc.tau_cap * jnp.tanh(a / lc.tau_cap)
-    peak_s = smooth_max(a, lc.temp, where=on)
-    walked = r.completed[:, -1]
-    e0 = jnp.sum((r.x_plus[:, 0] - g.x0[None]) ** 2, axis=-1)
-    ek = jnp.sum((r.x_plus[:, k] - g.x0[None]) ** 2, axis=-1)
-    ratio = ek / jnp.maximum(e0, 1e-12)
-    rho = jnp.where(walked, lc.fail_penalty * jnp.tanh(ratio / lc.fail_penalty), lc.fail_penalty)
-    track = jnp.mean(rho)
-    value = peak_s / lc.tau_scale + lc.w_track * track
-    peaks = jnp.max(jnp.abs(r.nodes.tau) * on, axis=(1, 2))
-    min_s = jnp.min(jnp.where(on, r.nodes.abs_s, jnp.inf))
-    failed = jnp.mean((~walked).astype(jnp.float64))
-    aux = LossAux(
-        peak_smooth=peak_s,
-        peak_max=jnp.max(peaks),
-        peak_mean=jnp.mean(peaks),
-        track=track,
-        failed=failed,
-        min_s=min_s,
-    )
-    return value, aux
-
-
-# ----------------------------------------------------------------------------------------------
 # Optimiser step
 
 
+@functools.lru_cache(maxsize=8)
 def make_optimizer(lr: float = 0.02, clip: float = 1.0) -> optax.GradientTransformation:
-    """``optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))`` (brax/optax idiom)."""
+    """``optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))`` (brax/optax idiom), one
+    object per (lr, clip), so that :func:`make_step` compiles once for every start refined with
+    the same settings."""
     lr, clip = V.number("lr", lr, positive=True), V.number("clip", clip, positive=True)
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
 
@@ -292,8 +226,8 @@ def make_step(
     optimiser and the loss configuration are closed over, everything else is a traced argument,
     so the function compiles once per batch shape (``step._cache_size() == 1`` after two calls);
     the same arguments (the same optimizer object) return the same compiled step.
-    ``loss_fn(K, plant, ref, x0s, cfg) -> (L, LossAux)``: :func:`loss` (reverse mode, the
-    faster one on XLA:CPU: docs/performance.md §4) or :func:`walk_loss` with ``forward_mode``
+    ``loss_fn(K, plant, ref, x0s, cfg) -> (L, aux)``: :func:`loss` (reverse mode, the faster
+    one on XLA:CPU: docs/performance.md §4) or ``walking.tuning.walk_loss`` with ``forward_mode``
     (:func:`jaxacro.gradient.value_and_grad`, 4 tangents): a failure masked by ``jnp.where``
     inside the hybrid rollout sends 0·∞ = NaN into a reverse-mode gradient, while a
     forward-mode tangent of the masked branch is discarded with it (docs/walking.md §10).
@@ -332,10 +266,11 @@ class RefineConfig(NamedTuple):
 class StepInfo(NamedTuple):
     """One iteration of :func:`refine`.
 
-    The loss and its diagnostics (loss, peak_smooth, peak_max [Nm], peak_mean [Nm], track,
-    failed, min_s) are evaluated at iterate ``it`` (iterate 0 is the start); margin is the
-    certificate margin of iterate ``it`` [1/s]; K its gain, Q (4, 4) its Q (P = Q⁻¹ certifies
-    K); grad_norm; step_s (loss, gradient and
+    loss and aux (the objective's diagnostics as floats: a :class:`LossAux` for the one-step
+    and walking objectives, ``walking.tuning.RobustAux`` for the robustness one; read them as
+    ``info.peak_max``, the same as ``info.aux.peak_max``) are evaluated at iterate ``it``
+    (iterate 0 is the start); margin is the certificate margin of iterate ``it`` [1/s]; K its
+    gain, Q (4, 4) its Q (P = Q⁻¹ certifies K); grad_norm: ‖∂L/∂θ‖; step_s (loss, gradient and
     Adam update) and project_s (map back and certificate) [s]; sdp: whether the SDP ran; sdp_s:
     its solve time [s]; accepted: False if the certificate rejected the mapped point; region:
     the numpy :func:`jaxacro.satcert.check` of iterate ``it``'s sector certificate and sector:
@@ -344,12 +279,7 @@ class StepInfo(NamedTuple):
 
     it: int
     loss: float
-    peak_smooth: float
-    peak_max: float
-    peak_mean: float
-    track: float
-    failed: float
-    min_s: float
+    aux: NamedTuple
     margin: float
     K: tuple
     Q: np.ndarray
@@ -361,6 +291,15 @@ class StepInfo(NamedTuple):
     accepted: bool
     region: satcert.Check | None = None
     sector: tuple | None = None
+
+    def __getattr__(self, name: str):
+        """A diagnostic of the loss by name (``info.peak_max`` is ``info.aux.peak_max``)."""
+        if name.startswith("_"):
+            raise AttributeError(name)
+        try:
+            return getattr(self.aux, name)
+        except AttributeError:
+            raise AttributeError(f"StepInfo has no field or diagnostic {name!r}") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -468,33 +407,36 @@ class RefineResult:
     projector_build_s: float
 
 
+def starts(x0s) -> jax.Array:
+    """The training data of the one-step and walking objectives: initial states x0s (B, 4),
+    validated."""
+    return jnp.asarray(V.batch("x0s", x0s))
+
+
 class Objective(NamedTuple):
-    """What :func:`refine` minimises: ``loss_fn(K, plant, ref, x0s, cfg) -> (L, LossAux)``.
+    """What :func:`refine` minimises: ``loss_fn(K, plant, ref, data, cfg) -> (L, aux)``.
 
     Fields: plant (the simulated model), ref (its reference: a ``reference.Reference``, a
-    ``Gait``), cfg (the loss's settings, closed over by the jitted step), loss_fn,
-    forward_mode (differentiate in forward mode, :func:`make_step`). Build it with
-    :meth:`one_step` (docs/method.md §9) or :meth:`walking` (docs/walking.md §10).
+    ``Gait``), cfg (the loss's settings, hashable: closed over by the jitted step), loss_fn,
+    forward_mode (differentiate in forward mode, :func:`make_step`), data (validates and
+    converts refine's training data: :func:`starts`, initial states (B, 4), unless the loss
+    takes other cases). Build it with :meth:`one_step` (docs/method.md §9),
+    ``walking.tuning.walking_objective`` (docs/walking.md §10) or
+    ``walking.tuning.robust_objective`` (the robustness scorecard, docs/robustness.md §4).
     """
 
     plant: object
     ref: object
-    cfg: LossConfig | WalkLossConfig
+    cfg: object
     loss_fn: Callable = loss
     forward_mode: bool = False
+    data: Callable = starts
 
     @classmethod
     def one_step(cls, plant: Params, ref: Reference, cfg: LossConfig = LossConfig()) -> Objective:
         """:func:`loss` on the reference step ``ref`` of ``plant`` (reverse mode)."""
         V.instance("cfg", cfg, LossConfig)
         return cls(plant=plant, ref=ref, cfg=cfg, loss_fn=loss, forward_mode=False)
-
-    @classmethod
-    def walking(cls, walker, gait, cfg: WalkLossConfig = WalkLossConfig()) -> Objective:
-        """:func:`walk_loss` over the first k steps of ``gait`` walked by ``walker`` (the
-        simulated walker; the controller uses ``gait.walker``), in forward mode."""
-        V.instance("cfg", cfg, WalkLossConfig)
-        return cls(plant=walker, ref=gait, cfg=cfg, loss_fn=walk_loss, forward_mode=True)
 
 
 def _start(start) -> tuple[np.ndarray, np.ndarray]:
@@ -534,7 +476,8 @@ def refine(
       x0s: training initial states (B, 4).
       projector: the map back (``projection.Projector`` or ``projection.ActiveSetProjector``,
         built from the same start).
-      objective: an :class:`Objective` (:meth:`Objective.one_step`, :meth:`Objective.walking`).
+      objective: an :class:`Objective` (:meth:`Objective.one_step`,
+        ``walking.tuning.walking_objective``, ``walking.tuning.robust_objective``).
       cfg: :class:`RefineConfig`.
       keep: a saturation certificate every iterate must also carry (``projector`` built with
         ``extra=keep.constraints()`` from Q0 = P⁻¹ of the start's sector certificate); each
@@ -551,16 +494,24 @@ def refine(
     V.number("cfg.clip", cfg.clip, positive=True)
     V.count("cfg.print_every", cfg.print_every, lo=0)
     V.instance("objective", objective, Objective, "a refine.Objective")
-    V.instance("objective.cfg", objective.cfg, (LossConfig, WalkLossConfig))
-    if not callable(objective.loss_fn):
-        raise InputError(f"objective.loss_fn must be callable, got {V.show(objective.loss_fn)}")
+    for field in ("loss_fn", "data"):
+        if not callable(getattr(objective, field)):
+            value = getattr(objective, field)
+            raise InputError(f"objective.{field} must be callable, got {V.show(value)}")
+    try:
+        hash(objective.cfg)
+    except TypeError:
+        raise InputError(
+            f"objective.cfg must be hashable (the jitted step closes over it), got "
+            f"{V.show(objective.cfg)}"
+        ) from None
     if not (hasattr(projector, "certify") and hasattr(projector, "project")):
         V.instance("projector", projector, projection.Projector, "a projection.Projector")
     if keep is not None:
         V.instance("keep", keep, SectorRegion)
     if log is not None and not callable(log):
         raise InputError(f"log must be callable or None, got {V.show(log)}")
-    x0s = V.batch("x0s", x0s)
+    data = objective.data(x0s)
     Q, Y0 = _start(start)
     K0 = np.linalg.solve(Q, Y0)
     cset = projector
@@ -588,14 +539,13 @@ def refine(
     K0j = jnp.asarray(K0)
     th = jnp.zeros(4)
     opt_state = opt.init(th)
-    x0s = jnp.asarray(x0s)
     K, cert = K0, cert0
     history = []
     best = (np.inf, K, Q, cert, 0)
     compile_s = 0.0
     for it in range(cfg.steps + 1):
         t0 = time.perf_counter()
-        th_new, opt_state_new, value, aux, gn = step(th, opt_state, K0j, plant, ref, x0s)
+        th_new, opt_state_new, value, aux, gn = step(th, opt_state, K0j, plant, ref, data)
         value = float(value)
         step_s = time.perf_counter() - t0
         if it == 0:
@@ -616,7 +566,7 @@ def refine(
             else:
                 sdp, sdp_s = proj.sdp, proj.solve_s
                 c = cset.certify(proj.K, proj.Q)
-                accepted = bool(c.certified)
+                accepted = bool(c.certified) and bool(np.all(np.isfinite(proj.K)))
             if keep is not None and accepted:
                 new_mult = keep.multiplier(proj, cset.basis)
                 new_reg = keep.check(proj.K, proj.Q, *new_mult)
@@ -633,12 +583,7 @@ def refine(
         rec = StepInfo(
             it=it,
             loss=value,
-            peak_smooth=float(aux.peak_smooth),
-            peak_max=float(aux.peak_max),
-            peak_mean=float(aux.peak_mean),
-            track=float(aux.track),
-            failed=float(aux.failed),
-            min_s=float(aux.min_s),
+            aux=jax.tree.map(float, aux),
             margin=float(rec_margin),
             K=tuple(map(float, rec_K)),
             Q=rec_Q,
@@ -653,13 +598,7 @@ def refine(
         )
         history.append(rec)
         if log is not None and cfg.print_every and (it % cfg.print_every == 0 or it == cfg.steps):
-            log(
-                f"it {it:4d}  loss {value:8.4f}  peak max {rec.peak_max:7.2f} Nm  "
-                f"mean {rec.peak_mean:6.2f} Nm  track {rec.track:7.3f}  failed {rec.failed:4.2f}"
-                f"  min|s| {rec.min_s:4.2f}  margin {rec.margin:.2e}  |g| {rec.grad_norm:7.1e}"
-                f"  step {step_s:4.2f}s  map {project_s:4.2f}s{' (SDP)' if sdp else ''}"
-                f"{'' if accepted else '  REJECTED'}"
-            )
+            log(progress_line(rec))
     _, Kb, Qb, certb, best_it = best
     return RefineResult(
         K0=K0,
@@ -671,6 +610,17 @@ def refine(
         best_it=best_it,
         compile_s=compile_s,
         projector_build_s=cset.build_s,
+    )
+
+
+def progress_line(info: StepInfo) -> str:
+    """One line of :func:`refine`'s progress: the iterate, its loss and diagnostics, margin,
+    gradient norm, and the times of the step and of the map back."""
+    parts = "  ".join(f"{k} {v:.4g}" for k, v in info.aux._asdict().items())
+    return (
+        f"it {info.it:4d}  loss {info.loss:8.4f}  {parts}  margin {info.margin:.2e}"
+        f"  |g| {info.grad_norm:7.1e}  step {info.step_s:4.2f}s  map {info.project_s:4.2f}s"
+        f"{' (SDP)' if info.sdp else ''}{'' if info.accepted else '  REJECTED'}"
     )
 
 

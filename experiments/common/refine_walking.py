@@ -1,5 +1,5 @@
 """Certified vs tuned with the walking objective (docs/walking.md §10): refine gains designed on
-the gait's μ(t) by projected Adam through the multi-step rollout (``jaxacro.refine.walk_loss``),
+the gait's μ(t) by projected Adam through the multi-step rollout (``walking.tuning.walk_loss``),
 every iterate certified on the gait's polytope; compare start and tuned gain on held-out walking
 cases (steps survived, walk rate, peak torque per step, error after k steps, Poincaré ρ).
 
@@ -36,9 +36,9 @@ EVAL_STEPS = {False: W.FULL["steps"], True: W.QUICK["steps"]}  # held-out steps 
 def loss_config(
     walk_steps: int = WALK_STEPS, w_track: float | None = None, temp=None, step_min=None
 ):
-    """:class:`jaxacro.refine.WalkLossConfig` with k = walk_steps, the walk study's RK4 grid and
-    the guard's step_min [m] (None: the gait's default; docs/walking.md §3)."""
-    base = RF.WalkLossConfig()
+    """:class:`jaxacro.walking.tuning.WalkLossConfig` with k = walk_steps, the walk study's RK4
+    grid and the guard's step_min [m] (None: the gait's default; docs/walking.md §3)."""
+    base = Wk.WalkLossConfig()
     lc = base.loss._replace(
         **({} if w_track is None else {"w_track": w_track}),
         **({} if temp is None else {"temp": temp}),
@@ -95,7 +95,7 @@ def run_start(name, b, g, poly, mu, st, cfg, loss_cfg, x_train, x_held, n_eval, 
         f"loss over {loss_cfg.walk.max_steps} steps"
     )
     t0 = time.perf_counter()
-    objective = RF.Objective.walking(g.walker, g, loss_cfg)
+    objective = Wk.walking_objective(g.walker, g, loss_cfg)
     out = RF.refine(res, x_train, cset, objective=objective, cfg=cfg, log=log)
     rec = RFS.run_record(name, out, time.perf_counter() - t0)
     k = loss_cfg.walk.max_steps
@@ -130,7 +130,7 @@ def study(
     out: Path,
     st: RFS.StudyConfig = RFS.WALK_STUDY,
     cfg: RF.RefineConfig = RF.RefineConfig(steps=RFS.WALK_STUDY.steps),
-    loss_cfg: RF.WalkLossConfig | None = None,
+    loss_cfg: Wk.WalkLossConfig | None = None,
     quick: bool = False,
     log=print,
     gait: G.Gait | None = None,

@@ -364,12 +364,12 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     _, mu = Gt.mu_samples(g, W.GAIT_N_MU)
     poly = D.polytope(TUNE_POLYTOPE, mu)
     cases, loss_cfg = training_cases(g, seed, size["n_per_level"], size["walk_steps"], step_min)
-    cfg = RB.TuneConfig(steps=size["steps"], lr=size["lr"])
+    cfg = RB.TUNE._replace(steps=size["steps"], lr=size["lr"])
     tuned, runs = {}, {}
     for start, b in builds.items():
         cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=TUNE_MARGIN, samples=mu)
         log(f"[robustness] tuning {start} on {cases.x0s.shape[0]} training cases")
-        res = RB.tune(g, b.result.Q, b.result.Y, cases, cset, loss_cfg, cfg, log=log)
+        res = RB.tune(g, b.result, cases, cset, loss_cfg, cfg, log=log)
         check = lmi.certify(res.K, poly.vertices, mu, Q=res.Q)
         if not check.certified:
             raise InputError(f"the tuned gain of {start} fails lmi.certify ({check.margin:.3g})")
@@ -391,10 +391,7 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
             "certificate_margin": float(check.margin),
             "start_certificate_margin": float(res.start_certificate.margin),
             "compile_s": res.compile_s,
-            "history": [
-                {k: (list(v) if k == "K" else v) for k, v in h._asdict().items() if k != "Q"}
-                for h in res.history
-            ],
+            "history": [history_row(h) for h in res.history],
         }
     record = {
         "runs": runs,
@@ -413,6 +410,24 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         "wall_s": time.perf_counter() - t_all,
     }
     return tuned, record
+
+
+def history_row(h) -> dict:
+    """One iterate of a tuning run in robustness.json (a ``refine.StepInfo`` whose aux is a
+    ``walking.tuning.RobustAux``): it, loss, the loss's parts, K, margin, grad_norm, accepted,
+    sdp, step_s, project_s."""
+    return {
+        "it": h.it,
+        "loss": h.loss,
+        **h.aux._asdict(),
+        "K": list(h.K),
+        "margin": h.margin,
+        "grad_norm": h.grad_norm,
+        "accepted": h.accepted,
+        "sdp": h.sdp,
+        "step_s": h.step_s,
+        "project_s": h.project_s,
+    }
 
 
 def score_se(by_criterion: dict, n: int) -> float:

@@ -52,7 +52,17 @@ from .sweep import (
     walk_sweep,
     walks,
 )
-from .tuning import Cases, RobustLossConfig, TuneConfig, TuneResult, robust_loss, tune
+from .tuning import (
+    TUNE,
+    Cases,
+    RobustLossConfig,
+    WalkLossConfig,
+    robust_loss,
+    robust_objective,
+    tune,
+    walk_loss,
+    walking_objective,
+)
 from .walker import DEFAULT_WALKER, Walker
 
 __all__ = [
@@ -100,11 +110,14 @@ __all__ = [
     "ProbabilisticCertificate",
     "probabilistic_certificate",
     "falsify",
-    # gains tuned for the robustness scorecard (walking.tuning)
+    # gains tuned on walks: refine's walking objectives (walking.tuning)
+    "WalkLossConfig",
+    "walk_loss",
+    "walking_objective",
     "Cases",
     "RobustLossConfig",
     "robust_loss",
-    "TuneConfig",
-    "TuneResult",
+    "robust_objective",
+    "TUNE",
     "tune",
 ]

@@ -1,12 +1,23 @@
-"""Gains tuned for the robustness scorecard that stay certified (docs/robustness.md §4).
+"""Gains tuned on walks that stay certified: the walking objectives of
+:func:`jaxacro.refine.refine`.
 
-A smooth surrogate of the scorecard's failures (SPEC §13) is minimised over the gain by
-projected Adam, every iterate mapped back onto the LMIs that certified the start:
+Both are minimised over the gain by refine's projected Adam, every iterate mapped back onto the
+LMIs that certified the start and re-checked by the projector's independent ``certify``; they
+differ in what they walk and what they count.
+
+**The walking refinement** (docs/walking.md §10, :func:`walk_loss`,
+:func:`walking_objective`): the smooth peak torque over the first k steps of the multi-step
+rollout (:func:`jaxacro.walking.hybrid.walk_batch`) plus the error after them; the training data
+are post-impact starts (B, 4).
+
+**Gains tuned for the robustness scorecard** (docs/robustness.md §4, :func:`robust_loss`,
+:func:`robust_objective`, :func:`tune`): a smooth surrogate of the scorecard's failures
+(SPEC §13).
 
 * **Training cases** (:class:`Cases`): post-impact starts x⁺₀ (B, 4) and one
-  :class:`~jaxacro.disturbances.Disturbance` per start (leading axis B), drawn once with the
-  *training* seed (common random numbers: every iterate walks the same draws; the scorecard that
-  evaluates the result uses other seeds).
+  :class:`~jaxacro.walking.disturbances.Disturbance` per start (leading axis B), drawn once with
+  the *training* seed (common random numbers: every iterate walks the same draws; the scorecard
+  that evaluates the result uses other seeds).
 * **Loss** (:func:`robust_loss`): the disturbed sampled walk (``sampled.walk_sampled_batch``)
   over k steps, then, with ρ_bn = ‖x⁺_bn − x*‖² / (c ‖x*‖)² (c the scorecard's on-cycle
   tolerance, so ρ = 1 on its boundary) and p = ``fail_penalty``,
@@ -16,50 +27,124 @@ projected Adam, every iterate mapped back onto the LMIs that certified the start
 
   τ̂_bn the peak |applied τ| of step n. The first term is a soft fraction of steps lost (not
   survived, or off the cycle), in [0, 1]; the second the smooth peak torque.
-* **Gradient**: the walk's loop over RK4 steps is a ``lax.while_loop``, which reverse mode
-  cannot differentiate; ``jax.jacfwd`` over the 4 gain entries (4 tangents in one primal pass,
-  ``gradient.value_and_grad(..., "forward")``) can.
-* **Map back**: the variables are θ with K = K₀ ⊙ (1 + θ); after every Adam step the target is
-  projected by the projector built from the start (``lmi.Projector`` or
-  ``activeset.ActiveSetProjector``: the hull LMIs of the start's design with decay rate γ, as
-  the walking refinement) and checked by its independent ``certify`` (numpy); an iterate the
-  projection cannot certify is refused and the last certified one kept. The result is the
-  certified iterate with the lowest training loss (the start included).
+
+**Gradient** (both): the walks' loops over RK4 steps are ``lax.while_loop``s, which reverse
+mode cannot differentiate; forward mode over the 4 gain entries (4 tangents in one primal
+pass, ``gradient.value_and_grad(..., "forward")``) can. The variables are θ with
+K = K₀ ⊙ (1 + θ); the result is the certified iterate with the lowest training loss (the start
+included).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-import time
 from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-import optax
 
-from .. import gradient
+from .. import refine
 from .. import validate as V
-from ..errors import InputError, LMIError
+from ..errors import InputError
 from . import sampled
 from .disturbances import Disturbance
 from .gait import Gait
+from .hybrid import WalkConfig, walk_batch
 
 __all__ = [
+    "WalkLossConfig",
+    "walk_loss",
+    "walking_objective",
     "Cases",
     "RobustLossConfig",
     "RobustAux",
     "robust_loss",
-    "TuneConfig",
-    "TuneStep",
-    "TuneResult",
-    "loss_and_grad",
-    "adam",
-    "make_tune_step",
+    "training_cases",
+    "robust_objective",
+    "TUNE",
     "tune",
 ]
+
+
+# ----------------------------------------------------------------------------------------------
+# The walking objective (docs/walking.md §10)
+
+
+class WalkLossConfig(NamedTuple):
+    """Settings of :func:`walk_loss` (hashable: closed over by the jitted step).
+
+    loss: the weights shared with the single-step loss (temp, tau_scale, w_track, fail_penalty,
+      tau_cap, eps; the barrier and n_steps are not used).
+    walk: the multi-step rollout; ``walk.max_steps`` is k, the steps in the loss;
+      ``record_nodes`` must be True.
+    u_max: the torque limit of the training rollouts [Nm] (None: unsaturated).
+    """
+
+    loss: refine.LossConfig = refine.LossConfig(w_track=1.0, fail_penalty=10.0)
+    walk: WalkConfig = WalkConfig(n_per_step=128, max_steps=4, record_nodes=True)
+    u_max: float | None = None
+
+
+def walk_loss(K, plant, g, x0s, cfg: WalkLossConfig):
+    """Smooth peak torque over the first k steps plus the error after them (docs/walking.md §10).
+
+        L = smax_{b, n<k, j}(c·tanh(|τ_bnj|/c); temp) / tau_scale + w_track · mean_b r_b,
+
+    j the RK4 nodes of step n of trajectory b, r_b = p·tanh(ρ_b/p) with
+    ρ_b = (‖x⁺_k − x_ref(0)‖ / ‖x⁺_0 − x_ref(0)‖)² for a trajectory that completes the k steps
+    (≈ ρ_b when small, never worse than a fall), and the constant p = fail_penalty for one that
+    does not. The smooth max runs over the nodes of the completed steps only: the torques of a step
+    that ends in a failure carry no meaning for walking (and spike near s(q) = 0).
+
+    Args:
+      K: gain (4,); plant: the simulated :class:`~jaxacro.walking.walker.Walker` (the
+        controller uses ``g.walker``); g: the :class:`~jaxacro.walking.gait.Gait`; x0s:
+        post-impact initial states (B, 4).
+      cfg: :class:`WalkLossConfig`.
+    Returns:
+      (L, :class:`jaxacro.refine.LossAux`); min_s: the smallest |s(q)| on the completed steps'
+      nodes.
+    """
+    V.instance("cfg", cfg, WalkLossConfig)
+    lc, k = cfg.loss, cfg.walk.max_steps
+    if not cfg.walk.record_nodes:
+        raise InputError("walk_loss needs WalkConfig(record_nodes=True)")
+    r = walk_batch(g, K, x0s, cfg.u_max, cfg.walk, plant)
+    on = r.nodes.active & r.completed[..., None]  # (B, k, M+1)
+    a = jnp.sqrt(r.nodes.tau**2 + lc.eps**2)
+    a = lc.tau_cap * jnp.tanh(a / lc.tau_cap)
+    peak_s = refine.smooth_max(a, lc.temp, where=on)
+    walked = r.completed[:, -1]
+    e0 = jnp.sum((r.x_plus[:, 0] - g.x0[None]) ** 2, axis=-1)
+    ek = jnp.sum((r.x_plus[:, k] - g.x0[None]) ** 2, axis=-1)
+    ratio = ek / jnp.maximum(e0, 1e-12)
+    rho = jnp.where(walked, lc.fail_penalty * jnp.tanh(ratio / lc.fail_penalty), lc.fail_penalty)
+    track = jnp.mean(rho)
+    value = peak_s / lc.tau_scale + lc.w_track * track
+    peaks = jnp.max(jnp.abs(r.nodes.tau) * on, axis=(1, 2))
+    min_s = jnp.min(jnp.where(on, r.nodes.abs_s, jnp.inf))
+    failed = jnp.mean((~walked).astype(jnp.float64))
+    aux = refine.LossAux(
+        peak_smooth=peak_s,
+        peak_max=jnp.max(peaks),
+        peak_mean=jnp.mean(peaks),
+        track=track,
+        failed=failed,
+        min_s=min_s,
+    )
+    return value, aux
+
+
+def walking_objective(walker, gait: Gait, cfg: WalkLossConfig = WalkLossConfig()):
+    """:func:`walk_loss` over the first k steps of ``gait`` walked by ``walker`` (the simulated
+    walker; the controller uses ``gait.walker``), in forward mode: a
+    :class:`jaxacro.refine.Objective` whose training data are post-impact starts (B, 4)."""
+    V.instance("cfg", cfg, WalkLossConfig)
+    return refine.Objective(plant=walker, ref=gait, cfg=cfg, loss_fn=walk_loss, forward_mode=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# The robustness objective (docs/robustness.md §4)
 
 
 class Cases(NamedTuple):
@@ -135,192 +220,64 @@ def robust_loss(K, g: Gait, cases: Cases, cfg: RobustLossConfig):
     return value, aux
 
 
-class TuneConfig(NamedTuple):
-    """Settings of :func:`tune`: projected-Adam iterations, learning rate (in θ, the relative
-    gain change), global-norm clip of the gradient."""
-
-    steps: int = 8
-    lr: float = 0.02
-    clip: float = 1.0
+def _robust_loss_fn(K, plant, g, cases, cfg):
+    """:func:`robust_loss` in :func:`jaxacro.refine.refine`'s loss signature (every case's plant
+    is in its disturbance, so ``plant`` is None)."""
+    del plant
+    return robust_loss(K, g, cases, cfg)
 
 
-class TuneStep(NamedTuple):
-    """One iteration of :func:`tune`: the loss and its diagnostics at iterate ``it`` (0: the
-    start), its gain K and Q (P = Q⁻¹ certifies K), its certificate margin [1/s], ‖∂L/∂θ‖
-    (grad_norm), whether the projected target of this iteration was accepted (False: refused, the
-    iterate stays), whether the SDP ran, and the times of the loss-and-gradient step and of the
-    projection [s]."""
-
-    it: int
-    loss: float
-    fail: float
-    peak_smooth: float
-    survived: float
-    walked: float
-    on_cycle: float
-    K: tuple
-    Q: np.ndarray
-    margin: float
-    grad_norm: float
-    accepted: bool
-    sdp: bool
-    step_s: float
-    project_s: float
+def training_cases(cases) -> Cases:
+    """The training data of :func:`robust_objective`, validated: :class:`Cases`."""
+    V.instance("cases", cases, Cases)
+    V.batch("cases.x0s", cases.x0s)
+    return cases
 
 
-@dataclasses.dataclass(frozen=True)
-class TuneResult:
-    """Result of :func:`tune`: K0 and K (the best certified iterate on the training loss), its
-    Q, certificate and the start's, the history (list of :class:`TuneStep`), best_it, and the
-    first step's time (includes compilation) [s]."""
-
-    K0: np.ndarray
-    K: np.ndarray
-    Q: np.ndarray
-    certificate: object
-    start_certificate: object
-    history: list
-    best_it: int
-    compile_s: float
-
-
-def loss_and_grad(cfg: RobustLossConfig) -> Callable:
-    """(K, g, cases) → ((L, aux), ∂L/∂K) of :func:`robust_loss` by forward mode (``jax.jacfwd``
-    over the 4 gain entries: reverse mode cannot pass the walk's ``while_loop``)."""
+def robust_objective(g: Gait, cfg: RobustLossConfig = RobustLossConfig()):
+    """:func:`robust_loss` on ``g`` in forward mode: a :class:`jaxacro.refine.Objective` whose
+    training data are :class:`Cases` (reverse mode cannot pass the walk's ``while_loop``;
+    ``jax.jacfwd`` pushes the 4 gain tangents through it in one primal pass)."""
     V.instance("cfg", cfg, RobustLossConfig)
-    return gradient.value_and_grad(
-        lambda K, g, cases: robust_loss(K, g, cases, cfg), "forward", has_aux=True
+    return refine.Objective(
+        plant=None,
+        ref=g,
+        cfg=cfg,
+        loss_fn=_robust_loss_fn,
+        forward_mode=True,
+        data=training_cases,
     )
 
 
-@functools.lru_cache(maxsize=8)
-def adam(lr: float, clip: float) -> optax.GradientTransformation:
-    """``optax.chain(clip_by_global_norm(clip), adam(lr))``, one object per (lr, clip) (so that
-    :func:`make_tune_step` compiles once for every start tuned with the same settings)."""
-    return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
-
-
-@functools.lru_cache(maxsize=8)
-def make_tune_step(optimizer: optax.GradientTransformation, cfg: RobustLossConfig):
-    """A jitted pure step (θ, opt_state, K0, g, cases) → (θ', opt_state', L, aux, ∂L/∂θ),
-    K = K0 ⊙ (1 + θ), the gradient by forward mode (4 tangents through the while_loop); compiled
-    once per (optimizer, cfg) and batch shape."""
-    lg = loss_and_grad(cfg)
-
-    def vg(th, K0, g, cases):
-        (value, aux), grad_K = lg(K0 * (1.0 + th), g, cases)
-        return (value, aux), grad_K * K0  # ∂L/∂θ = ∂L/∂K ⊙ K0
-
-    @jax.jit
-    def step(th, opt_state, K0, g, cases):
-        (value, aux), grad = vg(th, K0, g, cases)
-        updates, opt_state = optimizer.update(grad, opt_state, th)
-        return optax.apply_updates(th, updates), opt_state, value, aux, grad
-
-    return step
+TUNE = refine.RefineConfig(steps=8, lr=0.02, clip=1.0, print_every=1)
+"""The settings of :func:`tune`: 8 projected-Adam iterations, learning rate 0.02 in θ, clip 1."""
 
 
 def tune(
     g: Gait,
-    Q0,
-    Y0,
+    start,
     cases: Cases,
-    cset,
+    projector,
     loss_cfg: RobustLossConfig = RobustLossConfig(),
-    cfg: TuneConfig = TuneConfig(),
+    cfg: refine.RefineConfig = TUNE,
     log: Callable[[str], None] | None = None,
-) -> TuneResult:
-    """Projected Adam on :func:`robust_loss` from the certified start K0 = Y0 Q0⁻¹.
+) -> refine.RefineResult:
+    """Projected Adam on :func:`robust_loss` from the certified start (docs/robustness.md §4):
+    :func:`jaxacro.refine.refine` with :func:`robust_objective`.
 
     Each iteration: loss and forward-mode gradient at the current (certified) iterate, an Adam
-    step in θ, ``cset.project`` of the target, ``cset.certify`` (independent, numpy) of the
-    answer; a failed SDP or an uncertified answer is refused (the iterate stays; the optimiser
-    state advances, so the next step does not repeat the refused target). Returns the certified
-    iterate with the lowest training loss.
+    step in θ, ``projector.project`` of the target, ``projector.certify`` (independent, numpy)
+    of the answer; a failed SDP or an uncertified answer is refused (the iterate stays). Returns
+    the certified iterate with the lowest training loss; its history's ``aux`` are
+    :class:`RobustAux`.
 
     Args:
-      g: the gait; Q0, Y0: the start's LMI solution; cases: :class:`Cases` (training draws);
-      cset: the projector built from the same start (``lmi.Projector`` or
-        ``activeset.ActiveSetProjector``); loss_cfg, cfg: settings; log: printer (None: silent).
+      g: the gait; start: the start's LMI solution (an ``lmi.LMIResult`` or (Q0, Y0));
+      cases: :class:`Cases` (training draws); projector: built from the same start
+        (``projection.Projector`` or ``projection.ActiveSetProjector``); loss_cfg, cfg: settings;
+      log: printer (None: silent).
     Raises:
-      InputError: if the start is not certified by ``cset``.
+      InputError: bad arguments, or a start that is not certified by ``projector``.
     """
-    V.instance("loss_cfg", loss_cfg, RobustLossConfig)
-    V.instance("cfg", cfg, TuneConfig)
-    V.count("cfg.steps", cfg.steps, lo=0)
-    V.number("cfg.lr", cfg.lr, positive=True)
-    V.number("cfg.clip", cfg.clip, positive=True)
-    V.instance("cases", cases, Cases)
-    if not (hasattr(cset, "certify") and hasattr(cset, "project")):
-        raise InputError(f"cset must be a projector (project, certify), got {V.show(cset)}")
-    V.batch("cases.x0s", cases.x0s)
-    Q = np.asarray(V.matrix("Q0", Q0, 4, symmetric_pd=True))
-    K0 = np.linalg.solve(Q, np.asarray(V.vector("Y0", Y0, 4)))
-    cert0 = cset.certify(K0, Q)
-    if not cert0.certified:
-        raise InputError(f"the start gain is not certified (margin {cert0.margin:.3g})")
-    opt = adam(float(cfg.lr), float(cfg.clip))
-    step = make_tune_step(opt, loss_cfg)
-    K0j = jnp.asarray(K0)
-    th, opt_state = jnp.zeros(4), opt.init(jnp.zeros(4))
-    K, cert = K0, cert0
-    history, best, compile_s = [], (np.inf, K, Q, cert, 0), 0.0
-    for it in range(cfg.steps + 1):
-        t0 = time.perf_counter()
-        th_new, opt_state_new, value, aux, grad = step(th, opt_state, K0j, g, cases)
-        value = float(value)
-        step_s = time.perf_counter() - t0
-        compile_s = step_s if it == 0 else compile_s
-        if value < best[0]:
-            best = (value, K, Q, cert, it)
-        rec_K, rec_Q, rec_margin = K, Q, cert.margin
-        t1 = time.perf_counter()
-        accepted, sdp = True, False
-        if it < cfg.steps:  # the last evaluation only records the final iterate
-            try:
-                proj = cset.project(K0 * (1.0 + np.asarray(th_new)), Q)
-            except LMIError:  # a failed SDP is refused like an uncertified answer
-                proj = None
-            accepted, sdp = proj is not None, proj is None or proj.sdp
-            if accepted:
-                c = cset.certify(proj.K, proj.Q)
-                accepted = bool(c.certified) and bool(np.all(np.isfinite(proj.K)))
-            if accepted:
-                K, Q, cert = np.asarray(proj.K), np.asarray(proj.Q), c
-                th = jnp.asarray(K / K0 - 1.0)
-            opt_state = opt_state_new
-        rec = TuneStep(
-            it=it,
-            loss=value,
-            fail=float(aux.fail),
-            peak_smooth=float(aux.peak_smooth),
-            survived=float(aux.survived),
-            walked=float(aux.walked),
-            on_cycle=float(aux.on_cycle),
-            K=tuple(map(float, rec_K)),
-            Q=rec_Q,
-            margin=float(rec_margin),
-            grad_norm=float(np.linalg.norm(np.asarray(grad))),
-            accepted=accepted,
-            sdp=sdp,
-            step_s=step_s,
-            project_s=time.perf_counter() - t1,
-        )
-        history.append(rec)
-        if log is not None:
-            log(
-                f"it {it:3d}  loss {value:.4f}  fail {rec.fail:.4f}  peak {rec.peak_smooth:5.2f}"
-                f" Nm  walked {rec.walked:.3f}  on cycle {rec.on_cycle:.3f}"
-                f"  |g| {rec.grad_norm:.2e}  step {step_s:.1f}s{'' if accepted else '  REFUSED'}"
-            )
-    _, Kb, Qb, certb, best_it = best
-    return TuneResult(
-        K0=K0,
-        K=np.asarray(Kb),
-        Q=Qb,
-        certificate=certb,
-        start_certificate=cert0,
-        history=history,
-        best_it=best_it,
-        compile_s=compile_s,
-    )
+    objective = robust_objective(g, loss_cfg)
+    return refine.refine(start, cases, projector, objective=objective, cfg=cfg, log=log)

@@ -22,7 +22,7 @@ from jaxacro.walking import sweep as SW
 K_STEPS = 2
 WCFG = Wk.WalkConfig(n_per_step=64, max_steps=K_STEPS, record_nodes=True)
 # weights chosen so that both terms are a sizeable part of the loss
-CFG = RF.WalkLossConfig(loss=RF.LossConfig(temp=0.3, w_track=0.3), walk=WCFG)
+CFG = Wk.WalkLossConfig(loss=RF.LossConfig(temp=0.3, w_track=0.3), walk=WCFG)
 DELTAS = np.array([[0.04, -0.03], [0.05, 0.03], [-0.03, 0.05]])
 
 
@@ -34,7 +34,7 @@ def setup(gait_256):
     x0s = jnp.asarray(SW.initial_states(g, DELTAS))
     # plain gradient descent: θ' = θ − LR ∇L, so the step returns the gradient; the refinement
     # test passes the same optimizer to refine, which then runs this same compiled step
-    step = RF.make_step(SGD, CFG, RF.walk_loss, forward_mode=True)
+    step = RF.make_step(SGD, CFG, Wk.walk_loss, forward_mode=True)
     return g, b, mu, x0s, step
 
 
@@ -93,10 +93,10 @@ def test_every_walking_iterate_is_certified_on_the_gait(setup):
     g, b, mu, x0s, _ = setup
     poly = b.polytope  # h2-sampling: the hull of the gait's μ(t)
     cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=2e-3, samples=mu)
-    objective = RF.Objective.walking(g.walker, g, CFG)
+    objective = Wk.walking_objective(g.walker, g, CFG)
     cfg = RF.RefineConfig(steps=2, print_every=0)
     out = RF.refine(b.result, x0s, cset, objective=objective, cfg=cfg, optimizer=SGD)
-    step = RF.make_step(SGD, CFG, RF.walk_loss, forward_mode=True)
+    step = RF.make_step(SGD, CFG, Wk.walk_loss, forward_mode=True)
     assert step is setup[4] and step._cache_size() == 1  # one compiled loss and gradient
     assert len(out.history) == 3
     assert any(not np.array_equal(h.K, out.K0) for h in out.history)  # it moved
@@ -128,7 +128,7 @@ def test_walk_loss_needs_the_node_record(setup):
 
     bad = CFG._replace(walk=Wk.WalkConfig(n_per_step=64, max_steps=K_STEPS))
     with pytest.raises(InputError, match="record_nodes"):
-        RF.walk_loss(jnp.asarray(b.K), g.walker, g, x0s, bad)
+        Wk.walk_loss(jnp.asarray(b.K), g.walker, g, x0s, bad)
 
 
 def test_experiment_flags():

@@ -9,6 +9,7 @@ whole module (the same loss config and batch shape everywhere)."""
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from experiments import robustness as exp
 from experiments.common import robustness as R
 from experiments.common import walk as W
 from jaxacro import designs as D
-from jaxacro import lmi
+from jaxacro import gradient, lmi
 from jaxacro.errors import InputError, LMIInfeasibleError
 from jaxacro.walking import gait as Gt
 from jaxacro.walking import tuning as RB
@@ -50,10 +51,13 @@ def test_gradient_matches_central_differences(setup):
     s = setup
     g, cases, cfg = s["g"], s["cases"], s["cfg"]
     K0 = np.asarray(s["b"].K)
-    opt = RB.adam(0.02, 1.0)
-    step = RB.make_tune_step(opt, cfg)
-    th0 = jnp.zeros(4)
-    _, _, value, aux, grad = step(th0, opt.init(th0), jnp.asarray(K0), g, cases)
+    obj = RB.robust_objective(g, cfg)
+    vg = gradient.value_and_grad(
+        lambda th: obj.loss_fn(jnp.asarray(K0) * (1 + th), obj.plant, g, cases, cfg),
+        "forward",
+        has_aux=True,
+    )  # refine's gradient of this objective (refine.make_step)
+    (value, aux), grad = jax.jit(vg)(jnp.zeros(4))
     assert float(aux.walked) > 0  # some case walks: the loss has a gradient to check
     loss = RB.robust_loss  # the primal, compiled on its own
 
@@ -70,8 +74,8 @@ def test_gradient_matches_central_differences(setup):
 def test_every_iterate_certified_and_deterministic(setup):
     s = setup
     r = s["b"].result
-    cfg = RB.TuneConfig(steps=2, lr=0.05)
-    a = RB.tune(s["g"], r.Q, r.Y, s["cases"], _projector(s), s["cfg"], cfg)
+    cfg = RB.TUNE._replace(steps=2, lr=0.05)
+    a = RB.tune(s["g"], r, s["cases"], _projector(s), s["cfg"], cfg)
     assert len(a.history) == cfg.steps + 1
     for h in a.history:
         c = lmi.certify(np.asarray(h.K), s["poly"].vertices, s["mu"], Q=h.Q)
@@ -83,7 +87,7 @@ def test_every_iterate_certified_and_deterministic(setup):
     np.testing.assert_array_equal(a.K0, np.asarray(r.K))
     assert any(h.accepted for h in a.history[:-1])
     assert np.any(np.asarray(a.history[-1].K) != a.K0)  # the iterates moved
-    b = RB.tune(s["g"], r.Q, r.Y, s["cases"], _projector(s), s["cfg"], cfg)
+    b = RB.tune(s["g"], r, s["cases"], _projector(s), s["cfg"], cfg)
     np.testing.assert_array_equal(a.K, b.K)
     assert [h.loss for h in b.history] == losses
 
@@ -110,7 +114,7 @@ def test_uncertified_target_is_refused(setup, fail):
     s = setup
     r = s["b"].result
     cset = _Refusing(_projector(s), fail)
-    res = RB.tune(s["g"], r.Q, r.Y, s["cases"], cset, s["cfg"], RB.TuneConfig(steps=2))
+    res = RB.tune(s["g"], r, s["cases"], cset, s["cfg"], RB.TUNE._replace(steps=2))
     assert not any(h.accepted for h in res.history[:-1])
     for h in res.history:
         np.testing.assert_array_equal(np.asarray(h.K), np.asarray(r.K))
@@ -122,7 +126,7 @@ def test_start_must_be_certified(setup):
     s = setup
     r = s["b"].result
     with pytest.raises(InputError, match="not certified"):
-        RB.tune(s["g"], r.Q, -r.Y, s["cases"], _projector(s), s["cfg"], RB.TuneConfig(steps=1))
+        RB.tune(s["g"], (r.Q, -r.Y), s["cases"], _projector(s), s["cfg"], RB.TUNE._replace(steps=1))
 
 
 def test_training_seeds_are_not_the_scorecards(setup):

@@ -1214,21 +1214,21 @@ ROWS += [
     ),
     row(
         "walk_loss-cfg",
-        lambda c: refine.walk_loss(c.Kw, c.w, c.g, c.gx0s, refine.LossConfig()),
+        lambda c: walking.walk_loss(c.Kw, c.w, c.g, c.gx0s, refine.LossConfig()),
         InputError,
         "cfg",
     ),
     row(
         "walk_loss-record_nodes",
-        lambda c: refine.walk_loss(
-            c.Kw, c.w, c.g, c.gx0s, refine.WalkLossConfig(walk=walking.WalkConfig())
+        lambda c: walking.walk_loss(
+            c.Kw, c.w, c.g, c.gx0s, walking.WalkLossConfig(walk=walking.WalkConfig())
         ),
         InputError,
         "record_nodes",
     ),
     row(
         "walk_loss-plant",
-        lambda c: refine.walk_loss(c.Kw, c.p, c.g, c.gx0s, refine.WalkLossConfig()),
+        lambda c: walking.walk_loss(c.Kw, c.p, c.g, c.gx0s, walking.WalkLossConfig()),
         InputError,
         "Walker",
     ),
@@ -1274,7 +1274,7 @@ ROWS += [
     ),
     row(
         "refine-objective-cfg",
-        lambda c: refine.Objective.one_step(c.p, c.ref, cfg=refine.WalkLossConfig()),
+        lambda c: refine.Objective.one_step(c.p, c.ref, cfg=walking.WalkLossConfig()),
         InputError,
         "cfg",
     ),
@@ -1498,12 +1498,12 @@ def test_public_entries_under_jit_vmap_and_grad(c):
     assert np.all(np.isfinite(np.asarray(xn))) and np.isfinite(float(tc))
     # the walking loss under the forward-mode gradient of refine
     vg = gradient.value_and_grad(
-        lambda K: refine.walk_loss(
+        lambda K: walking.walk_loss(
             K,
             c.w,
             c.g,
             c.gx0s,
-            refine.WalkLossConfig(
+            walking.WalkLossConfig(
                 walk=walking.WalkConfig(n_per_step=32, max_steps=1, record_nodes=True)
             ),
         )[0],
