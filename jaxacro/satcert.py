@@ -555,6 +555,16 @@ def certify_ellipsoid(
         d = np.sqrt(dq)
     elapsed = time.perf_counter() - t0
     Kout = np.zeros(4) if K is None and best is None else (best[2] if best else K)
+    given = {
+        "kind": kind,
+        "rate": rate,
+        "u_max": sat.u_max,
+        "w_limit": ub,
+        "n_vertices": V.shape[0],
+        "n_passes": n,
+        "solve_s": elapsed,
+        "model": sat.model,
+    }
     if best is None:
         # the solver returned a point that the numpy check refused, or said infeasible, or failed
         st = outcome(status)
@@ -563,43 +573,29 @@ def certify_ellipsoid(
         elif not msg:
             msg = f"CLARABEL status {status!r}"
         return EllipsoidCertificate(
-            kind=kind,
+            **given,
             status=st,
             K=Kout,
             P=None,
-            rate=rate,
             radius=0.0,
             G=None,
             T=None,
-            u_max=sat.u_max,
-            w_limit=ub,
             P_delta=None,
             check=None,
-            n_vertices=V.shape[0],
-            n_passes=n,
-            solve_s=elapsed,
             message=msg,
-            model=sat.model,
         )
     P, radius, Kn, G, T, chk = best
     return EllipsoidCertificate(
-        kind=kind,
+        **given,
         status=Status.CERTIFIED,
         K=Kn,
         P=P,
-        rate=rate,
         radius=float(radius),
         G=G,
         T=T,
-        u_max=sat.u_max,
-        w_limit=ub,
         P_delta=delta_section(P, J),
         check=chk,
-        n_vertices=V.shape[0],
-        n_passes=n,
-        solve_s=elapsed,
         message="",
-        model=sat.model,
     )
 
 

@@ -438,24 +438,21 @@ def build_cycle(
     prob = cycle_problem(g, u_max, segments, lam, dense)
     d = step_scales(prob.wm.Xi @ step_transitions(g, K0)[-1], prob.lam)
     first = _certified_point(g, K0, prob, d, solver_opts)
+    given = {"name": name, "K0": K0, "lam": prob.lam, "segments": prob.N, "u_max": float(u_max)}
     if first[0] is None:
         _, status, msg, M = first
         return CycleCertificate(
-            name=name,
+            **given,
             status=_outcome(status),
             K=None,
-            K0=K0,
             P=None,
             P_state=None,
-            lam=prob.lam,
             lambda_achieved=np.nan,
             radius_delta=0.0,
             rho=np.nan,
             rho_linear=poincare.spectrum(M)[0],
             history=(),
             check=None,
-            segments=prob.N,
-            u_max=float(u_max),
             seconds=time.perf_counter() - t0,
             message=f"no certificate for the start gain: {msg}",
         )
@@ -482,21 +479,17 @@ def build_cycle(
     K, P, radius, chk, M = best[0]
     rho = float(np.max(np.abs(np.linalg.eigvals(poincare.jacobian_autodiff(g, K)))))
     return CycleCertificate(
-        name=name,
+        **given,
         status=Status.CERTIFIED,
         K=K,
-        K0=K0,
         P=P,
         P_state=state_metric(g, P[0]),
-        lam=prob.lam,
         lambda_achieved=float(np.sqrt(max(chk.step_factor, 0.0))),
         radius_delta=float(radius),
         rho=rho,
         rho_linear=poincare.spectrum(M)[0],
         history=tuple(history),
         check=chk,
-        segments=prob.N,
-        u_max=float(u_max),
         seconds=time.perf_counter() - t0,
         message="",
     )

@@ -40,7 +40,7 @@ from ..model import dynamics
 from . import impact, kernel
 from .gait import Gait, gait_state, gait_xi, reference_torque_of, w_ref
 from .kernel import HybridConfig
-from .records import Flags, StepNodes, WalkResult
+from .records import Flags, StepNodes, WalkResult, scan_steps
 from .walker import Walker
 
 __all__ = [
@@ -261,41 +261,22 @@ def _walk(g: Gait, K, x0, u_max, cfg: WalkConfig, plant: Walker | None) -> WalkR
     K = jnp.asarray(K, dtype=g.x0.dtype)
     u = jnp.asarray(jnp.inf if u_max is None else u_max, dtype=g.x0.dtype)
 
-    def step(c, i):
-        x, alive, first = c
+    def step(x, i, extra, alive):
         x_next, t_c, peak, scuff, landing, F, ok, status, rec = _one_step(g, K, u, x, cfg, plant)
         ok = ok & alive
-        first = jnp.where((first < 0) & status & alive, i, first)
-        x_next = jnp.where(ok, x_next, x)
         zero = jnp.zeros(())
-        out = (
-            x_next,
-            jnp.where(ok, t_c, zero),
-            jnp.where(alive, peak, zero),
-            jnp.where(alive, scuff, zero),
-            jnp.where(ok, landing, zero),
-            jnp.where(ok, F, 0.0),
-            ok,
-            None if rec is None else rec._replace(active=rec.active & alive),
-        )
-        return (x_next, ok, first), out
+        outs = {
+            "t_touchdown": jnp.where(ok, t_c, zero),
+            "peak_tau": jnp.where(alive, peak, zero),
+            "scuff": jnp.where(alive, scuff, zero),
+            "landing_depth": jnp.where(ok, landing, zero),
+            "impulse": jnp.where(ok, F, 0.0),
+            "nodes": None if rec is None else rec._replace(active=rec.active & alive),
+        }
+        return x_next, ok, status, extra, outs
 
-    c0 = (x0, jnp.array(True), jnp.full(5, -1, dtype=jnp.int32))
-    (_, _, first), (xs, tcs, peaks, scuffs, lands, Fs, oks, nodes) = jax.lax.scan(
-        step, c0, jnp.arange(cfg.max_steps, dtype=jnp.int32)
-    )
-    return WalkResult(
-        x_plus=jnp.concatenate([x0[None], xs]),
-        t_touchdown=tcs,
-        peak_tau=peaks,
-        scuff=scuffs,
-        landing_depth=lands,
-        impulse=Fs,
-        completed=oks,
-        steps_survived=jnp.sum(oks.astype(jnp.int32)),
-        flags=Flags(*first),
-        nodes=nodes,
-    )
+    walked, outs, _ = scan_steps(step, x0, cfg.max_steps)
+    return WalkResult(**walked, **outs)
 
 
 def walk_batch(

@@ -7,8 +7,9 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 
-__all__ = ["Flags", "StepNodes", "WalkResult"]
+__all__ = ["Flags", "StepNodes", "WalkResult", "scan_steps"]
 
 
 class Flags(NamedTuple):
@@ -65,3 +66,38 @@ class WalkResult(NamedTuple):
     steps_survived: jax.Array
     flags: Flags
     nodes: StepNodes | None = None
+
+
+def scan_steps(step, x0, n_steps: int, extra0=()):
+    """The loop over the steps of one walk, shared by :mod:`.hybrid` and :mod:`.sampled`
+    (docs/walking.md §4).
+
+    ``step(x, i, extra, alive) -> (x_next, ok, status, extra_next, outs)`` runs step i from the
+    post-impact state x while every earlier step completed (``alive``): ok, whether it ended in a
+    valid impact (already ``& alive``); status (5,) bool, the failures it met, in the order of
+    :class:`Flags`; extra, the caller's carry; outs, its per-step outputs. A step that does not
+    complete keeps x; each flag records the first step that met it.
+
+    Returns:
+      (the fields x_plus (N+1, 4), completed (N,), steps_survived and flags of the result, as a
+      dict; outs stacked over the N steps; the last extra).
+    """
+
+    def body(carry, i):
+        x, alive, first, extra = carry
+        x_next, ok, status, extra, outs = step(x, i, extra, alive)
+        first = jnp.where((first < 0) & status & alive, i, first)
+        x_next = jnp.where(ok, x_next, x)
+        return (x_next, ok, first, extra), (x_next, ok, outs)
+
+    c0 = (x0, jnp.array(True), jnp.full(5, -1, dtype=jnp.int32), extra0)
+    (_, _, first, extra), (xs, oks, outs) = jax.lax.scan(
+        body, c0, jnp.arange(n_steps, dtype=jnp.int32)
+    )
+    walked = {
+        "x_plus": jnp.concatenate([x0[None], xs]),
+        "completed": oks,
+        "steps_survived": jnp.sum(oks.astype(jnp.int32)),
+        "flags": Flags(*first),
+    }
+    return walked, outs, extra

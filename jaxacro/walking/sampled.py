@@ -44,7 +44,7 @@ from ..rollout import consts as _consts
 from . import impact
 from .disturbances import Disturbance, sample_noise, step_key
 from .gait import Gait, gait_torque, gait_xi, w_ref
-from .hybrid import Flags
+from .records import Flags, scan_steps
 from .walker import Walker
 
 __all__ = ["SampledConfig", "SampledResult", "walk_sampled", "walk_sampled_batch", "push_jump"]
@@ -354,40 +354,24 @@ def _walk(g: Gait, K, x0, d: Disturbance, u_max, step_min, cfg: SampledConfig) -
     buf0 = jnp.full(cfg.delay_max + 1, jnp.nan) if cfg.delay_max else jnp.zeros(0)
     ctl0 = (g.tau[0], buf0, (x0[2], x0[3]), jnp.int32(0))
 
-    def step(carry, i):
-        x, alive, first, ctl, pushed = carry
+    def step(x, i, extra, alive):
+        ctl, pushed = extra
         x_next, t_c, peak, F, ok, status, ctl_new, pushed_new = _one_step(
             c, cfg, x, i, ctl, pushed, alive
         )
         ok = ok & alive
-        first = jnp.where((first < 0) & status & alive, i, first)
-        x_next = jnp.where(ok, x_next, x)
         ctl = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), ctl_new, ctl)
         pushed = jnp.where(alive, pushed_new, pushed)
-        out = (
-            x_next,
-            jnp.where(ok, t_c, 0.0),
-            jnp.where(alive, peak, 0.0),
-            jnp.where(ok, F, 0.0),
-            ok,
-        )
-        return (x_next, ok, first, ctl, pushed), out
+        outs = {
+            "t_touchdown": jnp.where(ok, t_c, 0.0),
+            "peak_tau": jnp.where(alive, peak, 0.0),
+            "impulse": jnp.where(ok, F, 0.0),
+        }
+        return x_next, ok, status, (ctl, pushed), outs
 
-    c0 = (x0, jnp.array(True), jnp.full(5, -1, dtype=jnp.int32), ctl0, jnp.array(False))
-    (_, _, first, ctl, pushed), (xs, tcs, peaks, Fs, oks) = jax.lax.scan(
-        step, c0, jnp.arange(cfg.max_steps, dtype=jnp.int32)
-    )
-    return SampledResult(
-        x_plus=jnp.concatenate([x0[None], xs]),
-        t_touchdown=tcs,
-        peak_tau=peaks,
-        impulse=Fs,
-        completed=oks,
-        steps_survived=jnp.sum(oks.astype(jnp.int32)),
-        flags=Flags(*first),
-        push_applied=pushed,
-        samples=ctl[3],
-    )
+    extra0 = (ctl0, jnp.array(False))
+    walked, outs, (ctl, pushed) = scan_steps(step, x0, cfg.max_steps, extra0)
+    return SampledResult(**walked, **outs, push_applied=pushed, samples=ctl[3])
 
 
 @kernel_jit(static_argnames=("cfg",))

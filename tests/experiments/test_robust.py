@@ -99,8 +99,8 @@ class _Refusing:
     def __init__(self, inner, fail=False):
         self.inner, self.fail = inner, fail
 
-    def certify(self, K, Q):
-        return self.inner.certify(K, Q)
+    def __getattr__(self, name):  # lmi_slack, margin, build_s: the inner projector's
+        return getattr(self.inner, name)
 
     def project(self, K_t, Q=None):
         if self.fail:
