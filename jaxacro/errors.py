@@ -33,6 +33,7 @@ __all__ = [
     "LMIInfeasibleError",
     "LMISolverError",
     "require_certified",
+    "check_status",
 ]
 
 
@@ -128,6 +129,13 @@ def require_certified(record, what: str, detail: str | None = None):
     if not record.certified:
         record.status.raise_for(what, record.message if detail is None else detail)
     return record
+
+
+check_status = property(
+    lambda record: Status.of_check(record.certified),
+    doc=":class:`Status` ``CERTIFIED`` or ``CHECK_FAILED`` (an independent check: no solver).",
+)
+"""The ``status`` of every check record (``status = check_status`` in its class body)."""
 
 
 _STATUS_MESSAGES = {

@@ -53,6 +53,7 @@ from .errors import (
     LMISolverError,
     SolverError,
     Status,
+    check_status,
     require_certified,
 )
 
@@ -148,16 +149,13 @@ class LMIResult:
         return cls(
             design=design,
             status=Status.of_outcome(status),
-            K=None,
-            Q=None,
-            Y=None,
-            objective=None,
+            message=message,
+            **dict.fromkeys(("K", "Q", "Y", "objective")),  # no gain
             n_vertices=n_vertices,
             setup_s=setup_s,
             solve_s=solve_s,
             n_passes=n_passes,
             iterations=iterations,
-            message=message,
         )
 
     @property
@@ -568,10 +566,7 @@ class Certificate(NamedTuple):
     worst_sample: float
     n_checked: int
 
-    @property
-    def status(self) -> Status:
-        """:class:`Status` ``CERTIFIED`` or ``CHECK_FAILED`` (no solver is involved)."""
-        return Status.of_check(self.certified)
+    status = check_status
 
     def require(self) -> Certificate:
         """Return self if certified, else raise :class:`LMISolverError` (check_failed)."""

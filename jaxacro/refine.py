@@ -439,6 +439,10 @@ class Objective(NamedTuple):
         return cls(plant=plant, ref=ref, cfg=cfg, loss_fn=loss, forward_mode=False)
 
 
+_NOT_MAPPED = {"project_s": 0.0, "sdp": False, "sdp_s": 0.0, "accepted": True}
+"""The map-back fields of a :class:`StepInfo` whose target is not mapped (the last iterate)."""
+
+
 def _start(start) -> tuple[np.ndarray, np.ndarray]:
     """(Q0, Y0) of a start: an object with ``Q`` and ``Y`` (an ``lmi.LMIResult``) or a pair."""
     if hasattr(start, "Q") and hasattr(start, "Y"):
@@ -540,22 +544,27 @@ def refine(
     th = jnp.zeros(4)
     opt_state = opt.init(th)
     K, cert = K0, cert0
-    history = []
-    best = (np.inf, K, Q, cert, 0)
-    compile_s = 0.0
+    history, certs = [], []
     for it in range(cfg.steps + 1):
         t0 = time.perf_counter()
         th_new, opt_state_new, value, aux, gn = step(th, opt_state, K0j, plant, ref, data)
-        value = float(value)
         step_s = time.perf_counter() - t0
-        if it == 0:
-            compile_s = step_s
-        if value < best[0]:
-            best = (value, K, Q, cert, it)
-        t1 = time.perf_counter()
-        sdp, sdp_s, accepted = False, 0.0, True
-        rec_K, rec_Q, rec_margin, rec_reg, rec_mult = K, Q, cert.margin, reg, mult
+        rec = StepInfo(
+            it=it,
+            loss=float(value),
+            aux=jax.tree.map(float, aux),
+            margin=float(cert.margin),
+            K=tuple(map(float, K)),
+            Q=Q,
+            grad_norm=float(gn),
+            step_s=step_s,
+            region=reg,
+            sector=mult,
+            **_NOT_MAPPED,
+        )
+        certs.append(cert)
         if it < cfg.steps:  # the last evaluation only records the final iterate
+            t1 = time.perf_counter()
             K_t = K0 * (1.0 + np.asarray(th_new))
             try:
                 proj = cset.project(K_t, Q)
@@ -579,36 +588,23 @@ def refine(
             # the optimiser state advances even on a rejection (the iterate stays the last
             # certified one): otherwise the next, pure step would repeat the rejected target
             opt_state = opt_state_new
-        project_s = time.perf_counter() - t1
-        rec = StepInfo(
-            it=it,
-            loss=value,
-            aux=jax.tree.map(float, aux),
-            margin=float(rec_margin),
-            K=tuple(map(float, rec_K)),
-            Q=rec_Q,
-            grad_norm=float(gn),
-            step_s=step_s,
-            project_s=project_s,
-            sdp=sdp,
-            sdp_s=sdp_s,
-            accepted=accepted,
-            region=rec_reg,
-            sector=rec_mult,
-        )
+            rec = rec._replace(
+                project_s=time.perf_counter() - t1, sdp=sdp, sdp_s=sdp_s, accepted=accepted
+            )
         history.append(rec)
         if log is not None and cfg.print_every and (it % cfg.print_every == 0 or it == cfg.steps):
             log(progress_line(rec))
-    _, Kb, Qb, certb, best_it = best
+    losses = np.array([h.loss for h in history])
+    best_it = int(np.argmin(np.where(np.isnan(losses), np.inf, losses)))
     return RefineResult(
         K0=K0,
-        K=np.asarray(Kb),
-        Q=Qb,
-        certificate=certb,
+        K=np.asarray(history[best_it].K),
+        Q=history[best_it].Q,
+        certificate=certs[best_it],
         start_certificate=cert0,
         history=history,
         best_it=best_it,
-        compile_s=compile_s,
+        compile_s=history[0].step_s,
         projector_build_s=cset.build_s,
     )
 

@@ -51,7 +51,7 @@ from . import montecarlo as mc
 from . import rollout as ro
 from . import validate as vd
 from .errordyn import B_ERR, error_matrices
-from .errors import InputError, Status, require_certified
+from .errors import InputError, Status, check_status, require_certified
 from .lmi import lqr, lyapunov_start, solve, whitened_max_eig
 from .model import Params
 from .reference import Reference, reference_state
@@ -149,15 +149,12 @@ class Check(NamedTuple):
     corners: float
     n_checked: int
 
-    @property
-    def status(self) -> Status:
-        """:class:`Status` ``CERTIFIED`` or ``CHECK_FAILED`` (no solver is involved)."""
-        return Status.of_check(self.certified)
-
     def require(self) -> Check:
         """Return self if certified, else raise :class:`LMISolverError` (check_failed)."""
         detail = f"(rate {self.rate_vertices:.3g}, inclusion {self.inclusion:.6f}, corners "
         return require_certified(self, "satcert.check", detail + f"{self.corners:.6f})")
+
+    status = check_status
 
 
 def strict_margin(At, eps: float = EPS_LMI) -> float:
@@ -588,14 +585,14 @@ def certify_ellipsoid(
     return EllipsoidCertificate(
         **given,
         status=Status.CERTIFIED,
+        message="",
         K=Kn,
-        P=P,
-        radius=float(radius),
         G=G,
         T=T,
-        P_delta=delta_section(P, J),
         check=chk,
-        message="",
+        P=P,
+        P_delta=delta_section(P, J),
+        radius=float(radius),
     )
 
 

@@ -287,8 +287,7 @@ MUTANTS = [
            'lmi.certify(res.K, poly.vertices, mu, Q=res.Q)',
            'lmi.certify(res.K, poly.vertices, poly.vertices, Q=res.Q)', DESIGNS_SAMPLES + DESIGNS),
     Mutant("designs-h2-prism-on-the-box", FILES["designs"],
-           'name="h2-prism",\n            polytope="prism",',
-           'name="h2-prism",\n            polytope="box",', DESIGNS),
+           '("h2-prism", "prism", "h2"', '("h2-prism", "box", "h2"', DESIGNS),
 ]
 # fmt: on
 

@@ -234,25 +234,21 @@ def check_cycle(P, K, prob: CycleProblem, M, radius: float, d=None) -> CycleChec
     h = _rows(K, wm) * d[None]  # h D
     Pk = np.einsum("kj,jab->kab", prob.W, Pt)
     quad = np.einsum("ka,ka->k", h, np.linalg.solve(Pk, h[..., None])[..., 0])
-    torque = float(np.max(quad / wm.limits**2))
     Xt = Di @ wm.Xi @ D
-    impact = float(whitened_max_eig(Xt.T @ Pt[0] @ Xt, Pt[N]))
-    step = impact_growth(P[0], M)
-    corners = float(radius) ** 2 * float(
-        np.max(np.einsum("ci,ij,cj->c", _CORNERS, wm.J.T @ P[0] @ wm.J, _CORNERS))
-    )
-    lam2 = prob.lam**2
-    ok = decay < 0 and torque <= 1 and impact <= lam2 and step <= lam2 and corners <= 1
-    return CycleCheck(
-        certified=bool(ok),
+    c = CycleCheck(
+        certified=False,
         p_min=p_min,
         decay=decay,
-        torque=torque,
-        impact=impact,
-        step_factor=step,
-        corners=corners,
+        torque=float(np.max(quad / wm.limits**2)),
+        impact=float(whitened_max_eig(Xt.T @ Pt[0] @ Xt, Pt[N])),
+        step_factor=impact_growth(P[0], M),
+        corners=float(radius) ** 2
+        * float(np.max(np.einsum("ci,ij,cj->c", _CORNERS, wm.J.T @ P[0] @ wm.J, _CORNERS))),
         lam=prob.lam,
     )
+    lam2 = prob.lam**2
+    ok = c.decay < 0 and c.torque <= 1 and c.impact <= lam2 and c.step_factor <= lam2
+    return c._replace(certified=bool(ok and c.corners <= 1))
 
 
 # --- the two SDPs ------------------------------------------------------------------------------

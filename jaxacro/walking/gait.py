@@ -77,8 +77,8 @@ class Gait:
       t: node times 0, h, 2h, … with h = T/n (node n is t = T; nodes past it continue the
         reference ODE), shape (N+1,).
       x, dx: states and dx/dt at the nodes, shape (N+1, 4).
-      xi, dxi: ξ = T(x) and dξ/dt = (ξ2/d11, ξ3, ξ4, w_ref), shape (N+1, 4).
       tau: τ_ref at the nodes, shape (N+1,).
+      xi, dxi: ξ = T(x) and dξ/dt = (ξ2/d11, ξ3, ξ4, w_ref), shape (N+1, 4).
       n_step: the index n of the node t = T (static).
     """
 
@@ -90,9 +90,9 @@ class Gait:
     t: jax.Array
     x: jax.Array
     dx: jax.Array
+    tau: jax.Array
     xi: jax.Array
     dxi: jax.Array
-    tau: jax.Array
     n_step: int
 
     # the reference protocol of the rollout (``rollout.ReferenceSignal``, shared with the

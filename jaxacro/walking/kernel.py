@@ -325,7 +325,9 @@ def reference_table(g: Gait, t_end, n: int) -> ReferenceTable:
     """The :class:`ReferenceTable` of the gait over [0, t_end] in n DOP853 steps."""
     th = theta(g.walker)
     h = t_end / n
-    tab0 = ReferenceTable(g.x0[None], jnp.zeros((7, 4, 1)), h, g.w_coeffs, th)
+    tab0 = ReferenceTable(
+        x=g.x0[None], coeffs=jnp.zeros((7, 4, 1)), h=h, w_coeffs=g.w_coeffs, th=th
+    )
     fld = tab0._field()
 
     def drive(t):
@@ -339,7 +341,7 @@ def reference_table(g: Gait, t_end, n: int) -> ReferenceTable:
 
     x0 = tuple(g.x0[j] for j in range(4))
     _, (xs, cs) = jax.lax.scan(step, x0, jnp.arange(n, dtype=g.x0.dtype))
-    return ReferenceTable(xs, jnp.moveaxis(cs, 0, -1), h, g.w_coeffs, th)
+    return tab0._replace(x=xs, coeffs=jnp.moveaxis(cs, 0, -1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -659,10 +661,10 @@ def _context(
         hs=hs,
         at_nodes=at_nodes,
         at_inner=at_inner,
+        step_min=jnp.asarray(step_min),
         x_ref=x_ref,
         ev_ref=ev_ref,
         l=plant.l,
-        step_min=jnp.asarray(step_min),
         u_max=u_max,
         params=params,
         field_of=field_of,

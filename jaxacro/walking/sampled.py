@@ -320,6 +320,22 @@ def _one_step(c: _Ctx, cfg: SampledConfig, x_plus, step_i, ctl, pushed, alive):
     return x_next, t_c, peak, F, ok, status, ctl, pushed
 
 
+def _clock(g: Gait, d: Disturbance, cfg: SampledConfig) -> dict:
+    """The fields H, n_sub, h, n_max of the walk's context: the hold H [s] of the command, the
+    n_sub RK4 steps of h = H / n_sub in each hold (h ≤ cfg.h_max), and n_max, the RK4 steps of
+    one walking step at most (t_max · T); the continuous walk holds nothing (H = h = T /
+    n_per_step, one RK4 step per update)."""
+    if cfg.continuous:
+        h = g.T / cfg.n_per_step
+        n_max = jnp.int32(int(round(cfg.t_max * cfg.n_per_step)))
+        return {"H": h, "n_sub": jnp.int32(1), "h": h, "n_max": n_max}
+    H = 1.0 / d.rate_hz
+    n_sub = jnp.maximum(jnp.ceil(H / cfg.h_max - 1e-9), 1).astype(jnp.int32)
+    h = H / n_sub
+    n_max = jnp.ceil(cfg.t_max * g.T / h - 1e-9).astype(jnp.int32)
+    return {"H": H, "n_sub": n_sub, "h": h, "n_max": n_max}
+
+
 def _walk(g: Gait, K, x0, d: Disturbance, u_max, step_min, cfg: SampledConfig) -> SampledResult:
     f64 = functools.partial(jnp.asarray, dtype=jnp.float64)
     K, x0, u = f64(K), f64(x0), f64(u_max)
@@ -327,17 +343,9 @@ def _walk(g: Gait, K, x0, d: Disturbance, u_max, step_min, cfg: SampledConfig) -
     th_p = d.plant.to_theta()
     ctrl = closed_loop(th_c, K, u_max=u, s_min=cfg.s_min)
     loop = closed_loop(th_c, K, th_plant=th_p, u_max=u, s_min=cfg.s_min)
-    if cfg.continuous:
-        h = g.T / cfg.n_per_step
-        H, n_sub = h, jnp.int32(1)
-        n_max = jnp.int32(int(round(cfg.t_max * cfg.n_per_step)))
-    else:
-        H = 1.0 / d.rate_hz
-        n_sub = jnp.maximum(jnp.ceil(H / cfg.h_max - 1e-9), 1).astype(jnp.int32)
-        h = H / n_sub
-        n_max = jnp.ceil(cfg.t_max * g.T / h - 1e-9).astype(jnp.int32)
+    clock = _clock(g, d, cfg)
     ks = jnp.arange(cfg.delay_max + 1, dtype=jnp.float64)
-    tau_pre = jax.vmap(lambda k: gait_torque(g, k * H))(ks) if cfg.delay_max else ks
+    tau_pre = jax.vmap(lambda k: gait_torque(g, k * clock["H"]))(ks) if cfg.delay_max else ks
     c = _Ctx(
         g=g,
         d=d,
@@ -345,11 +353,8 @@ def _walk(g: Gait, K, x0, d: Disturbance, u_max, step_min, cfg: SampledConfig) -
         loop=loop,
         cp=_consts(th_p),
         step_min=f64(step_min),
-        H=H,
-        n_sub=n_sub,
-        h=h,
-        n_max=n_max,
         tau_pre=tau_pre,
+        **clock,
     )
     buf0 = jnp.full(cfg.delay_max + 1, jnp.nan) if cfg.delay_max else jnp.zeros(0)
     ctl0 = (g.tau[0], buf0, (x0[2], x0[3]), jnp.int32(0))

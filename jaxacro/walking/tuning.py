@@ -158,17 +158,17 @@ class Cases(NamedTuple):
 class RobustLossConfig(NamedTuple):
     """Settings of :func:`robust_loss` (hashable: closed over by the jitted step).
 
-    walk: the sampled walk's static config; ``walk.max_steps`` is k, the steps in the loss.
     u_max: torque limit of the command [Nm]; step_min: the guard's step_min [m].
     on_cycle: c, the on-cycle tolerance as a fraction of ‖x*‖ (ρ = 1 on its boundary).
+    walk: the sampled walk's static config; ``walk.max_steps`` is k, the steps in the loss.
     fail_penalty: p, the cost of a step not survived (and the cap of p tanh(ρ/p)).
     w_tau: weight of the smooth peak torque; temp: its temperature [Nm]; tau_scale [Nm].
     """
 
-    walk: sampled.SampledConfig = sampled.SampledConfig(max_steps=6)
     u_max: float = 10.0
     step_min: float = 0.0
     on_cycle: float = 0.05
+    walk: sampled.SampledConfig = sampled.SampledConfig(max_steps=6)
     fail_penalty: float = 4.0
     w_tau: float = 0.1
     temp: float = 0.5

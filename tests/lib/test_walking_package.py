@@ -25,8 +25,6 @@ OLD_PATHS = {
     "evidence": "evidence",
     "hybrid": "kernel",  # the DOP853 kernel; walking.hybrid is the old walking.py
 }
-# edited by the kernel branch at the same time; they follow when it is merged
-KEYWORD_PENDING = {"hybrid", "kernel"}
 
 
 @pytest.mark.parametrize("old, new", sorted(OLD_PATHS.items()))
@@ -63,8 +61,6 @@ def test_walking_records_of_five_or_more_fields_are_built_by_keyword():
     records = {name: f for t in trees.values() for name, f in _records(t).items()}
     bad = []
     for p in sorted((PKG / "walking").glob("*.py")):
-        if p.stem in KEYWORD_PENDING:
-            continue
         for n in ast.walk(ast.parse(p.read_text())):
             if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.args:
                 starred = any(isinstance(a, ast.Starred) for a in n.args)
