@@ -548,10 +548,11 @@ def refine(
     for it in range(cfg.steps + 1):
         t0 = time.perf_counter()
         th_new, opt_state_new, value, aux, gn = step(th, opt_state, K0j, plant, ref, data)
+        value = float(value)  # waits for the step (dispatch is asynchronous)
         step_s = time.perf_counter() - t0
         rec = StepInfo(
             it=it,
-            loss=float(value),
+            loss=value,
             aux=jax.tree.map(float, aux),
             margin=float(cert.margin),
             K=tuple(map(float, K)),
