@@ -1,4 +1,4 @@
-"""Interval arithmetic in float64 with outward rounding, vectorised over arrays; docs/validated.md §1.
+"""Interval arithmetic in float64 with outward rounding, vectorised; docs/validated.md §1.
 
 An :class:`Interval` is a pair of float64 arrays (lo, hi) of one shape: the set of arrays x with
 lo ≤ x ≤ hi elementwise. Every operation returns an enclosure of the exact real result: the

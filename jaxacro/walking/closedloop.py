@@ -41,8 +41,9 @@ class FieldData(NamedTuple):
     """The constants of the closed-loop field in one kind of number (floats or Intervals).
 
     t1, t2, t3: θ1, θ2, θ3; g4, g5: g θ4, g θ5; c, k: p(q)'s constants (paper (12));
-    K: the gain (4 floats); u_max: the torque limit (float, or None for none); xi, dxi: the
-    gait's ξ_ref nodes and their derivatives, numpy (N+1, 4); h_g: the grid spacing (float);
+    K: the gain (4 floats); u_max: the torque limit (float, or None for none); xi_poly: per cell
+    the coefficients (a0, a1, a2, a3) of ξ_ref in powers of θ = t/h_g − cell, each (N, 4)
+    (floats or an Interval); h_g: the gait's grid spacing (float);
     w_coeffs: w_ref's coefficients, ascending powers (floats).
     """
 
@@ -55,8 +56,7 @@ class FieldData(NamedTuple):
     k: object
     K: tuple
     u_max: float | None
-    xi: np.ndarray
-    dxi: np.ndarray
+    xi_poly: tuple
     h_g: float
     w_coeffs: tuple
 
@@ -72,6 +72,7 @@ def field_data(g: Gait, K, u_max, *, intervals: bool) -> FieldData:
     u_max = V.number("u_max", u_max, positive=True, none=True)
     w = g.walker
     conv = iv.point if intervals else float
+    conv_array = iv.point if intervals else np.asarray
     m, l_, b, ic, mh, gr = (conv(float(getattr(w, f))) for f in ("m", "l", "b", "I_c", "m_H", "g"))
     sqrt = iv.sqrt if intervals else np.sqrt
     a = l_ - b
@@ -83,6 +84,12 @@ def field_data(g: Gait, K, u_max, *, intervals: bool) -> FieldData:
     s = t1 + t2
     c = (t2 - t1) / sqrt(s**2 - 4 * t3**2)
     k = sqrt((s - 2 * t3) / (s + 2 * t3))
+    h_g = float(g.t[1] - g.t[0])
+    xi, dxi = np.asarray(g.xi, dtype=np.float64), np.asarray(g.dxi, dtype=np.float64)
+    # the Hermite cubic y0 h00 + m0 h10 + y1 h01 + m1 h11 (m = h_g dy) in powers of θ
+    y0, y1 = conv_array(xi[:-1]), conv_array(xi[1:])
+    m0, m1 = h_g * conv_array(dxi[:-1]), h_g * conv_array(dxi[1:])
+    xi_poly = (y0, m0, 3 * (y1 - y0) - 2 * m0 - m1, 2 * (y0 - y1) + m0 + m1)
     return FieldData(
         t1=t1,
         t2=t2,
@@ -93,16 +100,15 @@ def field_data(g: Gait, K, u_max, *, intervals: bool) -> FieldData:
         k=k,
         K=K,
         u_max=u_max,
-        xi=np.asarray(g.xi, dtype=np.float64),
-        dxi=np.asarray(g.dxi, dtype=np.float64),
-        h_g=float(g.t[1] - g.t[0]),
+        xi_poly=xi_poly,
+        h_g=h_g,
         w_coeffs=tuple(float(v) for v in np.asarray(g.w_coeffs)),
     )
 
 
 def n_cells(d: FieldData) -> int:
     """The number of cells of the gait's grid."""
-    return d.xi.shape[0] - 1
+    return d.xi_poly[0].shape[0]
 
 
 def cell_of(d: FieldData, t: float) -> int:
@@ -111,20 +117,14 @@ def cell_of(d: FieldData, t: float) -> int:
 
 
 def _xi_ref(d: FieldData, t, cell: int):
-    """ξ_ref(t) on the cell: ``integrators.hermite`` at θ = t/h_g − cell, as 4 numbers."""
+    """ξ_ref(t) on the cell, as 4 numbers: y0 + m0 θ + a2 θ² + a3 θ³ at θ = t/h_g − cell by
+    Horner (``integrators.hermite`` written in powers of θ: the same cubic; over an interval of θ
+    this form has a far smaller dependency effect than the Hermite basis)."""
     if not 0 <= cell < n_cells(d):
         raise InputError(f"cell {cell} is outside the gait's grid (0 … {n_cells(d) - 1})")
     th = t / d.h_g - cell
-    t2, t3 = th * th, th * th * th
-    h00 = 2 * t3 - 3 * t2 + 1
-    h10 = t3 - 2 * t2 + th
-    h01 = -2 * t3 + 3 * t2
-    h11 = t3 - t2
-    y0, y1, dy0, dy1 = d.xi[cell], d.xi[cell + 1], d.dxi[cell], d.dxi[cell + 1]
-    return tuple(
-        h00 * y0[j] + h10 * (d.h_g * dy0[j]) + h01 * y1[j] + h11 * (d.h_g * dy1[j])
-        for j in range(4)
-    )
+    a0, a1, a2, a3 = (a[cell] for a in d.xi_poly)
+    return tuple(((a3[j] * th + a2[j]) * th + a1[j]) * th + a0[j] for j in range(4))
 
 
 def _w_ref(d: FieldData, t):
