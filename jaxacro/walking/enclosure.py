@@ -65,7 +65,7 @@ def enclose(
     *,
     n_cells: int | None = None,
     substeps: int = 1,
-    order: int = 1,
+    order: int = 6,
 ) -> FlowEnclosure:
     """Encloses every closed-loop trajectory from the box x0 at t = 0 over the first n_cells
     cells of the gait's grid (None: the whole step, T); docs/validated.md §4.
@@ -74,7 +74,8 @@ def enclose(
       g: the gait; K: gain (4,); u_max: torque limit [Nm] or None.
       x0: the initial box, an Interval (4,).
       n_cells: cells to cover; substeps: validated steps per cell (a power of 2, so that the
-        step times are exact); order: the Taylor order of ``flow.step``.
+        step times are exact); order: the Taylor order of ``flow.step`` (6, one step a cell: the
+        setting of the measurements in docs/validated.md §4).
     Returns:
       A :class:`FlowEnclosure`; when no a-priori enclosure is found even after halving the step
       (the set grew too wide), it covers the cells before and names the time (``failed_at``).
