@@ -1,10 +1,12 @@
 """A validated one-step enclosure of the flow of x' = f(t, x): the a-priori enclosure by
-inflation, a first-order Taylor step in mean-value form with its remainder on the a-priori box,
-and Lohner's QR re-orientation of the set; docs/validated.md §3.
+inflation (step halving when it fails), a Taylor step of order p in mean-value form with its
+Lagrange remainder on the a-priori box (order 1 with a Clarke mean-value remainder where the
+field has a kink), and Lohner's QR re-orientation of the set; docs/validated.md §3.
 
 The field is given once, as ``fn(ops, x, t) -> tuple of n numbers`` over an
 ``interval.Ops`` namespace (``walking.closedloop.field`` is one): this module evaluates it on
-intervals (the field over a box) and on interval duals (the field and its Jacobian in (x, t)).
+intervals (the field over a box), on interval duals (the field and its Jacobian in (x, t)) and
+on jets of both (``jaxacro.jet``: the Taylor coefficients of the solution).
 
 The set at a time is a parallelepiped ``c + A r``, r ∈ R (:class:`Set`): c an interval vector
 (a point up to rounding), A a float matrix, R an interval vector; its box hull
