@@ -15,9 +15,12 @@ Conventions (also written into robustness.json under ``conventions``):
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
+import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -268,23 +271,68 @@ def config(group: str, n_steps: int) -> S.SampledConfig:
     )
 
 
+def _run_chunk(g, Ks, x0s, rows: dict, cfg: S.SampledConfig, step_min: float, lo: int) -> dict:
+    """The walks of rows lo … lo + CHUNK − 1 (padded with row n − 1 past the end, so that every
+    chunk has the compiled shape), trimmed to the real rows."""
+    n = x0s.shape[0]
+    idx = np.minimum(np.arange(lo, lo + CHUNK), n - 1)
+    d = _disturbance({k: v[idx] for k, v in rows.items()})
+    K, x = jnp.asarray(Ks[idx]), jnp.asarray(x0s[idx])
+    r = S.walk_sampled_batch(g, K, x, d, U_MAX, step_min, cfg)
+    m = min(CHUNK, n - lo)
+    return {
+        "steps_survived": np.asarray(r.steps_survived)[:m],
+        "x_final": np.asarray(r.x_plus)[:m, -1],
+        "push_applied": np.asarray(r.push_applied)[:m],
+        "flags": np.stack([np.asarray(f) for f in r.flags], axis=1)[:m],
+    }
+
+
 def run_rows(g, Ks, x0s, rows: dict, cfg: S.SampledConfig, step_min: float) -> dict:
     """The disturbed walks of all rows (chunks of CHUNK, the last one padded): numpy arrays
     steps_survived (n,), x_final (n, 4), push_applied (n,), flags (n, 5)."""
-    n = x0s.shape[0]
-    out = {"steps_survived": [], "x_final": [], "push_applied": [], "flags": []}
-    for lo in range(0, n, CHUNK):
-        idx = np.minimum(np.arange(lo, lo + CHUNK), n - 1)
-        d = _disturbance({k: v[idx] for k, v in rows.items()})
-        r = S.walk_sampled_batch(
-            g, jnp.asarray(Ks[idx]), jnp.asarray(x0s[idx]), d, U_MAX, step_min, cfg
-        )
-        m = min(CHUNK, n - lo)
-        out["steps_survived"].append(np.asarray(r.steps_survived)[:m])
-        out["x_final"].append(np.asarray(r.x_plus)[:m, -1])
-        out["push_applied"].append(np.asarray(r.push_applied)[:m])
-        out["flags"].append(np.stack([np.asarray(f) for f in r.flags], axis=1)[:m])
-    return {k: np.concatenate(v) for k, v in out.items()}
+    return run_jobs(g, [(Ks, x0s, rows, cfg)], step_min, workers=1)[0]
+
+
+def workers() -> int:
+    """Threads that walk the chunks: the CPUs this process may use, shared by the processes of
+    a ``--processes`` run (at least 1)."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, (cpus or 1) // dist.process_count())
+
+
+def run_jobs(g, jobs, step_min: float, workers: int = 1) -> list:
+    """``run_rows`` of every job (Ks, x0s, rows, cfg), their chunks walked by ``workers``
+    threads (XLA runs a compiled walk without the GIL: one chunk per core). Each cfg compiles
+    once: the first chunk of every job is queued first, and a later chunk of the same cfg waits
+    until that one has run. The same compiled walks on the same rows as one thread: the same
+    numbers."""
+    tasks, first = [], {}
+    for j, (Ks, x0s, rows, cfg) in enumerate(jobs):
+        los = list(range(0, x0s.shape[0], CHUNK))
+        first.setdefault(cfg, (j, los[0]))
+        tasks += [(j, lo) for lo in los]
+    tasks.sort(key=lambda t: first[jobs[t[0]][3]] != t)  # the first chunks first (stable)
+    ready = {cfg: threading.Event() for cfg in first}
+
+    def walk(task):
+        j, lo = task
+        Ks, x0s, rows, cfg = jobs[j]
+        if first[cfg] != task:
+            ready[cfg].wait()
+        try:
+            return _run_chunk(g, Ks, x0s, rows, cfg, step_min, lo)
+        finally:
+            if first[cfg] == task:
+                ready[cfg].set()
+
+    with concurrent.futures.ThreadPoolExecutor(max(1, workers)) as pool:
+        done = dict(zip(tasks, pool.map(walk, tasks), strict=True))
+    out = []
+    for j, (_, x0s, _, _) in enumerate(jobs):
+        parts = [done[(j, lo)] for lo in range(0, x0s.shape[0], CHUNK)]
+        out.append({k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
+    return out
 
 
 def designs_of(g, names, tuned: dict | None = None) -> dict:
@@ -480,26 +528,25 @@ def study(names=None, criteria=None, quick=False, seed=0, tuned=None, log=_progr
             for i in range(len(dn)):
                 blocks.append((crit, j, i, group, rows))
                 groups.setdefault(group, []).append(len(blocks) - 1)
-    results = {}
-    traj_steps, t_run = 0, 0.0
+    results, jobs, sizes = {}, [], []
     for group, ids in groups.items():
-        cfg = config(group, N)
         rows = {k: np.concatenate([blocks[b][4][k] for b in ids]) for k in blocks[ids[0]][4]}
         Ks = np.concatenate([np.tile(designs[dn[blocks[b][2]]]["K"], (n, 1)) for b in ids])
         X = np.tile(x0s, (len(ids), 1))
-        t0 = time.perf_counter()
-        res = dist.map_sharded(
-            lambda r, rows=rows, Ks=Ks, X=X, cfg=cfg: run_rows(
-                g, Ks[r], X[r], {k: v[r] for k, v in rows.items()}, cfg, step_min
-            ),
-            X.shape[0],
-        )
-        dt = time.perf_counter() - t0
-        t_run += dt
+        r = dist.shard_rows(X.shape[0])  # this process's block of the group's rows
+        jobs.append((Ks[r], X[r], {k: v[r] for k, v in rows.items()}, config(group, N)))
+        sizes.append(X.shape[0])
+    t0 = time.perf_counter()
+    local = run_jobs(g, jobs, step_min, workers())
+    t_run = time.perf_counter() - t0
+    traj_steps = 0
+    for (group, ids), size, loc in zip(groups.items(), sizes, local, strict=True):
+        res = {k: dist.gather_rows(v, size) for k, v in loc.items()}
         traj_steps += int(np.sum(res["steps_survived"]))
-        log(f"[robustness] {group}: {X.shape[0]} walks in {dt:.1f} s")
+        log(f"[robustness] {group}: {size} walks")
         for k, b in enumerate(ids):
             results[b] = {key: v[k * n : (k + 1) * n] for key, v in res.items()}
+    log(f"[robustness] walked in {t_run:.1f} s ({workers()} threads)")
     x_star = np.asarray(g.x0)
     tol = ON_CYCLE * float(np.linalg.norm(x_star))
     out_designs = {
