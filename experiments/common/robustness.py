@@ -62,10 +62,14 @@ TUNE_STARTS = ("h2-box", "h2-sampling", "box")  # certified starts; "<start>-rob
 TUNE_POLYTOPE = "hull"  # every iterate keeps the start's hull vertex LMIs (as docs/walking.md §10)
 TUNE_MARGIN = 2e-3  # their decay rate γ [1/s]
 TRAIN_SEED_OFFSET = 1000  # training level j draws with seed + TRAIN_SEED_OFFSET + j
-TUNE = {"n_per_level": 4, "walk_steps": 6, "steps": 8, "lr": 0.02}
+TUNE = {"n_per_level": 4, "walk_steps": 10, "steps": 12, "lr": 0.02}
 TUNE_QUICK = {"n_per_level": 2, "walk_steps": 4, "steps": 3, "lr": 0.02}
-# the training levels: per criterion the levels where the certified starts begin to fail
-# (docs/robustness.md §3), so that the surrogate's gradient carries information
+# the training levels (criterion, level, cases per level in units of n_per_level; 1 if left
+# out): per criterion the levels where the certified starts begin to fail (docs/robustness.md
+# §3, §5), so that the surrogate's gradient carries information. Where the first tuning fell
+# behind an untuned design (velocity noise at 0.5 rad/s, backward pushes at 0.2–0.3 N s) the
+# frontier levels have 2–3× the cases; terrain is left out: no gain walks on any H > 0 (every
+# case is a first-step bad impact, a constant loss), docs/robustness.md §5.
 TRAIN_LEVELS = (
     ("mismatch_m", -10),
     ("mismatch_m", 10),
@@ -78,9 +82,10 @@ TRAIN_LEVELS = (
     ("mismatch_mH", -10),
     ("mismatch_mH", 10),
     ("control_rate", 25.0),
-    ("velocity_noise", 0.2),
-    ("velocity_noise", 0.5),
-    ("velocity_noise_filtered", 0.5),
+    ("velocity_noise", 0.2, 2),
+    ("velocity_noise", 0.5, 3),
+    ("velocity_noise_filtered", 0.2, 2),
+    ("velocity_noise_filtered", 0.5, 2),
     ("torque_noise", 2.0),
     ("torque_noise", 5.0),
     ("torque_response", 0.05),
@@ -88,10 +93,9 @@ TRAIN_LEVELS = (
     ("delay", 0.05),
     ("push_forward", 0.1),
     ("push_forward", 0.2),
-    ("push_backward", -0.3),
+    ("push_backward", -0.2, 3),
+    ("push_backward", -0.3, 3),
     ("push_backward", -0.5),
-    ("terrain", 0.002),
-    ("terrain", 0.005),
 )
 _PCT = [-50, -40, -30, -20, -10, 0, 10, 20, 30, 40, 50]
 _MISMATCH = {"m": "m", "l": "l", "b": "b", "I": "I_c", "mH": "m_H"}
@@ -384,15 +388,17 @@ def training_seeds(seed: int) -> list:
 
 def training_cases(g, seed: int, n_per_level: int, walk_steps: int, step_min: float):
     """(:class:`walking.tuning.Cases`, :class:`walking.tuning.RobustLossConfig`): for every
-    training level j of TRAIN_LEVELS, n_per_level starts and their disturbances drawn with
+    training level j of TRAIN_LEVELS, n_per_level starts (times the level's multiplier, its third
+    entry) and their disturbances drawn with
     ``training_seeds(seed)[j]`` (the scorecard's draws with another seed), walked walk_steps
     steps by one compiled config (noise and the delay line)."""
     x0s, rows = [], []
-    for (crit, level), s in zip(TRAIN_LEVELS, training_seeds(seed), strict=True):
-        made = disturbance_rows(g, crit, level, n_per_level, s, walk_steps)
+    for (crit, level, *mult), s in zip(TRAIN_LEVELS, training_seeds(seed), strict=True):
+        n = n_per_level * (mult[0] if mult else 1)
+        made = disturbance_rows(g, crit, level, n, s, walk_steps)
         if made is None:
             raise InputError(f"training level {crit} = {level}: an impossible walker")
-        x0s.append(starts(g, n_per_level, s))
+        x0s.append(starts(g, n, s))
         rows.append(made[1])
     cat = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     loss_cfg = RB.RobustLossConfig(
@@ -445,7 +451,7 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         "runs": runs,
         "polytope": {"name": poly.name, "n_vertices": poly.n_vertices},
         "margin": TUNE_MARGIN,
-        "train_levels": [[c, level_json(v)] for c, v in TRAIN_LEVELS],
+        "train_levels": [[c, level_json(v), *m] for c, v, *m in TRAIN_LEVELS],
         "train_seeds": training_seeds(seed),
         "eval_seed": seed,
         "n_train": int(cases.x0s.shape[0]),
