@@ -51,11 +51,12 @@ gradient. A trajectory's gradient is that of the steps it completed (a lane that
 first step has a zero gradient w.r.t. its start). Each grid step is recomputed from its carry in
 the backward pass (``jax.checkpoint``). Gradients w.r.t. the gait (the reference) are not masked.
 
-Not yet covered: the guard is tested at the grid nodes only, so a dip of g below 0 that comes back
-within one grid step (a landing at step_min with the swing foot ~1e-4 m below the ground) is
-missed, and that step goes on to a later touchdown; the RK4 walk and scipy's event location see
-it (docs/performance.md §5, "Known gap"). Hence ``walking.WalkConfig`` keeps ``method="rk4"``
-as its default.
+Guard dips inside a grid step: a landing at step_min with the swing foot ~1e-4 m below the
+ground can make g ≤ 0 for less than a grid step (g > 0 again at the next node). Each grid step
+therefore also samples the cubic Hermite interpolants of both branches of g (their values and
+rates at the two nodes, ~1e-9 m accurate) at ``_DIP_SAMPLES`` points (``_dips``), and
+``_locate`` brackets the first zero between samples of the dense output before Newton. A dip
+shorter than one sample (~0.3 ms) is still missed (docs/performance.md §5).
 
 Not done here: the guard of ``jaxacro.impact`` (written in parallel, merged by the lead) has the
 same semantics as ``_guard_branches``.
@@ -213,6 +214,39 @@ def _guard_branches(l, step_min, q1, q2):
     s1, c1 = sincos(q1)
     s12, c12 = sincos(q1 + q2)
     return l * (c1 + c12), step_min - l * (s1 + s12)
+
+
+def _branches_and_rates(l, step_min, x):
+    """(h, step_min − x_sw) and their time derivatives at a state x (4-tuple)."""
+    q1, q2, dq1, dq2 = x
+    s1, c1 = sincos(q1)
+    s12, c12 = sincos(q1 + q2)
+    w = dq1 + dq2
+    return (l * (c1 + c12), step_min - l * (s1 + s12)), (
+        -l * (s1 * dq1 + s12 * w),
+        -l * (c1 * dq1 + c12 * w),
+    )
+
+
+_DIP_SAMPLES = 32
+
+
+def _dips(l, step_min, xa, xb, h):
+    """Whether g = max(h, step_min − x_sw) is ≤ 0 somewhere inside a grid step [xa, xb] of
+    length h: each branch's cubic Hermite interpolant (values and rates at both ends; error
+    ~1e-9 m on the grid) sampled at _DIP_SAMPLES points. Catches a guard zero that comes back
+    before the node (a landing at step_min with the foot just below the ground)."""
+    (a0, a1), (da0, da1) = _branches_and_rates(l, step_min, xa)
+    (b0, b1), (db0, db1) = _branches_and_rates(l, step_min, xb)
+    th = np.arange(1, _DIP_SAMPLES) / _DIP_SAMPLES
+    h00, h10 = 2 * th**3 - 3 * th**2 + 1, th**3 - 2 * th**2 + th
+    h01, h11 = -2 * th**3 + 3 * th**2, th**3 - th**2
+    dip = jnp.zeros(jnp.shape(a0 + b0 + h), bool)
+    for j in range(th.size):
+        hj = h00[j] * a0 + h10[j] * h * da0 + h01[j] * b0 + h11[j] * h * db0
+        dj = h00[j] * a1 + h10[j] * h * da1 + h01[j] * b1 + h11[j] * h * db1
+        dip = dip | (jnp.maximum(hj, dj) <= 0)
+    return dip
 
 
 def _guard(l, step_min, q1, q2):
@@ -461,7 +495,8 @@ def _grid_step(drive, ctx: _Ctx, cfg: HybridConfig, carry, inp):
     finite = jnp.isfinite(x1[0] + x1[1] + x1[2] + x1[3])
     x1 = tuple(jnp.where(finite, a, b) for a, b in zip(x1, sg(x_in)))
     g1 = _guard(ctx.l, ctx.step_min, x1[0], x1[1])
-    touch = active & (gv > 0) & (g1 <= 0) & finite
+    dip = _dips(ctx.l, ctx.step_min, sg(x_in), x1, inp[2])
+    touch = active & (gv > 0) & ((g1 <= 0) | dip) & finite
     new_bad = jnp.stack([jnp.abs(x1[0]) >= jnp.pi / 2, abs_s < cfg.s_min, ~finite])
     bad = bad | (active[None] & ~touch[None] & new_bad)
     land_k = jnp.where(touch, k, land_k)
@@ -516,7 +551,9 @@ def _locate(fld, drive, ctx: _Ctx, cfg: HybridConfig, land_k, land_x, landed):
         fr = _locate_switch(fld, drive, x, ev1, stages[-1], t0, h, ctx.u_max, cfg.switch_iters)
         fr = jnp.where(switch, fr, 1.0)
         _, _, xa, eva = _split(fld, drive, x, ev1, t0, h, fr)
-        in_b = switch & (_guard(ctx.l, ctx.step_min, xa[0], xa[1]) > 0)
+        # the zero is in the second sub-step if g > 0 at the split and no dip in the first
+        dip_a = _dips(ctx.l, ctx.step_min, x, xa, fr * h)
+        in_b = switch & (_guard(ctx.l, ctx.step_min, xa[0], xa[1]) > 0) & ~dip_a
         x = _where(in_b, xa, x)
         ev1 = _where(in_b, eva, ev1)
         t0, h = jnp.where(in_b, t0 + fr * h, t0), jnp.where(in_b, h - fr * h, fr * h)
@@ -528,13 +565,28 @@ def _locate(fld, drive, ctx: _Ctx, cfg: HybridConfig, land_k, land_x, landed):
     def branch(i):
         return lambda th: _guard_branches(ctx.l, ctx.step_min, *state(th)[:2])[i]
 
-    b0 = _guard_branches(ctx.l, ctx.step_min, x[0], x[1])
-    b1 = _guard_branches(ctx.l, ctx.step_min, *state(jnp.ones_like(h))[:2])
+    # the first sample θ_j of the dense output with g ≤ 0 (the end if none) brackets the zero
+    n = _DIP_SAMPLES
+    samples = [
+        _guard_branches(ctx.l, ctx.step_min, *state(jnp.full_like(h, j / n))[:2])
+        for j in range(n + 1)
+    ]
+    first = jnp.full(jnp.shape(h), n, jnp.int32)
+    for j in range(n, 0, -1):
+        first = jnp.where(jnp.maximum(*samples[j]) <= 0, j, first)
+
+    def pick(j, i):
+        return functools.reduce(
+            lambda acc, m: jnp.where(j == m, samples[m][i], acc), range(n + 1), samples[0][i]
+        )
+
+    th_a = (first - 1) / n
     roots = []
     for i in range(2):
-        guess = jnp.clip(linear_crossing(b0[i], b1[i]), 0.0, 1.0)
+        ba, bb = pick(first - 1, i), pick(first, i)
+        guess = th_a + jnp.clip(linear_crossing(ba, bb), 0.0, 1.0) / n
         th = _newton_root(branch(i), guess, cfg.newton_iters)
-        roots.append(jnp.where(b0[i] > 0, th, -1.0))
+        roots.append(jnp.where(ba > 0, th, -1.0))
     use_h = roots[0] >= roots[1]
     th = jnp.where(use_h, roots[0], roots[1])
 
