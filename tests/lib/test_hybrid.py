@@ -15,7 +15,7 @@ from jaxacro import lmi, polytopes
 from jaxacro import walking as Wk
 from jaxacro.errors import InputError
 from jaxacro.walking import kernel as H
-from tests.support.hybrid_reference import scipy_walk
+from tests.support.hybrid_reference import guard_clearance, guard_margins, scipy_walk
 
 N_STEPS = 10
 CFG = H.HybridConfig(max_steps=N_STEPS)
@@ -92,10 +92,38 @@ def test_failures_are_flagged_and_finite(setup):
         assert not np.any(np.asarray(r.completed[b, s:]))
 
 
-# walking starts and one that blows up inside its first grid steps (non-finite: the lane the
-# masking before the step did not cover)
-GRAD_DELTAS = ((-0.1, -0.1), (-0.15, 0.1), (2.0, 2.0), (0.4, 0.4))
+# walking starts (the last lands at step_min 1.2 mm below the ground: a guard dip inside a grid
+# step) and one that blows up inside its first grid steps (non-finite: the lane the masking
+# before the step did not cover). (2.0, 2.0) was the blowing-up start before the dip fix: scipy
+# lands it before it blows up, and at K + 1e-4 |K_1| the kernel does too (the loss jumps).
+GRAD_DELTAS = ((-0.1, -0.1), (-0.15, 0.1), (6.0, 6.0), (0.4, 0.4))
 GRAD_CFG = H.HybridConfig(max_steps=2, record_nodes=True)
+FD_REL = 1e-4  # the central differences' step, relative to |K_i|
+GRAZE_FACTOR = 10  # a start's guard margin must exceed this many times its change over the step
+
+
+def _fd_gains(K):
+    """The gains the central differences evaluate: K ± FD_REL |K_i| e_i."""
+    K = np.asarray(K)
+    return [K + s * FD_REL * abs(K[i]) * np.eye(4)[i] for i in range(4) for s in (1, -1)]
+
+
+def _assert_no_grazing_landing(g, K, x0s, walks):
+    """No start of the gradient test grazes a landing within the central differences' step (the
+    walk is not differentiable there: the loss jumps or kinks). On the scipy reference, at K and
+    at each K ± FD_REL |K_i| e_i: the walking starts' guard margins (``guard_margins``: near
+    misses, landings near the corner of the guard, shallow dips; per step), the failing start's
+    clearance before it blows up (``guard_clearance``). Each must exceed GRAZE_FACTOR times its
+    largest change over those gains: then it stays positive over the whole step."""
+    for x0, walking in zip(np.asarray(x0s), walks):
+        if walking:
+            m = [guard_margins(g, k, x0, None, GRAD_CFG.max_steps) for k in [K, *_fd_gains(K)]]
+        else:
+            m = [np.atleast_1d(guard_clearance(g, k, x0, None)) for k in [K, *_fd_gains(K)]]
+        m = np.array(m)
+        change = np.max(np.abs(m[1:] - m[0]), axis=0)
+        assert np.all(m[0] > GRAZE_FACTOR * change), (x0, m[0], change)
+        assert np.all(m > 0), (x0, m)
 
 
 def _grad_loss(g, u_max):
@@ -115,8 +143,10 @@ def test_reverse_gradient_with_failing_lanes_matches_forward_mode_and_difference
     non-finite inside its first grid steps) and equals forward mode (``jax.jvp`` along each of
     K's basis directions: the columns of ``jacfwd``, one compiled program) and central
     differences. A trajectory's gradient w.r.t. its own start is defined through the steps it
-    completed: zero for the lane that fails in its first step (its terms are constants)."""
+    completed: zero for the lane that fails in its first step (its terms are constants). The
+    starts are first checked to be away from grazing landings over the differences' step."""
     g, K = setup
+    _assert_no_grazing_landing(g, K, _starts(g, GRAD_DELTAS), [True, True, False, True])
     x0s = jnp.asarray(_starts(g, GRAD_DELTAS))
     K = jnp.asarray(K)
     loss = _grad_loss(g, None)
@@ -135,7 +165,7 @@ def test_reverse_gradient_with_failing_lanes_matches_forward_mode_and_difference
     for i in range(4):
         fwd = float(value_and_jvp(K, jnp.zeros(4).at[i].set(1.0))[1])
         assert gK[i] == pytest.approx(fwd, rel=1e-9)
-        dk = 1e-4 * abs(float(K[i]))
+        dk = FD_REL * abs(float(K[i]))
         e = jnp.zeros(4).at[i].set(dk)
         cd = (float(value_and_jvp(K + e, e)[0]) - float(value_and_jvp(K - e, e)[0])) / (2 * dk)
         assert gK[i] == pytest.approx(cd, rel=1e-5)
