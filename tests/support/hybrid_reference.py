@@ -1,7 +1,9 @@
 """An independent hybrid integrator for tests/lib/test_hybrid.py: scipy solve_ivp (DOP853) with
 event location on the guard of SPEC §11, hand-derived walker dynamics
 (tests/support/walker_physics.py), the conservation-law impact map, and the gait's reference
-integrated alongside (z = (x, x_ref), the clock and x_ref(0) = g.x0 restarted at every impact)."""
+integrated alongside (z = (x, x_ref), the clock and x_ref(0) = g.x0 restarted at every impact);
+and, on the same integration, how far a start is from a grazing landing (``guard_margins``,
+``guard_clearance``: the gradient test's starts, docs/performance.md §5)."""
 
 from __future__ import annotations
 
