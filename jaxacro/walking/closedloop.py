@@ -147,13 +147,13 @@ def field(ops, d: FieldData, x, t, cell: int):
       (dx, tau_u, tau): dx a tuple of 4 numbers, the unsaturated and the applied torque.
     """
     q1, q2, dq1, dq2 = x
-    s1, c1 = ops.sin(q1), ops.cos(q1)
     s2, c2 = ops.sin(q2), ops.cos(q2)
-    s12, c12 = ops.sin(q1 + q2), ops.cos(q1 + q2)
     d11 = d.t1 + d.t2 + 2 * d.t3 * c2
     d12 = d.t2 + d.t3 * c2
     d22 = d.t2
     det_d = d11 * d22 - d12 * d12
+    s1, c1 = ops.sin(q1), ops.cos(q1)
+    s12, c12 = ops.sin(q1 + q2), ops.cos(q1 + q2)
     r1 = d.g4 * c1 + d.g5 * c12
     r2 = d.g5 * c12
     # ξ = T(x), coords.to_xi (p(q) on its continuous branch, coords._f)
