@@ -13,6 +13,12 @@ overrides ``paper_ref`` and ``gait_256`` there with the experiments' own cached 
 (``experiments.common.reference``, ``experiments.common.walk.default_gait``: the same calls), so
 that the commands those tests run in-process reuse them.
 
+Order (``pytest -n 2 --dist loadfile``): the files that take minutes (the largest compiled
+programs, the quick main job) are handed to the workers first, longest first (``LONGEST_FIRST``,
+from a full run's ``--durations``), the others after them in collection order, so that no long
+file is left running alone at the end; xdist's own reordering (by the number of tests in a file)
+is turned off for that. The tests of a file keep their order.
+
 Layout: tests/lib/ (imports only jaxacro), tests/experiments/ (imports experiments or runs the
 commands), tests/support/ (the independent references and helpers both use).
 """
@@ -35,6 +41,32 @@ import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+# files whose tests take minutes in all, longest first (``--durations`` of a full run on 2 cores)
+LONGEST_FIRST = (
+    "tests/lib/test_hybrid.py",
+    "tests/experiments/test_simulate.py",
+    "tests/lib/test_rollout.py",
+    "tests/lib/test_library_hostile.py",
+    "tests/lib/test_refine.py",
+    "tests/lib/test_walking.py",
+    "tests/lib/test_montecarlo.py",
+    "tests/experiments/test_experiment_walk.py",
+    "tests/lib/test_evidence.py",
+    "tests/experiments/test_rollout_grid.py",
+)
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist: keep the order set below
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config, items):
+    """The files of ``LONGEST_FIRST`` first, in that order; the rest after them as collected."""
+    rank = {f: i for i, f in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
 
 
 @pytest.fixture(scope="session")
