@@ -59,6 +59,9 @@ LONGEST_FIRST = (
 
 
 def pytest_configure(config):
+    missing = [f for f in LONGEST_FIRST if not (config.rootpath / f).is_file()]
+    if missing:
+        raise pytest.UsageError(f"tests/conftest.py: LONGEST_FIRST names no file {missing}")
     if hasattr(config.option, "loadscopereorder"):  # pytest-xdist: keep the order set below
         config.option.loadscopereorder = False
 
