@@ -7,6 +7,8 @@ and, on the same integration, how far a start is from a grazing landing (``guard
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -16,32 +18,54 @@ from jaxacro import coords
 from tests.support import walker_physics as wp
 
 
+class _Setup(NamedTuple):
+    """What every reference here builds from (g, K, u_max, step_min): the walker w, w_ref's
+    coefficients c, K, the leg length l, step_min sm (None: the gait's default, one tenth of its
+    step length), to_xi, the tracking field f of z = (x, x_ref), and the guard of SPEC §11 as a
+    terminal downward event."""
+
+    w: object
+    c: np.ndarray
+    K: np.ndarray
+    l: float
+    sm: float
+    to_xi: object
+    f: object
+    guard: object
+
+
+def _setup(g, K, u_max, step_min=None) -> _Setup:
+    w, c = g.walker, np.asarray(g.w_coeffs)
+    K = np.asarray(K, dtype=float)
+    l = float(w.l)
+    sm = 0.2 * l * np.sin(float(g.a)) if step_min is None else step_min
+    to_xi = jax.jit(lambda x: coords.to_xi(w, x))
+
+    def guard(t, z):
+        return max(_branches(l, sm, z[:2]))
+
+    guard.terminal, guard.direction = True, -1
+    f = wp.tracking_field(w, c, K, to_xi, u_max)
+    return _Setup(w=w, c=c, K=K, l=l, sm=sm, to_xi=to_xi, f=f, guard=guard)
+
+
 def scipy_walk(g, K, x0, u_max, n_steps, step_min=None, rtol=1e-12, atol=1e-12):
     """Post-impact states (n+1, 4) and touchdown times (n,) of the walk from x0 (all steps must
     land). The controller tracks ξ_ref = T(x_ref) of the gait's reference ODE, integrated
     alongside on a clock restarted at every impact; τ = clip(τ_for_w(x, w_ref(t) + K e), ±u_max);
     touchdown is the first downward zero of max(h, step_min − x_sw) (terminal event)."""
-    w, c = g.walker, np.asarray(g.w_coeffs)
-    K = np.asarray(K, dtype=float)
-    l = float(w.l)
-    sm = 0.2 * l * np.sin(float(g.a)) if step_min is None else step_min
-    f = wp.tracking_field(w, c, K, jax.jit(lambda x: coords.to_xi(w, x)), u_max)
-
-    def guard(t, x):
-        h = l * (np.cos(x[0]) + np.cos(x[0] + x[1]))
-        return max(h, sm - l * (np.sin(x[0]) + np.sin(x[0] + x[1])))
-
-    guard.terminal, guard.direction = True, -1
+    r = _setup(g, K, u_max, step_min)
     xs, tcs = [np.asarray(x0, dtype=float)], []
     for _ in range(n_steps):
         z0 = np.concatenate([xs[-1], np.asarray(g.x0)])
         sol = solve_ivp(
-            f, (0.0, 1.5 * float(g.T)), z0, method="DOP853", rtol=rtol, atol=atol, events=guard
-        )
+            r.f, (0.0, 1.5 * float(g.T)), z0, method="DOP853", rtol=rtol, atol=atol,
+            events=r.guard,
+        )  # fmt: skip
         if len(sol.t_events[0]) == 0:
             raise RuntimeError("no touchdown in the reference walk")
         tcs.append(sol.t_events[0][0])
-        xs.append(wp.impact_conservation(w, sol.y_events[0][0][:4]))
+        xs.append(wp.impact_conservation(r.w, sol.y_events[0][0][:4]))
     return np.array(xs), np.array(tcs)
 
 
@@ -78,22 +102,14 @@ def guard_margins(g, K, x0, u_max, n_steps, step_min=None, rtol=1e-12, atol=1e-1
         step_min − x_sw: the foot at the ground just as x_sw reaches step_min),
       * −min g after t_c (the depth of the landing: a shallow dip that a perturbation closes).
     """
-    w, c = g.walker, np.asarray(g.w_coeffs)
-    K = np.asarray(K, dtype=float)
-    l = float(w.l)
-    sm = 0.2 * l * np.sin(float(g.a)) if step_min is None else step_min
-    f = wp.tracking_field(w, c, K, jax.jit(lambda x: coords.to_xi(w, x)), u_max)
-
-    def guard(t, z):
-        return max(_branches(l, sm, z[:2]))
-
-    guard.terminal, guard.direction = True, -1
+    r = _setup(g, K, u_max, step_min)
+    l, sm, f = r.l, r.sm, r.f
     kw = dict(method="DOP853", rtol=rtol, atol=atol, dense_output=True)
     x, out = np.asarray(x0, dtype=float), []
     after = float(g.T) / 53
     for _ in range(n_steps):
         z0 = np.concatenate([x, np.asarray(g.x0)])
-        sol = solve_ivp(f, (0.0, 1.5 * float(g.T)), z0, events=guard, **kw)
+        sol = solve_ivp(f, (0.0, 1.5 * float(g.T)), z0, events=r.guard, **kw)
         if len(sol.t_events[0]) == 0:
             raise RuntimeError("no touchdown in the reference walk")
         t_c, z_c = sol.t_events[0][0], sol.y_events[0][0]
@@ -103,7 +119,7 @@ def guard_margins(g, K, x0, u_max, n_steps, step_min=None, rtol=1e-12, atol=1e-1
         ts = np.linspace(t_c, t_c + after, n)
         depth = -np.min(np.max(_branches(l, sm, cont.sol(ts)[:2]), axis=0))
         out.append(min([other, depth, *minima]))
-        x = wp.impact_conservation(w, z_c[:4])
+        x = wp.impact_conservation(r.w, z_c[:4])
     return np.array(out)
 
 
@@ -112,27 +128,19 @@ def guard_clearance(g, K, x0, u_max, tau_stop=1e6, rtol=1e-10, atol=1e-10, n=200
     [m] from t = 0 until the unsaturated hip torque reaches tau_stop (the walk is then past
     saving) or a touchdown (then ≤ 0): how far the swing foot stays from a landing before the
     walk fails."""
-    w, c = g.walker, np.asarray(g.w_coeffs)
-    K = np.asarray(K, dtype=float)
-    l = float(w.l)
-    sm = 0.2 * l * np.sin(float(g.a))
-    to_xi = jax.jit(lambda x: coords.to_xi(w, x))
-    f = wp.tracking_field(w, c, K, to_xi, u_max)
-
-    def guard(t, z):
-        return max(_branches(l, sm, z[:2]))
+    r = _setup(g, K, u_max)
 
     def blown(t, z):
-        e = np.asarray(to_xi(z[:4])) - np.asarray(to_xi(z[4:]))
-        return tau_stop - abs(wp.tau_for_w(w, z[:4], wp.w_ref(c, t) + K @ e))
+        e = np.asarray(r.to_xi(z[:4])) - np.asarray(r.to_xi(z[4:]))
+        return tau_stop - abs(wp.tau_for_w(r.w, z[:4], wp.w_ref(r.c, t) + r.K @ e))
 
-    guard.terminal, guard.direction, blown.terminal = True, -1, True
+    blown.terminal = True
     z0 = np.concatenate([np.asarray(x0, dtype=float), np.asarray(g.x0)])
     sol = solve_ivp(
-        f, (0.0, 1.5 * float(g.T)), z0, method="DOP853", rtol=rtol, atol=atol,
-        events=[guard, blown], dense_output=True,
+        r.f, (0.0, 1.5 * float(g.T)), z0, method="DOP853", rtol=rtol, atol=atol,
+        events=[r.guard, blown], dense_output=True,
     )  # fmt: skip
     if len(sol.t_events[0]):
         return 0.0
     ts = np.linspace(0.0, sol.t[-1], n)
-    return float(np.min(np.max(_branches(l, sm, sol.sol(ts)[:2]), axis=0)[1:]))
+    return float(np.min(np.max(_branches(r.l, r.sm, sol.sol(ts)[:2]), axis=0)[1:]))
