@@ -204,9 +204,7 @@ def robust_loss(K, g: Gait, cases: Cases, cfg: RobustLossConfig):
     phi = jnp.where(r.completed, p * jnp.tanh(rho / p), p)
     fail = jnp.mean(phi) / p
     on = r.completed
-    peak = cfg.temp * jax.scipy.special.logsumexp(
-        jnp.where(on, r.peak_tau, 0.0) / cfg.temp, b=on.astype(jnp.float64)
-    )
+    peak = refine.smooth_max(jnp.where(on, r.peak_tau, 0.0), cfg.temp, on.astype(jnp.float64))
     peak = jnp.where(jnp.any(on), peak, 0.0)
     value = fail + cfg.w_tau * peak / cfg.tau_scale
     walked = r.completed[:, -1]
