@@ -62,8 +62,10 @@ TUNE_STARTS = ("h2-box", "h2-sampling", "box")  # certified starts; "<start>-rob
 TUNE_POLYTOPE = "hull"  # every iterate keeps the start's hull vertex LMIs (as docs/walking.md §10)
 TUNE_MARGIN = 2e-3  # their decay rate γ [1/s]
 TRAIN_SEED_OFFSET = 1000  # training level j draws with seed + TRAIN_SEED_OFFSET + j
-TUNE = {"n_per_level": 4, "walk_steps": 10, "steps": 12, "lr": 0.02}
-TUNE_QUICK = {"n_per_level": 2, "walk_steps": 4, "steps": 3, "lr": 0.02}
+VALID_SEED_OFFSET = 2000  # validation level j draws with seed + VALID_SEED_OFFSET + j
+VALID_TOL = 0.02  # an iterate may lose at most this much validation success on any criterion
+TUNE = {"n_per_level": 4, "walk_steps": 10, "steps": 12, "lr": 0.02, "n_valid": 32}
+TUNE_QUICK = {"n_per_level": 2, "walk_steps": 4, "steps": 3, "lr": 0.02, "n_valid": 4}
 # the training levels (criterion, level, cases per level in units of n_per_level; 1 if left
 # out): per criterion the levels where the certified starts begin to fail (docs/robustness.md
 # §3, §5), so that the surrogate's gradient carries information. Where the first tuning fell
@@ -391,8 +393,11 @@ def training_cases(g, seed: int, n_per_level: int, walk_steps: int, step_min: fl
     training level j of TRAIN_LEVELS, n_per_level starts (times the level's multiplier, its third
     entry) and their disturbances drawn with
     ``training_seeds(seed)[j]`` (the scorecard's draws with another seed), walked walk_steps
-    steps by one compiled config (noise and the delay line)."""
-    x0s, rows = [], []
+    steps by one compiled config (noise and the delay line). Each case's ``group`` is the
+    index of its criterion in ``train_criteria()`` (the per-criterion guard; its ``ref`` is
+    set by ``walking.tuning.guard_reference``)."""
+    crits = train_criteria()
+    x0s, rows, group = [], [], []
     for (crit, level, *mult), s in zip(TRAIN_LEVELS, training_seeds(seed), strict=True):
         n = n_per_level * (mult[0] if mult else 1)
         made = disturbance_rows(g, crit, level, n, s, walk_steps)
@@ -400,11 +405,70 @@ def training_cases(g, seed: int, n_per_level: int, walk_steps: int, step_min: fl
             raise InputError(f"training level {crit} = {level}: an impossible walker")
         x0s.append(starts(g, n, s))
         rows.append(made[1])
+        group.append(np.full(n, crits.index(crit), np.int32))
     cat = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     loss_cfg = RB.RobustLossConfig(
         walk=config("all", walk_steps), u_max=U_MAX, step_min=step_min, on_cycle=ON_CYCLE
     )
-    return RB.Cases(jnp.asarray(np.concatenate(x0s)), _disturbance(cat)), loss_cfg
+    cases = RB.Cases(
+        jnp.asarray(np.concatenate(x0s)), _disturbance(cat), jnp.asarray(np.concatenate(group))
+    )
+    return cases, loss_cfg
+
+
+def train_criteria() -> list:
+    """The criteria of TRAIN_LEVELS, in order of first appearance (the guard's groups)."""
+    return list(dict.fromkeys(c for c, *_ in TRAIN_LEVELS))
+
+
+def validation_seeds(seed: int) -> list:
+    """The seeds of the validation levels: seed + VALID_SEED_OFFSET + j, j over TRAIN_LEVELS
+    (neither the scorecard's nor the training's)."""
+    return [seed + VALID_SEED_OFFSET + j for j in range(len(TRAIN_LEVELS))]
+
+
+def validate(g, Ks, seed: int, n_valid: int, n_steps: int, step_min: float, quick: bool):
+    """Success per training criterion of each gain of Ks (m, 4) on the validation draws: every
+    level of TRAIN_LEVELS with n_valid starts and disturbances of ``validation_seeds(seed)``,
+    walked n_steps steps as the scorecard walks them (its compiled configs). Returns (m, C), C
+    over ``train_criteria()``: per criterion the mean success over its levels."""
+    Ks = np.asarray(Ks, float)
+    crits = train_criteria()
+    levels, groups = [], {}
+    for (crit, level, *_), s in zip(TRAIN_LEVELS, validation_seeds(seed), strict=True):
+        group, rows = disturbance_rows(g, crit, level, n_valid, s, n_steps)
+        group = "all" if quick and group != "continuous" else group
+        groups.setdefault(group, []).append(len(levels))
+        levels.append((crit, starts(g, n_valid, s), rows))
+    jobs, order = [], []
+    for group, ids in groups.items():
+        m = Ks.shape[0]
+        rows = {
+            k: np.concatenate(
+                [np.tile(levels[j][2][k], (m,) + (1,) * (levels[j][2][k].ndim - 1)) for j in ids]
+            )
+            for k in levels[ids[0]][2]
+        }
+        X = np.concatenate([np.tile(levels[j][1], (m, 1)) for j in ids])
+        KK = np.concatenate([np.repeat(Ks, n_valid, axis=0) for _ in ids])
+        jobs.append((KK, X, rows, config(group, n_steps)))
+        order.append(ids)
+    per_level = np.zeros((Ks.shape[0], len(levels)))
+    for ids, res in zip(order, run_jobs(g, jobs, step_min, workers()), strict=True):
+        ok = (res["steps_survived"] == n_steps).reshape(len(ids), Ks.shape[0], n_valid)
+        for k, j in enumerate(ids):
+            per_level[:, j] = ok[k].mean(axis=1)
+    idx = [[j for j, lv in enumerate(levels) if lv[0] == c] for c in crits]
+    return np.stack([per_level[:, ix].mean(axis=1) for ix in idx], axis=1)
+
+
+def select_iterate(val: np.ndarray, tol: float = VALID_TOL) -> int:
+    """The iterate to keep from validation successes val (m, C), row 0 the start: the highest
+    mean over criteria among the iterates that lose at most ``tol`` on every criterion against
+    the start (the start always qualifies; ties: the earliest)."""
+    d = val - val[:1]
+    ok = np.all(d >= -tol - 1e-12, axis=1)
+    return int(np.argmax(np.where(ok, d.mean(axis=1), -np.inf)))
 
 
 def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
@@ -419,17 +483,30 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     poly = D.polytope(TUNE_POLYTOPE, mu)
     cases, loss_cfg = training_cases(g, seed, size["n_per_level"], size["walk_steps"], step_min)
     cfg = RB.TUNE._replace(steps=size["steps"], lr=size["lr"])
+    n_eval = (QUICK if quick else FULL)["n_steps"]
     tuned, runs = {}, {}
     for start, b in builds.items():
         cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=TUNE_MARGIN, samples=mu)
         log(f"[robustness] tuning {start} on {cases.x0s.shape[0]} training cases")
-        res = RB.tune(g, b.result, cases, cset, loss_cfg, cfg, log=log)
-        check = lmi.certify(res.K, poly.vertices, mu, Q=res.Q)
+        guarded = RB.guard_reference(b.K, g, cases, loss_cfg)
+        res = RB.tune(g, b.result, guarded, cset, loss_cfg, cfg, log=log)
+        t_val = time.perf_counter()
+        val = validate(
+            g, [h.K for h in res.history], seed, size["n_valid"], n_eval, step_min, quick
+        )
+        it = select_iterate(val)
+        K_sel, Q_sel = np.asarray(res.history[it].K), np.asarray(res.history[it].Q)
+        log(
+            f"[robustness] {start}: kept iterate {it} (validation mean success "
+            f"{val[it].mean():.3f}, start {val[0].mean():.3f}; lowest training loss: "
+            f"{res.best_it}), {time.perf_counter() - t_val:.0f} s"
+        )
+        check = lmi.certify(K_sel, poly.vertices, mu, Q=Q_sel)
         if not check.certified:
             raise InputError(f"the tuned gain of {start} fails lmi.certify ({check.margin:.3g})")
         name = f"{start}-robust"
         tuned[name] = (
-            res.K,
+            K_sel,
             start,
             f"the {poly.name} vertex LMIs of its start {start} on the gait's μ(t), decay rate "
             f"γ = {TUNE_MARGIN:g} 1/s, certificate margin {check.margin:.3g} (every iterate "
@@ -438,9 +515,12 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         runs[name] = {
             "start": start,
             "K0": res.K0.tolist(),
-            "K": res.K.tolist(),
-            "Q": np.asarray(res.Q).tolist(),
+            "K": K_sel.tolist(),
+            "Q": Q_sel.tolist(),
             "best_it": res.best_it,
+            "selected_it": it,
+            "validation": val.tolist(),
+            "guard_ref": np.asarray(guarded.ref).tolist(),
             "certified": bool(check.certified),
             "certificate_margin": float(check.margin),
             "start_certificate_margin": float(res.start_certificate.margin),
@@ -453,14 +533,22 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         "margin": TUNE_MARGIN,
         "train_levels": [[c, level_json(v), *m] for c, v, *m in TRAIN_LEVELS],
         "train_seeds": training_seeds(seed),
+        "train_criteria": train_criteria(),
+        "validation_seeds": validation_seeds(seed),
+        "validation_tol": VALID_TOL,
+        "selection": "the iterate with the highest mean validation success over the training "
+        "criteria among those that lose at most validation_tol on every criterion against the "
+        "start (validation: every training level, n_valid starts of validation_seeds, n_steps "
+        "steps as the scorecard)",
         "eval_seed": seed,
         "n_train": int(cases.x0s.shape[0]),
         **size,
         "loss": {k: v for k, v in loss_cfg._asdict().items() if k != "walk"},
         "objective": "mean over cases b and steps n <= walk_steps of phi_bn / p, phi_bn = p "
         "tanh(rho_bn / p) if step n completed else p, rho_bn = ||x+_bn - x*||^2 / (on_cycle "
-        "||x*||)^2; plus w_tau smax(peak |tau| of the completed steps; temp) / tau_scale; "
-        "forward-mode gradient; docs/robustness.md §4",
+        "||x*||)^2; plus w_tau smax(peak |tau| of the completed steps; temp) / tau_scale; plus "
+        "w_guard sum_c max(0, F_c - F_c0), F_c the first term over criterion c's cases, F_c0 "
+        "at the start (guard_ref); forward-mode gradient; docs/robustness.md §4",
         "wall_s": time.perf_counter() - t_all,
     }
     return tuned, record

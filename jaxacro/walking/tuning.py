@@ -26,7 +26,11 @@ are post-impact starts (B, 4).
       L = mean_{b, n=1…k} φ_bn / p  +  w_tau · smax_{b,n completed}(τ̂_bn; temp) / tau_scale,
 
   τ̂_bn the peak |applied τ| of step n. The first term is a soft fraction of steps lost (not
-  survived, or off the cycle), in [0, 1]; the second the smooth peak torque.
+  survived, or off the cycle), in [0, 1]; the second the smooth peak torque. With a
+  per-criterion guard (cases with ``group`` and ``ref``, :func:`guard_reference`) the loss adds
+  w_guard Σ_c max(0, F_c − F_c⁰), F_c the first term over the cases of criterion c and F_c⁰ its
+  value at the start gain: a criterion whose few cases would be traded for the many of others
+  costs as much as it loses.
 
 **Gradient** (both): the walks' loops over RK4 steps are ``lax.while_loop``s, which reverse
 mode cannot differentiate; forward mode over the 4 gain entries (4 tangents in one primal
@@ -42,6 +46,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import refine
 from .. import validate as V
@@ -59,6 +64,8 @@ __all__ = [
     "RobustLossConfig",
     "RobustAux",
     "robust_loss",
+    "group_fail",
+    "guard_reference",
     "training_cases",
     "robust_objective",
     "TUNE",
@@ -149,10 +156,15 @@ def walking_objective(walker, gait: Gait, cfg: WalkLossConfig = WalkLossConfig()
 
 class Cases(NamedTuple):
     """The training cases: starts x0s (B, 4) and their disturbances d (every leaf with a
-    leading axis B, one record per start)."""
+    leading axis B, one record per start); for the per-criterion guard of :func:`robust_loss`
+    (docs/robustness.md §4) group (B,) int32, the criterion of each case in 0 … G − 1, and ref
+    (G,), each criterion's soft fail at the start gain (:func:`guard_reference`); None: no
+    guard."""
 
     x0s: jax.Array
     d: Disturbance
+    group: jax.Array | None = None
+    ref: jax.Array | None = None
 
 
 class RobustLossConfig(NamedTuple):
@@ -163,6 +175,8 @@ class RobustLossConfig(NamedTuple):
     walk: the sampled walk's static config; ``walk.max_steps`` is k, the steps in the loss.
     fail_penalty: p, the cost of a step not survived (and the cap of p tanh(ρ/p)).
     w_tau: weight of the smooth peak torque; temp: its temperature [Nm]; tau_scale [Nm].
+    w_guard: weight of the per-criterion guard Σ_c max(0, F_c − F_c⁰) (used where the cases
+      have ``group`` and ``ref``).
     """
 
     u_max: float = 10.0
@@ -173,18 +187,42 @@ class RobustLossConfig(NamedTuple):
     w_tau: float = 0.1
     temp: float = 0.5
     tau_scale: float = 10.0
+    w_guard: float = 1.0
 
 
 class RobustAux(NamedTuple):
     """Diagnostics of one loss evaluation (scalars): fail (the soft fraction of steps lost, the
-    first term), peak_smooth [Nm], survived (mean steps survived, of k), walked (share of cases
-    that complete the k steps), on_cycle (share that walked and end within c ‖x*‖)."""
+        first term), peak_smooth [Nm], survived (mean steps survived, of k), walked (share of cases
+        that complete the k steps), on_cycle (share that walked and end within c ‖x*‖), guard (the
+    per-criterion guard Σ_c max(0, F_c − F_c⁰), 0 without one), worst (max_c F_c − F_c⁰, the
+    largest per-criterion regression of the soft fail; 0 without a guard)."""
 
     fail: jax.Array
     peak_smooth: jax.Array
     survived: jax.Array
     walked: jax.Array
     on_cycle: jax.Array
+    guard: jax.Array
+    worst: jax.Array
+
+
+def group_fail(phi_b, group, n_groups: int):
+    """F_c: the mean of the per-case soft fail phi_b (B,) over the cases of each criterion c
+    (group (B,) in 0 … n_groups − 1), shape (n_groups,)."""
+    tot = jax.ops.segment_sum(phi_b, group, num_segments=n_groups)
+    cnt = jax.ops.segment_sum(jnp.ones_like(phi_b), group, num_segments=n_groups)
+    return tot / jnp.maximum(cnt, 1.0)
+
+
+def _walk_fail(K, g: Gait, cases: Cases, cfg: RobustLossConfig):
+    """The disturbed walks of the cases, ρ_bn (B, k) and each case's soft fraction of steps
+    lost, mean_n φ_bn / p (B,)."""
+    r = sampled.walk_sampled_batch(g, K, cases.x0s, cases.d, cfg.u_max, cfg.step_min, cfg.walk)
+    tol2 = (cfg.on_cycle**2) * jnp.sum(g.x0**2)
+    rho = jnp.sum((r.x_plus[:, 1:] - g.x0[None, None]) ** 2, axis=-1) / tol2  # (B, k)
+    p = cfg.fail_penalty
+    phi = jnp.where(r.completed, p * jnp.tanh(rho / p), p)
+    return r, rho, jnp.mean(phi, axis=1) / p
 
 
 def robust_loss(K, g: Gait, cases: Cases, cfg: RobustLossConfig):
@@ -196,17 +234,17 @@ def robust_loss(K, g: Gait, cases: Cases, cfg: RobustLossConfig):
     Returns:
       (L, :class:`RobustAux`).
     """
-    r = sampled.walk_sampled_batch(g, K, cases.x0s, cases.d, cfg.u_max, cfg.step_min, cfg.walk)
-    x_star = g.x0
-    tol2 = (cfg.on_cycle**2) * jnp.sum(x_star**2)
-    rho = jnp.sum((r.x_plus[:, 1:] - x_star[None, None]) ** 2, axis=-1) / tol2  # (B, k)
-    p = cfg.fail_penalty
-    phi = jnp.where(r.completed, p * jnp.tanh(rho / p), p)
-    fail = jnp.mean(phi) / p
+    r, rho, phi_b = _walk_fail(K, g, cases, cfg)
+    fail = jnp.mean(phi_b)
     on = r.completed
     peak = refine.smooth_max(jnp.where(on, r.peak_tau, 0.0), cfg.temp, on.astype(jnp.float64))
     peak = jnp.where(jnp.any(on), peak, 0.0)
     value = fail + cfg.w_tau * peak / cfg.tau_scale
+    guard = worst = jnp.float64(0.0)
+    if cases.group is not None and cases.ref is not None:
+        excess = group_fail(phi_b, cases.group, cases.ref.shape[0]) - cases.ref
+        guard, worst = jnp.sum(jnp.maximum(excess, 0.0)), jnp.max(excess)
+        value = value + cfg.w_guard * guard
     walked = r.completed[:, -1]
     aux = RobustAux(
         fail=fail,
@@ -214,8 +252,22 @@ def robust_loss(K, g: Gait, cases: Cases, cfg: RobustLossConfig):
         survived=jnp.mean(r.steps_survived.astype(jnp.float64)),
         walked=jnp.mean(walked.astype(jnp.float64)),
         on_cycle=jnp.mean((walked & (rho[:, -1] <= 1.0)).astype(jnp.float64)),
+        guard=guard,
+        worst=worst,
     )
     return value, aux
+
+
+def guard_reference(K0, g: Gait, cases: Cases, cfg: RobustLossConfig) -> Cases:
+    """``cases`` with ref = F_c⁰, each criterion's soft fail at the start gain K0 (the
+    reference of the per-criterion guard; ``cases.group`` must be set; G = max(group) + 1)."""
+    V.instance("cases", cases, Cases)
+    if cases.group is None:
+        raise InputError("guard_reference needs cases.group (the criterion of each case)")
+    n_groups = int(np.max(np.asarray(cases.group))) + 1
+    _, _, phi_b = _walk_fail(jnp.asarray(K0, jnp.float64), g, cases, cfg)
+    ref = group_fail(phi_b, jnp.asarray(cases.group), n_groups)
+    return cases._replace(ref=ref)
 
 
 def _robust_loss_fn(K, plant, g, cases, cfg):

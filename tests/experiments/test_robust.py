@@ -129,6 +129,60 @@ def test_start_must_be_certified(setup):
         RB.tune(s["g"], (r.Q, -r.Y), s["cases"], _projector(s), s["cfg"], RB.TUNE._replace(steps=1))
 
 
+def _numpy_group_fail(K, s):
+    """F_c from the walk's raw output in numpy (independent of tuning's reductions): per case
+    the mean over steps of p tanh(ρ/p) (completed) or p, over p; per criterion the mean."""
+    g, cases, cfg = s["g"], s["cases"], s["cfg"]
+    r = RB.sampled.walk_sampled_batch(
+        g, jnp.asarray(K), cases.x0s, cases.d, cfg.u_max, cfg.step_min, cfg.walk
+    )
+    x, done, xs = np.asarray(r.x_plus)[:, 1:], np.asarray(r.completed), np.asarray(g.x0)
+    rho = np.sum((x - xs) ** 2, axis=-1) / (cfg.on_cycle**2 * np.sum(xs**2))
+    p = cfg.fail_penalty
+    phi = np.where(done, p * np.tanh(rho / p), p).mean(axis=1) / p
+    grp = np.asarray(cases.group)
+    return np.array([phi[grp == c].mean() for c in range(grp.max() + 1)])
+
+
+def test_per_criterion_guard(setup):
+    """The guard is 0 at the start and w_guard Σ_c max(0, F_c − F_c⁰) elsewhere, F_c from the
+    raw walks in numpy; some gain makes some criterion worse (so the term is tested non-zero)."""
+    s = setup
+    g, cases, cfg = s["g"], s["cases"], s["cfg"]
+    crits = [c for c, *_ in LEVELS]
+    assert R.train_criteria() == crits
+    np.testing.assert_array_equal(np.asarray(cases.group), np.arange(len(crits)))
+    K0 = np.asarray(s["b"].K)
+    guarded = RB.guard_reference(K0, g, cases, cfg)
+    F0 = _numpy_group_fail(K0, s)
+    np.testing.assert_allclose(np.asarray(guarded.ref), F0, rtol=1e-12, atol=1e-15)
+    v0, a0 = RB.robust_loss(jnp.asarray(K0), g, guarded, cfg)
+    u0, _ = RB.robust_loss(jnp.asarray(K0), g, cases, cfg)
+    assert float(a0.guard) == 0.0 and abs(float(a0.worst)) < 1e-15
+    assert float(v0) == pytest.approx(float(u0), rel=1e-14)
+    seen = 0.0
+    for f in (0.7, 1.4, 0.5):
+        K = K0 * f
+        v, a = RB.robust_loss(jnp.asarray(K), g, guarded, cfg)
+        u, _ = RB.robust_loss(jnp.asarray(K), g, cases, cfg)
+        excess = _numpy_group_fail(K, s) - F0
+        want = float(np.sum(np.maximum(excess, 0.0)))
+        assert float(a.guard) == pytest.approx(want, rel=1e-10, abs=1e-14)
+        assert float(a.worst) == pytest.approx(float(excess.max()), rel=1e-10, abs=1e-14)
+        assert float(v) == pytest.approx(float(u) + cfg.w_guard * want, rel=1e-12)
+        seen = max(seen, want)
+    assert seen > 1e-3
+
+
+def test_select_iterate():
+    """The kept iterate: the best mean validation success among those within VALID_TOL of the
+    start on every criterion; the start when none is."""
+    val = np.array([[0.5, 0.5, 0.5], [0.9, 0.9, 0.4], [0.6, 0.6, 0.49], [0.7, 0.4, 0.9]])
+    assert R.select_iterate(val, tol=0.02) == 2  # row 1 loses 0.1 on criterion 3, row 3 0.1
+    assert R.select_iterate(val, tol=0.2) == 1  # every row qualifies: row 1's mean 0.733
+    assert R.select_iterate(val[[0, 1, 3]], tol=0.0) == 0
+
+
 def test_training_seeds_are_not_the_scorecards(setup):
     s = setup
     for seed in (0, 3, 17):
@@ -146,7 +200,8 @@ def tuned_run(setup, tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setitem(R.QUICK, "n_starts", 6)  # ≥ N_CASES: case s is start s
     mp.setitem(R.QUICK, "n_steps", K_STEPS)
-    mp.setattr(R, "TUNE_QUICK", {"n_per_level": 1, "walk_steps": K_STEPS, "steps": 1, "lr": 0.02})
+    quick = {"n_per_level": 1, "walk_steps": K_STEPS, "steps": 1, "lr": 0.02, "n_valid": 2}
+    mp.setattr(R, "TUNE_QUICK", quick)
     mp.setattr(R, "TUNE_STARTS", ("h2-box",))
     try:
         args = ["--quick", "--tune", "--design", "h2-box", "--criterion", "delay", "terrain"]
