@@ -35,7 +35,12 @@ def main(argv: list[str] | None = None) -> dict:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--quick", action="store_true", help="fewer starts, steps and designs")
-    parser.add_argument("--design", nargs="+", default=None, help="designs (default: all)")
+    parser.add_argument(
+        "--design",
+        nargs="+",
+        default=None,
+        help="designs (default: the registry's; also the cycle-designed cycle-h2-box)",
+    )
     parser.add_argument("--criterion", nargs="+", default=None, help="criteria (default: all)")
     parser.add_argument("--seed", type=cli.nonnegative_int, default=0, help="seed of the draws")
     parser.add_argument("--tuned", default=None, help="refine.json with tuned walking gains")
@@ -56,7 +61,7 @@ def main(argv: list[str] | None = None) -> dict:
         if c not in R.CRITERIA:
             raise InputError(f"--criterion {c!r}: not one of {', '.join(R.CRITERIA)}")
     for d in args.design or ():
-        R.D.get(d)
+        R.check_design(d)
     if args.tuned is not None and not Path(args.tuned).is_file():
         raise InputError(f"--tuned {args.tuned!r}: no such file")
     if dist.launch_or_join(

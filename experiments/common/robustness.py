@@ -38,6 +38,7 @@ from jaxacro import designs as D  # noqa: E402
 from jaxacro import distributed as dist  # noqa: E402
 from jaxacro import lmi  # noqa: E402
 from jaxacro.errors import InputError  # noqa: E402
+from jaxacro.walking import cycle as Cy  # noqa: E402
 from jaxacro.walking import disturbances as Dist  # noqa: E402
 from jaxacro.walking import gait as Gt  # noqa: E402
 from jaxacro.walking import sampled as S  # noqa: E402
@@ -57,6 +58,9 @@ N_CASES = 6  # recorded runs per deterministic criterion and design
 FULL = {"n_starts": 256, "n_steps": N_STEPS}
 QUICK = {"n_starts": 16, "n_steps": 10}
 QUICK_DESIGNS = ("h2-box", "h2-sampling")
+# gains designed for the walking cycle (docs/cycle.md §3, §7): name → (start design, P-steps of
+# the search); scored with --design NAME (not in the default list: the 5-minute budget)
+CYCLE_DESIGNS = {"cycle-h2-box": ("h2-box", 20)}
 # gains tuned for the scorecard (--tune, docs/robustness.md §4)
 TUNE_STARTS = ("h2-box", "h2-sampling", "box")  # certified starts; "<start>-robust" tuned
 TUNE_POLYTOPE = "hull"  # every iterate keeps the start's hull vertex LMIs (as docs/walking.md §10)
@@ -341,11 +345,46 @@ def run_jobs(g, jobs, step_min: float, workers: int = 1) -> list:
     return out
 
 
+def check_design(name: str) -> None:
+    """InputError unless ``name`` is a registry design or one of CYCLE_DESIGNS."""
+    if name not in CYCLE_DESIGNS:
+        D.get(name)
+
+
+def cycle_design(g, name: str) -> dict | None:
+    """The design record of a cycle-designed gain (CYCLE_DESIGNS: ``cycle.build_cycle`` from
+    its start's gain on the gait, at ±U_MAX), None if it is not certified."""
+    start, evaluations = CYCLE_DESIGNS[name]
+    b = W.gait_builds(g, [start]).get(start)
+    if b is None:
+        return None
+    c = Cy.build_cycle(g, U_MAX, np.asarray(b.K, float), name=name, evaluations=evaluations)
+    if not c.certified:
+        return None
+    return {
+        "K": np.asarray(c.K, float),
+        "tuned": False,
+        "certificate": f"the cycle LMIs (docs/cycle.md) from {start}, {evaluations} P-steps: "
+        f"δ-box radius {c.radius_delta:.3g}, λ {c.lam:g} stated, ρ {c.rho:.3g} "
+        "(first-order, SPEC §14)",
+    }
+
+
 def designs_of(g, names, tuned: dict | None = None) -> dict:
-    """name → {K, tuned, certificate}: the registry's designs with a gain on the gait (``names``)
-    and the tuned gains given (name → (K, start design))."""
+    """name → {K, tuned, certificate}: the registry's designs with a gain on the gait and the
+    cycle-designed gains of CYCLE_DESIGNS (``names``, in their order), and the tuned gains given
+    (name → (K, start design))."""
+    builds = W.gait_builds(g, [n for n in names if n not in CYCLE_DESIGNS])
     out = {}
-    for name, b in W.gait_builds(g, names).items():
+    for name in names:
+        if name in CYCLE_DESIGNS:
+            made = cycle_design(g, name)
+            if made is not None:
+                out[name] = made
+            continue
+        if name not in builds:
+            continue
+        b = builds[name]
         margin = "" if b.certificate is None else f", margin {float(b.certificate.margin):.3g}"
         out[name] = {
             "K": np.asarray(b.K, float),

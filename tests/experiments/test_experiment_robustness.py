@@ -118,3 +118,24 @@ def test_bad_input_is_one_line(tmp_path, args, what):
     code, stderr = run_command("robustness", [*args, "--out", str(tmp_path / "o")])
     assert code == 2, stderr
     assert stderr.strip().count("\n") == 0 and what in stderr
+
+
+def test_cycle_design_is_scored(tmp_path):
+    """--design cycle-h2-box scores the cycle-designed gain (here with 0 P-steps: its start's
+    gain under the cycle certificate, so the gain must be h2-box's and the record must name the
+    cycle LMIs); its scores are the contract's means."""
+    mp = pytest.MonkeyPatch()
+    mp.setitem(R.QUICK, "n_starts", 6)
+    mp.setitem(R.QUICK, "n_steps", N_STEPS)
+    mp.setitem(R.CYCLE_DESIGNS, "cycle-h2-box", ("h2-box", 0))
+    try:
+        args = ["--quick", "--design", "h2-box", "cycle-h2-box", "--criterion", "delay"]
+        d = exp.main([*args, "--out", str(tmp_path / "o")])
+    finally:
+        mp.undo()
+    assert list(d["designs"]) == ["h2-box", "cycle-h2-box"]
+    c, h = d["designs"]["cycle-h2-box"], d["designs"]["h2-box"]
+    assert not c["tuned"] and "cycle LMIs" in c["certificate"]
+    np.testing.assert_array_equal(c["K"], h["K"])
+    assert c["by_criterion"] == h["by_criterion"]  # the same gain, the same walks
+    assert {x["design"] for x in d["cases"]} == {"h2-box", "cycle-h2-box"}
