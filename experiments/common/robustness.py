@@ -595,13 +595,14 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
 
 def history_row(h) -> dict:
     """One iterate of a tuning run in robustness.json (a ``refine.StepInfo`` whose aux is a
-    ``walking.tuning.RobustAux``): it, loss, the loss's parts, K, margin, grad_norm, accepted,
-    sdp, step_s, project_s."""
+    ``walking.tuning.RobustAux``): it, loss, the loss's parts, K, Q, margin, grad_norm,
+    accepted, sdp, step_s, project_s."""
     return {
         "it": h.it,
         "loss": h.loss,
         **h.aux._asdict(),
         "K": list(h.K),
+        "Q": np.asarray(h.Q).tolist(),
         "margin": h.margin,
         "grad_norm": h.grad_norm,
         "accepted": h.accepted,
