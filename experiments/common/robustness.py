@@ -68,7 +68,7 @@ TUNE_MARGIN = 2e-3  # their decay rate γ [1/s]
 TRAIN_SEED_OFFSET = 1000  # training level j draws with seed + TRAIN_SEED_OFFSET + j
 VALID_SEED_OFFSET = 2000  # validation level j draws with seed + VALID_SEED_OFFSET + j
 VALID_TOL = 0.02  # an iterate may lose at most this much validation success on any criterion
-TUNE = {"n_per_level": 4, "walk_steps": 10, "steps": 12, "lr": 0.02, "n_valid": 32}
+TUNE = {"n_per_level": 4, "walk_steps": 30, "steps": 12, "lr": 0.02, "n_valid": 32}
 TUNE_QUICK = {"n_per_level": 2, "walk_steps": 4, "steps": 3, "lr": 0.02, "n_valid": 4}
 # the training levels (criterion, level, cases per level in units of n_per_level; 1 if left
 # out): per criterion the levels where the certified starts begin to fail (docs/robustness.md
@@ -514,7 +514,9 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     """The gains tuned for the scorecard from each of TUNE_STARTS with a gain on the gait
     (docs/robustness.md §4): ({"<start>-robust": (K, start, certificate)}, the record stored
     under robustness.json's ``tuning``). Every iterate keeps the start's TUNE_POLYTOPE vertex
-    LMIs (``lmi.Projector``); the returned gain is re-checked by ``lmi.certify``."""
+    LMIs (``lmi.Projector``); the loss has the per-criterion guard against the start
+    (``walking.tuning.guard_reference``); the iterate kept is ``select_iterate``'s on the
+    validation draws (``validate``), re-checked by ``lmi.certify``."""
     t_all = time.perf_counter()
     size = TUNE_QUICK if quick else TUNE
     builds = W.gait_builds(g, TUNE_STARTS)
