@@ -238,15 +238,17 @@ def _dips(l, step_min, xa, xb, h):
     before the node (a landing at step_min with the foot just below the ground)."""
     (a0, a1), (da0, da1) = _branches_and_rates(l, step_min, xa)
     (b0, b1), (db0, db1) = _branches_and_rates(l, step_min, xb)
-    th = np.arange(1, _DIP_SAMPLES) / _DIP_SAMPLES
+    shape = jnp.shape(a0 + b0 + h)
+    th = (np.arange(1, _DIP_SAMPLES) / _DIP_SAMPLES).reshape((-1,) + (1,) * len(shape))
     h00, h10 = 2 * th**3 - 3 * th**2 + 1, th**3 - 2 * th**2 + th
     h01, h11 = -2 * th**3 + 3 * th**2, th**3 - th**2
-    dip = jnp.zeros(jnp.shape(a0 + b0 + h), bool)
-    for j in range(th.size):
-        hj = h00[j] * a0 + h10[j] * h * da0 + h01[j] * b0 + h11[j] * h * db0
-        dj = h00[j] * a1 + h10[j] * h * da1 + h01[j] * b1 + h11[j] * h * db1
-        dip = dip | (jnp.maximum(hj, dj) <= 0)
-    return dip
+    # the samples on a leading axis (one array operation each, not one per sample)
+    a0, a1, da0, da1, b0, b1, db0, db1, h = (
+        jnp.broadcast_to(v, shape)[None] for v in (a0, a1, da0, da1, b0, b1, db0, db1, h)
+    )
+    hj = h00 * a0 + h10 * h * da0 + h01 * b0 + h11 * h * db0
+    dj = h00 * a1 + h10 * h * da1 + h01 * b1 + h11 * h * db1
+    return jnp.any(jnp.maximum(hj, dj) <= 0, axis=0)
 
 
 def _guard(l, step_min, q1, q2):
@@ -401,7 +403,8 @@ class _Ctx(NamedTuple):
 def _locate_switch(fld, drive, x, ev1, ev_end, t0, h, u_max, iters):
     """Fraction of [t0, t0 + h] at which the clip switches: the linear crossing of
     τ_unsat − (±u_max) between the step's ends, then secant iterations on its value at the end
-    of a DOP853 sub-step from t0. Returns θ ∈ (0, 1) (½ where none is bracketed)."""
+    of a DOP853 sub-step from t0 (a ``fori_loop``: one sub-step in the compiled program, not
+    ``iters``). Returns θ ∈ (0, 1) (½ where none is bracketed)."""
     m0, m1 = _mode(ev1.tau_u, u_max), _mode(ev_end.tau_u, u_max)
     thr = jnp.where(m0 != 0, m0, m1) * u_max
     p0 = ev1.tau_u - thr
@@ -409,30 +412,53 @@ def _locate_switch(fld, drive, x, ev1, ev_end, t0, h, u_max, iters):
     fr = linear_crossing(p0, p1)
     ok = (m0 != m1) & (fr > 0) & (fr < 1)
     fr = jnp.where(ok, fr, 0.5)
-    a, pa = jnp.zeros_like(fr), p0
-    for _ in range(iters):
-        hf = fr * h
-        _, st = erk_step(
-            _TAB, fld, x, ev1, hf, [drive(t0 + c * hf) for c in _INNER], drive(t0 + hf)
-        )
+
+    def secant(_, c):
+        a, pa, fr = c
+        _, st = _sub_step(fld, drive, x, ev1, t0, fr * h, None)
         pb = st[-1].tau_u - thr
         den = jnp.where(pb != pa, pb - pa, 1.0)
         new = fr - pb * (fr - a) / den
         new = jnp.where((pb != pa) & (new > 1e-6) & (new < 1 - 1e-6), new, fr)
-        a, pa, fr = fr, pb, new
+        return fr, pb, new
+
+    _, _, fr = jax.lax.fori_loop(0, iters, secant, (jnp.zeros_like(fr), p0, fr))
     return jnp.where(ok, fr, 0.5)
 
 
-def _split(fld, drive, x, ev1, t0, h, frac):
-    """[t0, t0 + h] as two DOP853 steps split at t0 + frac·h: (x, stages of both)."""
+def _sub_step(fld, drive, x, ev1, t0, dt, t_end):
+    """One DOP853 step of length dt from (x, ev1) at t0, its drives from ``drive``; the end drive
+    at t_end (None: t0 + dt). Returns (x(t0 + dt), its 12 evaluations)."""
+    t_end = t0 + dt if t_end is None else t_end
+    return erk_step(_TAB, fld, x, ev1, dt, [drive(t0 + c * dt) for c in _INNER], drive(t_end))
+
+
+def _split(fld, drive, x, ev1, t0, h, frac, pieces=2):
+    """[t0, t0 + h] as two DOP853 steps split at t0 + frac·h, in a ``fori_loop`` over the
+    pieces (one sub-step in the compiled program, not two; ``pieces=1``: the first only).
+    Returns (x at the end of the last piece, the evaluation there, min |s| over the stages of
+    the pieces, x and the evaluation at the split)."""
     h1 = frac * h
-    xa, sa = erk_step(_TAB, fld, x, ev1, h1, [drive(t0 + c * h1) for c in _INNER], drive(t0 + h1))
     h2 = h - h1
     ta = t0 + h1
-    xb, sb = erk_step(
-        _TAB, fld, xa, sa[-1], h2, [drive(ta + c * h2) for c in _INNER], drive(t0 + h)
-    )
-    return xb, sa + sb, xa, sa[-1]
+    shape = jnp.broadcast_shapes(jnp.shape(h1), jnp.shape(x[0]))
+
+    def lanes(tree):
+        return jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, shape), tree)
+
+    def piece(i, c):
+        xs, evs, xa, eva, smin = c
+        first = i == 0
+        t_start, dt = jnp.where(first, t0, ta), jnp.where(first, h1, h2)
+        xb, st = _sub_step(fld, drive, xs, evs, t_start, dt, jnp.where(first, ta, t0 + h))
+        m = _min_abs_s(st)
+        smin = jnp.where(first, m, jnp.minimum(smin, m))
+        xa, eva = _where(first, (xb, st[-1]), (xa, eva))
+        return lanes((xb, st[-1], xa, eva, smin))
+
+    init = lanes((x, ev1, x, ev1, jnp.zeros(shape, h1.dtype)))
+    xb, evb, xa, eva, smin = jax.lax.fori_loop(0, pieces, piece, init)
+    return xb, evb, smin, xa, eva
 
 
 def _switches(ev1, stages, u_max):
@@ -456,8 +482,8 @@ def _advance(fld, drive, ctx: _Ctx, cfg: HybridConfig, x_in, ev_in, active, inp)
             fr = _locate_switch(
                 fld, drive, x_in, ev_in, ev_new, t0b, hb, ctx.u_max, cfg.switch_iters
             )
-            xs, st, _, _ = _split(fld, drive, x_in, ev_in, t0b, hb, fr)
-            return _where(switch, (xs, st[-1], _min_abs_s(st)), (x1, ev_new, abs_s))
+            xs, ev_s, abs_s_s, _, _ = _split(fld, drive, x_in, ev_in, t0b, hb, fr)
+            return _where(switch, (xs, ev_s, abs_s_s), (x1, ev_new, abs_s))
 
         x1, ev_new, abs_s = jax.lax.cond(jnp.any(switch), split, lambda: (x1, ev_new, abs_s))
     return x1, ev_new, abs_s
@@ -552,7 +578,7 @@ def _locate(fld, drive, ctx: _Ctx, cfg: HybridConfig, land_k, land_x, landed):
         switch = _switches(ev1, stages, ctx.u_max)
         fr = _locate_switch(fld, drive, x, ev1, stages[-1], t0, h, ctx.u_max, cfg.switch_iters)
         fr = jnp.where(switch, fr, 1.0)
-        _, _, xa, eva = _split(fld, drive, x, ev1, t0, h, fr)
+        _, _, _, xa, eva = _split(fld, drive, x, ev1, t0, h, fr, pieces=1)
         # the zero is in the second sub-step if g > 0 at the split and no dip in the first
         dip_a = _dips(ctx.l, ctx.step_min, x, xa, fr * h)
         in_b = switch & (_guard(ctx.l, ctx.step_min, xa[0], xa[1]) > 0) & ~dip_a
@@ -567,20 +593,22 @@ def _locate(fld, drive, ctx: _Ctx, cfg: HybridConfig, land_k, land_x, landed):
     def branch(i):
         return lambda th: _guard_branches(ctx.l, ctx.step_min, *state(th)[:2])[i]
 
-    # the first sample θ_j of the dense output with g ≤ 0 (the end if none) brackets the zero
+    # the first sample θ_j of the dense output with g ≤ 0 (the end if none) brackets the zero;
+    # the n + 1 samples on a leading axis (one array operation each, not one per sample)
     n = _DIP_SAMPLES
-    samples = [
-        _guard_branches(ctx.l, ctx.step_min, *state(jnp.full_like(h, j / n))[:2])
-        for j in range(n + 1)
-    ]
-    first = jnp.full(jnp.shape(h), n, jnp.int32)
-    for j in range(n, 0, -1):
-        first = jnp.where(jnp.maximum(*samples[j]) <= 0, j, first)
+    lanes = jnp.shape(h)
+    th_s = jnp.broadcast_to(
+        (np.arange(n + 1) / n).reshape((-1,) + (1,) * len(lanes)), (n + 1,) + lanes
+    )
+    x_s = tuple(jnp.broadcast_to(v, lanes)[None] for v in x)
+    c_s = [tuple(jnp.broadcast_to(v, lanes)[None] for v in c) for c in coeffs]
+    l_s = jnp.broadcast_to(ctx.l, lanes)[None]
+    samples = _guard_branches(l_s, ctx.step_min, *dense_eval(x_s, c_s, th_s)[:2])
+    below = jnp.maximum(*samples)[1:] <= 0
+    first = jnp.where(jnp.any(below, axis=0), jnp.argmax(below, axis=0) + 1, n).astype(jnp.int32)
 
     def pick(j, i):
-        return functools.reduce(
-            lambda acc, m: jnp.where(j == m, samples[m][i], acc), range(n + 1), samples[0][i]
-        )
+        return jnp.take_along_axis(samples[i], j[None], axis=0)[0]
 
     th_a = (first - 1) / n
     roots = []
