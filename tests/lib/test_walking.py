@@ -148,7 +148,7 @@ def test_touchdown_just_over_step_min_is_a_touchdown(setup):
     touchdown, for the independent event-located walker too."""
     g, K = setup
     x0 = _x0(g, PASSING)
-    ref = Wk.walk(g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=1))
+    ref = Wk.walk(g, K, jnp.asarray(x0), None, CFG)  # its first step: the default step_min
     _, tc, xm = _scipy_walk(g, K, x0, None, 1)
     L = _step_length(g.walker, xm[0])
     r = Wk.walk(
@@ -170,16 +170,16 @@ def test_foot_below_the_ground_at_step_min_lands_there(setup):
     g, K = setup
     x0 = _x0(g, LANDING)
     sm = float(impact.default_step_min(g.walker, g.a))
-    r = Wk.walk(g, K, jnp.asarray(x0), None, Wk.WalkConfig(n_per_step=256, max_steps=2))
+    r = Wk.walk(g, K, jnp.asarray(x0), None, CFG)  # its first two steps (CFG's program)
     xs, tc, xm = _scipy_walk(g, K, x0, None, 2)
     assert _step_length(g.walker, xm[0]) == pytest.approx(sm, abs=1e-12)
     depth = -wp.swing_foot(g.walker, xm[0][:2])[1]
     assert depth > 1e-5  # below the ground, by about 0.1 mm
     np.testing.assert_allclose(float(r.landing_depth[0]), depth, rtol=1e-5)
     depths = [max(0.0, -wp.swing_foot(g.walker, x[:2])[1]) for x in xm]
-    np.testing.assert_allclose(np.asarray(r.landing_depth), depths, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(np.asarray(r.t_touchdown), tc, rtol=0, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(r.x_plus), xs, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.landing_depth[:2]), depths, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(r.t_touchdown[:2]), tc, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(r.x_plus[:3]), xs, rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("delta", [(0.05, -0.03), LANDING])
