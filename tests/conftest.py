@@ -1,11 +1,16 @@
 """Test-session settings and the objects many test files share (no test here).
 
-JAX's persistent compilation cache: every compiled program is kept on disk, in one folder shared
-by the xdist workers and by the commands the tests start as subprocesses (they inherit the
-environment), so that a program compiled once (the rollout kernel, the walk, the gait's Newton
-step) is loaded, not compiled again, by the next jit object, file, worker or process that needs
-it. A fresh folder per session (removed at its end), as on a clean CI machine, unless
-``JAX_COMPILATION_CACHE_DIR`` is set already (then that folder is used and kept).
+JAX's persistent compilation cache: every compiled program is kept on disk, so that a program
+compiled once (the rollout kernel, the walk, the gait's Newton step) is loaded, not compiled
+again, by the next jit object or file that needs it, and by the commands the tests start as
+subprocesses (they inherit the environment). A fresh folder per session (removed at its end), as
+on a clean CI machine, unless ``JAX_COMPILATION_CACHE_DIR`` is set already (then that folder is
+used and kept). Each xdist worker has its own sub-folder (``gw0``, ``gw1``, …), shared with the
+commands it starts (which it waits for): JAX writes an entry in place and reads entries without
+a lock, so two workers compiling the same program at once (both build the session fixtures
+first) made one read the other's half-written entry ("Error reading persistent compilation cache
+entry": a warning, then a compile of its own). Within a worker, entries are written and read
+one process at a time.
 
 Session fixtures: the default reference step, its μ samples, the default gait: built once per
 worker with the library alone (tests/lib imports only jaxacro). tests/experiments/conftest.py
@@ -33,6 +38,9 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="jaxacro-tests-jaxcache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+if os.environ.get("PYTEST_XDIST_WORKER"):  # set by xdist before this file is imported
+    _own = os.path.join(os.environ["JAX_COMPILATION_CACHE_DIR"], os.environ["PYTEST_XDIST_WORKER"])
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _own
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
@@ -40,6 +48,7 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
