@@ -11,13 +11,15 @@ Monte-Carlo sweep (experiments.montecarlo), certified vs tuned gains (experiment
 certificates under the torque limit (experiments.certify_saturation), the walker's periodic
 gait with its Poincaré stability (experiments.gait), walking over many steps
 (experiments.walk) and the refinement with the walking objective (experiments.refine
---objective walking, refine.json key ``walking``); then writes DIR/README.md summarising every
-table with links to every figure. Without --quick every study runs at its published size.
---quick (for CI) uses 2048 RK4 steps (instead of 4096) for the simulations and the saturation
-study, a coarser saturation grid, a shorter animation, a 64-case Monte-Carlo sweep (QUICK_MC), a
-short refinement of the H2-sampling gain only (QUICK_REFINE; walking:
-``experiments.common.refine.WALK_STUDY_QUICK``), and the quick presets of the torque-limit
-certificates, the gait and the walk.
+--objective walking, refine.json key ``walking``), the walking robustness scorecard
+(experiments.robustness) and the certificates the walker honours (experiments.certify_walking:
+proof attempt, probabilistic certificate, falsification, empirical radius); then writes
+DIR/README.md summarising every table with links to every figure. Without --quick every study
+runs at its published size. --quick (for CI) uses 2048 RK4 steps (instead of 4096) for the
+simulations and the saturation study, a coarser saturation grid, a shorter animation, a 64-case
+Monte-Carlo sweep (QUICK_MC), a short refinement of the H2-sampling gain only (QUICK_REFINE;
+walking: ``experiments.common.refine.WALK_STUDY_QUICK``), and the quick presets of the torque-limit
+certificates, the gait, the walk, the scorecard and the walking certificates.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import time
 from pathlib import Path
 
 from experiments import common as C
+from experiments.common import certify_walking as CW
 from experiments.common import cli
 from experiments.common import gait as GAIT
 from experiments.common import montecarlo as MC
@@ -219,6 +222,11 @@ def write_readme(
         "",
     ]
     lines += _demoted(out / "robustness.md", "Walking robustness scorecard (docs/robustness.md)")
+    lines += _demoted(
+        out / "walking_cert.md", "Certificates the walker honours (issue 23, docs/cycle.md §9)"
+    )
+    wc = [n for n in cli.produced(out) if n.startswith("walking_cert_") and n.endswith(".png")]
+    lines += ["Figures: " + _links(out, wc), ""]
     lines += ["## Wall time per stage", "", *_stage_table(timings, total), ""]
     lines += [
         "## All figures",
@@ -240,7 +248,7 @@ def main(argv: list[str] | None = None) -> dict:
     params = cli.load_params(args.params)  # fail early on a bad file
     out = cli.out_dir(args.out, params, overwrite=args.overwrite)
     timings: dict[str, float] = {}
-    n = 13
+    n = 14
 
     t0 = _step("reference step", 1, n)
     REF.write(out, params)
@@ -338,7 +346,11 @@ def main(argv: list[str] | None = None) -> dict:
     ROB.write(out, quick=args.quick)
     _done(t0, timings, "robustness")
 
-    t0 = _step("README.md", 13, n)
+    t0 = _step("certificates the walker honours (issue 23, docs/cycle.md §9)", 13, n)
+    wcert = CW.write(out, quick=args.quick)
+    _done(t0, timings, "certify_walking")
+
+    t0 = _step("README.md", 14, n)
     readme = write_readme(
         out, sims, sat_md, sat_swing_md, res_swing, timings, args.quick, mc, refined
     )
@@ -359,6 +371,7 @@ def main(argv: list[str] | None = None) -> dict:
         "saturation_cert": cert,
         "gait": gait,
         "walk": walk,
+        "walking_cert": wcert,
         "timings": timings,
     }
 

@@ -90,6 +90,7 @@ QUICK = {
     "proof_r": 1e-6,
     "chunk": 64,
 }
+WALKER_KEYS = ("m", "l", "b", "I_c", "m_H")  # the contract's walker record (gait.json's, less g)
 EMP_HI = 0.2  # the first bracket of the empirical radius (the walk study's ±20%)
 EMP_MAX = 0.8  # the bracket is doubled at most up to it
 COORDINATES = (
@@ -391,8 +392,8 @@ def figure(g, name: str, rec: dict, detail: dict, grid: dict, path) -> None:
         dl = np.clip((np.asarray(f["worst_start"])[2:] - x0[2:]) / x0[2:], d[0], d[-1])
         mk = "x" if f["found_failure"] else "o"
         what = "failure" if f["found_failure"] else "worst"
-        ax.plot(dl[0], dl[1], mk, color="k", ms=7, mfc="none",
-                label=f"falsification vs {kind}: {what} (δ part, clipped to the frame)")  # fmt: skip
+        lab = f"falsification vs {kind}: {what} (δ part, clipped to the frame)"
+        ax.plot(dl[0], dl[1], mk, color="k", ms=7, mfc="none", label=lab)
     ax.set_xlim(d[0], d[-1])
     ax.set_ylim(d[0], d[-1])
     ax.set_xlabel("δ1 (relative dq1 error)")
@@ -492,7 +493,7 @@ def study(wanted=None, u_max: float = U_MAX, quick: bool = False, seed: int = 0,
             "T": float(g.T),
             "x0": [float(v) for v in g.x0],
             "w_coeffs": [float(v) for v in g.w_coeffs],
-            "walker": g.walker.to_dict(),
+            "walker": {k: g.walker.to_dict()[k] for k in WALKER_KEYS},
         },
         "coordinates": COORDINATES,
         "designs": designs,
@@ -557,4 +558,3 @@ def write(out, wanted=None, u_max: float = U_MAX, quick: bool = False, seed: int
     cli.write_text(out / "walking_cert.md", markdown(rec, detail))
     _progress(f"wrote {out / 'walking_cert.json'} and {len(rec['designs'])} figures")
     return rec
-

@@ -44,8 +44,10 @@ COMMANDS = (
     "gait",
     "walk",
     "robustness",
+    "certify_walking",
 )
-NO_PARAMS = ("bench_lmi", "benchmark", "gait", "walk", "robustness")  # these take no --params
+# these take no --params
+NO_PARAMS = ("bench_lmi", "benchmark", "gait", "walk", "robustness", "certify_walking")
 GOOD = DEFAULT_PARAMS.to_dict()
 BASE = {"simulate": ["--design", "box"]}  # required options other than --out
 
@@ -212,6 +214,9 @@ def _cases(tmp: Path) -> dict:
             "--criterion nope",
             "--tuned no-such-file.json",
             ("--design nope", "nope"),
+        ),
+        "certify_walking": _bad_options(
+            "--u-max 0", "--u-max -1", "--seed -1", ("--design nope", "nope")
         ),
     }
     for cmd, cases in bad_opts.items():

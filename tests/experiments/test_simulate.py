@@ -133,6 +133,9 @@ def test_reproduce_quick(tmp_path):
     for name in ("montecarlo.json", "refine.json", "table1.json", "robustness.json"):
         assert (tmp_path / name).exists()
     assert "Walking robustness scorecard" in readme and "robustness_scores.png" in readme
+    wc = json.loads((tmp_path / "walking_cert.json").read_text())  # issue 23, quick sizes
+    assert set(wc["designs"]) == {"h2-box", "cycle-h2-box"}
+    assert "Certificates the walker honours" in readme and "walking_cert_h2-box.png" in readme
     assert "Monte-Carlo robustness sweep" in readme and "Certified vs tuned" in readme
     assert "h2-prism-paper" in readme
     assert {r["design"] for r in res["montecarlo"]["results"]} == set(C.DESIGNS)
@@ -144,6 +147,7 @@ def test_reproduce_quick(tmp_path):
     (run,) = json.loads((tmp_path / cli.MANIFEST).read_text())["runs"].values()
     stages = run["stages"]
     assert list(stages) == [*res["timings"]] and "walk" in stages and "readme" in stages
+    assert "certify_walking" in stages
     assert all(v > 0 for v in stages.values())
     assert sum(stages.values()) <= run["total_s"] <= sum(stages.values()) + 60
     table = readme.split("## Wall time per stage")[1]
