@@ -426,6 +426,7 @@ def design_study(g, name: str, K, u_max: float, size: dict, quick: bool, seed: i
     if proof["P"] is not None:
         proof["lambda"] = lam
     t["proof"] = time.perf_counter() - t0
+    log(f"[certify_walking] {name}: proof {proof['status']} in {proof['seconds']:.0f} s")
     t0 = time.perf_counter()
     cert, screen = screened_certificate(g, K, P, u_max, size, seed)
     t["probabilistic"] = time.perf_counter() - t0
@@ -440,7 +441,11 @@ def design_study(g, name: str, K, u_max: float, size: dict, quick: bool, seed: i
     t0 = time.perf_counter()
     fal, fal_detail = falsification(g, K, claims, u_max, size, seed)
     t["falsification"] = time.perf_counter() - t0
-    log(f"[certify_walking] {name}: falsification found failure {fal['found_failure']}")
+    for claim, f in fal_detail.items():
+        log(
+            f"[certify_walking] {name}: falsification vs {claim}: "
+            f"{f['failures']} of {f['n_validated']} best starts fail"
+        )
     rad = [fo[k]["radius_delta"] for k in fo] + [cert.radius_delta, r_emp]
     span = min(0.6, 1.25 * max(max(rad), 0.05))
     t0 = time.perf_counter()
