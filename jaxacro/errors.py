@@ -74,7 +74,9 @@ class Status(enum.StrEnum):
 
     Solves end ``optimal``, ``optimal_inaccurate``, ``infeasible`` or ``solver_error``;
     certificates end ``certified``, ``infeasible``, ``solver_error`` or ``check_failed`` (the
-    solver returned a point that the independent numpy check refused).
+    solver returned a point that the independent numpy check refused); a validated proof on the
+    walker's step map (``walking.proof``) ends ``proved``, ``numerical``, ``failed`` or
+    ``infeasible``.
 
     A ``str``: ``Status.OPTIMAL == "optimal"``, ``json.dumps`` writes the value. ``.ok`` says
     whether the solver returned a usable point, ``.message`` what to do when it did not, and
@@ -87,11 +89,14 @@ class Status(enum.StrEnum):
     SOLVER_ERROR = "solver_error"
     CERTIFIED = "certified"
     CHECK_FAILED = "check_failed"
+    PROVED = "proved"
+    NUMERICAL = "numerical"
+    FAILED = "failed"
 
     @property
     def ok(self) -> bool:
         """The solver returned a point, or a certificate holds (the independent check decides)."""
-        return self in (Status.OPTIMAL, Status.OPTIMAL_INACCURATE, Status.CERTIFIED)
+        return self in (Status.OPTIMAL, Status.OPTIMAL_INACCURATE, Status.CERTIFIED, Status.PROVED)
 
     @property
     def message(self) -> str:
@@ -158,5 +163,17 @@ _STATUS_MESSAGES = {
     Status.CHECK_FAILED: (
         "The solver returned a point but the independent numpy check refused it: the point "
         "sits at the edge of the LMI set; try a small margin or a tighter solver tolerance."
+    ),
+    Status.PROVED: (
+        "The region is proved invariant and contracting for the real step map: every part of "
+        "the argument is validated (walking.proof, docs/validated.md §6)."
+    ),
+    Status.NUMERICAL: (
+        "The region contracts in the computation, but some part of the argument is not "
+        "validated: see the proof's assumptions."
+    ),
+    Status.FAILED: (
+        "A validated check did not close (see the proof's message): try a smaller region or "
+        "a rounder P."
     ),
 }
