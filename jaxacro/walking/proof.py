@@ -5,7 +5,7 @@ impact map, the relabelling) completes the step with no flag, touches down trans
 lands in λ²R = {eᵀPe ≤ λ²}; every part in outward-rounded interval arithmetic
 (docs/validated.md §6).
 
-The argument, for the one parallelepiped S₀ = x* + A₀[−ρ₀, ρ₀]⁴ ⊇ x* + R (A₀ = L⁻ᵀ, P = LLᵀ):
+The argument, for one parallelepiped S₀ = x* + A₀[−ρ₀, ρ₀]⁴ ⊇ x* + R (P = V Λ Vᵀ, A₀ = V Λ^{-½}):
 
 1. **Within the step** (docs/validated.md §3–§4): S₀ is carried by the validated Taylor/Lohner
    step of ``jaxacro.flow`` (order 6) cell by cell of the gait's grid; every step's a-priori
@@ -180,7 +180,13 @@ def impact_map(ops, geo: _Geometry, x, pi):
     bodies = (
         (m, ((a * c1, zero, one, zero), (-(a * s1), zero, zero, one))),
         (geo.m_H, ((l_ * c1, zero, one, zero), (-(l_ * s1), zero, zero, one))),
-        (m, ((l_ * c1 + b * c12, b * c12, one, zero), (-(l_ * s1) - b * s12, -(b * s12), zero, one))),
+        (
+            m,
+            (
+                (l_ * c1 + b * c12, b * c12, one, zero),
+                (-(l_ * s1) - b * s12, -(b * s12), zero, one),
+            ),
+        ),
     )
     E = ((l_ * c1 + l_ * c12, l_ * c12, one, zero), (-(l_ * s1) - l_ * s12, -(l_ * s12), zero, one))
     rot = ((1.0, 0.0, 0.0, 0.0), (1.0, 1.0, 0.0, 0.0))
@@ -397,7 +403,9 @@ def land(ctx: _Ctx, win: Window, impact=impact_map) -> Landing:
     Xm = z0 + iv.matmul(M1, R)
     Xm = iv.intersection(Xm, win.B)
     xh = iv.midpoint(z0)
-    xp_hat = iv.stack(impact(iv.INTERVAL_OPS, ctx.geo, tuple(iv.point(xh)[i] for i in range(4)), _PI)[0])
+    xp_hat = iv.stack(
+        impact(iv.INTERVAL_OPS, ctx.geo, tuple(iv.point(xh)[i] for i in range(4)), _PI)[0]
+    )
     duals = iv.Dual.variables(Xm)
     xp_d, F_d, lift_d = impact(iv.DUAL_OPS, ctx.geo, tuple(duals), _PI)
     DD = iv.stack([v.grad for v in xp_d])  # DΔ over X⁻, (4, 4)
@@ -425,7 +433,8 @@ def _gershgorin(S: iv.Interval) -> tuple[float, float]:
     off = [sum(float(iv.mag(S[i, j])) for j in range(n) if j != i) for i in range(n)]
     lo = min(float(S[i, i].lo) - off[i] for i in range(n))
     hi = max(float(S[i, i].hi) + off[i] for i in range(n))
-    return float(np.nextafter(lo * (1 - 1e-15), -np.inf)), float(np.nextafter(hi * (1 + 1e-15), np.inf))
+    lo = float(np.nextafter(lo - 1e-15 * abs(lo), -np.inf))
+    return lo, float(np.nextafter(hi + 1e-15 * abs(hi), np.inf))
 
 
 class _Frame(NamedTuple):
@@ -437,16 +446,18 @@ class _Frame(NamedTuple):
 
 
 def _frame(P: np.ndarray) -> _Frame | str:
-    """A₀ = L⁻ᵀ (P = LLᵀ) with the checks that make x* + A₀[−ρ₀, ρ₀]⁴ hold R and
-    eᵀPe ≤ ρ₁²‖A₀⁻¹e‖² (module docstring)."""
-    L = np.linalg.cholesky(P)
-    A0 = np.linalg.inv(L).T
+    """A₀ = V Λ^{-1/2} (P = V Λ Vᵀ: orthogonal columns, the principal axes of R) with the
+    checks that make x* + A₀[−ρ₀, ρ₀]⁴ hold R and eᵀPe ≤ ρ₁²‖A₀⁻¹e‖² (module docstring).
+    Orthogonal columns matter: Lohner's QR re-orientation of a sheared start (L⁻ᵀ, P = LLᵀ)
+    wraps it into a box far larger than the set (docs/validated.md §6)."""
+    lam, vec = np.linalg.eigh(P)
+    A0 = vec / np.sqrt(lam)[None, :]
     S = iv.matmul(iv.matmul(iv.point(A0.T), iv.point(P)), iv.point(A0))
     lo, hi = _gershgorin(S)
     rho0 = rho1 = 1.0 + PAD
     if not (lo * rho0**2 >= 1.0 and hi <= rho1**2):
         return f"A₀ᵀPA₀ is not I to within {PAD:g} (eigenvalues in [{lo:.12g}, {hi:.12g}])"
-    Pinv = L.T.copy()
+    Pinv = (vec * np.sqrt(lam)[None, :]).T
     E = iv.point(np.eye(4)) - iv.matmul(iv.point(Pinv), iv.point(A0))
     eps = float(np.max(iv.dsum(iv.Interval(0.0, iv.mag(E)), axis=1).hi))
     if not eps < 0.5:

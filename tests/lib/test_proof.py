@@ -29,6 +29,7 @@ from tests.support import walker_physics as wp
 U_MAX = 10.0
 START_CELL = 254  # the tail starts two cells before T (the nominal touchdown)
 N_SAMPLES = 60
+SPREAD = np.array([0.05, 0.05, 0.5, 0.5])  # pre-impact states around the gait's x(T)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,10 @@ def _sim_factory(g, K, u_max):
     sm = float(impact.default_step_min(g.walker, g.a))
 
     def guard(t, x):
-        return max(l_ * (np.cos(x[0]) + np.cos(x[0] + x[1])), sm - l_ * (np.sin(x[0]) + np.sin(x[0] + x[1])))
+        return max(
+            l_ * (np.cos(x[0]) + np.cos(x[0] + x[1])),
+            sm - l_ * (np.sin(x[0]) + np.sin(x[0] + x[1])),
+        )
 
     guard.terminal, guard.direction = True, -1
 
@@ -63,13 +67,28 @@ def _sim_factory(g, K, u_max):
     return sim
 
 
-def _tail(g, K, u_max, rad, levels=8):
+def _states_at(g, K, u_max, x0s, t_s, t_a):
+    """The states at t_a of the trajectories from x0s at t_s (scipy DOP853, rtol 1e-13)."""
+    f = jax.jit(
+        lambda x, t: dynamics(g.walker, x, hybrid.controller_torque(g, jnp.asarray(K), x, t, u_max))
+    )
+    out = []
+    for x0 in x0s:
+        sol = solve_ivp(
+            lambda t, x: np.asarray(f(jnp.asarray(x), t)), (t_s, t_a), x0, method="DOP853",
+            rtol=1e-13, atol=1e-14,
+        )  # fmt: skip
+        out.append(sol.y[:, -1])
+    return np.array(out)
+
+
+def _tail(g, K, u_max, rad, levels=8, order=PR.ORDER):
     """The validated tail from the box gait_state(t_s) ± rad at t_s = START_CELL h_g."""
     ctx = PR._context(g, K, u_max, None)
     t_s = START_CELL * ctx.d.h_g
     xc = np.asarray(G.gait_state(g, t_s))
     box = iv.around(xc, rad)
-    fl = PR.touchdown(ctx, flow.initial_set(box), levels=levels, t0=Fraction(START_CELL))
+    fl = PR.touchdown(ctx, flow.initial_set(box), order, levels, t0=Fraction(START_CELL))
     assert fl.window is not None, fl.message
     return ctx, box, t_s, fl, PR.land(ctx, fl.window)
 
@@ -102,7 +121,7 @@ def test_impact_map_is_jaxacros_impact_on_floats_intervals_and_duals(setup):
     rng = np.random.default_rng(1)
     jac = jax.jit(jax.jacfwd(lambda z: impact.impact_full(g.walker, z).x_plus))
     for _ in range(20):
-        x = np.array([0.2, np.pi - 0.4, 1.0, 0.5]) + rng.normal(size=4) * np.array([0.05, 0.05, 0.5, 0.5])
+        x = np.array([0.2, np.pi - 0.4, 1.0, 0.5]) + rng.normal(size=4) * SPREAD
         ref = impact.impact_full(g.walker, jnp.asarray(x))
         xp, F, lift = PR.impact_map(iv.FLOAT_OPS, geo_f, tuple(x), np.pi)
         np.testing.assert_allclose(xp, ref.x_plus, rtol=1e-12, atol=1e-12)
@@ -161,18 +180,20 @@ def test_a_planted_error_in_the_impact_map_is_caught(setup, tail):
 
 
 def test_a_planted_shrunken_remainder_is_caught(setup, monkeypatch):
-    """From a box of radius 1e-11 the Taylor remainder is what the width is made of: without it
-    the touchdown window misses the sampled pre-impact states."""
+    """At order 3 from a box of radius 1e-11 the Taylor remainder is what the width of the
+    set is made of: the set at the window's start holds the sampled states there; without the
+    remainder it misses them. (At order 6 the true truncation error over two cells is far
+    below the remainder's bound and leaving it out is not visible.)"""
     g, K = setup
     rad = np.full(4, 1e-11)
-    ctx, box, t_s, fl, ld = _tail(g, K, U_MAX, rad, levels=4)
-    tc, xm, xp = _reference(g, K, U_MAX, box, t_s, n=12)
-    assert _missed(ld.x_minus, xm) == 0.0
-    monkeypatch.setattr(
-        flow, "_lagrange_remainder", lambda fn, b, ts, h, p: iv.point(np.zeros(4))
-    )
-    ctx, box, t_s, fl, bad = _tail(g, K, U_MAX, rad, levels=4)
-    assert _missed(bad.x_minus, xm) > 0.5
+    _, box, t_s, fl, _ = _tail(g, K, U_MAX, rad, levels=4, order=3)
+    t_a = float(fl.window.t_a.lo)
+    xs = _states_at(g, K, U_MAX, _samples(box, 12, 2), t_s, t_a)
+    assert _missed(flow.box(fl.window.s), xs) == 0.0
+    monkeypatch.setattr(flow, "_lagrange_remainder", lambda fn, b, ts, h, p: iv.point(np.zeros(4)))
+    _, _, _, bad, _ = _tail(g, K, U_MAX, rad, levels=4, order=3)
+    assert float(bad.window.t_a.lo) == t_a
+    assert _missed(flow.box(bad.window.s), xs) > 0.5
 
 
 def test_a_planted_wrong_saturation_branch_is_caught(setup, monkeypatch):
