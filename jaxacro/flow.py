@@ -152,13 +152,23 @@ def _taylor(fn, s: Set, x: iv.Interval, b: iv.Interval, t0, t_span, h, p: int):
     return y + rem, m, rem
 
 
-def _reorient(m: iv.Interval, r: iv.Interval, y: iv.Interval) -> Set:
-    """The set y + m r (r ∈ R) as c' + A' r': A' = Q of the QR of mid(m), its columns sorted by
-    their length times the width of r (Lohner's QR method), r' ⊇ A'⁻¹(y + m r − c')."""
+FRAMES = ("qr", "parallelepiped")
+_PARALLELEPIPED_COND = 1e6  # a parallelepiped frame more ill-conditioned than this: QR
+
+
+def _reorient(m: iv.Interval, r: iv.Interval, y: iv.Interval, frame: str = "qr") -> Set:
+    """The set y + m r (r ∈ R) as c' + A' r', r' ⊇ A'⁻¹(y + m r − c'). A' = Q of the QR of
+    mid(m), its columns sorted by their length times the width of r (Lohner's QR method), or
+    with ``frame="parallelepiped"`` mid(m) itself (the linear part carried without wrapping:
+    r' ≈ r plus the nonlinear and remainder terms; docs/validated.md §6), QR where mid(m) is
+    ill-conditioned (cond > 1e6)."""
     n = r.shape[0]
     mm = iv.midpoint(m)
-    order = np.argsort(-np.linalg.norm(mm, axis=0) * iv.width(r))
-    q, _ = np.linalg.qr(mm[:, order])
+    if frame == "parallelepiped" and np.linalg.cond(mm) < _PARALLELEPIPED_COND:
+        q = mm
+    else:
+        order = np.argsort(-np.linalg.norm(mm, axis=0) * iv.width(r))
+        q, _ = np.linalg.qr(mm[:, order])
     p = np.linalg.inv(q)
     # A'⁻¹ = (I − E)⁻¹ P with E = I − P A' (‖E‖∞ ≤ ε): A'⁻¹u ∈ P u + [−1, 1] ε/(1 − ε) ‖P u‖∞
     e = iv.point(np.eye(n)) - iv.matmul(p, q)
@@ -172,7 +182,7 @@ def _reorient(m: iv.Interval, r: iv.Interval, y: iv.Interval) -> Set:
     return Set(c=c_new, A=q, R=r0 + iv.Interval(-pad, pad))
 
 
-def _one_step(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int):
+def _one_step(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int, frame: str = "qr"):
     """One step of length h from time t0: (Set, B, remainder width, order used), or None when
     the a-priori enclosure fails. Order > 1 falls back to 1 where the field has a kink."""
     x = box(s)
@@ -189,10 +199,12 @@ def _one_step(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int):
         used = 1
         y, dt, rem = _first_order(fn, s, x, b, t0, t_span, h)
     m = iv.matmul(dt, s.A)
-    return _reorient(m, s.R, y), b, float(np.max(iv.width(rem))), used
+    return _reorient(m, s.R, y, frame), b, float(np.max(iv.width(rem))), used
 
 
-def step(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int = 1, halvings: int = 0):
+def step(
+    fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int = 1, halvings: int = 0, frame="qr"
+):
     """A validated enclosure of the flow over one step [t0, t0 + h] (docs/validated.md §3).
 
     Args:
@@ -200,11 +212,15 @@ def step(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int = 1, halvings: 
       s: the set at t0 (a :class:`Set`); t0, h: Intervals (the start time and the length).
       order: the Taylor order p (1: the first-order step with its remainder on B, sound at the
         clip's kink; p > 1: jets, falling back to 1 on a step whose set meets the kink).
+      frame: the new set's orientation, "qr" (Lohner's QR) or "parallelepiped" (mid of the
+        set's new matrix, QR where it is ill-conditioned; docs/validated.md §6).
     Returns:
       (Set at t0 + h, StepInfo). When the a-priori enclosure fails, the step is halved (up to
       ``_HALVINGS`` times); beyond that :class:`EnclosureError`.
     """
-    out = _one_step(fn, s, t0, h, order)
+    if frame not in FRAMES:
+        raise InputError(f"frame must be one of {FRAMES}, got {frame!r}")
+    out = _one_step(fn, s, t0, h, order, frame)
     if out is not None:
         s_new, b, rw, used = out
         return s_new, StepInfo(B=b, halvings=halvings, remainder_width=rw, first_order=used == 1)
@@ -215,8 +231,8 @@ def step(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int = 1, halvings: 
             "the set is too wide for a validated step"
         )
     half = 0.5 * h
-    s_mid, i1 = step(fn, s, t0, half, order, halvings + 1)
-    s_end, i2 = step(fn, s_mid, t0 + half, half, order, halvings + 1)
+    s_mid, i1 = step(fn, s, t0, half, order, halvings + 1, frame)
+    s_end, i2 = step(fn, s_mid, t0 + half, half, order, halvings + 1, frame)
     return s_end, StepInfo(
         B=iv.hull(i1.B, i2.B),
         halvings=max(i1.halvings, i2.halvings),

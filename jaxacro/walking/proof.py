@@ -61,6 +61,7 @@ S_MIN = 1e-3  # |s(q)| below it is the walker's 'singular' flag (WalkConfig.s_mi
 T_MAX = 1.5  # touchdown must come before T_MAX · T (WalkConfig.t_max)
 ORDER = 6  # Taylor order of the validated steps (docs/validated.md §4)
 LEVELS = 12  # halvings of a gait cell near the touchdown
+FRAME = "parallelepiped"  # the flow's set orientation (flow.step; docs/validated.md §6)
 PAD = 1e-8  # ρ₀ = ρ₁ = 1 + PAD: A₀ᵀPA₀ = I up to rounding, checked
 ARITHMETIC = (
     "float64 intervals with outward rounding (jaxacro.interval; libm's sin, cos, arctan, exp "
@@ -329,7 +330,9 @@ class _Flow(NamedTuple):
     halvings: int
 
 
-def touchdown(ctx: _Ctx, s: flow.Set, order: int = ORDER, levels: int = LEVELS, t0=0) -> _Flow:
+def touchdown(
+    ctx: _Ctx, s: flow.Set, order: int = ORDER, levels: int = LEVELS, t0=0, frame: str = "qr"
+) -> _Flow:
     """Carries the set s from time t0 (a multiple of h_g/2^levels, as a Fraction of h_g) up
     to a touchdown window (module docstring, 1–2): cell-aligned validated steps, each checked
     for g > 0 and no flag on its a-priori box; a step on which g > 0 fails is halved (to
@@ -351,7 +354,7 @@ def touchdown(ctx: _Ctx, s: flow.Set, order: int = ORDER, levels: int = LEVELS, 
             return CL.field(ops, d, x, t, cell)[0]
 
         try:
-            s1, info = flow.step(fn, s, t0i, h, order)
+            s1, info = flow.step(fn, s, t0i, h, order, frame=frame)
         except flow.EnclosureError as err:
             return _Flow(None, f"t = {float(u) * d.h_g:.6g}: {err}", steps, n_first, halv)
         steps += 1
@@ -499,6 +502,7 @@ def prove(
     step_min=None,
     order: int = ORDER,
     levels: int = LEVELS,
+    frame: str = FRAME,
     impact=impact_map,
 ) -> Proof:
     """A proof that R = {eᵀPe ≤ 1} (e = x⁺ − x*, x* = g.x0) is invariant and contracting for
@@ -542,7 +546,7 @@ def prove(
         return out(Status.FAILED, np.inf, fr)
     ctx = _context(g, K, u_max, step_min)
     s0 = flow.Set(c=iv.point(x_star), A=fr.A0, R=iv.Interval(-fr.rho0, fr.rho0) * np.ones(4))
-    fl = touchdown(ctx, s0, order, levels)
+    fl = touchdown(ctx, s0, order, levels, frame=frame)
     if fl.window is None:
         return out(Status.FAILED, np.inf, fl.message)
     win = fl.window
