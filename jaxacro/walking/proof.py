@@ -53,6 +53,8 @@ __all__ = [
     "impact_map",
     "touchdown",
     "prove",
+    "attempt",
+    "Attempt",
     "first_order_metric",
     "ARITHMETIC",
 ]
@@ -331,7 +333,7 @@ class _Flow(NamedTuple):
 
 
 def touchdown(
-    ctx: _Ctx, s: flow.Set, order: int = ORDER, levels: int = LEVELS, t0=0, frame: str = "qr"
+    ctx: _Ctx, s: flow.Set, order: int = ORDER, levels: int = LEVELS, t0=0, frame: str = FRAME
 ) -> _Flow:
     """Carries the set s from time t0 (a multiple of h_g/2^levels, as a Fraction of h_g) up
     to a touchdown window (module docstring, 1–2): cell-aligned validated steps, each checked
@@ -493,7 +495,22 @@ def _context(g: Gait, K, u_max, step_min) -> _Ctx:
     )
 
 
-def prove(
+class Attempt(NamedTuple):
+    """What :func:`attempt` computed: the proof, the flow to the touchdown window (or None when
+    the region's frame failed) and the landing (or None where it was not reached)."""
+
+    proof: Proof
+    flow: _Flow | None
+    landing: Landing | None
+
+
+def prove(g: Gait, K, u_max, P, **kw) -> Proof:
+    """A proof that R = {eᵀPe ≤ 1} (e = x⁺ − x*, x* = g.x0) is invariant and contracting for
+    the real step map at ±u_max: :func:`attempt`'s proof (the same keywords)."""
+    return attempt(g, K, u_max, P, **kw).proof
+
+
+def attempt(
     g: Gait,
     K,
     u_max,
@@ -514,7 +531,7 @@ def prove(
         levels: halvings of a cell near the touchdown; impact: the impact map (a test plants a
         wrong one).
     Returns:
-      :class:`Proof`.
+      :class:`Attempt` (its proof is :func:`prove`'s).
     """
     start = time.perf_counter()
     V.instance("g", g, Gait)
@@ -526,9 +543,10 @@ def prove(
     u_max = V.number("u_max", u_max, positive=True)
     rd = _radius_delta(g, P)
     x_star = np.asarray(g.x0, dtype=np.float64)
+    fl = ld = None
 
     def out(status, lam, message, t_c=(float("nan"), float("nan"))):
-        return Proof(
+        pr = Proof(
             status=status,
             P=P,
             lam=lam,
@@ -540,6 +558,7 @@ def prove(
             message=message,
             t_touchdown=t_c,
         )
+        return Attempt(proof=pr, flow=fl, landing=ld)
 
     fr = _frame(P)
     if isinstance(fr, str):
