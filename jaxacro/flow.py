@@ -23,7 +23,16 @@ from . import interval as iv
 from . import jet
 from .errors import InputError, SolverError
 
-__all__ = ["EnclosureError", "Set", "StepInfo", "initial_set", "box", "apriori", "step"]
+__all__ = [
+    "EnclosureError",
+    "Set",
+    "StepInfo",
+    "initial_set",
+    "box",
+    "apriori",
+    "step",
+    "step_parts",
+]
 
 
 class EnclosureError(SolverError):
@@ -182,9 +191,11 @@ def _reorient(m: iv.Interval, r: iv.Interval, y: iv.Interval, frame: str = "qr")
     return Set(c=c_new, A=q, R=r0 + iv.Interval(-pad, pad))
 
 
-def _one_step(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int, frame: str = "qr"):
-    """One step of length h from time t0: (Set, B, remainder width, order used), or None when
-    the a-priori enclosure fails. Order > 1 falls back to 1 where the field has a kink."""
+def step_parts(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int):
+    """The parts of one validated step before its re-orientation: (y, J, B, rem, order used)
+    with x(t0 + h) ∈ y + J (x(t0) − c) for every x(t0) in the set (J an interval matrix, B the
+    a-priori box, rem the remainder term), or None when the a-priori enclosure fails. Order
+    > 1 falls back to 1 where the field has a kink (docs/validated.md §3)."""
     x = box(s)
     t_span = iv.hull(t0, t0 + h)
     b = apriori(fn, x, t_span, float(h.hi))
@@ -198,6 +209,16 @@ def _one_step(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int, frame: st
     except jet.NonSmooth:
         used = 1
         y, dt, rem = _first_order(fn, s, x, b, t0, t_span, h)
+    return y, dt, b, rem, used
+
+
+def _one_step(fn, s: Set, t0: iv.Interval, h: iv.Interval, order: int, frame: str = "qr"):
+    """One step of length h from time t0: (Set, B, remainder width, order used), or None when
+    the a-priori enclosure fails."""
+    parts = step_parts(fn, s, t0, h, order)
+    if parts is None:
+        return None
+    y, dt, b, rem, used = parts
     m = iv.matmul(dt, s.A)
     return _reorient(m, s.R, y, frame), b, float(np.max(iv.width(rem))), used
 

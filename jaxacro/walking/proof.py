@@ -63,7 +63,7 @@ S_MIN = 1e-3  # |s(q)| below it is the walker's 'singular' flag (WalkConfig.s_mi
 T_MAX = 1.5  # touchdown must come before T_MAX · T (WalkConfig.t_max)
 ORDER = 6  # Taylor order of the validated steps (docs/validated.md §4)
 LEVELS = 12  # halvings of a gait cell near the touchdown
-FRAME = "parallelepiped"  # the flow's set orientation (flow.step; docs/validated.md §6)
+FRAME = "doubleton"  # the flow's set orientation (flow.step; docs/validated.md §6)
 PAD = 1e-8  # ρ₀ = ρ₁ = 1 + PAD: A₀ᵀPA₀ = I up to rounding, checked
 ARITHMETIC = (
     "float64 intervals with outward rounding (jaxacro.interval; libm's sin, cos, arctan, exp "
@@ -269,10 +269,62 @@ def _guard_positive(ctx: _Ctx, B: iv.Interval) -> bool:
     return bool(float(h.lo) > 0 or float((ctx.step_min - ahead).lo) > 0)
 
 
+class DSet(NamedTuple):
+    """The set {c + A (r + s) : ‖r‖₂ ≤ ρ₀, s ∈ S}: r the region's own coordinates r = A₀⁻¹e
+    (never wrapped), S an Interval (4,) collecting everything else (the nonlinear part of the
+    steps, the remainders, the rounding); c an Interval, A a float matrix."""
+
+    c: iv.Interval
+    A: np.ndarray
+    S: iv.Interval
+    rho0: float
+
+    def as_set(self) -> flow.Set:
+        """The same set as a flow.Set (r boxed into [−ρ₀, ρ₀]⁴)."""
+        return flow.Set(c=self.c, A=self.A, R=self.S + iv.Interval(-self.rho0, self.rho0))
+
+
+def _inverse_bound(q: np.ndarray):
+    """(P̃, ε): a float inverse of q and ε ≥ ‖I − P̃q‖∞ (then q⁻¹u ∈ P̃u ± ε/(1 − ε)‖P̃u‖∞)."""
+    p = np.linalg.inv(q)
+    e = iv.point(np.eye(q.shape[0])) - iv.matmul(iv.point(p), iv.point(q))
+    return p, float(np.max(iv.dsum(iv.Interval(0.0, iv.mag(e)), axis=1).hi))
+
+
+def dstep(fn, ds: DSet, t0: iv.Interval, h: iv.Interval, order: int, halvings: int = 0):
+    """One validated step of a :class:`DSet` (the parallelepiped method with the region's
+    coordinates kept apart): x(t0 + h) ∈ y + m (r + s), m = J A; the new frame A' = mid(m), and
+    A'⁻¹(y + m(r + s) − c') = r + [(P̃m − I) r + P̃m s + P̃(y − c')] up to the ε-bound of A'⁻¹,
+    so r passes unchanged and the bracket is the new S (docs/validated.md §6.1). Returns
+    (DSet, B, first order used); halves the step where the a-priori enclosure fails."""
+    parts = flow.step_parts(fn, ds.as_set(), t0, h, order)
+    if parts is None:
+        if halvings >= 8:
+            raise flow.EnclosureError("no a-priori enclosure after 8 halvings of the step")
+        half = 0.5 * h
+        d1, b1, f1 = dstep(fn, ds, t0, half, order, halvings + 1)
+        d2, b2, f2 = dstep(fn, d1, t0 + half, half, order, halvings + 1)
+        return d2, iv.hull(b1, b2), f1 or f2
+    y, dt, b, _, used = parts
+    m = iv.matmul(dt, iv.point(ds.A))
+    q = iv.midpoint(m)
+    p, eps = _inverse_bound(q)
+    if not eps < 0.5:
+        raise flow.EnclosureError(f"the set's frame is singular (‖I − P̃A'‖ = {eps:.3g})")
+    c_new = iv.point(iv.midpoint(y))
+    pm = iv.matmul(iv.point(p), m)
+    rb = iv.Interval(-ds.rho0, ds.rho0) * np.ones(4)
+    extra = iv.matmul(pm - np.eye(4), rb) + iv.matmul(pm, ds.S) + iv.matmul(iv.point(p), y - c_new)
+    pad = (ds.rho0 + float(np.max(iv.mag(extra)))) * eps / (1.0 - eps)
+    pad = float(np.nextafter(pad * (1 + 1e-12), np.inf))
+    return DSet(c=c_new, A=q, S=extra + iv.Interval(-pad, pad), rho0=ds.rho0), b, used == 1
+
+
 class Window(NamedTuple):
     """The touchdown window: the set s at t_a (a flow.Set), the a-priori box B of every
     trajectory over span = [t_a, t_a + Δ], F = f(span, B), D = ∇h(B)·F (< 0), grad_x: ∇h over
-    box(s), t_c: an Interval holding every touchdown time."""
+    box(s), t_c: an Interval holding every touchdown time; ds: the set as a :class:`DSet`
+    (None for a flow.Set)."""
 
     s: flow.Set
     t_a: iv.Interval
@@ -282,6 +334,7 @@ class Window(NamedTuple):
     D: iv.Interval
     grad_x: tuple
     t_c: iv.Interval
+    ds: DSet | None = None
 
 
 def _window(ctx: _Ctx, s: flow.Set, t_a: iv.Interval):
@@ -333,10 +386,16 @@ class _Flow(NamedTuple):
 
 
 def touchdown(
-    ctx: _Ctx, s: flow.Set, order: int = ORDER, levels: int = LEVELS, t0=0, frame: str = FRAME
+    ctx: _Ctx,
+    s,
+    order: int = ORDER,
+    levels: int = LEVELS,
+    t0=0,
+    frame: str = "parallelepiped",
 ) -> _Flow:
-    """Carries the set s from time t0 (a multiple of h_g/2^levels, as a Fraction of h_g) up
-    to a touchdown window (module docstring, 1–2): cell-aligned validated steps, each checked
+    """Carries the set s (a :class:`DSet`, or a flow.Set stepped by ``flow.step`` with
+    ``frame``) from time t0 (a multiple of h_g/2^levels, as a Fraction of h_g) up to a
+    touchdown window (module docstring, 1–2): cell-aligned validated steps, each checked
     for g > 0 and no flag on its a-priori box; a step on which g > 0 fails is halved (to
     h_g/2^levels), then the window is tried from its start."""
     d = ctx.d
@@ -356,31 +415,38 @@ def touchdown(
             return CL.field(ops, d, x, t, cell)[0]
 
         try:
-            s1, info = flow.step(fn, s, t0i, h, order, frame=frame)
+            if isinstance(s, DSet):
+                s1, B, first = dstep(fn, s, t0i, h, order)
+            else:
+                s1, info = flow.step(fn, s, t0i, h, order, frame=frame)
+                B, first = info.B, info.first_order
+                halv += info.halvings
         except flow.EnclosureError as err:
             return _Flow(None, f"t = {float(u) * d.h_g:.6g}: {err}", steps, n_first, halv)
         steps += 1
-        n_first += info.first_order
-        halv += info.halvings
-        flag = _flags_ok(ctx, info.B)
+        n_first += first
+        flag = _flags_ok(ctx, B)
         if flag:
             return _Flow(None, f"t = {float(u) * d.h_g:.6g}: {flag}", steps, n_first, halv)
-        if _guard_positive(ctx, info.B):
+        if _guard_positive(ctx, B):
             s, u = s1, u + hstep
             continue
         if L < levels:
             L += 1
             continue
-        win = _window(ctx, s, t0i)
+        win = _window(ctx, s.as_set() if isinstance(s, DSet) else s, t0i)
         if isinstance(win, str):
             return _Flow(None, f"t = {float(u) * d.h_g:.6g}: {win}", steps, n_first, halv)
+        if isinstance(s, DSet):
+            win = win._replace(ds=s)
         return _Flow(win, "", steps, n_first, halv)
 
 
 class Landing(NamedTuple):
     """The pre-impact and post-impact enclosures of a window: x_minus (Interval (4,)), x_plus
     (Interval (4,)), and the mean-value form e⁺ − y ∈ G R: y (Interval (4,)), G (Interval
-    (4, 4)), R (the set's Interval (4,)); F_y and lift_y: Intervals over x_minus."""
+    (4, 4)), R (the set's Interval (4,)); F_y and lift_y: Intervals over x_minus; for a
+    :class:`DSet`, R = [−ρ₀, ρ₀]⁴ + S with r (‖r‖₂ ≤ ρ₀) and S kept apart."""
 
     x_minus: iv.Interval
     x_plus: iv.Interval
@@ -389,6 +455,8 @@ class Landing(NamedTuple):
     R: iv.Interval
     F_y: iv.Interval
     lift_y: iv.Interval
+    S: iv.Interval | None = None
+    rho0: float | None = None
 
 
 def _outer(a: iv.Interval, b: iv.Interval) -> iv.Interval:
@@ -425,6 +493,8 @@ def land(ctx: _Ctx, win: Window, impact=impact_map) -> Landing:
         R=R,
         F_y=F_d[1].value,
         lift_y=lift_d[1].value,
+        S=None if win.ds is None else win.ds.S,
+        rho0=None if win.ds is None else win.ds.rho0,
     )
 
 
@@ -470,16 +540,60 @@ def _frame(P: np.ndarray) -> _Frame | str:
     return _Frame(A0=A0, Pinv=Pinv, eps=eps, rho0=rho0, rho1=rho1)
 
 
+def _cholesky_pd(S: iv.Interval) -> bool:
+    """Whether the interval Cholesky factorisation of S succeeds (every pivot > 0): then every
+    symmetric matrix in S is positive definite."""
+    n = S.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for k in range(n):
+        d = S[k, k]
+        for j in range(k):
+            d = d - L[k][j] * L[k][j]
+        if not float(d.lo) > 0:
+            return False
+        L[k][k] = iv.sqrt(d)
+        for i in range(k + 1, n):
+            v = S[i, k]
+            for j in range(k):
+                v = v - L[i][j] * L[k][j]
+            L[i][k] = v / L[k][k]
+    return True
+
+
+def spectral_bound(M: iv.Interval) -> float:
+    """σ ≥ ‖M‖₂ for every matrix in the interval matrix M: ‖mid‖₂ (a float estimate, 1e-9
+    up, checked by the interval Cholesky of σ²I − midᵀmid; else its Frobenius norm) plus the
+    Frobenius norm of the radius, rounded up."""
+    mid, rad = iv.midpoint(M), iv.radius(M)
+    fro = lambda a: float(iv.sqrt(iv.dsum(iv.dsum(iv.point(a) * iv.point(a), 0), 0)).hi)  # noqa: E731
+    sig = float(np.linalg.norm(mid, 2)) * (1 + 1e-9) + 1e-300
+    mm = iv.matmul(iv.point(mid.T), iv.point(mid))
+    if not _cholesky_pd(iv.point(sig**2 * np.eye(mid.shape[0])) - mm):
+        sig = fro(mid)
+    return float((iv.point(sig) + fro(rad)).hi)
+
+
 def contraction(fr: _Frame, x_star: np.ndarray, ld: Landing) -> float:
-    """λ ≥ √(eᵀPe) for every e⁺ = Δ(x⁻) − x* of the landing (module docstring, 4)."""
+    """λ ≥ √(eᵀPe) for every e⁺ = Δ(x⁻) − x* of the landing (module docstring, 4). With the
+    region's coordinates r kept apart (a :class:`DSet`), w = P̃e = P̃(y − x*) + P̃G s + P̃G r
+    is bounded by ‖mag of the first two‖₂ + ρ₀ σ(P̃G) (the ball, not its box), and
+    ‖A₀⁻¹e‖₂ ≤ ‖w‖₂/(1 − ‖I − P̃A₀‖_F)."""
     Pi = iv.point(fr.Pinv)
     PG = iv.matmul(Pi, ld.G)
-    u = iv.matmul(Pi, ld.y - x_star) + iv.matmul(PG, ld.R)
-    pad = float(np.max(iv.mag(u))) * fr.eps / (1.0 - fr.eps)
-    pad = float(np.nextafter(pad * (1 + 1e-12), np.inf))
-    wm = iv.mag(u + iv.Interval(-pad, pad))
-    n2 = iv.dsum(iv.point(wm) * iv.point(wm), axis=0)
-    return float((iv.sqrt(n2) * fr.rho1).hi)
+    if ld.S is None:
+        u = iv.matmul(Pi, ld.y - x_star) + iv.matmul(PG, ld.R)
+        pad = float(np.max(iv.mag(u))) * fr.eps / (1.0 - fr.eps)
+        pad = float(np.nextafter(pad * (1 + 1e-12), np.inf))
+        wm = iv.mag(u + iv.Interval(-pad, pad))
+        n2 = iv.dsum(iv.point(wm) * iv.point(wm), axis=0)
+        return float((iv.sqrt(n2) * fr.rho1).hi)
+    u0 = iv.mag(iv.matmul(Pi, ld.y - x_star) + iv.matmul(PG, ld.S))
+    norm = iv.sqrt(iv.dsum(iv.point(u0) * iv.point(u0), axis=0)) + ld.rho0 * spectral_bound(PG)
+    e0 = iv.mag(iv.point(np.eye(4)) - iv.matmul(Pi, iv.point(fr.A0)))
+    fro = iv.sqrt(iv.dsum(iv.dsum(iv.point(e0) * iv.point(e0), 0), 0))
+    if not float(fro.hi) < 0.5:
+        return float("inf")
+    return float((norm / (1.0 - fro) * fr.rho1).hi)
 
 
 def _context(g: Gait, K, u_max, step_min) -> _Ctx:
@@ -564,7 +678,11 @@ def attempt(
     if isinstance(fr, str):
         return out(Status.FAILED, np.inf, fr)
     ctx = _context(g, K, u_max, step_min)
-    s0 = flow.Set(c=iv.point(x_star), A=fr.A0, R=iv.Interval(-fr.rho0, fr.rho0) * np.ones(4))
+    if frame == "doubleton":
+        s0 = DSet(c=iv.point(x_star), A=fr.A0, S=iv.point(np.zeros(4)), rho0=fr.rho0)
+    else:
+        rb = iv.Interval(-fr.rho0, fr.rho0) * np.ones(4)
+        s0 = flow.Set(c=iv.point(x_star), A=fr.A0, R=rb)
     fl = touchdown(ctx, s0, order, levels, frame=frame)
     if fl.window is None:
         return out(Status.FAILED, np.inf, fl.message)

@@ -167,6 +167,49 @@ def test_tail_encloses_sampled_touchdown_times_and_post_impact_states(tail):
     assert np.all(iv.width(mv) < 20 * spread + 1e-9), (iv.width(mv), spread)
 
 
+def test_the_doubleton_set_keeps_the_region_coordinates_and_encloses_the_reference(setup):
+    """A DSet (the ellipsoid x_c + diag(rad) r, ‖r‖₂ ≤ 1) carried over the tail: t_c and x⁺
+    hold the references of starts sampled in the ellipsoid and on its boundary, and λ's
+    ball bound (contraction of a frame with A₀ = diag(rad)) bounds their ‖A₀⁻¹(x⁺ − x_c⁺)‖."""
+    g, K = setup
+    ctx = PR._context(g, K, U_MAX, None)
+    t_s = START_CELL * ctx.d.h_g
+    xc = np.asarray(G.gait_state(g, t_s))
+    rad = np.array([1e-6, 1e-6, 1e-5, 1e-5])
+    ds = PR.DSet(c=iv.point(xc), A=np.diag(rad), S=iv.point(np.zeros(4)), rho0=1.0)
+    fl = PR.touchdown(ctx, ds, levels=8, t0=Fraction(START_CELL))
+    assert fl.window is not None and fl.window.ds is not None, fl.message
+    ld = PR.land(ctx, fl.window)
+    rng = np.random.default_rng(5)
+    z = rng.standard_normal((40, 4))
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    z[20:] *= rng.uniform(size=(20, 1)) ** 0.25
+    sim = _sim_factory(g, K, U_MAX)
+    out = [sim(xc + rad * zi, t_s) for zi in z]
+    tc, xp = np.array([o[0] for o in out]), np.array([o[2] for o in out])
+    assert np.all(iv.contains(fl.window.t_c, tc))
+    assert _missed(ld.x_plus, xp) == 0.0
+    assert _missed(ld.y + iv.matmul(ld.G, ld.R), xp) == 0.0
+    # the ball bound: ‖P̃(x⁺ − x*)‖ with x* the centre's image, P̃ = diag(1/rad), A₀ = diag(rad)
+    x_star = np.asarray(iv.midpoint(ld.y))
+    fr = PR._Frame(A0=np.diag(rad), Pinv=np.diag(1 / rad), eps=0.0, rho0=1.0, rho1=1.0)
+    lam = PR.contraction(fr, x_star, ld)
+    assert np.all(np.linalg.norm((xp - x_star) / rad, axis=1) <= lam)
+
+
+def test_spectral_bound_holds_and_is_tight():
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        m = rng.normal(size=(4, 4)) * rng.uniform(0.01, 10)
+        r = np.abs(rng.normal(size=(4, 4))) * 1e-6 * rng.uniform()
+        M = iv.Interval(m - r, m + r)
+        sig = PR.spectral_bound(M)
+        for _ in range(5):
+            mm = m + r * rng.uniform(-1, 1, (4, 4))
+            assert np.linalg.norm(mm, 2) <= sig
+        assert sig <= np.linalg.norm(m, 2) * (1 + 1e-6) + 4 * np.linalg.norm(r)
+
+
 def test_a_planted_error_in_the_impact_map_is_caught(setup, tail):
     """m_H off by 1 % in the impact map: the post-impact enclosure misses the reference."""
     g, _ = setup
