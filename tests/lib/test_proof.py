@@ -269,7 +269,7 @@ def test_prove_refuses_bad_P(setup):
         PR.prove(g, K, U_MAX, np.ones((3, 3)))
 
 
-TARGET = 1e-7  # the δ-radius of the whole-step run in the tests
+TARGET = 1e-6  # the δ-radius of the whole-step proof in the tests (proved, λ = 0.68)
 
 
 @pytest.fixture(scope="module")
@@ -281,12 +281,10 @@ def whole_step(setup):
 
 
 @pytest.mark.slow
-def test_the_whole_step_enclosures_hold_the_float_walker_and_lambda_bounds_it(setup, whole_step):
-    """From R (δ-radius 1e-7) over the whole step: the touchdown time and the post-impact
-    enclosures hold those of starts in R and on ∂R re-simulated by the float walker (RK4, 1024
-    steps per T), and λ bounds their √(e₁ᵀPe₁) whatever the status; when proved, that is
-    λ < 1 and the starts land in λ²R. (Today the proof does not close: λ ≫ 1,
-    docs/validated.md §6.3.)"""
+def test_the_whole_step_proof_closes_and_its_starts_land_in_lambda_squared_R(setup, whole_step):
+    """The proof at δ-radius 1e-6 (docs/validated.md §6.3) closes: λ < 1, and starts in R
+    and on ∂R re-simulated by the float walker (RK4, 1024 steps per T) land in λ²R, touch down
+    inside the enclosed t_c and inside the post-impact enclosure."""
     g, K = setup
     P, at = whole_step
     pr = at.proof
@@ -294,7 +292,7 @@ def test_the_whole_step_enclosures_hold_the_float_walker_and_lambda_bounds_it(se
     js = pr.as_json()
     keys = {"status", "P", "lambda", "radius_delta", "n_boxes", "seconds", "arithmetic"}
     assert set(js) == keys | {"assumptions"} and js["status"] == str(pr.status)
-    assert pr.status in (Status.PROVED, Status.FAILED) and pr.assumptions == ()
+    assert pr.status is Status.PROVED and pr.lam < 1 and pr.assumptions == (), pr.message
     assert at.landing is not None, pr.message
     e0 = np.vstack([sample_ellipsoid(P, 150, 3), sample_ellipsoid(P, 50, 4, boundary=True)])
     x0 = np.asarray(g.x0) + e0
@@ -308,5 +306,19 @@ def test_the_whole_step_enclosures_hold_the_float_walker_and_lambda_bounds_it(se
     lo, hi = pr.t_touchdown
     assert np.all((lo - 1e-9 <= tc) & (tc <= hi + 1e-9))  # RK4 on 1024 steps, located to ~1e-9
     v = np.einsum("ni,ij,nj->n", e1, P, e1)
-    assert np.all(np.sqrt(v) <= pr.lam), (np.sqrt(v).max(), pr.lam)
-    assert (pr.status is Status.PROVED) == (pr.lam < 1)
+    assert np.all(v <= pr.lam**2), (np.sqrt(v).max(), pr.lam)  # e₁ ∈ λ²R
+
+
+@pytest.mark.slow
+def test_a_planted_impact_error_makes_the_whole_step_proof_fail(setup, whole_step):
+    """The same flow to the touchdown window, landed with m_H 1 % off in the impact map: the
+    image leaves R (λ > 1), so the proof fails."""
+    g, K = setup
+    P, at = whole_step
+    ctx = PR._context(g, K, U_MAX, None)
+
+    def wrong(ops, geo, x, pi):
+        return PR.impact_map(ops, geo._replace(m_H=geo.m_H * 1.01), x, pi)
+
+    bad = PR.land(ctx, at.flow.window, wrong)
+    assert PR.contraction(PR._frame(P), np.asarray(g.x0), bad) > 1.0
