@@ -403,10 +403,14 @@ def touchdown(
     u, L, steps, n_first, halv = Fraction(t0), 0, 0, 0, 0
     while 2**L * u != int(2**L * u):
         L += 1
+
+    def stop(message, win=None):
+        return _Flow(window=win, message=message, steps=steps, first_order=n_first, halvings=halv)
+
     while True:
         cell = int(np.floor(u))
         if cell >= ctx.n_cells:
-            return _Flow(None, "no touchdown on the gait's grid (1.5 T)", steps, n_first, halv)
+            return stop("no touchdown on the gait's grid (1.5 T)")
         hstep = Fraction(1, 2**L)
         t0i = hg * float(u)
         h = hg * float(hstep)
@@ -422,12 +426,12 @@ def touchdown(
                 B, first = info.B, info.first_order
                 halv += info.halvings
         except flow.EnclosureError as err:
-            return _Flow(None, f"t = {float(u) * d.h_g:.6g}: {err}", steps, n_first, halv)
+            return stop(f"t = {float(u) * d.h_g:.6g}: {err}")
         steps += 1
         n_first += first
         flag = _flags_ok(ctx, B)
         if flag:
-            return _Flow(None, f"t = {float(u) * d.h_g:.6g}: {flag}", steps, n_first, halv)
+            return stop(f"t = {float(u) * d.h_g:.6g}: {flag}")
         if _guard_positive(ctx, B):
             s, u = s1, u + hstep
             continue
@@ -436,10 +440,10 @@ def touchdown(
             continue
         win = _window(ctx, s.as_set() if isinstance(s, DSet) else s, t0i)
         if isinstance(win, str):
-            return _Flow(None, f"t = {float(u) * d.h_g:.6g}: {win}", steps, n_first, halv)
+            return stop(f"t = {float(u) * d.h_g:.6g}: {win}")
         if isinstance(s, DSet):
             win = win._replace(ds=s)
-        return _Flow(win, "", steps, n_first, halv)
+        return stop("", win)
 
 
 class Landing(NamedTuple):
