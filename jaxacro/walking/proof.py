@@ -50,12 +50,20 @@ from .impact import default_step_min
 __all__ = [
     "Proof",
     "Landing",
+    "Window",
+    "DSet",
+    "dstep",
+    "land",
+    "contraction",
+    "spectral_bound",
     "impact_map",
     "touchdown",
     "prove",
     "attempt",
     "Attempt",
     "first_order_metric",
+    "region_of_radius",
+    "prove_radius",
     "ARITHMETIC",
 ]
 
@@ -725,3 +733,18 @@ def first_order_metric(g: Gait, K, lam: float | None = None) -> tuple[np.ndarray
     Px = sla.solve_discrete_lyapunov((Mx / lam).T, np.eye(4))
     Px = 0.5 * (Px + Px.T)
     return Px / np.max(np.linalg.eigvalsh(Px)), rho
+
+
+def region_of_radius(g: Gait, K, r: float) -> np.ndarray:
+    """P of :func:`first_order_metric` scaled so that R's δ-box radius
+    (``evidence.radius_delta``) is r (exactly symmetric)."""
+    r = V.number("r", r, positive=True)
+    P, _ = first_order_metric(g, K)
+    P = P * (_radius_delta(g, P) / r) ** 2
+    return 0.5 * (P + P.T)
+
+
+def prove_radius(g: Gait, K, u_max, r: float, **kw) -> Proof:
+    """:func:`prove` on :func:`region_of_radius` (g, K, r): the δ-radius 3e-6 is proved for the
+    H2-box gain at ±10 Nm (λ = 0.905, docs/validated.md §6.3); one proof takes ≈ 5 min."""
+    return prove(g, K, u_max, region_of_radius(g, K, r), **kw)

@@ -23,7 +23,7 @@ from jaxacro.model import dynamics
 from jaxacro.walking import gait as G
 from jaxacro.walking import hybrid, impact
 from jaxacro.walking import proof as PR
-from jaxacro.walking.evidence import radius_delta, sample_ellipsoid
+from jaxacro.walking.evidence import sample_ellipsoid
 from tests.support import walker_physics as wp
 
 U_MAX = 10.0
@@ -275,8 +275,7 @@ TARGET = 1e-6  # the δ-radius of the whole-step proof in the tests (proved, λ 
 @pytest.fixture(scope="module")
 def whole_step(setup):
     g, K = setup
-    P, _ = PR.first_order_metric(g, K)
-    P = P * (radius_delta(g, P) / TARGET) ** 2
+    P = PR.region_of_radius(g, K, TARGET)
     return P, PR.attempt(g, K, U_MAX, P)
 
 
