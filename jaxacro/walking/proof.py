@@ -331,8 +331,8 @@ def dstep(fn, ds: DSet, t0: iv.Interval, h: iv.Interval, order: int, halvings: i
 class Window(NamedTuple):
     """The touchdown window: the set s at t_a (a flow.Set), the a-priori box B of every
     trajectory over span = [t_a, t_a + Δ], F = f(span, B), D = ∇h(B)·F (< 0), grad_x: ∇h over
-    box(s), t_c: an Interval holding every touchdown time; ds: the set as a :class:`DSet`
-    (None for a flow.Set)."""
+    the hull of box(s) and its centre c, t_c: an Interval holding every touchdown time; ds:
+    the set as a :class:`DSet` (None for a flow.Set)."""
 
     s: flow.Set
     t_a: iv.Interval
@@ -349,7 +349,9 @@ def _window(ctx: _Ctx, s: flow.Set, t_a: iv.Interval):
     """The touchdown window from the set s at t_a (docstring of the module, 2), or a reason."""
     X = flow.box(s)
     geo = ctx.geo
-    H, gx = _height(iv.INTERVAL_OPS, geo, X[0], X[1])
+    H, _ = _height(iv.INTERVAL_OPS, geo, X[0], X[1])
+    Xc = iv.hull(X, s.c)  # holds the segments from the centre c to every x_a (mean value)
+    _, gx = _height(iv.INTERVAL_OPS, geo, Xc[0], Xc[1])
     if not float(H.lo) > 0:
         return "the foot may be at the ground already at the window's start"
     F0 = iv.stack(_field_span(ctx, tuple(X[i] for i in range(4)), t_a))
@@ -491,7 +493,7 @@ def land(ctx: _Ctx, win: Window, impact=impact_map) -> Landing:
     xp_hat = iv.stack(
         impact(iv.INTERVAL_OPS, ctx.geo, tuple(iv.point(xh)[i] for i in range(4)), _PI)[0]
     )
-    duals = iv.Dual.variables(Xm)
+    duals = iv.Dual.variables(iv.hull(Xm, xh))  # holds the segments from x̂ to every x⁻
     xp_d, F_d, lift_d = impact(iv.DUAL_OPS, ctx.geo, tuple(duals), _PI)
     DD = iv.stack([v.grad for v in xp_d])  # DΔ over X⁻, (4, 4)
     x_plus = iv.stack([v.value for v in xp_d])
