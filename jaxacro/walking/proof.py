@@ -5,10 +5,12 @@ impact map, the relabelling) completes the step with no flag, touches down trans
 lands in λ²R = {eᵀPe ≤ λ²}; every part in outward-rounded interval arithmetic
 (docs/validated.md §6).
 
-The argument, for one parallelepiped S₀ = x* + A₀[−ρ₀, ρ₀]⁴ ⊇ x* + R (P = V Λ Vᵀ, A₀ = V Λ^{-½}):
+The argument, for R = {x* + A₀r : ‖r‖₂ ≤ ρ₀} ⊇ x* + R (P = V Λ Vᵀ, A₀ = V Λ^{-½}, checked):
 
-1. **Within the step** (docs/validated.md §3–§4): S₀ is carried by the validated Taylor/Lohner
-   step of ``jaxacro.flow`` (order 6) cell by cell of the gait's grid; every step's a-priori
+1. **Within the step** (docs/validated.md §3–§4, §6.1): the region is carried as a doubleton
+   set c + A(r + s) (:class:`DSet`, :func:`dstep`: the validated order-6 Taylor step of
+   ``jaxacro.flow`` in the parallelepiped frame, the region's coordinates r kept apart from
+   the accumulated box S) cell by cell of the gait's grid; every step's a-priori
    box B (which holds every trajectory over the step) is checked: the guard
    g = max(h, step_min − x_sw) > 0 on B (no touchdown, scuffs included), |q1| < π/2 and
    |s(q)| ≥ s_min (no flag). The saturation's kink is handled by the flow (a jet of the clip
@@ -22,9 +24,10 @@ The argument, for one parallelepiped S₀ = x* + A₀[−ρ₀, ρ₀]⁴ ⊇ x*
    x⁻ ∈ c − F h(c)/D + [I − F ∇h(X)ᵀ/D] A R  (x_a = c + A r, r ∈ R, D = ∇h(B_w)·F(B_w)).
 3. **The impact and the relabelling** (:func:`impact_map`) written over +−×÷ and sin/cos, on
    intervals and interval duals: Δ(x⁻) ∈ Δ(x̂) + DΔ(X⁻)(x⁻ − x̂), and F_y > 0, ẏ_f⁺ > 0 on X⁻.
-4. **The contraction**: w = A₀⁻¹(Δ(x⁻) − x*) enclosed (A₀⁻¹ through a float inverse and the
-   bound on I − P̃A₀, as ``flow._reorient``), eᵀPe ≤ ρ₁²‖w‖² with AᵀPA ⪯ ρ₁² I checked by
-   Gershgorin, λ = ρ₁ sup ‖w‖₂ < 1.
+4. **The contraction** (:func:`contraction`): w = A₀⁻¹(Δ(x⁻) − x*) bounded over the ball of r
+   (a float inverse of A₀ with the bound on I − P̃A₀, the spectral norm checked by an interval
+   Cholesky factorisation), eᵀPe ≤ ρ₁²‖w‖² with A₀ᵀPA₀ ⪯ ρ₁² I checked by Gershgorin,
+   λ = ρ₁ sup ‖w‖₂ < 1.
 """
 
 from __future__ import annotations
