@@ -5,7 +5,7 @@ impact map, the relabelling) completes the step with no flag, touches down trans
 lands in λ²R = {eᵀPe ≤ λ²}; every part in outward-rounded interval arithmetic
 (docs/validated.md §6).
 
-The argument, for R = {x* + A₀r : ‖r‖₂ ≤ ρ₀} ⊇ x* + R (P = V Λ Vᵀ, A₀ = V Λ^{-½}, checked):
+The argument, for S₀ = {x* + A₀r : ‖r‖₂ ≤ ρ₀} ⊇ x* + R (P = V Λ Vᵀ, A₀ = V Λ^{-½}, checked):
 
 1. **Within the step** (docs/validated.md §3–§4, §6.1): the region is carried as a doubleton
    set c + A(r + s) (:class:`DSet`, :func:`dstep`: the validated order-6 Taylor step of
