@@ -347,7 +347,7 @@ def main(argv: list[str] | None = None) -> dict:
     _done(t0, timings, "robustness")
 
     t0 = _step("certificates the walker honours (issue 23, docs/cycle.md §9)", 13, n)
-    wcert = CW.write(out, quick=args.quick)
+    wcert = CW.write(out, CW.MAIN_DESIGNS, quick=args.quick)
     _done(t0, timings, "certify_walking")
 
     t0 = _step("README.md", 14, n)

@@ -61,6 +61,8 @@ LONGEST_FIRST = (
     "tests/lib/test_refine.py",
     "tests/lib/test_walking.py",
     "tests/lib/test_montecarlo.py",
+    "tests/lib/test_proof.py",
+    "tests/experiments/test_experiment_certify_walking.py",
     "tests/experiments/test_experiment_walk.py",
     "tests/lib/test_evidence.py",
     "tests/experiments/test_rollout_grid.py",

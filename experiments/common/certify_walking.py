@@ -8,9 +8,9 @@ h2-box):
 - the first-order regions the project reports: the step-map certificate
   (``walking.certify.certify_step_map``) and the cycle LMIs of the gain (``cycle.build_cycle``),
   both as regions R = {eᵀPe ≤ 1} of post-impact state errors e = x⁺ − x* (``cycle.state_metric``);
-- ``proof``: :func:`proof_block` on the region of the claim (the cycle LMIs' R, else the step
-  map's): today an honest partial attempt (the validated within-step flow of a small δ-box,
-  ``walking.enclosure``), status ``numerical`` or ``failed`` with every unvalidated part named;
+- ``proof``: :func:`proof_block`, the validated proof on the real step map
+  (``walking.proof``, docs/validated.md §6) of its own region R (the first-order step map's
+  Lyapunov shape scaled to a δ-radius), status ``proved`` or ``failed``;
 - ``probabilistic``: ``evidence.probabilistic_certificate`` of that R; a screening run with
   fewer starts finds the scale first (:func:`screened_certificate`), then the full sample is
   drawn at it (the certificate is about the final round's i.i.d. sample only);
@@ -40,16 +40,19 @@ import numpy as np  # noqa: E402
 from experiments.common import cli  # noqa: E402
 from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
-from jaxacro.errors import InputError  # noqa: E402
+from jaxacro.errors import InputError, Status  # noqa: E402
 from jaxacro.walking import certify as CF  # noqa: E402
 from jaxacro.walking import cycle as CY  # noqa: E402
-from jaxacro.walking import enclosure as EN  # noqa: E402
 from jaxacro.walking import evidence as EV  # noqa: E402
 from jaxacro.walking import impact  # noqa: E402
+from jaxacro.walking import proof as PR  # noqa: E402
 
 U_MAX = 10.0  # Nm
-CYCLE_DESIGNS = {"cycle-h2-box": "h2-box"}  # the gains designed for the cycle → their start
-QUICK_DESIGNS = ("h2-box", "cycle-h2-box")
+CYCLE_DESIGNS = CY.DESIGNS  # the gains designed for the cycle → (start, P-steps)
+# the main job's designs: the cycle-designed gain and its start (all of names() at full size
+# take ~2 CPU-hours, ~17 CPU-minutes each; ``experiments.certify_walking`` runs them all)
+MAIN_DESIGNS = ("h2-box", "cycle-h2-box")
+QUICK_DESIGNS = MAIN_DESIGNS
 FULL = {
     "n": 10000,
     "n_boundary": 2000,
@@ -65,9 +68,8 @@ FULL = {
     "emp_n": 1000,
     "emp_bisections": 8,
     "grid": 41,
-    "cycle_evaluations": 20,
-    "proof_cells": None,  # the whole step
-    "proof_r": 1e-5,
+    "cycle_evaluations": None,  # CYCLE_DESIGNS's
+    "proof_radii": (3e-6, 1e-6),  # δ-radii tried by the proof (docs/validated.md §6.3)
     "chunk": 256,
 }
 QUICK = {
@@ -86,8 +88,7 @@ QUICK = {
     "emp_bisections": 3,
     "grid": 8,
     "cycle_evaluations": 2,
-    "proof_cells": 2,
-    "proof_r": 1e-6,
+    "proof_radii": (1e-6,),
     "chunk": 64,
 }
 WALKER_KEYS = ("m", "l", "b", "I_c", "m_H")  # the contract's walker record (gait.json's, less g)
@@ -96,11 +97,6 @@ EMP_MAX = 0.8  # the bracket is doubled at most up to it
 COORDINATES = (
     "e = x+ - x*, the post-impact state error, x = (q1, q2, dq1, dq2), x* = the gait's "
     "post-impact state x_ref(0); delta: e = (0, 0, dq1* delta1, dq2* delta2)"
-)
-ARITHMETIC = (
-    "outward-rounded float64 intervals (jaxacro.interval) with an order-6 interval Taylor step "
-    "and Lohner QR re-orientation (jaxacro.flow) for the within-step closed-loop flow; float64 "
-    "elsewhere"
 )
 
 
@@ -127,19 +123,22 @@ def check_u_max(u_max: float) -> float:
     return float(u_max)
 
 
-def gains(g, wanted, u_max: float, evaluations: int, log=_progress) -> dict:
+def gains(g, wanted, u_max: float, evaluations: int | None, log=_progress) -> dict:
     """name → K (4,) of the designs in ``wanted`` that have a gain on the gait (a registry
     design without one is left out, as in the walking studies); a cycle design is
-    ``build_cycle(g, u_max, K_start, evaluations)`` (its certified gain, else left out)."""
+    ``build_cycle(g, u_max, K_start, evaluations)`` from its start in CYCLE_DESIGNS (its
+    certified gain, else left out; evaluations None: the P-steps CYCLE_DESIGNS gives it)."""
     reg = [n for n in wanted if n in D.names()]
-    starts = {CYCLE_DESIGNS[n] for n in wanted if n in CYCLE_DESIGNS}
+    starts = {CYCLE_DESIGNS[n][0] for n in wanted if n in CYCLE_DESIGNS}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # cvxpy's "may be inaccurate"
         built = W.gait_designs(g, sorted(set(reg) | starts))
     out = {n: built[n] for n in reg if n in built}
     for n in wanted:
-        if n in CYCLE_DESIGNS and CYCLE_DESIGNS[n] in built:
-            c = CY.build_cycle(g, u_max, built[CYCLE_DESIGNS[n]], name=n, evaluations=evaluations)
+        start, n_eval = CYCLE_DESIGNS.get(n, (None, None))
+        if start in built:
+            n_eval = n_eval if evaluations is None else evaluations
+            c = CY.build_cycle(g, u_max, built[start], name=n, evaluations=n_eval)
             log(f"[certify_walking] {n}: {c.status}, δ-radius {c.radius_delta:.4g}")
             if c.certified:
                 out[n] = np.asarray(c.K, dtype=float)
@@ -177,65 +176,22 @@ def fallback_metric(g, r: float) -> np.ndarray:
     return np.diag(1.0 / (2.0 * r**2 * x0**2))
 
 
-def proof_block(g, K, u_max: float, P, quick: bool) -> dict:
-    """The contract's ``proof`` record for R = {eᵀPe ≤ 1} and gain K at ±u_max (issue 23 item 1).
+def proof_block(g, K, u_max: float, quick: bool) -> dict:
+    """The contract's ``proof`` record of gain K at ±u_max (issue 23 item 1; docs/validated.md §6).
 
-    The one place the proof is attempted (the validated step-map proof, ``walking.proof``, is
-    wired in here when it exists). Today: the validated within-step flow
-    (``walking.enclosure.enclose``, order 6) of the δ-box |δ|∞ ≤ r, r = min(PROOF_R, the δ-radius
-    of R), over the first cells of the step (all of them in the full run). Status ``failed`` when
-    the enclosure blows up, else ``numerical``; never ``proved``: the guard crossing, the impact
-    map, the region's cover and λ are not validated, and ``assumptions`` says so, with numbers.
+    ``walking.proof.prove_radius``: the validated proof on the real step map, on the region
+    R = {eᵀPe ≤ 1} of the first-order step map's Lyapunov shape scaled to δ-radius r
+    (``walking.proof.region_of_radius``), r tried in the order of the size's ``proof_radii``
+    until one is ``proved``; the record is that proof's (else the last attempt's, ``failed``).
+    λ is the proof's validated bound. One attempt takes 2–5 min on one core.
     """
     size = QUICK if quick else FULL
-    t0 = time.perf_counter()
-    P = None if P is None else np.asarray(P, dtype=float)
-    rad = 0.0 if P is None else EV.radius_delta(g, P)
-    if P is None:
-        return {
-            "status": "infeasible",
-            "P": None,
-            "lambda": None,
-            "radius_delta": 0.0,
-            "n_boxes": 0,
-            "seconds": time.perf_counter() - t0,
-            "arithmetic": ARITHMETIC,
-            "assumptions": ["no first-order region to start the proof from"],
-        }
-    r = min(size["proof_r"], rad)
-    enc = EN.enclose(g, K, u_max, EN.delta_box(g, r), n_cells=size["proof_cells"])
-    n_cells = g.n_step if size["proof_cells"] is None else int(size["proof_cells"])
-    t_end = float(enc.t[-1])
-    failed = enc.failed_at is not None
-    w_end = float(np.max(enc.widths[-1]))
-    covered = (
-        f"within-step flow enclosed only for the δ-box |δ|∞ ≤ {r:.3g} (q errors 0), one box, over "
-        f"t ∈ [0, {t_end:.4g}] s of T = {float(g.T):.4g} s ({len(enc.t) - 1} of {g.n_step} gait "
-        f"cells attempted {n_cells}; final box width {w_end:.3g}, widest remainder "
-        f"{enc.remainder_width:.3g}): the rest of R (δ-radius {rad:.4g}, and its q-error "
-        "directions) is not covered"
-    )
-    assumptions = [covered]
-    if failed:
-        assumptions.append(f"the a-priori enclosure failed at t = {enc.failed_at:.4g} s")
-    assumptions += [
-        "guard crossing not enclosed: no validated touchdown-time enclosure, the guard's time "
-        "derivative not bounded away from zero",
-        "impact map and relabelling not evaluated on intervals",
-        "lambda is the first-order (linearised) contraction of the claim, not a validated "
-        "mean-value bound on the step map's Jacobian",
-        "the saturation kink is handled soundly (Clarke hull) only inside the enclosed flow",
-    ]
-    return {
-        "status": "failed" if failed else "numerical",
-        "P": P.tolist(),
-        "lambda": None,
-        "radius_delta": rad,
-        "n_boxes": 1,
-        "seconds": time.perf_counter() - t0,
-        "arithmetic": ARITHMETIC,
-        "assumptions": assumptions,
-    }
+    pf = None
+    for r in size["proof_radii"]:
+        pf = PR.prove_radius(g, K, u_max, r)
+        if pf.status == Status.PROVED:
+            break
+    return pf.as_json()
 
 
 def _walker(size: dict):
@@ -422,9 +378,7 @@ def design_study(g, name: str, K, u_max: float, size: dict, quick: bool, seed: i
         P, lam, region = fo[kind]["P"], fo[kind]["lambda"], kind
     log(f"[certify_walking] {name}: region {region}, empirical radius {r_emp:.4g}")
     t0 = time.perf_counter()
-    proof = proof_block(g, K, u_max, None if kind is None else P, quick)
-    if proof["P"] is not None:
-        proof["lambda"] = lam
+    proof = proof_block(g, K, u_max, quick)
     t["proof"] = time.perf_counter() - t0
     log(f"[certify_walking] {name}: proof {proof['status']} in {proof['seconds']:.0f} s")
     t0 = time.perf_counter()

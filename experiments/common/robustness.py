@@ -58,9 +58,9 @@ N_CASES = 6  # recorded runs per deterministic criterion and design
 FULL = {"n_starts": 256, "n_steps": N_STEPS}
 QUICK = {"n_starts": 16, "n_steps": 10}
 QUICK_DESIGNS = ("h2-box", "h2-sampling")
-# gains designed for the walking cycle (docs/cycle.md §3, §7): name → (start design, P-steps of
-# the search); scored with --design NAME (not in the default list: the 5-minute budget)
-CYCLE_DESIGNS = {"cycle-h2-box": ("h2-box", 20)}
+# gains designed for the walking cycle (cycle.DESIGNS, docs/cycle.md §3, §7); scored with
+# --design NAME (not in the default list: the 5-minute budget)
+CYCLE_DESIGNS = Cy.DESIGNS
 # gains tuned for the scorecard (--tune, docs/robustness.md §4)
 TUNE_STARTS = ("h2-box", "h2-sampling", "box")  # certified starts; "<start>-robust" tuned
 TUNE_POLYTOPE = "hull"  # every iterate keeps the start's hull vertex LMIs (as docs/walking.md §10)

@@ -86,6 +86,7 @@ __all__ = [
     "check_cycle",
     "CycleCertificate",
     "solve_p",
+    "DESIGNS",
     "build_cycle",
     "state_metric",
 ]
@@ -93,6 +94,9 @@ __all__ = [
 SEGMENTS = 32  # segments N of the step's clock (P linear on each)
 DENSE = 4  # μ(t) samples per grid node for the boxes of the segments
 EVALUATIONS = 40  # P-steps of the gain search of build_cycle
+# the gains designed for the cycle that the studies know by name (docs/cycle.md §7): name →
+# (the registry design it starts from, P-steps of its gain search)
+DESIGNS = {"cycle-h2-box": ("h2-box", 20)}
 SEARCH_STEP = 0.3  # initial Nelder–Mead steps in log-gain (≈ 30% changes of each entry)
 EPS_DECAY = 1e-7  # decay margin of (D), relative to max ‖Ã_cl‖ in the scaled basis
 EPS_REL = 1e-6  # relative margin of (U) and (J) below their bounds

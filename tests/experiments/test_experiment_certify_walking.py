@@ -34,7 +34,7 @@ TINY = {
     "emp_bisections": 3,
     "grid": 4,
     "cycle_evaluations": 0,
-    "proof_cells": 1,
+    "proof_radii": (1e-6,),  # proved for h2-box (docs/validated.md §6.3)
     "chunk": 32,
 }
 DESIGN = "cycle-h2-box"  # builds its start h2-box on the way
@@ -82,13 +82,11 @@ def test_contract_keys_and_types(run):
     pf = e["proof"]
     assert set(pf) == {"status", "P", "lambda", "radius_delta", "n_boxes", "seconds",
                        "arithmetic", "assumptions"}  # fmt: skip
-    assert pf["status"] in ("numerical", "failed")  # nothing is validated end to end yet
+    assert pf["status"] == "proved" and pf["assumptions"] == []  # every part validated
     _matrix(pf["P"])
     assert _is_num(pf["lambda"]) and 0 < pf["lambda"] < 1
-    assert _is_num(pf["radius_delta"]) and isinstance(pf["n_boxes"], int)
+    assert pf["radius_delta"] == pytest.approx(1e-6, rel=1e-9) and pf["n_boxes"] >= 1
     assert _is_num(pf["seconds"]) and isinstance(pf["arithmetic"], str)
-    assert pf["assumptions"] and all(isinstance(a, str) for a in pf["assumptions"])
-    assert any("impact map" in a for a in pf["assumptions"])
     pr = e["probabilistic"]
     assert set(pr) == {"P", "scale", "radius_delta", "n", "n_boundary", "n_steps", "failures",
                        "epsilon", "beta"}  # fmt: skip
@@ -144,6 +142,15 @@ def test_scipy_walker_agrees_with_the_claims(run):
     for ui in u:
         x = np.asarray(g.x0) + pr["scale"] * np.linalg.solve(L.T, ui)
         assert _scipy_walks(g, K, x, N_STEPS)
+    # the proved region: starts on its boundary land in λ²R after one step (scipy, tight)
+    pf = e["proof"]
+    Pp = np.asarray(pf["P"])
+    Lp = np.linalg.cholesky(Pp)
+    for ui in u:
+        e0 = np.linalg.solve(Lp.T, ui / np.linalg.norm(ui))  # e0ᵀ P e0 = 1
+        xs, _ = scipy_walk(g, K, np.asarray(g.x0) + e0, 10.0, 1)
+        e1 = xs[1] - np.asarray(g.x0)
+        assert e1 @ Pp @ e1 <= pf["lambda"] ** 2
     # the empirical all-walk box: its corners are among the starts that all walk
     r = e["empirical_all_walk_radius"]
     assert r > 0  # h2-box walks from 2.5% velocity errors (docs/cycle.md §9)
