@@ -465,6 +465,13 @@ def _yes(b) -> str:
     return "yes" if b else "no"
 
 
+def _proof_cell(pf: dict) -> str:
+    """The proof column: status, and the δ-radius and λ of a proved region."""
+    if pf["status"] != "proved":
+        return pf["status"]
+    return f"proved: δ-radius {pf['radius_delta']:.3g}, λ {pf['lambda']:.3g}"
+
+
 def markdown(rec: dict, detail: dict) -> str:
     """The results-README section: one row per design."""
     d0 = detail["sizes"]
@@ -491,13 +498,14 @@ def markdown(rec: dict, detail: dict) -> str:
             f"| {name} | {fo['step_map']['radius_delta']:.3g} / "
             f"{fo['cycle_lmi']['radius_delta']:.3g} | {pr['scale']:.3g} | "
             f"{pr['radius_delta']:.3g} | {pr['epsilon']:.2g} | "
-            f"{r['empirical_all_walk_radius']:.3g} | {r['proof']['status']} | "
+            f"{r['empirical_all_walk_radius']:.3g} | {_proof_cell(r['proof'])} | "
             f"{_yes(hit)}{' (' + ', '.join(hit) + ')' if hit else ''} |"
         )
     lines += [
         "",
-        "No region is `proved`: the proof block encloses the within-step flow of a small δ-box "
-        "only (its `assumptions` name every unvalidated part).",
+        "proof: `walking.proof` (docs/validated.md §6) on its own region R, the first-order "
+        "step map's Lyapunov shape scaled to the δ-radius shown (the largest of the tried radii "
+        "that closed), λ its validated contraction bound.",
         "",
     ]
     return "\n".join(lines)

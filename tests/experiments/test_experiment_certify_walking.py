@@ -101,7 +101,8 @@ def test_contract_keys_and_types(run):
     assert any(a.startswith("first_order") for a in fa["against"])
     assert isinstance(fa["found_failure"], bool) and len(fa["worst_start"]) == 4
     assert (out / f"walking_cert_{DESIGN}.png").stat().st_size > 0
-    assert "| design |" in (out / "walking_cert.md").read_text()
+    md = (out / "walking_cert.md").read_text()
+    assert "| design |" in md and f"proved: δ-radius {pf['radius_delta']:.3g}" in md
 
 
 def test_epsilon_and_radius_from_their_formulas(run):
