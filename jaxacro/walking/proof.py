@@ -751,5 +751,6 @@ def region_of_radius(g: Gait, K, r: float) -> np.ndarray:
 
 def prove_radius(g: Gait, K, u_max, r: float, **kw) -> Proof:
     """:func:`prove` on :func:`region_of_radius` (g, K, r): the δ-radius 3e-6 is proved for the
-    H2-box gain at ±10 Nm (λ = 0.905, docs/validated.md §6.3); one proof takes ≈ 5 min."""
+    H2-box gain at ±10 Nm (λ = 0.905, docs/validated.md §6.3); one proof takes 1–2 min on an
+    idle core."""
     return prove(g, K, u_max, region_of_radius(g, K, r), **kw)
