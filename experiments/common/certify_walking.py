@@ -153,16 +153,17 @@ def first_order(g, K, u_max: float) -> dict:
         warnings.simplefilter("ignore", UserWarning)
         sm = CF.certify_step_map(g, K, CF.walking_model(g, u_max))
         cy = CY.build_cycle(g, u_max, K, evaluations=0)
-    out = {}
-    if sm.certified:
-        Px = CY.state_metric(g, sm.P)
-        out["step_map"] = {"status": str(sm.status), "P": Px, "lambda": float(sm.lam)}
-    else:
-        out["step_map"] = {"status": str(sm.status), "P": None, "lambda": float(sm.lam)}
-    out["cycle_lmi"] = {
-        "status": str(cy.status),
-        "P": cy.P_state if cy.certified else None,
-        "lambda": float(cy.lambda_achieved) if cy.certified else float(cy.lam),
+    out = {
+        "step_map": {
+            "status": str(sm.status),
+            "P": CY.state_metric(g, sm.P) if sm.certified else None,
+            "lambda": float(sm.lam),
+        },
+        "cycle_lmi": {
+            "status": str(cy.status),
+            "P": cy.P_state if cy.certified else None,
+            "lambda": float(cy.lambda_achieved) if cy.certified else float(cy.lam),
+        },
     }
     for v in out.values():
         v["radius_delta"] = 0.0 if v["P"] is None else EV.radius_delta(g, v["P"])
@@ -176,18 +177,18 @@ def fallback_metric(g, r: float) -> np.ndarray:
     return np.diag(1.0 / (2.0 * r**2 * x0**2))
 
 
-def proof_block(g, K, u_max: float, quick: bool) -> dict:
+def proof_block(g, K, u_max: float, radii) -> dict:
     """The contract's ``proof`` record of gain K at ±u_max (issue 23 item 1; docs/validated.md §6).
 
     ``walking.proof.prove_radius``: the validated proof on the real step map, on the region
     R = {eᵀPe ≤ 1} of the first-order step map's Lyapunov shape scaled to δ-radius r
-    (``walking.proof.region_of_radius``), r tried in the order of the size's ``proof_radii``
-    until one is ``proved``; the record is that proof's (else the last attempt's, ``failed``).
-    λ is the proof's validated bound. One attempt takes 2–5 min on one core.
+    (``walking.proof.region_of_radius``), r tried in the order of ``radii`` (the size's
+    ``proof_radii``) until one is ``proved``; the record is that proof's (else the last
+    attempt's, ``failed``). λ is the proof's validated bound. One attempt takes 35–90 s on an
+    idle core (docs/cycle.md §9).
     """
-    size = QUICK if quick else FULL
     pf = None
-    for r in size["proof_radii"]:
+    for r in radii:
         pf = PR.prove_radius(g, K, u_max, r)
         if pf.status == Status.PROVED:
             break
@@ -362,7 +363,7 @@ def figure(g, name: str, rec: dict, detail: dict, grid: dict, path) -> None:
     plt.close(fig)
 
 
-def design_study(g, name: str, K, u_max: float, size: dict, quick: bool, seed: int, log):
+def design_study(g, name: str, K, u_max: float, size: dict, seed: int, log):
     """(contract record, detail record, outcome grid) of one design."""
     t = {}
     t0 = time.perf_counter()
@@ -378,7 +379,7 @@ def design_study(g, name: str, K, u_max: float, size: dict, quick: bool, seed: i
         P, lam, region = fo[kind]["P"], fo[kind]["lambda"], kind
     log(f"[certify_walking] {name}: region {region}, empirical radius {r_emp:.4g}")
     t0 = time.perf_counter()
-    proof = proof_block(g, K, u_max, quick)
+    proof = proof_block(g, K, u_max, size["proof_radii"])
     t["proof"] = time.perf_counter() - t0
     log(f"[certify_walking] {name}: proof {proof['status']} in {proof['seconds']:.0f} s")
     t0 = time.perf_counter()
@@ -437,9 +438,7 @@ def study(wanted=None, u_max: float = U_MAX, quick: bool = False, seed: int = 0,
     designs, details, grids = {}, {}, {}
     for name, K in Ks.items():
         t0, c0 = time.perf_counter(), time.process_time()
-        designs[name], details[name], grids[name] = design_study(
-            g, name, K, u_max, size, quick, seed, log
-        )
+        designs[name], details[name], grids[name] = design_study(g, name, K, u_max, size, seed, log)
         details[name]["wall_s"] = time.perf_counter() - t0
         details[name]["cpu_s"] = time.process_time() - c0
         log(f"[certify_walking] {name} done in {details[name]['wall_s']:.1f} s")

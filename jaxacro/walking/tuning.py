@@ -192,8 +192,8 @@ class RobustLossConfig(NamedTuple):
 
 class RobustAux(NamedTuple):
     """Diagnostics of one loss evaluation (scalars): fail (the soft fraction of steps lost, the
-        first term), peak_smooth [Nm], survived (mean steps survived, of k), walked (share of cases
-        that complete the k steps), on_cycle (share that walked and end within c ‖x*‖), guard (the
+    first term), peak_smooth [Nm], survived (mean steps survived, of k), walked (share of cases
+    that complete the k steps), on_cycle (share that walked and end within c ‖x*‖), guard (the
     per-criterion guard Σ_c max(0, F_c − F_c⁰), 0 without one), worst (max_c F_c − F_c⁰, the
     largest per-criterion regression of the soft fail; 0 without a guard)."""
 
