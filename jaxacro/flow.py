@@ -32,6 +32,8 @@ __all__ = [
     "apriori",
     "step",
     "step_parts",
+    "inverse_bound",
+    "inverse_pad",
 ]
 
 
@@ -161,6 +163,22 @@ def _taylor(fn, s: Set, x: iv.Interval, b: iv.Interval, t0, t_span, h, p: int):
     return y + rem, m, rem
 
 
+def inverse_bound(q: np.ndarray, p: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """(P, ε): a float inverse P of q (``np.linalg.inv(q)`` unless given) and ε ≥ ‖I − Pq‖∞,
+    outward rounded. With E = I − Pq, q⁻¹ = (I − E)⁻¹P, so for ε < 1 q⁻¹u ∈ Pu + [−1, 1]
+    ε/(1 − ε)‖Pu‖∞ (:func:`inverse_pad`)."""
+    p = np.linalg.inv(q) if p is None else p
+    e = iv.point(np.eye(q.shape[0])) - iv.matmul(p, q)
+    return p, float(np.max(iv.dsum(iv.Interval(0.0, iv.mag(e)), axis=1).hi))
+
+
+def inverse_pad(size: float, eps: float) -> float:
+    """size·ε/(1 − ε) rounded up: the pad that :func:`inverse_bound`'s ε adds to Pu when
+    size ≥ ‖Pu‖∞."""
+    pad = size * eps / (1.0 - eps)
+    return float(np.nextafter(pad * (1 + 1e-12), np.inf))
+
+
 FRAMES = ("qr", "parallelepiped")
 _PARALLELEPIPED_COND = 1e6  # a parallelepiped frame more ill-conditioned than this: QR
 
@@ -171,23 +189,18 @@ def _reorient(m: iv.Interval, r: iv.Interval, y: iv.Interval, frame: str = "qr")
     with ``frame="parallelepiped"`` mid(m) itself (the linear part carried without wrapping:
     r' ≈ r plus the nonlinear and remainder terms; docs/validated.md §6), QR where mid(m) is
     ill-conditioned (cond > 1e6)."""
-    n = r.shape[0]
     mm = iv.midpoint(m)
     if frame == "parallelepiped" and np.linalg.cond(mm) < _PARALLELEPIPED_COND:
         q = mm
     else:
         order = np.argsort(-np.linalg.norm(mm, axis=0) * iv.width(r))
         q, _ = np.linalg.qr(mm[:, order])
-    p = np.linalg.inv(q)
-    # A'⁻¹ = (I − E)⁻¹ P with E = I − P A' (‖E‖∞ ≤ ε): A'⁻¹u ∈ P u + [−1, 1] ε/(1 − ε) ‖P u‖∞
-    e = iv.point(np.eye(n)) - iv.matmul(p, q)
-    eps = float(np.max(iv.dsum(iv.Interval(0.0, iv.mag(e)), axis=1).hi))
+    p, eps = inverse_bound(q)
     if not eps < 0.5:
         raise InputError(f"the set's orientation matrix is singular (‖I − P Q‖ = {eps:.3g})")
     c_new = iv.point(iv.midpoint(y))
     r0 = iv.matmul(iv.matmul(p, m), r) + iv.matmul(p, y - c_new)
-    pad = float(np.max(iv.mag(r0))) * eps / (1.0 - eps)
-    pad = float(np.nextafter(pad * (1 + 1e-12), np.inf))
+    pad = inverse_pad(float(np.max(iv.mag(r0))), eps)
     return Set(c=c_new, A=q, R=r0 + iv.Interval(-pad, pad))
 
 

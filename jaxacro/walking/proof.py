@@ -295,13 +295,6 @@ class DSet(NamedTuple):
         return flow.Set(c=self.c, A=self.A, R=self.S + iv.Interval(-self.rho0, self.rho0))
 
 
-def _inverse_bound(q: np.ndarray):
-    """(P̃, ε): a float inverse of q and ε ≥ ‖I − P̃q‖∞ (then q⁻¹u ∈ P̃u ± ε/(1 − ε)‖P̃u‖∞)."""
-    p = np.linalg.inv(q)
-    e = iv.point(np.eye(q.shape[0])) - iv.matmul(iv.point(p), iv.point(q))
-    return p, float(np.max(iv.dsum(iv.Interval(0.0, iv.mag(e)), axis=1).hi))
-
-
 def dstep(fn, ds: DSet, t0: iv.Interval, h: iv.Interval, order: int, halvings: int = 0):
     """One validated step of a :class:`DSet` (the parallelepiped method with the region's
     coordinates kept apart): x(t0 + h) ∈ y + m (r + s), m = J A; the new frame A' = mid(m), and
@@ -319,15 +312,14 @@ def dstep(fn, ds: DSet, t0: iv.Interval, h: iv.Interval, order: int, halvings: i
     y, dt, b, _, used = parts
     m = iv.matmul(dt, iv.point(ds.A))
     q = iv.midpoint(m)
-    p, eps = _inverse_bound(q)
+    p, eps = flow.inverse_bound(q)
     if not eps < 0.5:
         raise flow.EnclosureError(f"the set's frame is singular (‖I − P̃A'‖ = {eps:.3g})")
     c_new = iv.point(iv.midpoint(y))
     pm = iv.matmul(iv.point(p), m)
     rb = iv.Interval(-ds.rho0, ds.rho0) * np.ones(4)
     extra = iv.matmul(pm - np.eye(4), rb) + iv.matmul(pm, ds.S) + iv.matmul(iv.point(p), y - c_new)
-    pad = (ds.rho0 + float(np.max(iv.mag(extra)))) * eps / (1.0 - eps)
-    pad = float(np.nextafter(pad * (1 + 1e-12), np.inf))
+    pad = flow.inverse_pad(ds.rho0 + float(np.max(iv.mag(extra))), eps)
     return DSet(c=c_new, A=q, S=extra + iv.Interval(-pad, pad), rho0=ds.rho0), b, used == 1
 
 
@@ -549,9 +541,7 @@ def _frame(P: np.ndarray) -> _Frame | str:
     rho0 = rho1 = 1.0 + PAD
     if not (lo * rho0**2 >= 1.0 and hi <= rho1**2):
         return f"A₀ᵀPA₀ is not I to within {PAD:g} (eigenvalues in [{lo:.12g}, {hi:.12g}])"
-    Pinv = (vec * np.sqrt(lam)[None, :]).T
-    E = iv.point(np.eye(4)) - iv.matmul(iv.point(Pinv), iv.point(A0))
-    eps = float(np.max(iv.dsum(iv.Interval(0.0, iv.mag(E)), axis=1).hi))
+    Pinv, eps = flow.inverse_bound(A0, (vec * np.sqrt(lam)[None, :]).T)
     if not eps < 0.5:
         return "the region's frame is singular"
     return _Frame(A0=A0, Pinv=Pinv, eps=eps, rho0=rho0, rho1=rho1)
@@ -577,17 +567,22 @@ def _cholesky_pd(S: iv.Interval) -> bool:
     return True
 
 
+def _norm2(a: np.ndarray) -> iv.Interval:
+    """An enclosure of the 2-norm of the float vector a (the Frobenius norm of a matrix)."""
+    s = iv.dsum(iv.point(a) * iv.point(a), axis=0)
+    return iv.sqrt(s if np.ndim(s.lo) == 0 else iv.dsum(s, axis=0))
+
+
 def spectral_bound(M: iv.Interval) -> float:
     """σ ≥ ‖M‖₂ for every matrix in the interval matrix M: ‖mid‖₂ (a float estimate, 1e-9
     up, checked by the interval Cholesky of σ²I − midᵀmid; else its Frobenius norm) plus the
     Frobenius norm of the radius, rounded up."""
     mid, rad = iv.midpoint(M), iv.radius(M)
-    fro = lambda a: float(iv.sqrt(iv.dsum(iv.dsum(iv.point(a) * iv.point(a), 0), 0)).hi)  # noqa: E731
     sig = float(np.linalg.norm(mid, 2)) * (1 + 1e-9) + 1e-300
     mm = iv.matmul(iv.point(mid.T), iv.point(mid))
     if not _cholesky_pd(iv.point(sig**2 * np.eye(mid.shape[0])) - mm):
-        sig = fro(mid)
-    return float((iv.point(sig) + fro(rad)).hi)
+        sig = float(_norm2(mid).hi)
+    return float((iv.point(sig) + float(_norm2(rad).hi)).hi)
 
 
 def contraction(fr: _Frame, x_star: np.ndarray, ld: Landing) -> float:
@@ -599,15 +594,11 @@ def contraction(fr: _Frame, x_star: np.ndarray, ld: Landing) -> float:
     PG = iv.matmul(Pi, ld.G)
     if ld.S is None:
         u = iv.matmul(Pi, ld.y - x_star) + iv.matmul(PG, ld.R)
-        pad = float(np.max(iv.mag(u))) * fr.eps / (1.0 - fr.eps)
-        pad = float(np.nextafter(pad * (1 + 1e-12), np.inf))
-        wm = iv.mag(u + iv.Interval(-pad, pad))
-        n2 = iv.dsum(iv.point(wm) * iv.point(wm), axis=0)
-        return float((iv.sqrt(n2) * fr.rho1).hi)
+        pad = flow.inverse_pad(float(np.max(iv.mag(u))), fr.eps)
+        return float((_norm2(iv.mag(u + iv.Interval(-pad, pad))) * fr.rho1).hi)
     u0 = iv.mag(iv.matmul(Pi, ld.y - x_star) + iv.matmul(PG, ld.S))
-    norm = iv.sqrt(iv.dsum(iv.point(u0) * iv.point(u0), axis=0)) + ld.rho0 * spectral_bound(PG)
-    e0 = iv.mag(iv.point(np.eye(4)) - iv.matmul(Pi, iv.point(fr.A0)))
-    fro = iv.sqrt(iv.dsum(iv.dsum(iv.point(e0) * iv.point(e0), 0), 0))
+    norm = _norm2(u0) + ld.rho0 * spectral_bound(PG)
+    fro = _norm2(iv.mag(iv.point(np.eye(4)) - iv.matmul(Pi, iv.point(fr.A0))))
     if not float(fro.hi) < 0.5:
         return float("inf")
     return float((norm / (1.0 - fro) * fr.rho1).hi)
