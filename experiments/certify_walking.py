@@ -1,6 +1,6 @@
-"""Certificates the walker honours (issue 23; SPEC §14; docs/cycle.md §9): per design, a proof
-attempt on the step map, a probabilistic certificate, falsification by gradient and the empirical
-all-walk radius, at ±u_max on the default walker and gait.
+"""Certificates the walker honours (issue 23; SPEC §14; docs/cycle.md §9): per design, the
+validated proof on the real step map (walking.proof), a probabilistic certificate, falsification
+by gradient and the empirical all-walk radius, at ±u_max on the default walker and gait.
 
     python -m experiments.certify_walking [--quick] [--u-max 10] [--design NAME ...] [--seed S]
                                           --out DIR
@@ -21,20 +21,19 @@ from experiments.common import cli
 
 def main(argv: list[str] | None = None) -> dict:
     parser = cli.parser(
-        "experiments.certify_walking", __doc__, quick="smaller samples, two designs, ≤ 1 min"
+        "experiments.certify_walking", __doc__, quick="smaller samples, two designs"
     )
     parser.add_argument(
-        "--u-max", type=cli.finite_float, default=CW.U_MAX, help="torque limit [Nm] (default 10)"
+        "--u-max", type=cli.positive_float, default=CW.U_MAX, help="torque limit [Nm] (default 10)"
     )
     parser.add_argument("--design", nargs="+", default=None, help="designs (default: all)")
     parser.add_argument("--seed", type=cli.nonnegative_int, default=0, help="seed of the draws")
     cli.add_out_argument(parser)
     args = parser.parse_args(argv)
-    u_max = CW.check_u_max(args.u_max)
     for d in args.design or ():
         CW.check_design(d)
     out = cli.out_dir(args.out, overwrite=args.overwrite)
-    return CW.write(out, args.design, u_max, args.quick, args.seed)
+    return CW.write(out, args.design, args.u_max, args.quick, args.seed)
 
 
 if __name__ == "__main__":

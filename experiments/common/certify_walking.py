@@ -116,13 +116,6 @@ def check_design(name: str) -> str:
     return name
 
 
-def check_u_max(u_max: float) -> float:
-    """--u-max: a finite number > 0 [Nm]."""
-    if not (np.isfinite(u_max) and u_max > 0):
-        raise InputError(f"--u-max must be a positive number [Nm], got {u_max!r}")
-    return float(u_max)
-
-
 def gains(g, wanted, u_max: float, evaluations: int | None, log=_progress) -> dict:
     """name → K (4,) of the designs in ``wanted`` that have a gain on the gait (a registry
     design without one is left out, as in the walking studies); a cycle design is
