@@ -8,9 +8,10 @@ Writes DIR/robustness.json, DIR/robustness.md (the results-README section) and t
 DIR/robustness_success.png (success against level, one panel per criterion, one line per
 design) and DIR/robustness_scores.png (the scores). Study: experiments/common/robustness.py;
 method: docs/robustness.md. --tuned adds the tuned walking gains of a refine.json
-(experiments.refine --objective walking). --tune adds the gains tuned for the scorecard from
-h2-box, h2-sampling and box ("<start>-robust", docs/robustness.md §4: trained on other seeds, every
-iterate certified on the start's hull LMIs), evaluated beside their starts. With --processes N
+(experiments.refine --objective walking). --tune adds the gain tuned for the scorecard from
+box ("box-robust", docs/robustness.md §4: a certified random search and a projected descent on
+other seeds, every candidate and iterate certified on the start's hull LMIs), evaluated beside
+its start. With --processes N
 the walks are split over N local processes (jax.distributed) and merged: the same
 robustness.json.
 """

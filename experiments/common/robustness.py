@@ -37,7 +37,7 @@ from experiments.common import walk as W  # noqa: E402
 from jaxacro import designs as D  # noqa: E402
 from jaxacro import distributed as dist  # noqa: E402
 from jaxacro import lmi  # noqa: E402
-from jaxacro.errors import InputError  # noqa: E402
+from jaxacro.errors import InputError, LMIError  # noqa: E402
 from jaxacro.walking import cycle as Cy  # noqa: E402
 from jaxacro.walking import disturbances as Dist  # noqa: E402
 from jaxacro.walking import gait as Gt  # noqa: E402
@@ -62,14 +62,32 @@ QUICK_DESIGNS = ("h2-box", "h2-sampling")
 # --design NAME (not in the default list: the 5-minute budget)
 CYCLE_DESIGNS = Cy.DESIGNS
 # gains tuned for the scorecard (--tune, docs/robustness.md §4)
-TUNE_STARTS = ("h2-box", "h2-sampling", "box")  # certified starts; "<start>-robust" tuned
+TUNE_STARTS = ("box",)  # certified starts; "<start>-robust" tuned (docs/robustness.md §4)
 TUNE_POLYTOPE = "hull"  # every iterate keeps the start's hull vertex LMIs (as docs/walking.md §10)
 TUNE_MARGIN = 2e-3  # their decay rate γ [1/s]
 TRAIN_SEED_OFFSET = 1000  # training level j draws with seed + TRAIN_SEED_OFFSET + j
 VALID_SEED_OFFSET = 2000  # validation level j draws with seed + VALID_SEED_OFFSET + j
-VALID_TOL = 0.02  # an iterate may lose at most this much validation success on any criterion
-TUNE = {"n_per_level": 4, "walk_steps": 30, "steps": 12, "lr": 0.02, "n_valid": 32}
-TUNE_QUICK = {"n_per_level": 2, "walk_steps": 4, "steps": 3, "lr": 0.02, "n_valid": 4}
+SEARCH_SEED_OFFSET = 3000  # the search's round r draws its targets with seed + offset + r
+VALID_TOL = 0.02  # a kept gain may trail the reference by at most this on any criterion
+# search: per round, search_n log-normal targets around the incumbent with that round's spread
+TUNE = {
+    "n_per_level": 4,
+    "walk_steps": 30,
+    "steps": 12,
+    "lr": 0.02,
+    "n_valid": 64,
+    "search_n": 24,
+    "search_spread": (0.05, 0.05, 0.05, 0.05, 0.03, 0.03, 0.03, 0.03),
+}
+TUNE_QUICK = {
+    "n_per_level": 2,
+    "walk_steps": 4,
+    "steps": 3,
+    "lr": 0.02,
+    "n_valid": 4,
+    "search_n": 2,
+    "search_spread": (0.15,),
+}
 # the training levels (criterion, level, cases per level in units of n_per_level; 1 if left
 # out): per criterion the levels where the certified starts begin to fail (docs/robustness.md
 # §3, §5), so that the surrogate's gradient carries information. Where the first tuning fell
@@ -82,7 +100,9 @@ TRAIN_LEVELS = (
     ("mismatch_l", -10),
     ("mismatch_l", 10),
     ("mismatch_b", 10),
+    ("mismatch_b", 30),
     ("mismatch_b", 40),
+    ("mismatch_b", 50),
     ("mismatch_I", -40),
     ("mismatch_I", 40),
     ("mismatch_mH", -10),
@@ -501,22 +521,88 @@ def validate(g, Ks, seed: int, n_valid: int, n_steps: int, step_min: float, quic
     return np.stack([per_level[:, ix].mean(axis=1) for ix in idx], axis=1)
 
 
-def select_iterate(val: np.ndarray, tol: float = VALID_TOL) -> int:
-    """The iterate to keep from validation successes val (m, C), row 0 the start: the highest
-    mean over criteria among the iterates that lose at most ``tol`` on every criterion against
-    the start (the start always qualifies; ties: the earliest)."""
-    d = val - val[:1]
-    ok = np.all(d >= -tol - 1e-12, axis=1)
-    return int(np.argmax(np.where(ok, d.mean(axis=1), -np.inf)))
+def select_iterate(val: np.ndarray, tol: float = VALID_TOL, ref=None) -> int:
+    """The gain to keep from validation successes val (m, C), row 0 the start: the highest mean
+    over criteria among the rows that trail ``ref`` (C,) by at most ``tol`` on every criterion
+    (ref: the start's row by default, so the start qualifies); when none does, the row with the
+    smallest total shortfall Σ_c max(0, ref_c − tol − val_c) (ties: the higher mean, then the
+    earliest)."""
+    val = np.asarray(val, float)
+    short = shortfall(val, val[0] if ref is None else ref, tol)  # 0 where the row qualifies
+    return int(np.lexsort((-val.mean(axis=1), short))[0])
+
+
+def shortfall(val, ref, tol: float = VALID_TOL) -> np.ndarray:
+    """Σ_c max(0, ref_c − tol − val_c) per row of val (m, C): how far a gain's validation
+    successes trail the reference beyond the tolerance, summed over the criteria (m,)."""
+    gap = np.asarray(ref, float) - tol - np.asarray(val, float)
+    return np.sum(np.maximum(gap - 1e-12, 0.0), axis=-1)
+
+
+def search_targets(K0, n: int, spread: float, seed: int) -> np.ndarray:
+    """n targets K0 · exp(spread · z), z ~ N(0, I₄) from ``seed`` (each entry's sign kept): the
+    candidates of one round of the search (docs/robustness.md §4), shape (n, 4)."""
+    z = np.random.default_rng(seed).standard_normal((n, 4))
+    return np.asarray(K0, float)[None] * np.exp(spread * z)
+
+
+def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, log=_progress):
+    """The certified random search that precedes the descent (docs/robustness.md §4): for each
+    spread of size["search_spread"], size["search_n"] targets around the incumbent
+    (``search_targets``, seed + SEARCH_SEED_OFFSET + round), each projected by ``cset`` (the
+    start's vertex LMIs) and kept only if it meets them with their decay rate and
+    ``cset.certify`` accepts it; the candidates' validation successes ``score(Ks)`` (m, C) and
+    the incumbent's ``val0`` go to ``select_iterate`` against ``ref`` (None: the incumbent).
+    Returns ((K, Q, validation row) of the final incumbent, the rounds' records)."""
+    K, Q, v = np.asarray(K0, float), np.asarray(Q0, float), np.asarray(val0, float)
+    rounds = []
+    for r, spread in enumerate(size["search_spread"]):
+        targets = search_targets(K, size["search_n"], spread, seed + SEARCH_SEED_OFFSET + r)
+        made = []
+        for t in targets:
+            try:
+                p = cset.project(t)
+            except LMIError:
+                continue
+            # the vertex LMIs with their decay rate γ (lmi_slack ≥ 0, as the descent's start
+            # must) and the independent check
+            ok = np.all(np.isfinite(p.K)) and cset.lmi_slack(p.K, p.Q) >= 0
+            if ok and cset.certify(p.K, p.Q).certified:
+                made.append((np.asarray(p.K, float), np.asarray(p.Q, float)))
+        val = np.concatenate([v[None], score([k for k, _ in made])]) if made else v[None]
+        i = select_iterate(val, ref=ref)
+        if i > 0:
+            K, Q = made[i - 1]
+        v = val[i]
+        short = shortfall(v, val[0] if ref is None else ref)
+        log(
+            f"[robustness] search round {r} (spread {spread:g}): {len(made)} of "
+            f"{len(targets)} targets certified, kept {i} (validation mean {v.mean():.3f}, "
+            f"shortfall {short:.3f})"
+        )
+        rounds.append(
+            {
+                "spread": spread,
+                "seed": seed + SEARCH_SEED_OFFSET + r,
+                "targets": targets.tolist(),
+                "K": [k.tolist() for k, _ in made],
+                "validation": val.tolist(),
+                "kept": i,
+            }
+        )
+    return (K, Q, v), rounds
 
 
 def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     """The gains tuned for the scorecard from each of TUNE_STARTS with a gain on the gait
     (docs/robustness.md §4): ({"<start>-robust": (K, start, certificate)}, the record stored
-    under robustness.json's ``tuning``). Every iterate keeps the start's TUNE_POLYTOPE vertex
-    LMIs (``lmi.Projector``); the loss has the per-criterion guard against the start
-    (``walking.tuning.guard_reference``); the iterate kept is ``select_iterate``'s on the
-    validation draws (``validate``), re-checked by ``lmi.certify``."""
+    under robustness.json's ``tuning``). Every candidate and iterate keeps the start's
+    TUNE_POLYTOPE vertex LMIs (``lmi.Projector``). The reference is, per criterion, the best
+    validation success of the registry's designs (``validate``; the starts only under
+    ``quick``); a certified random search (``search``) moves the start towards it, the descent
+    (``walking.tuning.tune``, its loss guarded per criterion against the search's gain,
+    ``walking.tuning.guard_reference``) goes on from there, and the iterate kept is
+    ``select_iterate``'s against the reference, re-checked by ``lmi.certify``."""
     t_all = time.perf_counter()
     size = TUNE_QUICK if quick else TUNE
     builds = W.gait_builds(g, TUNE_STARTS)
@@ -525,21 +611,34 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     cases, loss_cfg = training_cases(g, seed, size["n_per_level"], size["walk_steps"], step_min)
     cfg = RB.TUNE._replace(steps=size["steps"], lr=size["lr"])
     n_eval = (QUICK if quick else FULL)["n_steps"]
+
+    def score(Ks):
+        return validate(g, Ks, seed, size["n_valid"], n_eval, step_min, quick)
+
+    refs = W.gait_builds(g, TUNE_STARTS if quick else D.names())
+    t_ref = time.perf_counter()
+    val_ref = score([b.K for b in refs.values()])
+    best = val_ref.max(axis=0)
+    t_ref = time.perf_counter() - t_ref
+    log(f"[robustness] reference: {len(refs)} designs validated, {t_ref:.0f} s")
     tuned, runs = {}, {}
     for start, b in builds.items():
         cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=TUNE_MARGIN, samples=mu)
-        log(f"[robustness] tuning {start} on {cases.x0s.shape[0]} training cases")
-        guarded = RB.guard_reference(b.K, g, cases, loss_cfg)
-        res = RB.tune(g, b.result, guarded, cset, loss_cfg, cfg, log=log)
-        t_val = time.perf_counter()
-        val = validate(
-            g, [h.K for h in res.history], seed, size["n_valid"], n_eval, step_min, quick
+        t_search = time.perf_counter()
+        (K_s, Q_s, _), rounds = search(
+            cset, b.K, b.result.Q, val_ref[list(refs).index(start)], seed, size, score, best, log
         )
-        it = select_iterate(val)
+        t_search = time.perf_counter() - t_search
+        log(f"[robustness] tuning {start} on {cases.x0s.shape[0]} training cases")
+        guarded = RB.guard_reference(K_s, g, cases, loss_cfg)
+        res = RB.tune(g, (Q_s, K_s @ Q_s), guarded, cset, loss_cfg, cfg, log=log)
+        t_val = time.perf_counter()
+        val = score([h.K for h in res.history])
+        it = select_iterate(val, ref=best)
         K_sel, Q_sel = np.asarray(res.history[it].K), np.asarray(res.history[it].Q)
         log(
             f"[robustness] {start}: kept iterate {it} (validation mean success "
-            f"{val[it].mean():.3f}, start {val[0].mean():.3f}; lowest training loss: "
+            f"{val[it].mean():.3f}, search {val[0].mean():.3f}; lowest training loss: "
             f"{res.best_it}), {time.perf_counter() - t_val:.0f} s"
         )
         check = lmi.certify(K_sel, poly.vertices, mu, Q=Q_sel)
@@ -550,11 +649,14 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
             K_sel,
             start,
             f"the {poly.name} vertex LMIs of its start {start} on the gait's μ(t), decay rate "
-            f"γ = {TUNE_MARGIN:g} 1/s, certificate margin {check.margin:.3g} (every iterate "
-            "projected, refused unless lmi.certify accepts it; first-order, SPEC §14)",
+            f"γ = {TUNE_MARGIN:g} 1/s, certificate margin {check.margin:.3g} (every candidate "
+            "and iterate projected, refused unless lmi.certify accepts it; first-order, SPEC §14)",
         )
         runs[name] = {
             "start": start,
+            "K_start": np.asarray(b.K, float).tolist(),
+            "search": rounds,
+            "search_s": t_search,
             "K0": res.K0.tolist(),
             "K": K_sel.tolist(),
             "Q": Q_sel.tolist(),
@@ -577,19 +679,26 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         "train_criteria": train_criteria(),
         "validation_seeds": validation_seeds(seed),
         "validation_tol": VALID_TOL,
-        "selection": "the iterate with the highest mean validation success over the training "
-        "criteria among those that lose at most validation_tol on every criterion against the "
-        "start (validation: every training level, n_valid starts of validation_seeds, n_steps "
-        "steps as the scorecard)",
+        "reference": {
+            "designs": list(refs),
+            "validation": val_ref.tolist(),
+            "best": best.tolist(),
+        },
+        "selection": "search candidates and descent iterates alike: the highest mean validation "
+        "success over the training criteria among those that trail the reference (per criterion "
+        "the best validation success of reference.designs) by at most validation_tol on every "
+        "criterion; when none does, the one with the smallest total shortfall "
+        "(validation: every training level, n_valid starts of validation_seeds, n_steps steps as "
+        "the scorecard)",
         "eval_seed": seed,
         "n_train": int(cases.x0s.shape[0]),
-        **size,
+        **{k: list(v) if isinstance(v, tuple) else v for k, v in size.items()},
         "loss": {k: v for k, v in loss_cfg._asdict().items() if k != "walk"},
         "objective": "mean over cases b and steps n <= walk_steps of phi_bn / p, phi_bn = p "
         "tanh(rho_bn / p) if step n completed else p, rho_bn = ||x+_bn - x*||^2 / (on_cycle "
         "||x*||)^2; plus w_tau smax(peak |tau| of the completed steps; temp) / tau_scale; plus "
         "w_guard sum_c max(0, F_c - F_c0), F_c the first term over criterion c's cases, F_c0 "
-        "at the start (guard_ref); forward-mode gradient; docs/robustness.md §4",
+        "at the search's gain (guard_ref); forward-mode gradient; docs/robustness.md §4",
         "wall_s": time.perf_counter() - t_all,
     }
     return tuned, record

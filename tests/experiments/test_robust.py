@@ -181,6 +181,42 @@ def test_select_iterate():
     assert R.select_iterate(val, tol=0.02) == 2  # row 1 loses 0.1 on criterion 3, row 3 0.1
     assert R.select_iterate(val, tol=0.2) == 1  # every row qualifies: row 1's mean 0.733
     assert R.select_iterate(val[[0, 1, 3]], tol=0.0) == 0
+    # against a reference no row reaches: the smallest total shortfall (beyond tol)
+    ref = np.array([0.7, 0.5, 0.5])  # total shortfalls 0.18, 0.08, 0.08, 0.08: the best mean
+    assert R.select_iterate(val, tol=0.02, ref=ref) == 1
+    assert R.select_iterate(val, tol=0.02, ref=np.array([0.5, 0.4, 0.5])) == 3  # 0, 2, 3 qualify
+
+
+def test_search_targets_and_candidates(setup):
+    """The search's targets are K0 · exp(spread · z) with z from the seed (signs kept, the same
+    seed the same targets); every candidate it keeps is certified by the independent
+    lmi.certify on the hull vertex LMIs, and its incumbent is select_iterate's choice."""
+    s = setup
+    K0 = np.asarray(s["b"].K)
+    t = R.search_targets(K0, 5, 0.1, 7)
+    np.testing.assert_array_equal(t, R.search_targets(K0, 5, 0.1, 7))
+    assert np.all(np.sign(t) == np.sign(K0)) and not np.allclose(t, R.search_targets(K0, 5, 0.1, 8))
+    z = np.log(t / K0) / 0.1
+    np.testing.assert_allclose(z, np.random.default_rng(7).standard_normal((5, 4)), rtol=1e-12)
+    size = {"search_n": 3, "search_spread": (0.15,)}
+    C = 2
+
+    def score(Ks):  # a stand-in validation: one criterion likes a larger |k1|, one a smaller
+        k = np.abs(np.asarray(Ks)[:, 0]) / abs(K0[0])
+        return np.stack([0.5 + 0.1 * (k - 1), 0.5 - 0.01 * (k - 1)], axis=1)
+
+    (K, Q, v), rounds = R.search(
+        _projector(s), K0, s["b"].result.Q, score([K0])[0], SEED, size, score, None, lambda m: None
+    )
+    (r,) = rounds
+    assert r["seed"] == SEED + R.SEARCH_SEED_OFFSET and len(r["targets"]) == 3 and len(r["K"]) >= 1
+    for k in r["K"]:  # an independent Lyapunov matrix for each candidate
+        assert lmi.lyapunov_for_gain(np.asarray(k), s["poly"].vertices, s["mu"]) is not None
+    assert lmi.certify(K, s["poly"].vertices, s["mu"], Q=Q).certified
+    val = np.asarray(r["validation"])
+    assert val.shape == (1 + len(r["K"]), C)
+    assert r["kept"] == R.select_iterate(val)
+    np.testing.assert_array_equal(v, val[r["kept"]])
 
 
 def test_training_seeds_are_not_the_scorecards(setup):
@@ -200,7 +236,15 @@ def tuned_run(setup, tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setitem(R.QUICK, "n_starts", 6)  # ≥ N_CASES: case s is start s
     mp.setitem(R.QUICK, "n_steps", K_STEPS)
-    quick = {"n_per_level": 1, "walk_steps": K_STEPS, "steps": 1, "lr": 0.02, "n_valid": 2}
+    quick = {
+        "n_per_level": 1,
+        "walk_steps": K_STEPS,
+        "steps": 1,
+        "lr": 0.02,
+        "n_valid": 2,
+        "search_n": 2,
+        "search_spread": (0.15,),
+    }
     mp.setattr(R, "TUNE_QUICK", quick)
     mp.setattr(R, "TUNE_STARTS", ("h2-box",))
     try:
