@@ -183,6 +183,7 @@ def test_select_iterate():
     assert R.select_iterate(val[[0, 1, 3]], tol=0.0) == 0
     # against a reference no row reaches: the smallest total shortfall (beyond tol)
     ref = np.array([0.7, 0.5, 0.5])  # total shortfalls 0.18, 0.08, 0.08, 0.08: the best mean
+    np.testing.assert_allclose(R.shortfall(val, ref, 0.02), [0.18, 0.08, 0.08, 0.08], atol=1e-11)
     assert R.select_iterate(val, tol=0.02, ref=ref) == 1
     assert R.select_iterate(val, tol=0.02, ref=np.array([0.5, 0.4, 0.5])) == 3  # 0, 2, 3 qualify
 
