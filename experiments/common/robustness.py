@@ -605,7 +605,9 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     ``select_iterate``'s against the reference, re-checked by ``lmi.certify``."""
     t_all = time.perf_counter()
     size = TUNE_QUICK if quick else TUNE
-    builds = W.gait_builds(g, TUNE_STARTS)
+    # the reference designs, the starts among them (one build, one validation of each)
+    refs = W.gait_builds(g, dict.fromkeys((*TUNE_STARTS, *(() if quick else D.names()))))
+    builds = {s: refs[s] for s in TUNE_STARTS if s in refs}
     _, mu = Gt.mu_samples(g, W.GAIT_N_MU)
     poly = D.polytope(TUNE_POLYTOPE, mu)
     cases, loss_cfg = training_cases(g, seed, size["n_per_level"], size["walk_steps"], step_min)
@@ -615,9 +617,9 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     def score(Ks):
         return validate(g, Ks, seed, size["n_valid"], n_eval, step_min, quick)
 
-    refs = W.gait_builds(g, TUNE_STARTS if quick else D.names())
     t_ref = time.perf_counter()
     val_ref = score([b.K for b in refs.values()])
+    val_of = dict(zip(refs, val_ref))
     best = val_ref.max(axis=0)
     t_ref = time.perf_counter() - t_ref
     log(f"[robustness] reference: {len(refs)} designs validated, {t_ref:.0f} s")
@@ -626,7 +628,7 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=TUNE_MARGIN, samples=mu)
         t_search = time.perf_counter()
         (K_s, Q_s, _), rounds = search(
-            cset, b.K, b.result.Q, val_ref[list(refs).index(start)], seed, size, score, best, log
+            cset, b.K, b.result.Q, val_of[start], seed, size, score, best, log
         )
         t_search = time.perf_counter() - t_search
         log(f"[robustness] tuning {start} on {cases.x0s.shape[0]} training cases")
@@ -692,7 +694,7 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         "the scorecard)",
         "eval_seed": seed,
         "n_train": int(cases.x0s.shape[0]),
-        **{k: list(v) if isinstance(v, tuple) else v for k, v in size.items()},
+        **size,
         "loss": {k: v for k, v in loss_cfg._asdict().items() if k != "walk"},
         "objective": "mean over cases b and steps n <= walk_steps of phi_bn / p, phi_bn = p "
         "tanh(rho_bn / p) if step n completed else p, rho_bn = ||x+_bn - x*||^2 / (on_cycle "
