@@ -68,7 +68,9 @@ TUNE_MARGIN = 2e-3  # their decay rate γ [1/s]
 TRAIN_SEED_OFFSET = 1000  # training level j draws with seed + TRAIN_SEED_OFFSET + j
 VALID_SEED_OFFSET = 2000  # validation level j draws with seed + VALID_SEED_OFFSET + j
 SEARCH_SEED_OFFSET = 3000  # the search's round r draws its targets with seed + offset + r
-VALID_TOL = 0.02  # a kept gain may trail the reference by at most this on any criterion
+Z_TOL = 0.5  # a kept gain may trail the reference by at most this many standard errors on any
+# training criterion of the validation (gap_z): at 64 validation starts, 1 at the scorecard's 256
+KEEP_MET = False  # True: search and descent never give up a criterion their incumbent meets
 # search: per round, search_n log-normal targets around the incumbent with that round's spread
 TUNE = {
     "n_per_level": 4,
@@ -77,7 +79,7 @@ TUNE = {
     "lr": 0.02,
     "n_valid": 64,
     "search_n": 24,
-    "search_spread": (0.05, 0.05, 0.05, 0.05, 0.03, 0.03, 0.03, 0.03),
+    "search_spread": (0.15, 0.15, 0.1, 0.1, 0.05, 0.05, 0.03, 0.03),
 }
 TUNE_QUICK = {
     "n_per_level": 2,
@@ -487,12 +489,11 @@ def validation_seeds(seed: int) -> list:
 
 
 def validate(g, Ks, seed: int, n_valid: int, n_steps: int, step_min: float, quick: bool):
-    """Success per training criterion of each gain of Ks (m, 4) on the validation draws: every
-    level of TRAIN_LEVELS with n_valid starts and disturbances of ``validation_seeds(seed)``,
-    walked n_steps steps as the scorecard walks them (its compiled configs). Returns (m, C), C
-    over ``train_criteria()``: per criterion the mean success over its levels."""
+    """Success of each gain of Ks (m, 4) on the validation draws: every level of TRAIN_LEVELS
+    with n_valid starts and disturbances of ``validation_seeds(seed)``, walked n_steps steps as
+    the scorecard walks them (its compiled configs). Returns (m, L), L over TRAIN_LEVELS (per
+    criterion: ``criterion_means``)."""
     Ks = np.asarray(Ks, float)
-    crits = train_criteria()
     levels, groups = [], {}
     for (crit, level, *_), s in zip(TRAIN_LEVELS, validation_seeds(seed), strict=True):
         group, rows = disturbance_rows(g, crit, level, n_valid, s, n_steps)
@@ -517,26 +518,71 @@ def validate(g, Ks, seed: int, n_valid: int, n_steps: int, step_min: float, quic
         ok = (res["steps_survived"] == n_steps).reshape(len(ids), Ks.shape[0], n_valid)
         for k, j in enumerate(ids):
             per_level[:, j] = ok[k].mean(axis=1)
-    idx = [[j for j, lv in enumerate(levels) if lv[0] == c] for c in crits]
-    return np.stack([per_level[:, ix].mean(axis=1) for ix in idx], axis=1)
+    return per_level
 
 
-def select_iterate(val: np.ndarray, tol: float = VALID_TOL, ref=None) -> int:
-    """The gain to keep from validation successes val (m, C), row 0 the start: the highest mean
-    over criteria among the rows that trail ``ref`` (C,) by at most ``tol`` on every criterion
-    (ref: the start's row by default, so the start qualifies); when none does, the row with the
-    smallest total shortfall Σ_c max(0, ref_c − tol − val_c) (ties: the higher mean, then the
-    earliest)."""
+def _level_index() -> list:
+    """Per criterion of ``train_criteria()``, the indices of its levels in TRAIN_LEVELS."""
+    return [[j for j, (c, *_) in enumerate(TRAIN_LEVELS) if c == crit] for crit in train_criteria()]
+
+
+def criterion_means(val) -> np.ndarray:
+    """Per training criterion the mean validation success over its levels: (…, L) → (…, C)."""
     val = np.asarray(val, float)
-    short = shortfall(val, val[0] if ref is None else ref, tol)  # 0 where the row qualifies
-    return int(np.lexsort((-val.mean(axis=1), short))[0])
+    return np.stack([val[..., ix].mean(axis=-1) for ix in _level_index()], axis=-1)
 
 
-def shortfall(val, ref, tol: float = VALID_TOL) -> np.ndarray:
-    """Σ_c max(0, ref_c − tol − val_c) per row of val (m, C): how far a gain's validation
-    successes trail the reference beyond the tolerance, summed over the criteria (m,)."""
-    gap = np.asarray(ref, float) - tol - np.asarray(val, float)
-    return np.sum(np.maximum(gap - 1e-12, 0.0), axis=-1)
+def reference_levels(val_ref) -> tuple:
+    """The reference of the tuning from the registry designs' validation (d, L): per training
+    criterion the levels of the design with the highest mean success on it. Returns ((L,),
+    the index of that design per criterion (C,))."""
+    val_ref = np.asarray(val_ref, float)
+    best = np.argmax(criterion_means(val_ref), axis=0)
+    ref = np.empty(val_ref.shape[1])
+    for ix, d in zip(_level_index(), best, strict=True):
+        ref[ix] = val_ref[d, ix]
+    return ref, best
+
+
+def gap_z(val, ref, n: int) -> np.ndarray:
+    """How far each row of validation successes val (m, L) trails ref (L,), per training
+    criterion in standard errors: z_c = Σ_{l∈c} (r_l − s_l) / √(Σ_{l∈c} (v(r_l) + v(s_l)) / n),
+    v(p) = p(1 − p) with p clipped to [1/(2n), 1 − 1/(2n)] (two independent binomial fractions
+    of n starts each; docs/robustness.md §4). The scorecard's test "behind beyond sampling
+    error" is z_c > 2 with the same sum over the levels (its 1/L factors cancel). (m, C)."""
+    val, ref = np.atleast_2d(np.asarray(val, float)), np.asarray(ref, float)
+    p, r = np.clip(val, 0.5 / n, 1 - 0.5 / n), np.clip(ref, 0.5 / n, 1 - 0.5 / n)
+    var = p * (1 - p) + r * (1 - r)  # (m, L)
+    out = []
+    for ix in _level_index():
+        gap = np.sum(ref[ix] - val[:, ix], axis=1)
+        out.append(gap / np.sqrt(np.sum(var[:, ix], axis=1) / n))
+    return np.stack(out, axis=1)
+
+
+def select_iterate(val, n: int, ref=None, z_tol: float = Z_TOL, keep_met: bool = False) -> int:
+    """The gain to keep from validation successes val (m, L) of n starts per level, row 0 the
+    start (or incumbent): the highest mean success over the training criterion means
+    (``criterion_means``) among the rows that trail ``ref`` (L,) by at most ``z_tol`` standard
+    errors on every criterion (``gap_z``; ref: row 0 by default, so row 0 qualifies); when none
+    does, the row with the smallest total shortfall Σ_c max(0, z_c − z_tol) (ties: the higher
+    mean, then the earliest). With ``keep_met`` only the rows within z_tol on every criterion
+    where row 0 is are candidates (a ratchet: no criterion met is given up for the others;
+    row 0 always is one)."""
+    val = np.asarray(val, float)
+    ref = val[0] if ref is None else ref
+    short = shortfall(val, ref, n, z_tol)  # 0 where the row qualifies
+    if keep_met:
+        within = gap_z(val, ref, n) <= z_tol + 1e-9
+        short = np.where(np.any(within[0] & ~within, axis=1), np.inf, short)
+    return int(np.lexsort((-criterion_means(val).mean(axis=1), short))[0])
+
+
+def shortfall(val, ref, n: int, z_tol: float = Z_TOL) -> np.ndarray:
+    """Σ_c max(0, z_c − z_tol) per row of val (m, L), z from ``gap_z``: how far a gain's
+    validation successes trail the reference beyond the tolerance, in standard errors, summed
+    over the training criteria (m,)."""
+    return np.sum(np.maximum(gap_z(val, ref, n) - z_tol - 1e-9, 0.0), axis=-1)
 
 
 def search_targets(K0, n: int, spread: float, seed: int) -> np.ndarray:
@@ -552,7 +598,8 @@ def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, log=_progress)
     (``search_targets``, seed + SEARCH_SEED_OFFSET + round), each projected by ``cset`` (the
     start's vertex LMIs) and kept only if it meets them with their decay rate and
     ``cset.certify`` accepts it; the candidates' validation successes ``score(Ks)`` (m, C) and
-    the incumbent's ``val0`` go to ``select_iterate`` against ``ref`` (None: the incumbent).
+    the incumbent's ``val0`` (per level, n = size["n_valid"] starts) go to ``select_iterate``
+    against ``ref`` (L,) (None: the incumbent).
     Returns ((K, Q, validation row) of the final incumbent, the rounds' records)."""
     K, Q, v = np.asarray(K0, float), np.asarray(Q0, float), np.asarray(val0, float)
     rounds = []
@@ -570,15 +617,15 @@ def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, log=_progress)
             if ok and cset.certify(p.K, p.Q).certified:
                 made.append((np.asarray(p.K, float), np.asarray(p.Q, float)))
         val = np.concatenate([v[None], score([k for k, _ in made])]) if made else v[None]
-        i = select_iterate(val, ref=ref)
+        i = select_iterate(val, size["n_valid"], ref, keep_met=KEEP_MET)
         if i > 0:
             K, Q = made[i - 1]
+        short = float(shortfall(val[i], val[0] if ref is None else ref, size["n_valid"])[0])
         v = val[i]
-        short = shortfall(v, val[0] if ref is None else ref)
         log(
             f"[robustness] search round {r} (spread {spread:g}): {len(made)} of "
-            f"{len(targets)} targets certified, kept {i} (validation mean {v.mean():.3f}, "
-            f"shortfall {short:.3f})"
+            f"{len(targets)} targets certified, kept {i} (validation mean "
+            f"{criterion_means(v).mean():.3f}, shortfall {short:.2f} SE)"
         )
         rounds.append(
             {
@@ -620,7 +667,7 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     t_ref = time.perf_counter()
     val_ref = score([b.K for b in refs.values()])
     val_of = dict(zip(refs, val_ref))
-    best = val_ref.max(axis=0)
+    best, best_of = reference_levels(val_ref)
     t_ref = time.perf_counter() - t_ref
     log(f"[robustness] reference: {len(refs)} designs validated, {t_ref:.0f} s")
     tuned, runs = {}, {}
@@ -636,11 +683,12 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         res = RB.tune(g, (Q_s, K_s @ Q_s), guarded, cset, loss_cfg, cfg, log=log)
         t_val = time.perf_counter()
         val = score([h.K for h in res.history])
-        it = select_iterate(val, ref=best)
+        it = select_iterate(val, size["n_valid"], best, keep_met=KEEP_MET)
         K_sel, Q_sel = np.asarray(res.history[it].K), np.asarray(res.history[it].Q)
         log(
             f"[robustness] {start}: kept iterate {it} (validation mean success "
-            f"{val[it].mean():.3f}, search {val[0].mean():.3f}; lowest training loss: "
+            f"{criterion_means(val[it]).mean():.3f}, search "
+            f"{criterion_means(val[0]).mean():.3f}; lowest training loss: "
             f"{res.best_it}), {time.perf_counter() - t_val:.0f} s"
         )
         check = lmi.certify(K_sel, poly.vertices, mu, Q=Q_sel)
@@ -680,18 +728,21 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         "train_seeds": training_seeds(seed),
         "train_criteria": train_criteria(),
         "validation_seeds": validation_seeds(seed),
-        "validation_tol": VALID_TOL,
+        "validation_z_tol": Z_TOL,
         "reference": {
             "designs": list(refs),
             "validation": val_ref.tolist(),
             "best": best.tolist(),
+            "best_design": {c: list(refs)[d] for c, d in zip(train_criteria(), best_of)},
         },
         "selection": "search candidates and descent iterates alike: the highest mean validation "
         "success over the training criteria among those that trail the reference (per criterion "
-        "the best validation success of reference.designs) by at most validation_tol on every "
-        "criterion; when none does, the one with the smallest total shortfall "
-        "(validation: every training level, n_valid starts of validation_seeds, n_steps steps as "
-        "the scorecard)",
+        "the validation levels of the reference design best on it, best_design) by at most "
+        "validation_z_tol standard errors on every criterion (z_c = sum over its levels of the "
+        "gap / sqrt(sum of p(1-p) of both / n_valid)); when none does, the one with the "
+        "smallest total shortfall sum_c max(0, z_c - validation_z_tol) (validation, per "
+        "training level (train_levels order): n_valid starts of validation_seeds, n_steps "
+        "steps as the scorecard)",
         "eval_seed": seed,
         "n_train": int(cases.x0s.shape[0]),
         **size,

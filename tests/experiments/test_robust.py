@@ -174,18 +174,50 @@ def test_per_criterion_guard(setup):
     assert seen > 1e-3
 
 
-def test_select_iterate():
-    """The kept iterate: the best mean validation success among those within VALID_TOL of the
-    start on every criterion; the start when none is."""
-    val = np.array([[0.5, 0.5, 0.5], [0.9, 0.9, 0.4], [0.6, 0.6, 0.49], [0.7, 0.4, 0.9]])
-    assert R.select_iterate(val, tol=0.02) == 2  # row 1 loses 0.1 on criterion 3, row 3 0.1
-    assert R.select_iterate(val, tol=0.2) == 1  # every row qualifies: row 1's mean 0.733
-    assert R.select_iterate(val[[0, 1, 3]], tol=0.0) == 0
-    # against a reference no row reaches: the smallest total shortfall (beyond tol)
-    ref = np.array([0.7, 0.5, 0.5])  # total shortfalls 0.18, 0.08, 0.08, 0.08: the best mean
-    np.testing.assert_allclose(R.shortfall(val, ref, 0.02), [0.18, 0.08, 0.08, 0.08], atol=1e-11)
-    assert R.select_iterate(val, tol=0.02, ref=ref) == 1
-    assert R.select_iterate(val, tol=0.02, ref=np.array([0.5, 0.4, 0.5])) == 3  # 0, 2, 3 qualify
+def test_select_iterate(monkeypatch):
+    """The kept iterate: the best mean validation success among those within Z_TOL standard
+    errors of the reference on every criterion (the start by default); else the smallest total
+    shortfall in standard errors. gap_z against the two-sample binomial statistic written out
+    (and the scorecard's score gap over its standard error, the same number)."""
+    monkeypatch.setattr(R, "TRAIN_LEVELS", (("a", 1), ("a", 2), ("b", 1)))  # a: 2 levels, b: 1
+    n = 64
+    val = np.array([[0.5, 0.5, 0.5], [0.9, 0.9, 0.4], [0.6, 0.6, 0.49], [0.7, 0.2, 0.9]])
+    np.testing.assert_allclose(R.criterion_means(val[1]), [0.9, 0.4])
+    z = R.gap_z(val, val[0], n)
+    # row 1 on a: gap sum −0.8 over variance sum 0.25 + 0.25 + 0.09 + 0.09; on b: 0.1 over 0.49
+    assert z[1, 0] == pytest.approx(-0.8 / np.sqrt(0.68 / n), rel=1e-12)
+    assert z[1, 1] == pytest.approx(0.1 / np.sqrt(0.49 / n), rel=1e-12)  # 1.14 SE
+    assert z[2, 1] == pytest.approx(0.01 / np.sqrt((0.25 + 0.49 * 0.51) / n), rel=1e-12)
+    # as the scorecard tests it: (score gap) / (its standard error), score = mean over levels
+    se_a = np.sqrt((0.25 + 0.25 + 0.21 + 0.16) / n) / 2
+    assert z[3, 0] == pytest.approx((0.5 - 0.45) / se_a, rel=1e-12)  # 0.86 SE
+    assert R.select_iterate(val, n, z_tol=0.5) == 2  # row 1 trails on b, row 3 on a, > 0.5 SE
+    assert R.select_iterate(val, n, z_tol=2.0) == 3  # every row qualifies: row 3's mean 0.675
+    assert R.select_iterate(val[[0, 1]], n, z_tol=0.5) == 0
+    np.testing.assert_allclose(
+        R.shortfall(val[1], val[0], n, 0.5), 0.1 / np.sqrt(0.49 / n) - 0.5, rtol=1e-8
+    )
+    # a level at 0 or 1: p clipped to 1/(2n) (a gap of 1 on a level of a deterministic 1)
+    zc = R.gap_z(np.array([0.0, 1.0, 1.0]), np.ones(3), n)
+    lo = 0.5 / n
+    assert zc[0, 0] == pytest.approx(1.0 / np.sqrt(4 * lo * (1 - lo) / n), rel=1e-12)
+    assert zc[0, 1] == 0.0
+    # against a reference no row reaches: the smallest total shortfall
+    ref = np.array([0.9, 0.9, 0.9])
+    short = R.shortfall(val, ref, n, 0.5)
+    assert np.all(short > 0) and R.select_iterate(val, n, ref) == int(np.argmin(short))
+    # the ratchet: row 1 has the smallest total shortfall against ref2 but gives up b, which
+    # row 0 meets; keep_met refuses it and takes row 2 (closer on a, b kept)
+    ref2 = np.array([0.9, 0.9, 0.5])
+    s2 = R.shortfall(val, ref2, n, 0.5)
+    assert np.argmin(s2) == 1 and s2[2] < s2[0] < s2[3]
+    assert R.select_iterate(val, n, ref2, 0.5) == 1
+    assert R.select_iterate(val, n, ref2, 0.5, keep_met=True) == 2
+    assert R.select_iterate(val[[0, 1]], n, ref2, 0.5, keep_met=True) == 0
+    # the reference: per criterion the levels of the design best on it
+    r, best = R.reference_levels(val)
+    np.testing.assert_array_equal(best, [1, 3])
+    np.testing.assert_array_equal(r, [0.9, 0.9, 0.9])
 
 
 def test_search_targets_and_candidates(setup):
@@ -199,12 +231,12 @@ def test_search_targets_and_candidates(setup):
     assert np.all(np.sign(t) == np.sign(K0)) and not np.allclose(t, R.search_targets(K0, 5, 0.1, 8))
     z = np.log(t / K0) / 0.1
     np.testing.assert_allclose(z, np.random.default_rng(7).standard_normal((5, 4)), rtol=1e-12)
-    size = {"search_n": 3, "search_spread": (0.15,)}
-    C = 2
+    size = {"search_n": 3, "search_spread": (0.15,), "n_valid": 64}
+    L = len(R.TRAIN_LEVELS)  # LEVELS: one level per criterion
 
-    def score(Ks):  # a stand-in validation: one criterion likes a larger |k1|, one a smaller
+    def score(Ks):  # a stand-in validation: one level likes a larger |k1|, one a smaller
         k = np.abs(np.asarray(Ks)[:, 0]) / abs(K0[0])
-        return np.stack([0.5 + 0.1 * (k - 1), 0.5 - 0.01 * (k - 1)], axis=1)
+        return np.stack([0.5 + 0.1 * (k - 1), 0.5 - 0.01 * (k - 1), 0.5 + 0 * k], axis=1)
 
     (K, Q, v), rounds = R.search(
         _projector(s), K0, s["b"].result.Q, score([K0])[0], SEED, size, score, None, lambda m: None
@@ -215,8 +247,8 @@ def test_search_targets_and_candidates(setup):
         assert lmi.lyapunov_for_gain(np.asarray(k), s["poly"].vertices, s["mu"]) is not None
     assert lmi.certify(K, s["poly"].vertices, s["mu"], Q=Q).certified
     val = np.asarray(r["validation"])
-    assert val.shape == (1 + len(r["K"]), C)
-    assert r["kept"] == R.select_iterate(val)
+    assert val.shape == (1 + len(r["K"]), L)
+    assert r["kept"] == R.select_iterate(val, size["n_valid"], keep_met=R.KEEP_MET)
     np.testing.assert_array_equal(v, val[r["kept"]])
 
 
