@@ -597,9 +597,9 @@ def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, log=_progress)
     spread of size["search_spread"], size["search_n"] targets around the incumbent
     (``search_targets``, seed + SEARCH_SEED_OFFSET + round), each projected by ``cset`` (the
     start's vertex LMIs) and kept only if it meets them with their decay rate and
-    ``cset.certify`` accepts it; the candidates' validation successes ``score(Ks)`` (m, C) and
+    ``cset.certify`` accepts it; the candidates' validation successes ``score(Ks)`` (m, L) and
     the incumbent's ``val0`` (per level, n = size["n_valid"] starts) go to ``select_iterate``
-    against ``ref`` (L,) (None: the incumbent).
+    against ``ref`` (L,) (None: the incumbent), with ``KEEP_MET``.
     Returns ((K, Q, validation row) of the final incumbent, the rounds' records)."""
     K, Q, v = np.asarray(K0, float), np.asarray(Q0, float), np.asarray(val0, float)
     rounds = []
@@ -729,6 +729,7 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         "train_criteria": train_criteria(),
         "validation_seeds": validation_seeds(seed),
         "validation_z_tol": Z_TOL,
+        "keep_met": KEEP_MET,
         "reference": {
             "designs": list(refs),
             "validation": val_ref.tolist(),
@@ -740,7 +741,8 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         "the validation levels of the reference design best on it, best_design) by at most "
         "validation_z_tol standard errors on every criterion (z_c = sum over its levels of the "
         "gap / sqrt(sum of p(1-p) of both / n_valid)); when none does, the one with the "
-        "smallest total shortfall sum_c max(0, z_c - validation_z_tol) (validation, per "
+        "smallest total shortfall sum_c max(0, z_c - validation_z_tol); with keep_met only "
+        "rows within validation_z_tol wherever row 0 (the incumbent) is (validation, per "
         "training level (train_levels order): n_valid starts of validation_seeds, n_steps "
         "steps as the scorecard)",
         "eval_seed": seed,
