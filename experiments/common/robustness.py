@@ -570,19 +570,24 @@ def select_iterate(val, n: int, ref=None, z_tol: float = Z_TOL, keep_met: bool =
     where row 0 is are candidates (a ratchet: no criterion met is given up for the others;
     row 0 always is one)."""
     val = np.asarray(val, float)
-    ref = val[0] if ref is None else ref
-    short = shortfall(val, ref, n, z_tol)  # 0 where the row qualifies
+    beyond = _beyond(gap_z(val, val[0] if ref is None else ref, n), z_tol)
+    short = np.sum(beyond, axis=-1)  # 0 where the row qualifies
     if keep_met:
-        within = gap_z(val, ref, n) <= z_tol + 1e-9
-        short = np.where(np.any(within[0] & ~within, axis=1), np.inf, short)
+        lost = (beyond[0] == 0) & (beyond > 0)  # met by row 0, not by the row
+        short = np.where(np.any(lost, axis=1), np.inf, short)
     return int(np.lexsort((-criterion_means(val).mean(axis=1), short))[0])
+
+
+def _beyond(z, z_tol: float) -> np.ndarray:
+    """max(0, z − z_tol) per entry (0 within the tolerance, rounding slack 1e-9)."""
+    return np.maximum(z - z_tol - 1e-9, 0.0)
 
 
 def shortfall(val, ref, n: int, z_tol: float = Z_TOL) -> np.ndarray:
     """Σ_c max(0, z_c − z_tol) per row of val (m, L), z from ``gap_z``: how far a gain's
     validation successes trail the reference beyond the tolerance, in standard errors, summed
     over the training criteria (m,)."""
-    return np.sum(np.maximum(gap_z(val, ref, n) - z_tol - 1e-9, 0.0), axis=-1)
+    return np.sum(_beyond(gap_z(val, ref, n), z_tol), axis=-1)
 
 
 def search_targets(K0, n: int, spread: float, seed: int) -> np.ndarray:

@@ -236,7 +236,7 @@ def test_search_targets_and_candidates(setup):
 
     def score(Ks):  # a stand-in validation: one level likes a larger |k1|, one a smaller
         k = np.abs(np.asarray(Ks)[:, 0]) / abs(K0[0])
-        return np.stack([0.5 + 0.1 * (k - 1), 0.5 - 0.01 * (k - 1), 0.5 + 0 * k], axis=1)
+        return np.stack([0.5 + 0.1 * (k - 1), 0.5 - 0.01 * (k - 1), np.full_like(k, 0.5)], 1)
 
     (K, Q, v), rounds = R.search(
         _projector(s), K0, s["b"].result.Q, score([K0])[0], SEED, size, score, None, lambda m: None
