@@ -68,6 +68,7 @@ TUNE_MARGIN = 2e-3  # their decay rate γ [1/s]
 TRAIN_SEED_OFFSET = 1000  # training level j draws with seed + TRAIN_SEED_OFFSET + j
 VALID_SEED_OFFSET = 2000  # validation level j draws with seed + VALID_SEED_OFFSET + j
 SEARCH_SEED_OFFSET = 3000  # the search's round r draws its targets with seed + offset + r
+CHOICE_SEED_OFFSET = 4000  # choice level j (every scorecard level, choice_levels) likewise
 Z_TOL = 0.5  # a kept gain may trail the reference by at most this many standard errors on any
 # training criterion of the validation (gap_z): at 64 validation starts, 1 at the scorecard's 256
 KEEP_MET = False  # True: search and descent never give up a criterion their incumbent meets
@@ -99,6 +100,8 @@ TUNE_QUICK = {
 TRAIN_LEVELS = (
     ("mismatch_m", -10),
     ("mismatch_m", 10),
+    ("mismatch_m", 30),
+    ("mismatch_m", 40),
     ("mismatch_l", -10),
     ("mismatch_l", 10),
     ("mismatch_b", 10),
@@ -107,6 +110,8 @@ TRAIN_LEVELS = (
     ("mismatch_b", 50),
     ("mismatch_I", -40),
     ("mismatch_I", 40),
+    ("mismatch_mH", -40),
+    ("mismatch_mH", -30),
     ("mismatch_mH", -10),
     ("mismatch_mH", 10),
     ("control_rate", 25.0),
@@ -488,37 +493,76 @@ def validation_seeds(seed: int) -> list:
     return [seed + VALID_SEED_OFFSET + j for j in range(len(TRAIN_LEVELS))]
 
 
-def validate(g, Ks, seed: int, n_valid: int, n_steps: int, step_min: float, quick: bool):
-    """Success of each gain of Ks (m, 4) on the validation draws: every level of TRAIN_LEVELS
-    with n_valid starts and disturbances of ``validation_seeds(seed)``, walked n_steps steps as
-    the scorecard walks them (its compiled configs). Returns (m, L), L over TRAIN_LEVELS (per
-    criterion: ``criterion_means``)."""
+def validation_levels(seed: int, n_valid: int) -> list:
+    """The validation draws: (criterion, level, seed, starts) per level of TRAIN_LEVELS, its
+    starts n_valid times the level's multiplier (as in training: the frontier levels measured
+    more finely)."""
+    return [
+        (c, v, s, n_valid * (m[0] if m else 1))
+        for (c, v, *m), s in zip(TRAIN_LEVELS, validation_seeds(seed), strict=True)
+    ]
+
+
+def choice_levels(seed: int, n_valid: int) -> list:
+    """The draws that choose the reference design per criterion (``reference_design``): every
+    scorecard level of every criterion of ``train_criteria()`` (criterion, level, seed, n_valid),
+    seed + CHOICE_SEED_OFFSET + j (neither the scorecard's, the training's nor the validation's).
+    The criterion is judged on all its levels, not only the training's frontier."""
+    levels = [(c, v) for c in train_criteria() for v in CRITERIA[c].levels]
+    return [(c, v, seed + CHOICE_SEED_OFFSET + j, n_valid) for j, (c, v) in enumerate(levels)]
+
+
+def level_counts(levels) -> np.ndarray:
+    """The starts of each level of ``validation_levels`` or ``choice_levels`` (L,)."""
+    return np.array([n for *_, n in levels])
+
+
+def validate(g, Ks, levels, n_steps: int, step_min: float, quick: bool):
+    """Success of each gain of Ks (m, 4) on the draws ``levels`` ((criterion, level, seed,
+    starts) each, ``validation_levels`` or ``choice_levels``): that many starts and
+    disturbances of its seed per level, walked n_steps steps as the scorecard walks them (its
+    compiled configs). Returns (m, L), L over levels (per criterion: ``criterion_means``)."""
     Ks = np.asarray(Ks, float)
-    levels, groups = [], {}
-    for (crit, level, *_), s in zip(TRAIN_LEVELS, validation_seeds(seed), strict=True):
-        group, rows = disturbance_rows(g, crit, level, n_valid, s, n_steps)
+    m = Ks.shape[0]
+    drawn, groups = [], {}
+    for crit, level, s, n in levels:
+        group, rows = disturbance_rows(g, crit, level, n, s, n_steps)
         group = "all" if quick and group != "continuous" else group
-        groups.setdefault(group, []).append(len(levels))
-        levels.append((crit, starts(g, n_valid, s), rows))
+        groups.setdefault(group, []).append(len(drawn))
+        drawn.append((starts(g, n, s), rows))
     jobs, order = [], []
     for group, ids in groups.items():
-        m = Ks.shape[0]
         rows = {
             k: np.concatenate(
-                [np.tile(levels[j][2][k], (m,) + (1,) * (levels[j][2][k].ndim - 1)) for j in ids]
+                [np.tile(drawn[j][1][k], (m,) + (1,) * (drawn[j][1][k].ndim - 1)) for j in ids]
             )
-            for k in levels[ids[0]][2]
+            for k in drawn[ids[0]][1]
         }
-        X = np.concatenate([np.tile(levels[j][1], (m, 1)) for j in ids])
-        KK = np.concatenate([np.repeat(Ks, n_valid, axis=0) for _ in ids])
+        X = np.concatenate([np.tile(drawn[j][0], (m, 1)) for j in ids])
+        KK = np.concatenate([np.repeat(Ks, len(drawn[j][0]), axis=0) for j in ids])
         jobs.append((KK, X, rows, config(group, n_steps)))
         order.append(ids)
-    per_level = np.zeros((Ks.shape[0], len(levels)))
+    per_level = np.zeros((m, len(drawn)))
     for ids, res in zip(order, run_jobs(g, jobs, step_min, workers()), strict=True):
-        ok = (res["steps_survived"] == n_steps).reshape(len(ids), Ks.shape[0], n_valid)
+        ok = res["steps_survived"] == n_steps
+        at = np.cumsum([0] + [m * len(drawn[j][0]) for j in ids])
         for k, j in enumerate(ids):
-            per_level[:, j] = ok[k].mean(axis=1)
+            per_level[:, j] = ok[at[k] : at[k + 1]].reshape(m, -1).mean(axis=1)
     return per_level
+
+
+def reference_design(val_choice, levels) -> np.ndarray:
+    """Per criterion of ``train_criteria()`` the index of the design (row of val_choice (d, L),
+    the successes on ``levels``, ``choice_levels``) with the highest mean success over that
+    criterion's levels, i.e. the highest score on those draws (C,)."""
+    val_choice = np.asarray(val_choice, float)
+    crits = [c for c, *_ in levels]
+    return np.array(
+        [
+            int(np.argmax(val_choice[:, [j for j, x in enumerate(crits) if x == c]].mean(axis=1)))
+            for c in train_criteria()
+        ]
+    )
 
 
 def _level_index() -> list:
@@ -532,35 +576,38 @@ def criterion_means(val) -> np.ndarray:
     return np.stack([val[..., ix].mean(axis=-1) for ix in _level_index()], axis=-1)
 
 
-def reference_levels(val_ref) -> tuple:
+def reference_levels(val_ref, best=None) -> tuple:
     """The reference of the tuning from the registry designs' validation (d, L): per training
-    criterion the levels of the design with the highest mean success on it. Returns ((L,),
-    the index of that design per criterion (C,))."""
+    criterion the levels of design ``best[c]`` (``reference_design``; None: the design with the
+    highest mean success on the criterion's validation levels). Returns ((L,), best (C,))."""
     val_ref = np.asarray(val_ref, float)
-    best = np.argmax(criterion_means(val_ref), axis=0)
+    if best is None:
+        best = np.argmax(criterion_means(val_ref), axis=0)
     ref = np.empty(val_ref.shape[1])
     for ix, d in zip(_level_index(), best, strict=True):
         ref[ix] = val_ref[d, ix]
     return ref, best
 
 
-def gap_z(val, ref, n: int) -> np.ndarray:
+def gap_z(val, ref, n) -> np.ndarray:
     """How far each row of validation successes val (m, L) trails ref (L,), per training
-    criterion in standard errors: z_c = Σ_{l∈c} (r_l − s_l) / √(Σ_{l∈c} (v(r_l) + v(s_l)) / n),
-    v(p) = p(1 − p) with p clipped to [1/(2n), 1 − 1/(2n)] (two independent binomial fractions
-    of n starts each; docs/robustness.md §4). The scorecard's test "behind beyond sampling
-    error" is z_c > 2 with the same sum over the levels (its 1/L factors cancel). (m, C)."""
+    criterion in standard errors: z_c = Σ_{l∈c} (r_l − s_l) / √(Σ_{l∈c} (v(r_l) + v(s_l)) / n_l),
+    v(p) = p(1 − p) with p clipped to [1/(2n_l), 1 − 1/(2n_l)] (two independent binomial
+    fractions of n_l starts each, n scalar or per level (L,); docs/robustness.md §4). The
+    scorecard's test "behind beyond sampling error" is z_c > 2 with the same sum over the levels
+    and one n (its 1/L factors cancel). (m, C)."""
     val, ref = np.atleast_2d(np.asarray(val, float)), np.asarray(ref, float)
+    n = np.broadcast_to(np.asarray(n, float), ref.shape)
     p, r = np.clip(val, 0.5 / n, 1 - 0.5 / n), np.clip(ref, 0.5 / n, 1 - 0.5 / n)
-    var = p * (1 - p) + r * (1 - r)  # (m, L)
+    var = (p * (1 - p) + r * (1 - r)) / n  # (m, L)
     out = []
     for ix in _level_index():
         gap = np.sum(ref[ix] - val[:, ix], axis=1)
-        out.append(gap / np.sqrt(np.sum(var[:, ix], axis=1) / n))
+        out.append(gap / np.sqrt(np.sum(var[:, ix], axis=1)))
     return np.stack(out, axis=1)
 
 
-def select_iterate(val, n: int, ref=None, z_tol: float = Z_TOL, keep_met: bool = False) -> int:
+def select_iterate(val, n, ref=None, z_tol: float = Z_TOL, keep_met: bool = False) -> int:
     """The gain to keep from validation successes val (m, L) of n starts per level, row 0 the
     start (or incumbent): the highest mean success over the training criterion means
     (``criterion_means``) among the rows that trail ``ref`` (L,) by at most ``z_tol`` standard
@@ -583,7 +630,7 @@ def _beyond(z, z_tol: float) -> np.ndarray:
     return np.maximum(z - z_tol - 1e-9, 0.0)
 
 
-def shortfall(val, ref, n: int, z_tol: float = Z_TOL) -> np.ndarray:
+def shortfall(val, ref, n, z_tol: float = Z_TOL) -> np.ndarray:
     """Σ_c max(0, z_c − z_tol) per row of val (m, L), z from ``gap_z``: how far a gain's
     validation successes trail the reference beyond the tolerance, in standard errors, summed
     over the training criteria (m,)."""
@@ -597,13 +644,13 @@ def search_targets(K0, n: int, spread: float, seed: int) -> np.ndarray:
     return np.asarray(K0, float)[None] * np.exp(spread * z)
 
 
-def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, log=_progress):
+def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, n, log=_progress):
     """The certified random search that precedes the descent (docs/robustness.md §4): for each
     spread of size["search_spread"], size["search_n"] targets around the incumbent
     (``search_targets``, seed + SEARCH_SEED_OFFSET + round), each projected by ``cset`` (the
     start's vertex LMIs) and kept only if it meets them with their decay rate and
     ``cset.certify`` accepts it; the candidates' validation successes ``score(Ks)`` (m, L) and
-    the incumbent's ``val0`` (per level, n = size["n_valid"] starts) go to ``select_iterate``
+    the incumbent's ``val0`` (per level, n starts, scalar or (L,)) go to ``select_iterate``
     against ``ref`` (L,) (None: the incumbent), with ``KEEP_MET``.
     Returns ((K, Q, validation row) of the final incumbent, the rounds' records)."""
     K, Q, v = np.asarray(K0, float), np.asarray(Q0, float), np.asarray(val0, float)
@@ -622,10 +669,10 @@ def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, log=_progress)
             if ok and cset.certify(p.K, p.Q).certified:
                 made.append((np.asarray(p.K, float), np.asarray(p.Q, float)))
         val = np.concatenate([v[None], score([k for k, _ in made])]) if made else v[None]
-        i = select_iterate(val, size["n_valid"], ref, keep_met=KEEP_MET)
+        i = select_iterate(val, n, ref, keep_met=KEEP_MET)
         if i > 0:
             K, Q = made[i - 1]
-        short = float(shortfall(val[i], val[0] if ref is None else ref, size["n_valid"])[0])
+        short = float(shortfall(val[i], val[0] if ref is None else ref, n)[0])
         v = val[i]
         log(
             f"[robustness] search round {r} (spread {spread:g}): {len(made)} of "
@@ -649,12 +696,13 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     """The gains tuned for the scorecard from each of TUNE_STARTS with a gain on the gait
     (docs/robustness.md §4): ({"<start>-robust": (K, start, certificate)}, the record stored
     under robustness.json's ``tuning``). Every candidate and iterate keeps the start's
-    TUNE_POLYTOPE vertex LMIs (``lmi.Projector``). The reference is, per criterion, the best
-    validation success of the registry's designs (``validate``; the starts only under
-    ``quick``); a certified random search (``search``) moves the start towards it, the descent
-    (``walking.tuning.tune``, its loss guarded per criterion against the search's gain,
-    ``walking.tuning.guard_reference``) goes on from there, and the iterate kept is
-    ``select_iterate``'s against the reference, re-checked by ``lmi.certify``."""
+    TUNE_POLYTOPE vertex LMIs (``lmi.Projector``). The reference is, per criterion, the
+    validation levels of the registry design with the best score on every level of it
+    (``reference_design`` on ``choice_levels``; the starts only under ``quick``); a certified
+    random search (``search``) moves the start towards it, the descent (``walking.tuning.tune``,
+    its loss guarded per criterion against the search's gain, ``walking.tuning.guard_reference``)
+    goes on from there, and the iterate kept is ``select_iterate``'s against the reference,
+    re-checked by ``lmi.certify``."""
     t_all = time.perf_counter()
     size = TUNE_QUICK if quick else TUNE
     # the reference designs, the starts among them (one build, one validation of each)
@@ -666,21 +714,30 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     cfg = RB.TUNE._replace(steps=size["steps"], lr=size["lr"])
     n_eval = (QUICK if quick else FULL)["n_steps"]
 
+    levels = validation_levels(seed, size["n_valid"])
+    n_val = level_counts(levels)
+
     def score(Ks):
-        return validate(g, Ks, seed, size["n_valid"], n_eval, step_min, quick)
+        return validate(g, Ks, levels, n_eval, step_min, quick)
 
     t_ref = time.perf_counter()
-    val_ref = score([b.K for b in refs.values()])
+    K_ref = [b.K for b in refs.values()]
+    val_ref = score(K_ref)
     val_of = dict(zip(refs, val_ref))
-    best, best_of = reference_levels(val_ref)
+    choice = choice_levels(seed, size["n_valid"])
+    val_choice = validate(g, K_ref, choice, n_eval, step_min, quick)
+    best, best_of = reference_levels(val_ref, reference_design(val_choice, choice))
     t_ref = time.perf_counter() - t_ref
-    log(f"[robustness] reference: {len(refs)} designs validated, {t_ref:.0f} s")
+    log(
+        f"[robustness] reference: {len(refs)} designs validated on {len(val_ref[0])} training "
+        f"and {len(choice)} choice levels, {t_ref:.0f} s"
+    )
     tuned, runs = {}, {}
     for start, b in builds.items():
         cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=TUNE_MARGIN, samples=mu)
         t_search = time.perf_counter()
         (K_s, Q_s, _), rounds = search(
-            cset, b.K, b.result.Q, val_of[start], seed, size, score, best, log
+            cset, b.K, b.result.Q, val_of[start], seed, size, score, best, n_val, log
         )
         t_search = time.perf_counter() - t_search
         log(f"[robustness] tuning {start} on {cases.x0s.shape[0]} training cases")
@@ -688,7 +745,7 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         res = RB.tune(g, (Q_s, K_s @ Q_s), guarded, cset, loss_cfg, cfg, log=log)
         t_val = time.perf_counter()
         val = score([h.K for h in res.history])
-        it = select_iterate(val, size["n_valid"], best, keep_met=KEEP_MET)
+        it = select_iterate(val, n_val, best, keep_met=KEEP_MET)
         K_sel, Q_sel = np.asarray(res.history[it].K), np.asarray(res.history[it].Q)
         log(
             f"[robustness] {start}: kept iterate {it} (validation mean success "
@@ -733,6 +790,7 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         "train_seeds": training_seeds(seed),
         "train_criteria": train_criteria(),
         "validation_seeds": validation_seeds(seed),
+        "validation_starts": n_val.tolist(),
         "validation_z_tol": Z_TOL,
         "keep_met": KEEP_MET,
         "reference": {
@@ -740,15 +798,20 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
             "validation": val_ref.tolist(),
             "best": best.tolist(),
             "best_design": {c: list(refs)[d] for c, d in zip(train_criteria(), best_of)},
+            "choice_levels": [[c, level_json(v), s, n] for c, v, s, n in choice],
+            "choice_validation": val_choice.tolist(),
         },
         "selection": "search candidates and descent iterates alike: the highest mean validation "
         "success over the training criteria among those that trail the reference (per criterion "
-        "the validation levels of the reference design best on it, best_design) by at most "
+        "the validation levels of the reference design, best_design: the one with the highest "
+        "mean success over every scorecard level of the criterion, choice_levels) by at most "
         "validation_z_tol standard errors on every criterion (z_c = sum over its levels of the "
-        "gap / sqrt(sum of p(1-p) of both / n_valid)); when none does, the one with the "
+        "gap / sqrt(sum of p(1-p) of both / n_l), n_l the level's validation_starts); when "
+        "none does, the one with the "
         "smallest total shortfall sum_c max(0, z_c - validation_z_tol); with keep_met only "
         "rows within validation_z_tol wherever row 0 (the incumbent) is (validation, per "
-        "training level (train_levels order): n_valid starts of validation_seeds, n_steps "
+        "training level (train_levels order): validation_starts (n_valid times the level's "
+        "multiplier) starts of validation_seeds, n_steps "
         "steps as the scorecard)",
         "eval_seed": seed,
         "n_train": int(cases.x0s.shape[0]),

@@ -218,6 +218,19 @@ def test_select_iterate(monkeypatch):
     r, best = R.reference_levels(val)
     np.testing.assert_array_equal(best, [1, 3])
     np.testing.assert_array_equal(r, [0.9, 0.9, 0.9])
+    # the reference design chosen on other draws (every level of the criterion): design 0 on a
+    # although design 1 is best on a's validation levels; the levels are design 0's on a
+    choice = [("a", 1, 9, 4), ("a", 2, 9, 4), ("a", 3, 9, 4), ("b", 1, 9, 4)]
+    best_c = R.reference_design([[0.9, 0.9, 0.9, 0.1], [0.1, 0.1, 0.1, 0.2]], choice)
+    np.testing.assert_array_equal(best_c, [0, 1])
+    r, _ = R.reference_levels(val[[0, 1]], best_c)
+    np.testing.assert_array_equal(r, [0.5, 0.5, 0.4])
+    # starts per level: each level's variance over its own n (the frontier measured more finely)
+    nl = np.array([32, 64, 192])
+    z = R.gap_z(val, val[0], nl)
+    assert z[1, 0] == pytest.approx(-0.8 / np.sqrt(0.34 / 32 + 0.34 / 64), rel=1e-12)
+    assert z[1, 1] == pytest.approx(0.1 / np.sqrt(0.49 / 192), rel=1e-12)
+    np.testing.assert_array_equal(R.gap_z(val, val[0], np.full(3, n)), R.gap_z(val, val[0], n))
 
 
 def test_search_targets_and_candidates(setup):
@@ -239,7 +252,16 @@ def test_search_targets_and_candidates(setup):
         return np.stack([0.5 + 0.1 * (k - 1), 0.5 - 0.01 * (k - 1), np.full_like(k, 0.5)], 1)
 
     (K, Q, v), rounds = R.search(
-        _projector(s), K0, s["b"].result.Q, score([K0])[0], SEED, size, score, None, lambda m: None
+        _projector(s),
+        K0,
+        s["b"].result.Q,
+        score([K0])[0],
+        SEED,
+        size,
+        score,
+        None,
+        size["n_valid"],
+        lambda m: None,
     )
     (r,) = rounds
     assert r["seed"] == SEED + R.SEARCH_SEED_OFFSET and len(r["targets"]) == 3 and len(r["K"]) >= 1
@@ -250,6 +272,41 @@ def test_search_targets_and_candidates(setup):
     assert val.shape == (1 + len(r["K"]), L)
     assert r["kept"] == R.select_iterate(val, size["n_valid"], keep_met=R.KEEP_MET)
     np.testing.assert_array_equal(v, val[r["kept"]])
+
+
+def test_validation_and_choice_levels():
+    """The validation draws: TRAIN_LEVELS with n_valid times each level's multiplier starts and
+    validation_seeds; the choice draws: every scorecard level of the training criteria, seeds of
+    their own (neither the scorecard's, the training's nor the validation's)."""
+    v = R.validation_levels(SEED, 64)
+    assert [(c, x) for c, x, *_ in v] == [(c, x) for c, x, *_ in R.TRAIN_LEVELS]
+    assert [s for _, _, s, _ in v] == R.validation_seeds(SEED)
+    np.testing.assert_array_equal(
+        R.level_counts(v), [64 * (m[0] if m else 1) for _, _, *m in R.TRAIN_LEVELS]
+    )
+    c = R.choice_levels(SEED, 16)
+    assert [(a, x) for a, x, *_ in c] == [
+        (a, x) for a in R.train_criteria() for x in R.CRITERIA[a].levels
+    ]
+    seeds = {s for _, _, s, _ in c}
+    assert len(seeds) == len(c) and set(R.level_counts(c)) == {16}
+    assert not seeds & {SEED, *R.training_seeds(SEED), *R.validation_seeds(SEED)}
+
+
+def test_validate_bookkeeping(setup):
+    """validate on levels of different sizes and compiled groups (one batch) gives every gain
+    and level what that gain walked alone on that level gives."""
+    s = setup
+    g, K0 = s["g"], np.asarray(s["b"].K)
+    Ks = np.stack([K0, 0.6 * K0, 1.5 * K0])
+    step_min = float(0.1 * 2 * g.walker.l * np.sin(g.a))
+    levels = [("mismatch_m", 30, 11, 8), ("delay", 0.03, 13, 3), ("velocity_noise", 0.5, 14, 8)]
+    val = R.validate(g, Ks, levels, K_STEPS, step_min, quick=False)
+    assert val.shape == (3, 3) and len(np.unique(val)) > 2  # the gains differ on these draws
+    for j, lv in enumerate(levels):
+        for i in range(3):
+            alone = R.validate(g, Ks[i : i + 1], [lv], K_STEPS, step_min, quick=False)
+            assert alone[0, 0] == val[i, j] and val[i, j] * lv[3] % 1 == 0
 
 
 def test_training_seeds_are_not_the_scorecards(setup):
