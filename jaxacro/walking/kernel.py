@@ -400,32 +400,6 @@ class _Ctx(NamedTuple):
     field_of: object  # params -> the closed-loop field (masked per lane by _grid_step)
 
 
-def _locate_switch(fld, drive, x, ev1, ev_end, t0, h, u_max, iters):
-    """Fraction of [t0, t0 + h] at which the clip switches: the linear crossing of
-    τ_unsat − (±u_max) between the step's ends, then secant iterations on its value at the end
-    of a DOP853 sub-step from t0 (a ``fori_loop``: one sub-step in the compiled program, not
-    ``iters``). Returns θ ∈ (0, 1) (½ where none is bracketed)."""
-    m0, m1 = _mode(ev1.tau_u, u_max), _mode(ev_end.tau_u, u_max)
-    thr = jnp.where(m0 != 0, m0, m1) * u_max
-    p0 = ev1.tau_u - thr
-    p1 = ev_end.tau_u - thr
-    fr = linear_crossing(p0, p1)
-    ok = (m0 != m1) & (fr > 0) & (fr < 1)
-    fr = jnp.where(ok, fr, 0.5)
-
-    def secant(_, c):
-        a, pa, fr = c
-        _, st = _sub_step(fld, drive, x, ev1, t0, fr * h, None)
-        pb = st[-1].tau_u - thr
-        den = jnp.where(pb != pa, pb - pa, 1.0)
-        new = fr - pb * (fr - a) / den
-        new = jnp.where((pb != pa) & (new > 1e-6) & (new < 1 - 1e-6), new, fr)
-        return fr, pb, new
-
-    _, _, fr = jax.lax.fori_loop(0, iters, secant, (jnp.zeros_like(fr), p0, fr))
-    return jnp.where(ok, fr, 0.5)
-
-
 def _sub_step(fld, drive, x, ev1, t0, dt, t_end):
     """One DOP853 step of length dt from (x, ev1) at t0, its drives from ``drive``; the end drive
     at t_end (None: t0 + dt). Returns (x(t0 + dt), its 12 evaluations)."""
@@ -433,32 +407,61 @@ def _sub_step(fld, drive, x, ev1, t0, dt, t_end):
     return erk_step(_TAB, fld, x, ev1, dt, [drive(t0 + c * dt) for c in _INNER], drive(t_end))
 
 
-def _split(fld, drive, x, ev1, t0, h, frac, pieces=2):
-    """[t0, t0 + h] as two DOP853 steps split at t0 + frac·h, in a ``fori_loop`` over the
-    pieces (one sub-step in the compiled program, not two; ``pieces=1``: the first only).
-    Returns (x at the end of the last piece, the evaluation there, min |s| over the stages of
+def _switch_split(fld, drive, x, ev1, ev_end, t0, h, u_max, iters, pieces=2):
+    """The saturation switch inside the DOP853 step [t0, t0 + h] from (x, ev1), and that step
+    redone as two steps split there, in one ``fori_loop`` of iters + pieces rounds, each one
+    DOP853 sub-step (one sub-step in the compiled program, not iters + pieces):
+
+    - rounds i < iters locate the switch: θ from the linear crossing of τ_unsat − (±u_max)
+      between the step's ends (ev1, ev_end), then secant iterations on its value at the end of
+      the sub-step [t0, t0 + θh]; θ ∈ (0, 1), ½ where none is bracketed;
+    - round iters is the first piece [t0, t0 + θh], round iters + 1 the second [t0 + θh, t0 + h]
+      (``pieces=1``: the first only).
+
+    Returns (θ, x at the end of the last piece, the evaluation there, min |s| over the stages of
     the pieces, x and the evaluation at the split)."""
-    h1 = frac * h
-    h2 = h - h1
-    ta = t0 + h1
-    shape = jnp.broadcast_shapes(jnp.shape(h1), jnp.shape(x[0]))
+    m0, m1 = _mode(ev1.tau_u, u_max), _mode(ev_end.tau_u, u_max)
+    thr = jnp.where(m0 != 0, m0, m1) * u_max
+    p0 = ev1.tau_u - thr
+    fr = linear_crossing(p0, ev_end.tau_u - thr)
+    ok = (m0 != m1) & (fr > 0) & (fr < 1)
+    fr = jnp.where(ok, fr, 0.5)
+    shape = jnp.broadcast_shapes(jnp.shape(fr), jnp.shape(h), jnp.shape(x[0]))
 
     def lanes(tree):
         return jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, shape), tree)
 
-    def piece(i, c):
-        xs, evs, xa, eva, smin = c
-        first = i == 0
-        t_start, dt = jnp.where(first, t0, ta), jnp.where(first, h1, h2)
-        xb, st = _sub_step(fld, drive, xs, evs, t_start, dt, jnp.where(first, ta, t0 + h))
+    def body(i, c):
+        a, pa, fr, xs, evs, xa, eva, smin = c
+        secant, first = i < iters, i == iters
+        th = jnp.where(secant | ok, fr, 0.5)  # the located θ once the secant is done
+        h1 = th * h
+        ta = t0 + h1
+        x_a, ev_a = _where(i <= iters, (x, ev1), (xs, evs))  # the second piece from the first's end
+        before = secant | first
+        xb, st = _sub_step(
+            fld,
+            drive,
+            x_a,
+            ev_a,
+            jnp.where(i <= iters, t0, ta),
+            jnp.where(before, h1, h - h1),
+            jnp.where(before, ta, t0 + h),
+        )
+        pb = st[-1].tau_u - thr
+        den = jnp.where(pb != pa, pb - pa, 1.0)
+        new = fr - pb * (fr - a) / den
+        new = jnp.where((pb != pa) & (new > 1e-6) & (new < 1 - 1e-6), new, fr)
+        a, pa, fr = _where(secant, (fr, pb, new), (a, pa, th))
         m = _min_abs_s(st)
         smin = jnp.where(first, m, jnp.minimum(smin, m))
         xa, eva = _where(first, (xb, st[-1]), (xa, eva))
-        return lanes((xb, st[-1], xa, eva, smin))
+        return lanes((a, pa, fr, xb, st[-1], xa, eva, smin))
 
-    init = lanes((x, ev1, x, ev1, jnp.zeros(shape, h1.dtype)))
-    xb, evb, xa, eva, smin = jax.lax.fori_loop(0, pieces, piece, init)
-    return xb, evb, smin, xa, eva
+    zero = jnp.zeros(shape, jnp.result_type(fr))
+    init = lanes((zero, p0, fr, x, ev1, x, ev1, zero))
+    _, _, fr, xb, evb, xa, eva, smin = jax.lax.fori_loop(0, iters + pieces, body, init)
+    return jnp.where(ok, fr, 0.5), xb, evb, smin, xa, eva
 
 
 def _switches(ev1, stages, u_max):
@@ -479,10 +482,9 @@ def _advance(fld, drive, ctx: _Ctx, cfg: HybridConfig, x_in, ev_in, active, inp)
         def split():
             t0b = jnp.broadcast_to(t0, switch.shape)
             hb = jnp.broadcast_to(h, switch.shape)
-            fr = _locate_switch(
+            _, xs, ev_s, abs_s_s, _, _ = _switch_split(
                 fld, drive, x_in, ev_in, ev_new, t0b, hb, ctx.u_max, cfg.switch_iters
             )
-            xs, ev_s, abs_s_s, _, _ = _split(fld, drive, x_in, ev_in, t0b, hb, fr)
             return _where(switch, (xs, ev_s, abs_s_s), (x1, ev_new, abs_s))
 
         x1, ev_new, abs_s = jax.lax.cond(jnp.any(switch), split, lambda: (x1, ev_new, abs_s))
@@ -576,9 +578,10 @@ def _locate(fld, drive, ctx: _Ctx, cfg: HybridConfig, land_k, land_x, landed):
             _TAB, fld, x, ev1, h, [drive(t0 + c * h) for c in _INNER], drive(t0 + h)
         )
         switch = _switches(ev1, stages, ctx.u_max)
-        fr = _locate_switch(fld, drive, x, ev1, stages[-1], t0, h, ctx.u_max, cfg.switch_iters)
-        fr = jnp.where(switch, fr, 1.0)
-        _, _, _, xa, eva = _split(fld, drive, x, ev1, t0, h, fr, pieces=1)
+        fr, _, _, _, xa, eva = _switch_split(
+            fld, drive, x, ev1, stages[-1], t0, h, ctx.u_max, cfg.switch_iters, pieces=1
+        )
+        fr = jnp.where(switch, fr, 1.0)  # xa, eva: used only where the step switches (in_b)
         # the zero is in the second sub-step if g > 0 at the split and no dip in the first
         dip_a = _dips(ctx.l, ctx.step_min, x, xa, fr * h)
         in_b = switch & (_guard(ctx.l, ctx.step_min, xa[0], xa[1]) > 0) & ~dip_a
