@@ -555,25 +555,21 @@ def reference_design(val_choice, levels) -> np.ndarray:
     """Per criterion of ``train_criteria()`` the index of the design (row of val_choice (d, L),
     the successes on ``levels``, ``choice_levels``) with the highest mean success over that
     criterion's levels, i.e. the highest score on those draws (C,)."""
-    val_choice = np.asarray(val_choice, float)
-    crits = [c for c, *_ in levels]
-    return np.array(
-        [
-            int(np.argmax(val_choice[:, [j for j, x in enumerate(crits) if x == c]].mean(axis=1)))
-            for c in train_criteria()
-        ]
-    )
+    return np.argmax(criterion_means(val_choice, levels), axis=0)
 
 
-def _level_index() -> list:
-    """Per criterion of ``train_criteria()``, the indices of its levels in TRAIN_LEVELS."""
-    return [[j for j, (c, *_) in enumerate(TRAIN_LEVELS) if c == crit] for crit in train_criteria()]
+def _level_index(levels=None) -> list:
+    """Per criterion of ``train_criteria()``, the indices of its levels in ``levels``
+    ((criterion, …) entries: ``validation_levels``, ``choice_levels``; None: TRAIN_LEVELS)."""
+    levels = TRAIN_LEVELS if levels is None else levels
+    return [[j for j, (c, *_) in enumerate(levels) if c == crit] for crit in train_criteria()]
 
 
-def criterion_means(val) -> np.ndarray:
-    """Per training criterion the mean validation success over its levels: (…, L) → (…, C)."""
+def criterion_means(val, levels=None) -> np.ndarray:
+    """Per training criterion the mean success over its levels in ``levels`` (None:
+    TRAIN_LEVELS): (…, L) → (…, C)."""
     val = np.asarray(val, float)
-    return np.stack([val[..., ix].mean(axis=-1) for ix in _level_index()], axis=-1)
+    return np.stack([val[..., ix].mean(axis=-1) for ix in _level_index(levels)], axis=-1)
 
 
 def reference_levels(val_ref, best=None) -> tuple:
@@ -721,11 +717,11 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         return validate(g, Ks, levels, n_eval, step_min, quick)
 
     t_ref = time.perf_counter()
-    K_ref = [b.K for b in refs.values()]
-    val_ref = score(K_ref)
-    val_of = dict(zip(refs, val_ref))
     choice = choice_levels(seed, size["n_valid"])
-    val_choice = validate(g, K_ref, choice, n_eval, step_min, quick)
+    # the registry designs on the validation and the choice draws, one batch per compiled group
+    both = validate(g, [b.K for b in refs.values()], levels + choice, n_eval, step_min, quick)
+    val_ref, val_choice = both[:, : len(levels)], both[:, len(levels) :]
+    val_of = dict(zip(refs, val_ref))
     best, best_of = reference_levels(val_ref, reference_design(val_choice, choice))
     t_ref = time.perf_counter() - t_ref
     log(

@@ -38,7 +38,16 @@ def setup():
     poly = D.polytope(R.TUNE_POLYTOPE, mu)
     step_min = float(0.1 * 2 * g.walker.l * np.sin(g.a))
     cases, cfg = R.training_cases(g, SEED, 1, K_STEPS, step_min)
-    yield {"g": g, "b": b, "mu": mu, "poly": poly, "cases": cases, "cfg": cfg, "mp": mp}
+    yield {
+        "g": g,
+        "b": b,
+        "mu": mu,
+        "poly": poly,
+        "cases": cases,
+        "cfg": cfg,
+        "mp": mp,
+        "step_min": step_min,
+    }
     mp.undo()
 
 
@@ -299,7 +308,7 @@ def test_validate_bookkeeping(setup):
     s = setup
     g, K0 = s["g"], np.asarray(s["b"].K)
     Ks = np.stack([K0, 0.6 * K0, 1.5 * K0])
-    step_min = float(0.1 * 2 * g.walker.l * np.sin(g.a))
+    step_min = s["step_min"]
     levels = [("mismatch_m", 30, 11, 8), ("delay", 0.03, 13, 3), ("velocity_noise", 0.5, 14, 8)]
     val = R.validate(g, Ks, levels, K_STEPS, step_min, quick=False)
     assert val.shape == (3, 3) and len(np.unique(val)) > 2  # the gains differ on these draws
