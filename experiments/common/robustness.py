@@ -72,7 +72,9 @@ CHOICE_SEED_OFFSET = 4000  # choice level j (every scorecard level, choice_level
 Z_TOL = 0.5  # a kept gain may trail the reference by at most this many standard errors on any
 # training criterion of the validation (gap_z): at 64 validation starts, 1 at the scorecard's 256
 KEEP_MET = False  # True: search and descent never give up a criterion their incumbent meets
-# search: per round, search_n log-normal targets around the incumbent with that round's spread
+# search: per round, search_n log-normal targets around the incumbent with that round's spread;
+# restarts: further searches from the start, each with its own schedule of spreads (round r draws
+# the z of the first search's round r); the end point select_iterate prefers is kept
 TUNE = {
     "n_per_level": 4,
     "walk_steps": 30,
@@ -81,6 +83,7 @@ TUNE = {
     "n_valid": 64,
     "search_n": 24,
     "search_spread": (0.15, 0.15, 0.1, 0.1, 0.05, 0.05, 0.03, 0.03),
+    "restarts": ((0.05, 0.05, 0.03, 0.03),),
 }
 TUNE_QUICK = {
     "n_per_level": 2,
@@ -90,6 +93,7 @@ TUNE_QUICK = {
     "n_valid": 4,
     "search_n": 2,
     "search_spread": (0.15,),
+    "restarts": ((0.05,),),
 }
 # the training levels (criterion, level, cases per level in units of n_per_level; 1 if left
 # out): per criterion the levels where the certified starts begin to fail (docs/robustness.md
@@ -695,7 +699,9 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     TUNE_POLYTOPE vertex LMIs (``lmi.Projector``). The reference is, per criterion, the
     validation levels of the registry design with the best score on every level of it
     (``reference_design`` on ``choice_levels``; the starts only under ``quick``); a certified
-    random search (``search``) moves the start towards it, the descent (``walking.tuning.tune``,
+    random search (``search``) moves the start towards it (once with the schedule
+    search_spread, once more from the start per schedule of ``restarts``; the end point that
+    ``select_iterate`` prefers is kept), the descent (``walking.tuning.tune``,
     its loss guarded per criterion against the search's gain, ``walking.tuning.guard_reference``)
     goes on from there, and the iterate kept is ``select_iterate``'s against the reference,
     re-checked by ``lmi.certify``."""
@@ -732,9 +738,25 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
     for start, b in builds.items():
         cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=TUNE_MARGIN, samples=mu)
         t_search = time.perf_counter()
-        (K_s, Q_s, _), rounds = search(
-            cset, b.K, b.result.Q, val_of[start], seed, size, score, best, n_val, log
-        )
+        ends, searches = [], []
+        for spreads in (size["search_spread"], *size["restarts"]):
+            end, rounds = search(
+                cset,
+                b.K,
+                b.result.Q,
+                val_of[start],
+                seed,
+                dict(size, search_spread=spreads),
+                score,
+                best,
+                n_val,
+                log,
+            )
+            ends.append(end)
+            searches.append(rounds)
+        kept = select_iterate(np.stack([v for *_, v in ends]), n_val, best)
+        K_s, Q_s, _ = ends[kept]
+        log(f"[robustness] search {kept} of {len(ends)} kept (0: the first, 1…: the restarts)")
         t_search = time.perf_counter() - t_search
         log(f"[robustness] tuning {start} on {cases.x0s.shape[0]} training cases")
         guarded = RB.guard_reference(K_s, g, cases, loss_cfg)
@@ -763,7 +785,9 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         runs[name] = {
             "start": start,
             "K_start": np.asarray(b.K, float).tolist(),
-            "search": rounds,
+            "search": searches[0],
+            "restarts": searches[1:],
+            "search_kept": kept,
             "search_s": t_search,
             "K0": res.K0.tolist(),
             "K": K_sel.tolist(),

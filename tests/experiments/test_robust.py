@@ -343,6 +343,7 @@ def tuned_run(setup, tmp_path_factory):
         "n_valid": 2,
         "search_n": 2,
         "search_spread": (0.15,),
+        "restarts": ((0.05,),),
     }
     mp.setattr(R, "TUNE_QUICK", quick)
     mp.setattr(R, "TUNE_STARTS", ("h2-box",))
@@ -375,6 +376,17 @@ def test_tune_keeps_the_json_contract(tuned_run):
     _, mu = Gt.mu_samples(g, W.GAIT_N_MU)
     poly = D.polytope("hull", mu)
     np.testing.assert_array_equal(run["K"], t["K"])
+    # the first search and the restart each end in their last round's kept row; the end point
+    # kept is select_iterate's among them against the reference
+    searches = [run["search"], *run["restarts"]]
+    assert [len(x) for x in searches] == [1, 1]
+    ends = np.array([x[-1]["validation"][x[-1]["kept"]] for x in searches])
+    tr = d["tuning"]
+    best, n_val = np.asarray(tr["reference"]["best"]), np.asarray(tr["validation_starts"])
+    assert run["search_kept"] == R.select_iterate(ends, n_val, best)
+    end_K = [x[-1]["K"][x[-1]["kept"] - 1] if x[-1]["kept"] else run["K_start"] for x in searches]
+    # the descent starts from the kept end point
+    np.testing.assert_allclose(run["K0"], end_K[run["search_kept"]], rtol=1e-9)
     assert lmi.certify(np.asarray(t["K"]), poly.vertices, mu, Q=np.asarray(run["Q"])).certified
     md = (out / "robustness.md").read_text()
     assert "Certified start h2-box vs tuned h2-box-robust" in md
