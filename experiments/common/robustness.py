@@ -74,7 +74,9 @@ Z_TOL = 0.5  # a kept gain may trail the reference by at most this many standard
 KEEP_MET = False  # True: search and descent never give up a criterion their incumbent meets
 # search: per round, search_n log-normal targets around the incumbent with that round's spread;
 # restarts: further searches from the start, each with its own schedule of spreads (round r draws
-# the z of the first search's round r); the end point select_iterate prefers is kept
+# the z of the first search's round r); the end point select_iterate prefers is kept. None by
+# default: a restart (0.05, 0.05, 0.03, 0.03) trades velocity noise for mismatch of b on the
+# held-out scorecard (docs/robustness.md §5.0, rounds K, L)
 TUNE = {
     "n_per_level": 4,
     "walk_steps": 30,
@@ -83,7 +85,7 @@ TUNE = {
     "n_valid": 64,
     "search_n": 24,
     "search_spread": (0.15, 0.15, 0.1, 0.1, 0.05, 0.05, 0.03, 0.03),
-    "restarts": ((0.05, 0.05, 0.03, 0.03),),
+    "restarts": (),
 }
 TUNE_QUICK = {
     "n_per_level": 2,
@@ -93,7 +95,7 @@ TUNE_QUICK = {
     "n_valid": 4,
     "search_n": 2,
     "search_spread": (0.15,),
-    "restarts": ((0.05,),),
+    "restarts": (),
 }
 # the training levels (criterion, level, cases per level in units of n_per_level; 1 if left
 # out): per criterion the levels where the certified starts begin to fail (docs/robustness.md
@@ -644,14 +646,14 @@ def search_targets(K0, n: int, spread: float, seed: int) -> np.ndarray:
     return np.asarray(K0, float)[None] * np.exp(spread * z)
 
 
-def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, n, log=_progress):
+def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, n, log=_progress, label="search"):
     """The certified random search that precedes the descent (docs/robustness.md §4): for each
     spread of size["search_spread"], size["search_n"] targets around the incumbent
     (``search_targets``, seed + SEARCH_SEED_OFFSET + round), each projected by ``cset`` (the
     start's vertex LMIs) and kept only if it meets them with their decay rate and
     ``cset.certify`` accepts it; the candidates' validation successes ``score(Ks)`` (m, L) and
     the incumbent's ``val0`` (per level, n starts, scalar or (L,)) go to ``select_iterate``
-    against ``ref`` (L,) (None: the incumbent), with ``KEEP_MET``.
+    against ``ref`` (L,) (None: the incumbent), with ``KEEP_MET``; ``label`` names it in the log.
     Returns ((K, Q, validation row) of the final incumbent, the rounds' records)."""
     K, Q, v = np.asarray(K0, float), np.asarray(Q0, float), np.asarray(val0, float)
     rounds = []
@@ -675,7 +677,7 @@ def search(cset, K0, Q0, val0, seed: int, size: dict, score, ref, n, log=_progre
         short = float(shortfall(val[i], val[0] if ref is None else ref, n)[0])
         v = val[i]
         log(
-            f"[robustness] search round {r} (spread {spread:g}): {len(made)} of "
+            f"[robustness] {label} round {r} (spread {spread:g}): {len(made)} of "
             f"{len(targets)} targets certified, kept {i} (validation mean "
             f"{criterion_means(v).mean():.3f}, shortfall {short:.2f} SE)"
         )
@@ -739,7 +741,7 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
         cset = lmi.Projector(poly.vertices, b.result.Q, b.result.Y, margin=TUNE_MARGIN, samples=mu)
         t_search = time.perf_counter()
         ends, searches = [], []
-        for spreads in (size["search_spread"], *size["restarts"]):
+        for k, spreads in enumerate((size["search_spread"], *size["restarts"])):
             end, rounds = search(
                 cset,
                 b.K,
@@ -751,12 +753,14 @@ def tune_designs(g, seed: int, quick: bool, step_min: float, log=_progress):
                 best,
                 n_val,
                 log,
+                f"restart {k}" if k else "search",
             )
             ends.append(end)
             searches.append(rounds)
         kept = select_iterate(np.stack([v for *_, v in ends]), n_val, best)
         K_s, Q_s, _ = ends[kept]
-        log(f"[robustness] search {kept} of {len(ends)} kept (0: the first, 1…: the restarts)")
+        if len(ends) > 1:
+            log(f"[robustness] search {kept} of {len(ends)} kept (0: the first, 1…: the restarts)")
         t_search = time.perf_counter() - t_search
         log(f"[robustness] tuning {start} on {cases.x0s.shape[0]} training cases")
         guarded = RB.guard_reference(K_s, g, cases, loss_cfg)
