@@ -74,9 +74,8 @@ Z_TOL = 0.5  # a kept gain may trail the reference by at most this many standard
 KEEP_MET = False  # True: search and descent never give up a criterion their incumbent meets
 # search: per round, search_n log-normal targets around the incumbent with that round's spread;
 # restarts: further searches from the start, each with its own schedule of spreads (round r draws
-# the z of the first search's round r); the end point select_iterate prefers is kept. None by
-# default: a restart (0.05, 0.05, 0.03, 0.03) trades velocity noise for mismatch of b on the
-# held-out scorecard (docs/robustness.md §5.0, rounds K, L)
+# the z of the first search's round r); the end point select_iterate prefers is kept (round K of
+# docs/robustness.md §5.0: the narrow restart's end, near box, where velocity noise is kept)
 TUNE = {
     "n_per_level": 4,
     "walk_steps": 30,
@@ -85,7 +84,7 @@ TUNE = {
     "n_valid": 64,
     "search_n": 24,
     "search_spread": (0.15, 0.15, 0.1, 0.1, 0.05, 0.05, 0.03, 0.03),
-    "restarts": (),
+    "restarts": ((0.05, 0.05, 0.03, 0.03),),
 }
 TUNE_QUICK = {
     "n_per_level": 2,
@@ -95,7 +94,7 @@ TUNE_QUICK = {
     "n_valid": 4,
     "search_n": 2,
     "search_spread": (0.15,),
-    "restarts": (),
+    "restarts": ((0.05,),),
 }
 # the training levels (criterion, level, cases per level in units of n_per_level; 1 if left
 # out): per criterion the levels where the certified starts begin to fail (docs/robustness.md
